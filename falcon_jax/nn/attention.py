@@ -1,0 +1,76 @@
+"""Scaled dot-product attention with a selectable backend.
+
+Every attention layer in falcon_jax calls :func:`dot_product_attention`, so the backend (XLA
+reference math on CPU and for float32 parity checks, cuDNN fused attention on GPUs in bf16) is a
+single switch in the model config rather than a property of each layer.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+import jax
+import jax.numpy as jnp
+
+AttentionImpl = Literal["auto", "xla", "cudnn"]
+_VALID_IMPLS = ("auto", "xla", "cudnn")
+
+
+def _resolve_impl(impl: str, dtype) -> Optional[str]:
+    if impl not in _VALID_IMPLS:
+        raise ValueError(f"attention implementation must be one of {_VALID_IMPLS}, got {impl!r}")
+    if impl == "xla":
+        return "xla"
+    if impl == "cudnn":
+        return "cudnn"
+    # auto: cuDNN flash attention only exists for half precision on NVIDIA GPUs.
+    on_gpu = jax.default_backend() == "gpu"
+    if on_gpu and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+        return None  # let JAX pick cuDNN when it supports the shapes, XLA otherwise
+    return "xla"
+
+
+def dot_product_attention(
+    query: jax.Array,
+    key: jax.Array,
+    value: jax.Array,
+    *,
+    mask: Optional[jax.Array] = None,
+    bias: Optional[jax.Array] = None,
+    scale: Optional[float] = None,
+    is_causal: bool = False,
+    implementation: str = "auto",
+) -> jax.Array:
+    """Multi-head attention ``softmax(q·kᵀ·scale + bias, where mask)·v``.
+
+    Args:
+      query: (B, Tq, N, H) queries.
+      key: (B, Tk, N, H) keys.
+      value: (B, Tk, N, H) values.
+      mask: optional boolean mask broadcastable to (B, N, Tq, Tk); True = attend.
+      bias: optional additive bias broadcastable to (B, N, Tq, Tk).
+      scale: logit scale, default ``H ** -0.5``.
+      is_causal: apply a causal mask (query i attends to keys <= i).
+      implementation: "auto" (cuDNN for bf16/fp16 on GPU, XLA otherwise), "xla" or "cudnn".
+
+    Returns:
+      (B, Tq, N, H) attention output in the dtype of ``query``.
+    """
+    if query.ndim != 4 or key.ndim != 4 or value.ndim != 4:
+        raise ValueError(
+            "dot_product_attention expects (B, T, N, H) arrays, got "
+            f"query {query.shape}, key {key.shape}, value {value.shape}"
+        )
+    impl = _resolve_impl(implementation, query.dtype)
+    if impl is None:
+        try:
+            return jax.nn.dot_product_attention(
+                query, key, value, bias=bias, mask=mask, scale=scale, is_causal=is_causal,
+                implementation="cudnn",
+            )
+        except Exception:  # unsupported shape/dtype for cuDNN: fall back to the XLA math
+            impl = "xla"
+    return jax.nn.dot_product_attention(
+        query, key, value, bias=bias, mask=mask, scale=scale, is_causal=is_causal,
+        implementation=impl,
+    )

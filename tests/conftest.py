@@ -1,0 +1,43 @@
+"""Test-suite configuration.
+
+- Four simulated CPU devices, so sharding tests can compare 1 device with N devices in one process.
+  (XLA reads the flag when JAX first initialises, hence before any jax import.)
+- ``fixtures_dir``: the official golden fixtures (``../shared/fixtures`` beside the checkout when
+  present, else the copy committed under ``tests/fixtures/official``; ``FALCON_FIXTURES`` overrides).
+"""
+
+import os
+import pathlib
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _fixtures_dir() -> pathlib.Path:
+    candidates = []
+    if os.environ.get("FALCON_FIXTURES"):
+        candidates.append(pathlib.Path(os.environ["FALCON_FIXTURES"]))
+    candidates += [REPO.parent / "shared" / "fixtures", REPO / "tests" / "fixtures" / "official"]
+    for c in candidates:
+        if (c / "esm.safetensors").exists() and (c / "head.safetensors").exists():
+            return c
+    raise FileNotFoundError(f"official fixtures not found in any of {candidates}")
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir() -> pathlib.Path:
+    return _fixtures_dir()
+
+
+@pytest.fixture
+def highest_precision():
+    """Full-precision matmuls for parity checks (TF32/bf16 passes would exceed the tolerances)."""
+    import jax
+
+    with jax.default_matmul_precision("highest"):
+        yield
