@@ -1,0 +1,187 @@
+"""``config.data``: the data-pipeline configuration (frozen dataclass ↔ ml_collections dict).
+
+Every field is documented in docs/data.md. ``DataConfig.from_dict`` accepts a plain dict or an
+``ml_collections.ConfigDict`` and rejects unknown keys with a message naming them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+from falcon_jax.data.errors import DataValidationError
+from falcon_jax.data.images import AugmentConfig
+from falcon_jax.data.stats import NORMALIZATIONS
+
+FALCON_PROMPT = "<grounding>An image of a robot {instruction}"
+VIEW_KEYS = {"primary": "image_primary", "secondary": "image_secondary", "wrist": "image_wrist"}
+
+
+def falcon_prompt(instruction: str, template: str = FALCON_PROMPT) -> str:
+    """The official Kosmos prompt: ``"<grounding>An image of a robot " + instruction.strip()``."""
+    return template.format(instruction=instruction.strip())
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetEntry:
+    """One member of the mixture.
+
+    ``spec`` declares a custom RLDS dataset (the :class:`~falcon_jax.data.registry.DatasetSpec`
+    fields; used when converting) — at training time only ``name``/``weight``/splits matter.
+    """
+
+    name: str
+    weight: float = 1.0
+    train_split: str = ""  # "" → DataConfig.train_split
+    eval_split: str = ""  # "" → DataConfig.eval_split
+    spec: Mapping[str, Any] | None = None
+    normalization: str = ""  # "" → DataConfig.normalization
+
+    @classmethod
+    def from_any(cls, d: Any) -> "DatasetEntry":
+        if isinstance(d, DatasetEntry):
+            return d
+        if isinstance(d, str):
+            return cls(name=d)
+        if isinstance(d, (tuple, list)):
+            return cls(name=d[0], weight=float(d[1]))
+        d = _plain(d)
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise DataValidationError(
+                f"config.data.datasets entry {d.get('name', '?')!r}: unknown keys {unknown}")
+        if "name" not in d:
+            raise DataValidationError(f"config.data.datasets entry {d}: missing key 'name'")
+        return cls(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """The data pipeline's configuration (see docs/data.md for every field)."""
+
+    data_dir: str = ""  # root of the converted store (python -m falcon_jax.data.convert)
+    mix: str = ""  # a named mix (falcon_jax.data.mixes.NAMED_MIXES) ...
+    datasets: tuple[DatasetEntry, ...] = ()  # ... and/or explicit entries
+    balance_weights: bool = True  # weight × number of samples (OpenVLA default)
+    train_split: str = "train"
+    eval_split: str = "val"  # when a dataset has no such split, a tail of train is held out
+    val_fraction: float = 0.05  # that tail (episodes), excluded from training
+    batch_size: int = 16  # per process
+    window: int = 1  # T history frames
+    chunk: int = 5  # C future actions per history frame
+    pad_history: bool = True  # False → only anchors with a full history (official CALVIN)
+    image_size: tuple[int, int] = (224, 224)
+    views: tuple[str, ...] = ("primary",)  # of primary / secondary / wrist
+    missing_view: str = "error"  # or "zeros": a dataset without a requested view
+    load_depth: bool = False  # depth_primary + depth_mask_primary
+    load_camera: bool = False  # intrinsics_primary / extrinsics_primary
+    load_proprio: bool = True
+    proprio_dim: int = 0  # 0 → the largest in the mixture (others zero-padded)
+    goal_image: bool = False  # goal_image_primary: the episode's last frame
+    text_length: int = 64  # L
+    prompt_template: str = FALCON_PROMPT  # must contain "{instruction}"
+    skip_unlabeled: bool = False  # drop episodes with empty instructions (reported)
+    normalization: str = "bounds_q99"  # bounds_q99 | bounds | normal | fixed | none
+    fixed_bounds: tuple[float, float] = (-0.65, 0.65)  # for "fixed" (CALVIN / RoboVLMs)
+    normalize_proprio: bool = True
+    binarize_gripper: bool = True  # gripper label {0, 1} with threshold 0.5
+    augment: AugmentConfig = AugmentConfig()
+    num_workers: int = 0  # grain worker processes (0 = in-process)
+    worker_buffer_size: int = 2  # batches buffered per worker
+    read_threads: int = 4  # threads reading + decoding inside each process
+    prefetch_batches: int = 2
+    stats_exact_limit: int = 1_000_000
+    stats_bins: int = 16384
+    stats_cache_dir: str = ""
+    eval_num_batches: int = 0  # 0 → the whole held-out split (drop_remainder)
+    verbose: bool = True  # print the per-dataset report
+
+    def __post_init__(self):
+        object.__setattr__(self, "datasets",
+                           tuple(DatasetEntry.from_any(d) for d in self.datasets))
+        object.__setattr__(self, "views", tuple(self.views))
+        object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
+        object.__setattr__(self, "fixed_bounds", tuple(float(s) for s in self.fixed_bounds))
+        if isinstance(self.augment, Mapping):
+            object.__setattr__(self, "augment", _from_dict(AugmentConfig, self.augment,
+                                                           "config.data.augment"))
+        self.validate()
+
+    def validate(self) -> None:
+        bad_views = [v for v in self.views if v not in VIEW_KEYS]
+        if bad_views or not self.views:
+            raise DataValidationError(
+                f"config.data.views {list(self.views)}: expected a non-empty subset of "
+                f"{list(VIEW_KEYS)}")
+        if self.normalization not in NORMALIZATIONS + ("fixed",):
+            raise DataValidationError(
+                f"config.data.normalization {self.normalization!r}: expected one of "
+                f"{NORMALIZATIONS + ('fixed',)}")
+        for e in self.datasets:
+            if e.normalization and e.normalization not in NORMALIZATIONS + ("fixed",):
+                raise DataValidationError(
+                    f"config.data.datasets[{e.name!r}].normalization {e.normalization!r}: "
+                    f"expected one of {NORMALIZATIONS + ('fixed',)}")
+        for name in ("batch_size", "window", "chunk", "text_length"):
+            if getattr(self, name) < 1:
+                raise DataValidationError(f"config.data.{name} must be ≥ 1, got "
+                                          f"{getattr(self, name)}")
+        if any(s < 1 for s in self.image_size) or len(self.image_size) != 2:
+            raise DataValidationError(f"config.data.image_size {self.image_size}: expected (H, W)")
+        if "{instruction}" not in self.prompt_template:
+            raise DataValidationError(
+                f"config.data.prompt_template {self.prompt_template!r} lacks '{{instruction}}'")
+        if self.missing_view not in ("error", "zeros"):
+            raise DataValidationError(
+                f"config.data.missing_view {self.missing_view!r}: expected 'error' or 'zeros'")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise DataValidationError(
+                f"config.data.val_fraction {self.val_fraction}: expected [0, 1)")
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_dict(cls, d: Any) -> "DataConfig":
+        return _from_dict(cls, d, "config.data")
+
+    @classmethod
+    def full(cls, **kw) -> "DataConfig":
+        """Full-size training: 224² images, window 1, chunk 5, augmentation on (SimplerEnv)."""
+        return cls(**{"augment": AugmentConfig(enabled=True), **kw})
+
+    @classmethod
+    def tiny(cls, **kw) -> "DataConfig":
+        """CPU tests: 28² images, batch 2, window 2, chunk 3, 16 text tokens."""
+        return cls(**{"image_size": (28, 28), "batch_size": 2, "window": 2, "chunk": 3,
+                      "text_length": 16, "verbose": False, **kw})
+
+    def to_dict(self) -> dict[str, Any]:
+        return _plain(dataclasses.asdict(self))
+
+
+def _plain(d: Any) -> Any:
+    if hasattr(d, "to_dict") and not dataclasses.is_dataclass(d):
+        d = d.to_dict()
+    if isinstance(d, Mapping):
+        return {k: _plain(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return type(d)(_plain(v) for v in d)
+    return d
+
+
+def _from_dict(cls, d: Any, where_: str):
+    if isinstance(d, cls):
+        return d
+    d = _plain(d)
+    if not isinstance(d, Mapping):
+        raise DataValidationError(f"{where_}: expected a mapping, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise DataValidationError(f"{where_}: unknown keys {unknown}; known keys: {sorted(names)}")
+    kw = dict(d)
+    for k in ("crop_scale", "crop_ratio", "contrast", "saturation", "image_size", "views",
+              "fixed_bounds", "datasets"):
+        if k in kw and isinstance(kw[k], list):
+            kw[k] = tuple(kw[k])
+    return cls(**kw)

@@ -1,0 +1,192 @@
+"""One-off conversion of RLDS (TFDS) and CALVIN data into the random-access store.
+
+Usage::
+
+    # an OXE / RLDS dataset from a local TFDS data dir (every split it has)
+    python -m falcon_jax.data.convert rlds --data_dir /data/oxe --name bridge_orig --out /data/store
+    # a whole named mix
+    python -m falcon_jax.data.convert rlds --data_dir /data/oxe --mix oxe_magic_soup --out /data/store
+    # a custom RLDS dataset declared by a spec (JSON with the DatasetSpec fields)
+    python -m falcon_jax.data.convert rlds --data_dir /data --name my_robot --spec my_robot.json ...
+    # CALVIN (ABC→D: training = envs A, B, C; validation = env D)
+    python -m falcon_jax.data.convert calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
+
+Images keep their source encoding by default (``--image_encoding source``: the JPEG bytes of OXE
+are copied, not re-encoded); ``--image_size H W`` stores them pre-resized (re-encoded), which
+halves decode time at 224² (see docs/data.md for measurements).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+from falcon_jax.data.errors import DataValidationError, where
+from falcon_jax.data.registry import DatasetSpec, get_spec
+from falcon_jax.data.store import StoreWriter
+from falcon_jax.data.transforms import StandardEpisode
+
+
+def _progress(iterable, total, desc, enabled):
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="ep", dynamic_ncols=True)
+
+
+def write_episodes(episodes: Iterable[StandardEpisode], out: str, name: str, split: str, *,
+                   spec: Mapping | None = None, image_encoding: str = "source",
+                   image_size: Sequence[int] | None = None, jpeg_quality: int = 95,
+                   source: str = "") -> dict[str, Any]:
+    """Writes already-standardised episodes (e.g. made in memory by a test or a simulator)."""
+    writer = StoreWriter(out, name, split, spec=spec, image_encoding=image_encoding,
+                         image_size=tuple(image_size) if image_size else None,
+                         jpeg_quality=jpeg_quality, source=source)
+    for i, ep in enumerate(episodes):
+        writer.add_episode(ep, episode=i)
+    return writer.close()
+
+
+def convert_rlds(data_dir: str, name: str, out: str, *, splits: Sequence[str] | None = None,
+                 spec: DatasetSpec | Mapping | None = None, version: str | None = None,
+                 image_encoding: str = "source", image_size: Sequence[int] | None = None,
+                 jpeg_quality: int = 95, max_episodes: int | None = None,
+                 skip_unlabeled: bool = False, progress: bool = True) -> dict[str, dict]:
+    """Converts every (or the given) split of one RLDS dataset. Returns ``{split: meta}``."""
+    from falcon_jax.data import rlds_reader
+    from falcon_jax.data.transforms import standardize_episode
+
+    spec = get_spec(name, spec)
+    builder = rlds_reader.open_builder(data_dir, name, version)
+    rlds_reader.validate_features(builder, spec)
+    formats = rlds_reader.image_formats(builder, spec)
+    metas = {}
+    for split in splits or rlds_reader.split_names(builder):
+        writer = StoreWriter(out, name, split, spec=spec.to_dict(), image_encoding=image_encoding,
+                             image_size=tuple(image_size) if image_size else None,
+                             jpeg_quality=jpeg_quality, source=str(builder.data_dir))
+        total = builder.info.splits[split].num_examples if split in builder.info.splits else None
+        if max_episodes is not None and total is not None:
+            total = min(total, max_episodes)
+        skipped = 0
+        it = rlds_reader.iter_episodes(builder, split, spec, max_episodes=max_episodes)
+        for i, steps, _ in _progress(it, total, f"{name}/{split}", progress):
+            ep = standardize_episode(steps, spec, episode=i, image_formats=formats)
+            if not ep.language.strip() and spec.language:
+                if skip_unlabeled:
+                    skipped += 1
+                    continue
+            writer.add_episode(ep, episode=i)
+        meta = writer.close()
+        meta["skipped_unlabeled"] = skipped
+        metas[split] = meta
+    return metas
+
+
+def convert_calvin(task_dir: str, out: str, *, name: str = "calvin",
+                   splits: Sequence[str] = ("train", "val"), image_encoding: str = "source",
+                   image_size: Sequence[int] | None = None, jpeg_quality: int = 95,
+                   with_depth: bool = True, max_segments: int | None = None,
+                   progress: bool = True) -> dict[str, dict]:
+    """Converts a CALVIN task directory (``training`` → ``train``, ``validation`` → ``val``)."""
+    from falcon_jax.data.calvin import calvin_split_dir, iter_calvin_chunks, load_annotations
+
+    metas = {}
+    for split in splits:
+        split_dir = calvin_split_dir(task_dir, split)
+        n_seg = len(load_annotations(split_dir, dataset=name))
+        writer = StoreWriter(out, name, split, spec={"name": name, "source_format": "calvin"},
+                             image_encoding=image_encoding,
+                             image_size=tuple(image_size) if image_size else None,
+                             jpeg_quality=jpeg_quality, source=split_dir)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=min(n_seg, max_segments or n_seg), desc=f"{name}/{split}",
+                       unit="seg", dynamic_ncols=True)
+        for first, ep, segments in iter_calvin_chunks(split_dir, dataset=name,
+                                                      with_depth=with_depth,
+                                                      max_segments=max_segments):
+            row0 = writer.add_frames(ep, episode=first)
+            for s, e, text in segments:
+                writer.add_segment(row0 + (s - first), e - s + 1, text, episode=s)
+            if bar is not None:
+                bar.update(len(segments))
+        if bar is not None:
+            bar.close()
+        metas[split] = writer.close()
+    return metas
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m falcon_jax.data.convert",
+                                     description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="source", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--out", required=True, help="store root directory")
+    common.add_argument("--image_encoding", default="source",
+                        choices=["source", "jpeg", "png", "raw"])
+    common.add_argument("--image_size", type=int, nargs=2, metavar=("H", "W"), default=None,
+                        help="store images pre-resized to H×W (bicubic)")
+    common.add_argument("--jpeg_quality", type=int, default=95)
+    common.add_argument("--no_progress", action="store_true")
+
+    r = sub.add_parser("rlds", parents=[common], help="an RLDS/TFDS dataset (or a named mix)")
+    r.add_argument("--data_dir", required=True)
+    g = r.add_mutually_exclusive_group(required=True)
+    g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
+    g.add_argument("--mix", help="a named mix of falcon_jax.data.mixes: converts every member")
+    r.add_argument("--spec", default=None, help="JSON file with a custom DatasetSpec")
+    r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
+    r.add_argument("--version", default=None)
+    r.add_argument("--max_episodes", type=int, default=None)
+    r.add_argument("--skip_unlabeled", action="store_true",
+                   help="drop episodes without an instruction (counted in the report)")
+
+    c = sub.add_parser("calvin", parents=[common], help="a CALVIN task directory")
+    c.add_argument("--task_dir", required=True)
+    c.add_argument("--name", default="calvin")
+    c.add_argument("--split", nargs="*", default=["train", "val"])
+    c.add_argument("--no_depth", action="store_true")
+    c.add_argument("--max_segments", type=int, default=None)
+
+    args = parser.parse_args(argv)
+    kw = dict(image_encoding=args.image_encoding, image_size=args.image_size,
+              jpeg_quality=args.jpeg_quality, progress=not args.no_progress)
+    try:
+        if args.source == "calvin":
+            metas = {args.name: convert_calvin(args.task_dir, args.out, name=args.name,
+                                               splits=args.split, with_depth=not args.no_depth,
+                                               max_segments=args.max_segments, **kw)}
+        else:
+            from falcon_jax.data.mixes import resolve_mix
+
+            names = [args.name] if args.name else [n for n, _ in resolve_mix(args.mix)]
+            spec = None
+            if args.spec:
+                with open(args.spec) as f:
+                    spec = json.load(f)
+            metas = {}
+            for n in names:
+                metas[n] = convert_rlds(args.data_dir, n, args.out, splits=args.split,
+                                        spec=spec, version=args.version,
+                                        max_episodes=args.max_episodes,
+                                        skip_unlabeled=args.skip_unlabeled, **kw)
+    except DataValidationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for n, per_split in metas.items():
+        for split, m in per_split.items():
+            print(f"{where(n, split=split)}: {m['num_episodes']} episodes, {m['num_frames']} "
+                  f"frames, views {m['views']} {m['image_formats']}, depth {m['depth_views']}, "
+                  f"proprio {m['proprio_dim']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

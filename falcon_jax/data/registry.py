@@ -1,0 +1,408 @@
+"""Declarative registry of RLDS datasets: how each one maps onto the standard step schema.
+
+Every dataset is described by a frozen :class:`DatasetSpec` — data, not code. The facts (camera
+keys, action encodings, gripper conventions, per-dataset action rewrites) follow the Open
+X-Embodiment registry as used by OpenVLA / FALCON (``prismatic/vla/datasets/rlds/oxe``, itself
+derived from ``octo/data/oxe``); the transforms that interpret a spec are plain numpy in
+:mod:`falcon_jax.data.transforms`.
+
+Standard step schema produced from a spec (per episode, N steps):
+
+==================  ==================  ======================================================
+``images[view]``    N encoded frames    ``view`` in ``primary`` / ``secondary`` / ``wrist``
+``depth[view]``     (N, H, W) float32   optional, metres (as stored by the dataset)
+``action``          (N, 7) float32      delta xyz (3), delta roll-pitch-yaw (3), gripper in
+                                        [0, 1] with **1 = open**
+``proprio``         (N, P) float32      dataset-specific state (zeros when the dataset has none)
+``language``        str                 the instruction (empty when unlabeled)
+==================  ==================  ======================================================
+
+Field expressions
+-----------------
+A field is a ``/``-separated path into an RLDS step with an optional numpy slice or index:
+``"action/world_vector"``, ``"observation/state[:6]"``, ``"action[-8:-2]"``,
+``"action/gripper_closedness_action[0]"``. ``"zeros:N"`` / ``"ones:N"`` insert constants and
+``"quat2euler:<field>"`` converts an ``(x, y, z, w)`` quaternion to roll-pitch-yaw.
+A user's own RLDS dataset is declared the same way in a config (``DatasetSpec.from_dict``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import re
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from falcon_jax.data.errors import DataValidationError
+
+VIEWS = ("primary", "secondary", "wrist")
+
+GRIPPER_RULES = {
+    "none": "value already in [0, 1] with 1 = open",
+    "clip01": "clip to [0, 1] (−1/+1 close/open encodings)",
+    "invert": "1 − value (dataset uses 1 = closed)",
+    "clip01_invert": "1 − clip(value, 0, 1)",
+    "rel2abs": "relative ±1 open/close commands → absolute state (Octo rel2abs_gripper_actions)",
+    "binarize": "continuous position → {0, 1}, intermediate values take the next settled state",
+    "pm1_to_01": "(value + 1) / 2 for −1 close / +1 open encodings (CALVIN, falcon_jax sim)",
+    "bool": "cast a boolean open flag to float",
+    "divide255_invert": "1 − value / 255",
+}
+
+LANGUAGE_ENCODINGS = ("text", "unicode_codepoints")
+
+_FIELD_RE = re.compile(r"^(?P<path>[A-Za-z0-9_./-]+?)(?:\[(?P<index>[-0-9:]*)\])?$")
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """A parsed field expression (see the module docstring)."""
+
+    expr: str
+    kind: str  # "key", "zeros", "ones", "quat2euler"
+    path: tuple[str, ...] = ()
+    index: slice | int | None = None
+    size: int = 0  # for constants
+
+    @staticmethod
+    def parse(expr: str) -> "Field":
+        if not isinstance(expr, str) or not expr:
+            raise DataValidationError(f"field expression must be a non-empty string, got {expr!r}")
+        for const in ("zeros", "ones"):
+            if expr.startswith(const + ":"):
+                try:
+                    size = int(expr.split(":", 1)[1])
+                except ValueError:
+                    raise DataValidationError(
+                        f"field {expr!r}: expected '{const}:<int>'") from None
+                return Field(expr, const, size=size)
+        if expr.startswith("quat2euler:"):
+            inner = Field.parse(expr.split(":", 1)[1])
+            return Field(expr, "quat2euler", inner.path, inner.index)
+        m = _FIELD_RE.match(expr)
+        if m is None:
+            raise DataValidationError(
+                f"field {expr!r}: expected 'path/to/key', 'path/to/key[a:b]' or 'path[i]'")
+        index: slice | int | None = None
+        if m.group("index") is not None:
+            text = m.group("index")
+            if ":" in text:
+                lo, hi = (text.split(":") + [""])[:2]
+                index = slice(int(lo) if lo else None, int(hi) if hi else None)
+            else:
+                index = int(text)
+        return Field(expr, "key", tuple(m.group("path").split("/")), index)
+
+    @property
+    def key(self) -> str:
+        return "/".join(self.path)
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetSpec:
+    """How one RLDS dataset becomes the standard schema.
+
+    Attributes:
+      name: the TFDS builder name (directory name under the data dir).
+      images: view (``primary``/``secondary``/``wrist``) → image key under ``observation``.
+      depth: view → depth key under ``observation`` (optional).
+      arm: field expressions concatenated into the 6 arm dims (delta xyz + delta rpy).
+      gripper: field expression of the gripper action, or ``"const:<v>"``.
+      gripper_rule: one of :data:`GRIPPER_RULES`.
+      proprio: field expressions concatenated into the proprio vector ([] → a single zero).
+      language: field expression of the instruction ("" → the dataset has none).
+      language_encoding: ``text`` or ``unicode_codepoints`` (language_table's int32 array).
+      drop_first_step: drop step 0 (Bridge V2 stores an all-zero first action).
+      relabel_arm_from_state: ``field`` of the EEF state whose forward difference replaces the
+        arm action (Bridge: reached-state deltas); the last step is dropped.
+      intrinsics / extrinsics: per-view keys under ``observation`` (falcon_jax sim data).
+      depth_mask: per-view keys of boolean depth validity (falcon_jax sim data).
+      image_encoding_hint: informational ("jpeg"/"png"/"raw") for the report.
+      notes: free text shown in the report (divergences from upstream, filters).
+    """
+
+    name: str
+    images: Mapping[str, str]
+    arm: tuple[str, ...]
+    gripper: str
+    gripper_rule: str = "none"
+    depth: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    proprio: tuple[str, ...] = ()
+    language: str = "language_instruction"
+    language_encoding: str = "text"
+    drop_first_step: bool = False
+    relabel_arm_from_state: str = ""
+    intrinsics: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    extrinsics: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    depth_mask: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    notes: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "images", dict(self.images))
+        object.__setattr__(self, "depth", dict(self.depth))
+        object.__setattr__(self, "intrinsics", dict(self.intrinsics))
+        object.__setattr__(self, "extrinsics", dict(self.extrinsics))
+        object.__setattr__(self, "depth_mask", dict(self.depth_mask))
+        object.__setattr__(self, "arm", tuple(self.arm))
+        object.__setattr__(self, "proprio", tuple(self.proprio))
+        self.validate()
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> None:
+        loc = f"dataset spec {self.name!r}"
+        for table_name in ("images", "depth", "intrinsics", "extrinsics", "depth_mask"):
+            table = getattr(self, table_name)
+            bad = sorted(set(table) - set(VIEWS))
+            if bad:
+                raise DataValidationError(
+                    f"{loc}: {table_name} has unknown views {bad}; expected a subset of {VIEWS}")
+        if not self.images:
+            raise DataValidationError(f"{loc}: at least one camera view is required")
+        if self.gripper_rule not in GRIPPER_RULES:
+            raise DataValidationError(
+                f"{loc}: gripper_rule {self.gripper_rule!r} unknown; expected one of "
+                f"{sorted(GRIPPER_RULES)}")
+        if self.language_encoding not in LANGUAGE_ENCODINGS:
+            raise DataValidationError(
+                f"{loc}: language_encoding {self.language_encoding!r} unknown; expected one of "
+                f"{LANGUAGE_ENCODINGS}")
+        if not self.arm:
+            raise DataValidationError(f"{loc}: arm needs at least one field expression")
+        for expr in self.arm + self.proprio:
+            Field.parse(expr)
+        if not self.gripper.startswith("const:"):
+            Field.parse(self.gripper)
+        else:
+            try:
+                float(self.gripper.split(":", 1)[1])
+            except ValueError:
+                raise DataValidationError(
+                    f"{loc}: gripper {self.gripper!r}: expected 'const:<float>'") from None
+        if self.language:
+            Field.parse(self.language)
+        if self.relabel_arm_from_state:
+            Field.parse(self.relabel_arm_from_state)
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: (dict(v) if isinstance(v, Mapping) else list(v) if isinstance(v, tuple)
+                         else v)
+                for f in dataclasses.fields(self) for v in [getattr(self, f.name)]}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "DatasetSpec":
+        """Builds a spec from a plain dict (e.g. a config), rejecting unknown keys."""
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise DataValidationError(
+                f"dataset spec {d.get('name', '?')!r}: unknown keys {unknown}; "
+                f"expected a subset of {sorted(known)}")
+        missing = [k for k in ("name", "images", "arm", "gripper") if k not in d]
+        if missing:
+            raise DataValidationError(
+                f"dataset spec {d.get('name', '?')!r}: missing required keys {missing}")
+        for k in ("arm", "proprio"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+    def fingerprint(self) -> str:
+        """A stable hash of everything that changes the standardised output."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    @property
+    def action_dim(self) -> int:
+        return 7
+
+
+def _spec(name, images, arm, gripper, rule="none", **kw) -> DatasetSpec:
+    return DatasetSpec(name=name, images=images, arm=tuple(arm), gripper=gripper,
+                       gripper_rule=rule, **kw)
+
+
+_ARM_WV_RD = ("action/world_vector", "action/rotation_delta")
+_NL = "observation/natural_language_instruction"
+
+_BRIDGE = dict(
+    images={"primary": "image_0", "secondary": "image_1"},
+    arm=("action[:6]",),
+    gripper="action[6]",
+    rule="binarize",
+    proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
+    language="language_instruction",
+    drop_first_step=True,
+    relabel_arm_from_state="observation/state[:6]",
+    notes="Bridge V2 (project-website copy): first all-zero step dropped, arm relabelled from "
+          "reached EEF state deltas (last step dropped), gripper binarised.",
+)
+
+_SPECS: list[DatasetSpec] = [
+    _spec("bridge_orig", **_BRIDGE),
+    _spec("bridge_dataset", **_BRIDGE),
+    _spec("bridge_oxe", images={"primary": "image"}, arm=_ARM_WV_RD,
+          gripper="action/open_gripper", rule="bool",
+          proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
+          language=_NL, drop_first_step=True, relabel_arm_from_state="observation/state[:6]",
+          notes="Bridge V2 as stored in the OXE bucket ('bridge' builder)."),
+    _spec("fractal20220817_data", images={"primary": "image"}, arm=_ARM_WV_RD,
+          gripper="action/gripper_closedness_action[0]", rule="rel2abs",
+          proprio=("observation/base_pose_tool_reached", "observation/gripper_closed"),
+          language=_NL),
+    _spec("kuka", images={"primary": "image"}, arm=_ARM_WV_RD,
+          gripper="action/gripper_closedness_action[0]", rule="rel2abs", language=_NL,
+          notes="proprio is ZLIB-compressed upstream and not decoded here."),
+    _spec("taco_play", images={"primary": "rgb_static", "wrist": "rgb_gripper"},
+          depth={"primary": "depth_static", "wrist": "depth_gripper"},
+          arm=("action/rel_actions_world[:6]",), gripper="action/rel_actions_world[6]",
+          rule="clip01",
+          proprio=("observation/robot_obs[:6]", "zeros:1", "observation/robot_obs[6:7]"),
+          language=_NL,
+          notes="proprio gripper = robot_obs[6] (gripper width, as the TFDS feature doc says); "
+                "Octo/OpenVLA read robot_obs[7:8], which is the first joint angle."),
+    _spec("jaco_play", images={"primary": "image", "wrist": "image_wrist"},
+          arm=("action/world_vector", "zeros:3"),
+          gripper="action/gripper_closedness_action[0]", rule="rel2abs",
+          proprio=("observation/end_effector_cartesian_pos[:6]", "zeros:1",
+                   "observation/end_effector_cartesian_pos[-1:]"),
+          language=_NL),
+    _spec("berkeley_cable_routing",
+          images={"primary": "image", "secondary": "top_image", "wrist": "wrist45_image"},
+          arm=_ARM_WV_RD, gripper="const:0", proprio=("observation/robot_state", "zeros:1"),
+          language=_NL, notes="no gripper action stored; constant 0 as upstream."),
+    _spec("roboturk", images={"primary": "front_rgb"}, arm=_ARM_WV_RD,
+          gripper="action/gripper_closedness_action[0]", rule="clip01_invert", language=_NL),
+    _spec("nyu_door_opening_surprising_effectiveness", images={"wrist": "image"},
+          arm=_ARM_WV_RD, gripper="action/gripper_closedness_action[0]", rule="rel2abs",
+          language=_NL),
+    _spec("viola", images={"primary": "agentview_rgb", "wrist": "eye_in_hand_rgb"},
+          arm=_ARM_WV_RD, gripper="action/gripper_closedness_action", rule="clip01_invert",
+          proprio=("observation/joint_states", "observation/gripper_states"), language=_NL),
+    _spec("berkeley_autolab_ur5", images={"primary": "image", "wrist": "hand_image"},
+          depth={"primary": "image_with_depth"}, arm=_ARM_WV_RD,
+          gripper="action/gripper_closedness_action", rule="rel2abs",
+          proprio=("observation/robot_state[6:14]",), language=_NL),
+    _spec("toto", images={"primary": "image"}, arm=_ARM_WV_RD, gripper="action/open_gripper",
+          rule="bool", proprio=("observation/state", "zeros:1"), language=_NL),
+    _spec("language_table", images={"primary": "rgb"}, arm=("action[:2]", "zeros:4"),
+          gripper="const:1", proprio=("observation/effector_translation", "zeros:6"),
+          language="observation/instruction", language_encoding="unicode_codepoints",
+          notes="2-D planar pushing; gripper constant open."),
+    _spec("stanford_hydra_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
+          gripper="action[6]", rule="invert",
+          proprio=("observation/state[:3]", "observation/state[7:10]", "zeros:1",
+                   "observation/state[-3:-2]")),
+    _spec("austin_buds_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
+          gripper="action[6]", rule="clip01_invert", proprio=("observation/state[:8]",)),
+    _spec("nyu_franka_play_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "secondary": "image_additional_view"},
+          depth={"primary": "depth", "secondary": "depth_additional_view"},
+          arm=("action[-8:-2]",), gripper="action[-2]", rule="clip01",
+          proprio=("observation/state[-6:]", "zeros:2")),
+    _spec("furniture_bench_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"},
+          arm=("action[:3]", "quat2euler:action[3:7]"), gripper="action[-1]",
+          rule="clip01_invert", proprio=("observation/state[:7]", "observation/state[-1:]")),
+    _spec("ucsd_kitchen_dataset_converted_externally_to_rlds", images={"primary": "image"},
+          arm=("action[:6]",), gripper="action[6]", proprio=("observation/state[:7]", "zeros:1")),
+    _spec("austin_sailor_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
+          gripper="action[-1]", rule="clip01_invert", proprio=("observation/state",)),
+    _spec("austin_sirius_dataset_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
+          gripper="action[-1]", rule="clip01_invert", proprio=("observation/state",)),
+    _spec("dlr_edan_shared_control_converted_externally_to_rlds", images={"primary": "image"},
+          arm=("action[:6]",), gripper="action[-1]", rule="invert",
+          proprio=("observation/state", "zeros:1")),
+    _spec("iamlab_cmu_pickup_insert_converted_externally_to_rlds",
+          images={"primary": "image", "wrist": "wrist_image"},
+          arm=("action[:3]", "quat2euler:action[3:7]"), gripper="action[7]",
+          proprio=("observation/state[:7]", "observation/state[7:8]")),
+    _spec("utaustin_mutex", images={"primary": "image", "wrist": "wrist_image"},
+          arm=("action[:6]",), gripper="action[-1]", rule="clip01_invert",
+          proprio=("observation/state[:8]",)),
+    _spec("berkeley_fanuc_manipulation", images={"primary": "image", "wrist": "wrist_image"},
+          arm=("action[:6]",), gripper="observation/state[6]", rule="invert",
+          proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
+          notes="no gripper action stored; the gripper state (1 = closed) is inverted."),
+    _spec("cmu_stretch", images={"primary": "image"}, arm=("action[:6]",), gripper="action[6]",
+          proprio=("observation/state[:3]", "zeros:3", "zeros:1", "observation/state[-1:]")),
+    _spec("bc_z", images={"primary": "image"},
+          arm=("action/future/xyz_residual[:3]", "action/future/axis_angle_residual[:3]"),
+          gripper="action/future/target_close[0]", rule="invert",
+          proprio=("observation/present/xyz", "observation/present/axis_angle", "zeros:1",
+                   "observation/present/sensed_close"),
+          language=_NL, notes="use version 0.1.0 (later versions are broken upstream)."),
+    _spec("fmb_dataset",
+          images={"primary": "image_side_1", "secondary": "image_side_2",
+                  "wrist": "image_wrist_1"},
+          depth={"primary": "image_side_1_depth", "secondary": "image_side_2_depth",
+                 "wrist": "image_wrist_1_depth"},
+          arm=("action[:6]",), gripper="action[6]",
+          proprio=("observation/eef_pose", "observation/state_gripper_pose")),
+    _spec("dobbe", images={"primary": "wrist_image"}, arm=("action[:6]",), gripper="action[6]",
+          proprio=("observation/state",),
+          notes="only a wrist camera exists; OpenVLA feeds it as the primary view."),
+    _spec("droid",
+          images={"primary": "exterior_image_1_left", "secondary": "exterior_image_2_left",
+                  "wrist": "wrist_image_left"},
+          arm=("action_dict/cartesian_velocity[:6]",), gripper="action_dict/gripper_position[0]",
+          rule="invert",
+          proprio=("observation/cartesian_position", "observation/gripper_position"),
+          notes="base-frame velocity actions; OpenVLA's random swap of the two exterior "
+                "cameras is not applied (choose the view in the spec instead)."),
+    # The project's own simulated datasets (falcon_jax.envs.collect, docs/design.md schema).
+    _spec("falcon_sim", images={"primary": "image", "wrist": "wrist_image"},
+          depth={"primary": "depth"}, depth_mask={"primary": "depth_mask"},
+          intrinsics={"primary": "intrinsics"}, extrinsics={"primary": "extrinsics"},
+          arm=("action[:6]",), gripper="action[6]", rule="pm1_to_01",
+          proprio=("observation/state",),
+          notes="falcon_jax.envs.collect schema; gripper −1 close / +1 open."),
+]
+
+OXE_DATASETS: dict[str, DatasetSpec] = {s.name: s for s in _SPECS}
+
+
+def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | None = None) -> DatasetSpec:
+    """The spec of a registered dataset, or a custom one declared in a config."""
+    if isinstance(custom, DatasetSpec):
+        return custom
+    if custom:
+        d = dict(custom)
+        d.setdefault("name", name)
+        return DatasetSpec.from_dict(d)
+    if name not in OXE_DATASETS:
+        raise DataValidationError(
+            f"dataset {name!r} is not in the registry and no custom 'spec' was given; known: "
+            f"{sorted(OXE_DATASETS)}")
+    return OXE_DATASETS[name]
+
+
+def spec_for_sim(name: str) -> DatasetSpec:
+    """The falcon_sim spec renamed to a particular collection."""
+    return dataclasses.replace(OXE_DATASETS["falcon_sim"], name=name)
+
+
+def required_keys(spec: DatasetSpec) -> list[str]:
+    """Every step key the spec reads (for construction-time schema validation)."""
+    keys = [f"observation/{k}" for table in (spec.images, spec.depth, spec.intrinsics,
+                                             spec.extrinsics, spec.depth_mask)
+            for k in table.values()]
+    exprs: Sequence[str] = list(spec.arm) + list(spec.proprio)
+    if not spec.gripper.startswith("const:"):
+        exprs = list(exprs) + [spec.gripper]
+    if spec.language:
+        exprs = list(exprs) + [spec.language]
+    if spec.relabel_arm_from_state:
+        exprs = list(exprs) + [spec.relabel_arm_from_state]
+    for e in exprs:
+        f = Field.parse(e)
+        if f.kind in ("key", "quat2euler"):
+            keys.append(f.key)
+    return sorted(set(keys))
