@@ -1,0 +1,217 @@
+"""Transformer pieces shared by the DINOv2 patch embed, the aggregator and the camera head.
+
+One pre-norm block class serves all three (the official code uses one ``Block`` too); they differ in
+LayerNorm eps (1e-6 in DINOv2, 1e-5 elsewhere), QK-norm and RoPE (aggregator only).
+
+Precision: Dense layers compute in ``dtype``; LayerNorm, the QK-norm, RoPE and the residual stream
+stay float32 (LayerScale's float32 gamma promotes each branch back to float32), as the reference does
+under autocast.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from falcon_jax.nn.attention import dot_product_attention
+
+# Official init of Linear layers (timm-style truncated normal); only matters when training from scratch.
+dense_init = nn.initializers.truncated_normal(stddev=0.02)
+
+
+def layer_norm(eps: float, name: str, param_dtype: Any = jnp.float32, affine: bool = True) -> nn.LayerNorm:
+    """PyTorch-equivalent LayerNorm in float32 (two-pass variance, not E[x²]−E[x]²)."""
+    return nn.LayerNorm(
+        epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype, use_bias=affine, use_scale=affine,
+        use_fast_variance=False, name=name,
+    )
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact (erf) GELU, as ``torch.nn.GELU()``."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+class LayerScale(nn.Module):
+    """Per-channel learned scale of a residual branch (official ``ls1`` / ``ls2``, param ``gamma``)."""
+
+    init_value: float
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],), self.param_dtype)
+        return x * gamma
+
+
+class Mlp(nn.Module):
+    """Linear → exact GELU → Linear (official ``Mlp``; params ``fc1``, ``fc2``)."""
+
+    hidden_dim: int
+    out_dim: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = nn.Dense(self.hidden_dim, dtype=self.dtype, param_dtype=self.param_dtype,
+                     kernel_init=dense_init, name="fc1")(x)
+        x = gelu(x)
+        return nn.Dense(self.out_dim, dtype=self.dtype, param_dtype=self.param_dtype,
+                        kernel_init=dense_init, name="fc2")(x)
+
+
+# ----------------------------------------------------------------------------- 2-D RoPE
+
+
+def rope_positions(grid_h: int, grid_w: int, num_special: int) -> np.ndarray:
+    """(y, x) RoPE positions of the tokens of one frame, shape (num_special + grid_h·grid_w, 2).
+
+    Special tokens sit at (0, 0) (identity rotation); patch (row, col) sits at (row + 1, col + 1),
+    row-major — the official ``PositionGetter`` + 1 convention.
+    """
+    ys, xs = np.meshgrid(np.arange(grid_h), np.arange(grid_w), indexing="ij")
+    patches = np.stack([ys.reshape(-1), xs.reshape(-1)], axis=-1) + 1
+    return np.concatenate([np.zeros((num_special, 2), np.int64), patches.astype(np.int64)], axis=0)
+
+
+def rope_tables(positions: np.ndarray, head_dim: int, base: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos / sin tables of the 2-D RoPE for ``positions`` (T, 2), each of shape (T, head_dim).
+
+    The first half of the head dim is rotated by y, the second by x. Within a half of size d the
+    frequencies are ``base^(-2k/d)`` for k < d/2, duplicated as cat(θ, θ) (rotate-half layout).
+    Angles are formed in float32 like the reference; cos/sin are then correctly rounded.
+    """
+    d = head_dim // 2
+    inv_freq = (1.0 / (np.float32(base) ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))).astype(np.float32)
+
+    def half(p):
+        angles = p.astype(np.float32)[:, None] * inv_freq[None, :]
+        angles = np.concatenate([angles, angles], axis=-1).astype(np.float64)
+        return np.cos(angles), np.sin(angles)
+
+    cy, sy = half(positions[:, 0])
+    cx, sx = half(positions[:, 1])
+    cos = np.concatenate([cy, cx], axis=-1).astype(np.float32)
+    sin = np.concatenate([sy, sx], axis=-1).astype(np.float32)
+    return cos, sin
+
+
+def _rotate_half(x: jax.Array) -> jax.Array:
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    return jnp.concatenate([-x2, x1], axis=-1)
+
+
+def apply_rope_2d(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
+    """Rotates (B, T, N, hd) queries/keys with (T, hd) tables (y on the first half, x on the second)."""
+    c = cos[None, :, None, :]
+    s = sin[None, :, None, :]
+    y, xx = jnp.split(x, 2, axis=-1)
+    cy, cx = jnp.split(c, 2, axis=-1)
+    sy, sx = jnp.split(s, 2, axis=-1)
+    y = y * cy + _rotate_half(y) * sy
+    xx = xx * cx + _rotate_half(xx) * sx
+    return jnp.concatenate([y, xx], axis=-1)
+
+
+# ----------------------------------------------------------------------------- attention and block
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with fused qkv (rows q | k | v, head-major), optional QK-norm / RoPE.
+
+    Param names follow the official module: ``qkv``, ``q_norm``, ``k_norm``, ``proj``.
+    """
+
+    num_heads: int
+    qk_norm: bool = False
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    attention_impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: jax.Array, rope_cos: Optional[jax.Array] = None,
+                 rope_sin: Optional[jax.Array] = None) -> jax.Array:
+        """x: (B, T, C) → (B, T, C); rope tables (T, head_dim) or None."""
+        b, t, c = x.shape
+        hd = c // self.num_heads
+        qkv = nn.Dense(3 * c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init,
+                       name="qkv")(x)
+        qkv = qkv.reshape(b, t, 3, self.num_heads, hd)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if self.qk_norm:
+            # One LayerNorm(head_dim) shared by all heads, in float32, before RoPE.
+            q = layer_norm(1e-5, "q_norm", self.param_dtype)(q)
+            k = layer_norm(1e-5, "k_norm", self.param_dtype)(k)
+        if rope_cos is not None:
+            q = apply_rope_2d(q.astype(jnp.float32), rope_cos, rope_sin)
+            k = apply_rope_2d(k.astype(jnp.float32), rope_cos, rope_sin)
+        dt = self.dtype
+        out = dot_product_attention(q.astype(dt), k.astype(dt), v.astype(dt), implementation=self.attention_impl)
+        out = out.reshape(b, t, c)
+        return nn.Dense(c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init,
+                        name="proj")(out)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + ls1·attn(norm1(x)), then x + ls2·mlp(norm2(x)).
+
+    Attributes:
+      num_heads, mlp_ratio: attention heads and MLP expansion.
+      eps: LayerNorm eps (1e-6 for DINOv2, 1e-5 for the aggregator and the camera trunk).
+      init_values: LayerScale init.
+      qk_norm: per-head LayerNorm on q and k (aggregator blocks).
+    """
+
+    num_heads: int
+    mlp_ratio: float = 4.0
+    eps: float = 1e-5
+    init_values: float = 0.01
+    qk_norm: bool = False
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    attention_impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: jax.Array, rope_cos: Optional[jax.Array] = None,
+                 rope_sin: Optional[jax.Array] = None) -> jax.Array:
+        """x: (B, T, C) float32 residual stream → (B, T, C) float32."""
+        c = x.shape[-1]
+        h = layer_norm(self.eps, "norm1", self.param_dtype)(x)
+        h = Attention(self.num_heads, self.qk_norm, self.dtype, self.param_dtype, self.attention_impl,
+                      name="attn")(h, rope_cos, rope_sin)
+        x = x + LayerScale(self.init_values, self.param_dtype, name="ls1")(h).astype(jnp.float32)
+        h = layer_norm(self.eps, "norm2", self.param_dtype)(x)
+        h = Mlp(int(c * self.mlp_ratio), c, self.dtype, self.param_dtype, name="mlp")(h)
+        return x + LayerScale(self.init_values, self.param_dtype, name="ls2")(h).astype(jnp.float32)
+
+
+def _scan_body(block: nn.Module, x, _, rope_cos, rope_sin):
+    return block(x, rope_cos, rope_sin), None
+
+
+def block_stack(num_layers: int, block_kwargs: dict, remat: bool, name: str):
+    """``num_layers`` :class:`Block`s with parameters stacked on a leading layer axis.
+
+    Returns ``run(x, rope_cos=None, rope_sin=None) -> x``; the stack is one ``nn.scan`` (one compiled
+    body whatever the depth) and each block is rematerialised when ``remat`` is on. Must be called
+    inside a compact method; the parameters live under ``name``.
+    """
+    cls = nn.remat(Block) if remat else Block
+    block = cls(**block_kwargs, name=name)
+    scanned = nn.scan(
+        _scan_body,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=(0, nn.broadcast, nn.broadcast),
+        length=num_layers,
+    )
+
+    def run(x, rope_cos=None, rope_sin=None):
+        return scanned(block, x, None, rope_cos, rope_sin)[0]
+
+    return run
