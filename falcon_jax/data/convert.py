@@ -52,7 +52,7 @@ def write_episodes(episodes: Iterable[StandardEpisode], out: str, name: str, spl
 
 
 def convert_rlds(data_dir: str, name: str, out: str, *, splits: Sequence[str] | None = None,
-                 spec: DatasetSpec | Mapping | None = None, version: str | None = None,
+                 spec: DatasetSpec | Mapping | str | None = None, version: str | None = None,
                  image_encoding: str = "source", image_size: Sequence[int] | None = None,
                  jpeg_quality: int = 95, max_episodes: int | None = None,
                  skip_unlabeled: bool = False, progress: bool = True) -> dict[str, dict]:
@@ -141,7 +141,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     g = r.add_mutually_exclusive_group(required=True)
     g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
     g.add_argument("--mix", help="a named mix of falcon_jax.data.mixes: converts every member")
-    r.add_argument("--spec", default=None, help="JSON file with a custom DatasetSpec")
+    r.add_argument("--spec", default=None,
+                   help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
+                        "(e.g. falcon_sim for falcon_jax.envs.collect datasets)")
     r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
     r.add_argument("--version", default=None)
     r.add_argument("--max_episodes", type=int, default=None)
@@ -168,9 +170,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             names = [args.name] if args.name else [n for n, _ in resolve_mix(args.mix)]
             spec = None
-            if args.spec:
+            if args.spec and args.spec.endswith(".json"):
                 with open(args.spec) as f:
                     spec = json.load(f)
+            elif args.spec:
+                spec = args.spec  # a registered spec reused under --name (e.g. falcon_sim)
             metas = {}
             for n in names:
                 metas[n] = convert_rlds(args.data_dir, n, args.out, splits=args.split,

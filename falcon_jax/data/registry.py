@@ -369,10 +369,18 @@ _SPECS: list[DatasetSpec] = [
 OXE_DATASETS: dict[str, DatasetSpec] = {s.name: s for s in _SPECS}
 
 
-def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | None = None) -> DatasetSpec:
-    """The spec of a registered dataset, or a custom one declared in a config."""
+def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | str | None = None
+             ) -> DatasetSpec:
+    """The spec of a registered dataset, or a custom one declared in a config.
+
+    ``custom`` may be a full spec dict, a :class:`DatasetSpec`, or the name of a registered spec
+    to reuse under ``name`` (e.g. ``"falcon_sim"`` for any collection written by
+    ``falcon_jax.envs.collect``).
+    """
     if isinstance(custom, DatasetSpec):
         return custom
+    if isinstance(custom, str) and custom:
+        return dataclasses.replace(get_spec(custom), name=name)
     if custom:
         d = dict(custom)
         d.setdefault("name", name)
