@@ -59,9 +59,13 @@ DEFAULT_LOGICAL_AXIS_RULES = (
 
 @dataclasses.dataclass(frozen=True)
 class MeshConfig:
-    """Sizes of the mesh axes; exactly one may be -1 ("all remaining devices")."""
+    """Sizes of the mesh axes; at most one may be -1 ("all remaining devices").
 
-    data: int = -1
+    ``data`` left unset (``None``) means -1 unless another axis is -1, then 1: ``{"fsdp": -1}`` is
+    pure FSDP over all devices, ``{}`` pure data parallelism.
+    """
+
+    data: Optional[int] = None
     fsdp: int = 1
     tensor: int = 1
 
@@ -70,10 +74,13 @@ class MeshConfig:
         unknown = sorted(set(d) - set(MESH_AXES))
         if unknown:
             raise ValueError(f"MeshConfig.from_dict: unknown mesh axes {unknown}; expected a subset of {list(MESH_AXES)}")
-        return cls(**{k: int(v) for k, v in d.items()})
+        return cls(**{k: None if v is None else int(v) for k, v in d.items()})
 
     def resolve(self, num_devices: int) -> tuple[int, int, int]:
-        sizes = [self.data, self.fsdp, self.tensor]
+        data = self.data
+        if data is None:
+            data = 1 if -1 in (self.fsdp, self.tensor) else -1
+        sizes = [data, self.fsdp, self.tensor]
         for name, s in zip(MESH_AXES, sizes):
             if s != -1 and s < 1:
                 raise ValueError(f"MeshConfig.{name}: expected -1 or a size >= 1, got {s}")
