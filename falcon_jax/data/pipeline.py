@@ -177,10 +177,13 @@ def _check_store(cfg: DataConfig, store: EpisodeStore, episodes: np.ndarray, nam
         raise DataValidationError(
             f"{where(name, int(episodes[empty[0]]), split=split)}: empty episode (0 steps)")
     acts = store.actions
-    for e in episodes:
+    finite = np.isfinite(acts).all(axis=1)
+    if finite.all():
+        return views, missing
+    for e in episodes:  # locate the offending episode for the message
         s, n = store.episodes[e]
         block = acts[s:s + n]
-        if not np.isfinite(block).all():
+        if not finite[s:s + n].all():
             t, d = np.argwhere(~np.isfinite(block))[0]
             raise DataValidationError(
                 f"{where(name, int(e), 'action', split=split)}: non-finite value "
