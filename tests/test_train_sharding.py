@@ -60,6 +60,12 @@ def test_rules_first_match_logical_axes_and_scan_layer_axis():
     assert _spec("blocks/dense/kernel", (8, 4, 6), cfg, mesh) == P(None, "fsdp", "tensor")
     assert _spec("head/kernel", (64, 64), cfg, mesh) == P(None, None)
     assert _spec("other/kernel", (8, 64), cfg, mesh) == P(None, "fsdp")
+    # Declared scanned subtrees keep their layer axis unsharded under the automatic rule, even
+    # when it is the largest dimension.
+    scanned = T.ShardingConfig(scanned=(r"enc/layers/.*",), fsdp_min_bytes=0)
+    assert _spec("enc/layers/w", (8, 4), scanned) == P(None, "fsdp")
+    assert _spec("enc/other/w", (8, 4), scanned) == P("fsdp", None)
+    assert _spec("enc/layers/w", (8, 3), scanned) == P(None, None)
     # Unmatched default and the error cases.
     with pytest.raises(ValueError, match="dimension 2 \\('mlp', size 5\\) is not divisible by mesh axes \\('tensor',\\) of size 2"):
         _spec("blocks/dense/kernel", (8, 4, 5), cfg, mesh)
@@ -105,7 +111,7 @@ def test_describe_shardings_on_an_eval_shape_tree_allocates_nothing():
     assert text.splitlines()[-1] == "total: 6 arrays, 32.00 GiB global, 8.00 GiB per device"
     # The full dry run of a run (train state, optimizer included) through run_training.
     result = T.run_training(
-        {"mesh": {"fsdp": 4}, "sharding": {"rules": [[r"blocks/.*", ["layers", "..."]]]}, "stage": toy.toy_stage_all().to_dict(), "train": {"num_steps": 1}},
+        {"mesh": {"fsdp": 4}, "sharding": {"scanned": [r"blocks/.*"]}, "stage": toy.toy_stage_all().to_dict(), "train": {"num_steps": 1}},
         init_params=lambda k: toy.toy_init_params(k, width=width),
         loss_fn=toy.toy_loss_fn,
         make_train_iterator=None,
@@ -174,3 +180,66 @@ def test_loss_on_one_device_equals_four_devices(mesh_config, highest_precision):
     np.testing.assert_allclose(four, one, rtol=1e-5)
     for a, b in zip(jax.tree.leaves(four_params), jax.tree.leaves(one_params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+MULTIHOST_WORKER = """
+    import json, sys
+    from falcon_jax import train as T
+    from falcon_jax.train import testing as toy
+    process_id, port, workdir, config = int(sys.argv[1]), sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
+    config["distributed"] = {"coordinator_address": "127.0.0.1:" + port, "num_processes": 2, "process_id": process_id}
+    result = T.run_training(config, init_params=toy.toy_init_params, loss_fn=toy.toy_loss_fn,
+                            make_train_iterator=lambda **it: toy.ToyIterator(8, **it), workdir=workdir)
+    import jax
+    print("DONE", jax.process_index(), jax.process_count(), jax.device_count(), int(result.state.step), flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_train_like_one(tmp_path):
+    """Two CPU processes x 2 devices, jax.distributed over loopback, per-process data shards."""
+    import json
+    import pathlib
+    import socket
+    import subprocess
+    import sys
+    import textwrap
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    config = {
+        "mesh": {"data": 2, "fsdp": 2},
+        "sharding": {"rules": [[r"blocks/.*", ["layers", "..."]]], "fsdp_min_bytes": 0},
+        "stage": toy.toy_stage_all().to_dict(),
+        "train": {"num_steps": 3, "log_every": 1, "progress_bar": False},
+        "checkpoint": {"save_every": 3},
+    }
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=str(repo))
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", textwrap.dedent(MULTIHOST_WORKER), str(i), str(port), str(tmp_path / "multi"), json.dumps(config)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=str(repo),
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    for i, (p, out) in enumerate(zip(procs, outs)):
+        assert p.returncode == 0, out
+        assert f"DONE {i} 2 4 3" in out, out
+    data_dir = tmp_path / "multi" / "checkpoints" / "3" / "data_state"
+    for i in range(2):
+        doc = json.loads((data_dir / f"process_{i}-of-2.json").read_text())
+        assert doc == {"format": "json", "state": {"index": 3, "seed": 0}}
+
+    single = T.run_training(
+        config, init_params=toy.toy_init_params, loss_fn=toy.toy_loss_fn,
+        make_train_iterator=lambda **it: toy.ToyIterator(8, **it), workdir=str(tmp_path / "single"),
+    )
+    restored = T.Checkpointer(tmp_path / "multi" / "checkpoints", read_only=True).restore(
+        single.program.abstract_state, with_data_state=False
+    )
+    assert restored.step == 3 and int(restored.state.step) == 3
+    for a, b in zip(jax.tree.leaves(restored.state.params), jax.tree.leaves(single.state.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)

@@ -130,11 +130,15 @@ class ShardingConfig:
 
     Attributes:
       rules: ordered ``(regex, spec)``; first fullmatch wins; unmatched parameters use "fsdp".
+      scanned: regexes of parameters stacked by ``nn.scan`` (a model family lists its scanned
+        subtrees, e.g. ``r".*/aa_layers/.*"``). Under the automatic "fsdp" spec their leading axis
+        is the ``layers`` axis, never sharded; an explicit tuple spec in ``rules`` takes precedence.
       logical_axis_rules: logical axis name -> mesh axis name, tuple of names, or None.
       fsdp_min_bytes: arrays smaller than this are never FSDP-sharded automatically.
     """
 
     rules: tuple = ()
+    scanned: tuple = ()
     logical_axis_rules: tuple = DEFAULT_LOGICAL_AXIS_RULES
     fsdp_min_bytes: int = 4 * 2**20
 
@@ -172,7 +176,13 @@ class ShardingConfig:
                         f"mesh axes are {list(MESH_AXES)}"
                     )
             logical[str(name)] = axes
+        for i, regex in enumerate(self.scanned):
+            try:
+                re.compile(regex)
+            except (re.error, TypeError) as e:
+                raise ValueError(f"ShardingConfig.scanned[{i}]: invalid regex {regex!r}: {e}") from None
         object.__setattr__(self, "rules", tuple(rules))
+        object.__setattr__(self, "scanned", tuple(self.scanned))
         object.__setattr__(self, "logical_axis_rules", tuple(logical.items()))
 
     @classmethod
@@ -213,6 +223,8 @@ def partition_spec(
             break
     if spec == "replicate":
         return P(*([None] * len(shape)))
+    if spec == "fsdp" and shape and any(re.fullmatch(rx, path) for rx in config.scanned):
+        spec = (LAYERS, AUTO)
 
     logical = dict(config.logical_axis_rules)
     assigned: list[tuple[str, ...]] = [()] * len(shape)

@@ -133,7 +133,7 @@ def toy_sharding(**kw):
     """FSDP for every toy parameter (threshold 0, the toy is tiny); the scan axis stays unsharded."""
     from falcon_jax.train.sharding import ShardingConfig
 
-    return ShardingConfig(rules=((r"blocks/.*", ("layers", "...")),), fsdp_min_bytes=0, **kw)
+    return ShardingConfig(scanned=(r"blocks/.*",), fsdp_min_bytes=0, **kw)
 
 
 def assert_trees_bitwise_equal(a: Any, b: Any, what: str = "tree") -> None:

@@ -1,0 +1,235 @@
+"""Multi-stage recipes: ``train.py`` runs ``config.run_stages`` in order, each in its own workdir.
+
+    <workdir>/
+        tokenizer.json            one tokenizer for every stage (and for evaluation)
+        <stage>/checkpoints/      orbax checkpoints of that stage (params, optimizer, data position,
+                                  assets: config, normalisation statistics, tokenizer, model config)
+        <stage>/tensorboard/      event files
+
+A stage resumes from its latest checkpoint when there is one (a finished stage returns at once),
+otherwise initialises its parameters and overwrites the subtrees listed in ``init_from`` with the
+weights of an earlier stage (``"stage:<name>"``) or any checkpoint directory.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from typing import Any, Optional, Sequence
+
+from falcon_jax.configs_lib import model_config_from, to_jsonable
+
+log = logging.getLogger("falcon_jax.train")
+
+
+# ----------------------------------------------------------------------------- tokenizer
+
+
+def training_instructions(config: Any) -> list[str]:
+    """Every instruction of the training stores of ``config.data`` (for word-level tokenizers)."""
+    from falcon_jax.data import DataConfig, resolve_mix
+    from falcon_jax.data.store import EpisodeStore, available_splits, store_path
+
+    data = DataConfig.from_dict(to_jsonable(config.data))
+    names = [e.name for e in data.datasets]
+    if data.mix:
+        names += [name for name, _ in resolve_mix(data.mix)]
+    texts: list[str] = []
+    for name in names:
+        for split in available_splits(data.data_dir, name):
+            texts += EpisodeStore(store_path(data.data_dir, name, split), dataset=name).language
+    return texts
+
+
+def make_tokenizer(config: Any, workdir: str):
+    """The run's tokenizer: loaded from ``<workdir>/tokenizer.json`` if present, else built from
+    ``config.tokenizer`` (``kind="kosmos2"``: the Kosmos-2 sentencepiece model at ``path``;
+    ``kind="word"``: a word-level vocabulary over the training instructions and ``corpus``)."""
+    from falcon_jax.models.vlm.tokenizer import Kosmos2Tokenizer, WordTokenizer, tokenizer_from_dict
+
+    path = os.path.join(workdir, "tokenizer.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return tokenizer_from_dict(json.load(f))
+    tc = to_jsonable(config.tokenizer)
+    kind = tc.get("kind", "word")
+    if kind == "kosmos2":
+        if not tc.get("path"):
+            raise ValueError("config.tokenizer.path must point to Kosmos-2's sentencepiece.bpe.model")
+        tok = Kosmos2Tokenizer.from_file(tc["path"])
+    elif kind == "word":
+        corpus = list(tc.get("corpus", ())) + training_instructions(config)
+        tok = WordTokenizer.from_instructions(corpus)
+    else:
+        raise ValueError(f"config.tokenizer.kind must be 'kosmos2' or 'word', got {kind!r}")
+    vocab = int(config.model.vlm.text.vocab_size)
+    if tok.vocab_size > vocab:
+        raise ValueError(
+            f"tokenizer has {tok.vocab_size} ids but config.model.vlm.text.vocab_size is {vocab}; "
+            "raise the model's vocabulary or shrink the corpus"
+        )
+    os.makedirs(workdir, exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(tok.to_dict(), f)
+    os.replace(tmp, path)  # atomic: a crash never leaves a half-written tokenizer
+    return tok
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+def _resolve_source(spec: str, config: Any) -> str:
+    """``"$field|fallback"``: ``config.<field>`` when set, else the fallback (or an error)."""
+    for option in spec.split("|"):
+        if option.startswith("$"):
+            value = config.get(option[1:], "")
+            if value:
+                return value
+        elif option:
+            return option
+    raise ValueError(f"init_from source {spec!r}: set --config.{spec.split('|')[0].lstrip('$')} "
+                     "(e.g. an ESM converted with `python -m falcon_jax.convert esm`)")
+
+
+def _param_sources(config: Any, name: str, workdir: str) -> list:
+    from falcon_jax.train.checkpoints import ParamSource
+
+    stage = config.stages[name]
+
+    sources = []
+    for i, entry in enumerate(stage.get("init_from", ())):
+        entry = to_jsonable(entry)
+        src = _resolve_source(entry["source"], config)
+        if src.startswith("stage:"):
+            ckpt = os.path.join(workdir, src[len("stage:"):], "checkpoints")
+        else:
+            ckpt = src
+        if not os.path.isdir(ckpt):
+            raise FileNotFoundError(
+                f"stage {name!r} init_from[{i}]: no checkpoint directory {ckpt!r} (source {entry['source']!r})")
+        subtrees = entry.get("subtrees") or {p: p for p in entry.get("paths", ("",))}
+        sources.append(ParamSource(subtrees=subtrees, checkpoint=ckpt, name=src))
+    return sources
+
+
+def stage_data_config(config: Any, stage: Any, model_config) -> dict:
+    """``config.data`` specialised for a stage (per-process batch, depth / camera when needed)."""
+    import jax
+
+    data = dict(to_jsonable(config.data))
+    global_batch = int(stage["batch_size"])
+    if global_batch % jax.process_count():
+        raise ValueError(f"batch_size {global_batch} is not divisible by {jax.process_count()} processes")
+    data["batch_size"] = global_batch // jax.process_count()
+    if stage["kind"] == "esm_pretrain":
+        data["load_depth"] = True
+        data["load_camera"] = True
+    else:
+        data["load_depth"] = bool(data.get("load_depth")) or model_config.esm_depth
+        data["load_camera"] = bool(data.get("load_camera")) or model_config.esm_camera
+    data["window"] = model_config.window if stage["kind"] != "esm_pretrain" else int(data["window"])
+    data["chunk"] = model_config.head.chunk
+    s = model_config.image_size
+    data["image_size"] = [s, s]
+    if model_config.use_wrist and "wrist" not in data.get("views", ["primary"]):
+        data["views"] = list(data.get("views", ["primary"])) + ["wrist"]
+    return data
+
+
+def trainer_config(config: Any, name: str, stage: Any) -> dict:
+    """The generic trainer's config dict for one stage."""
+    from falcon_jax.train.falcon_task import stage_config
+
+    return {
+        "seed": int(config.get("seed", 0)),
+        "mesh": to_jsonable(config.get("mesh", {})),
+        "sharding": to_jsonable(config.get("sharding", {})),
+        "stage": stage_config(name, to_jsonable(stage)),
+        "train": {
+            "num_steps": int(stage["steps"]),
+            "log_every": int(config.get("log_every", 50)),
+            "progress_bar": bool(config.get("progress_bar", True)),
+        },
+        "checkpoint": to_jsonable(config.get("checkpoint", {})),
+        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every"],
+        # Provenance of the run (stored with the checkpoint, checked on resume).
+        "model": to_jsonable(config.model),
+        "data": to_jsonable(config.data),
+        "loss": to_jsonable(config.get("loss", {})),
+        "stage_spec": to_jsonable(stage),
+    }
+
+
+def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool = False,
+              allow_config_mismatch: bool = False):
+    """Trains one stage of ``config`` under ``<workdir>/<name>``; returns the trainer's RunResult."""
+    from falcon_jax.data import make_dataset
+    from falcon_jax.train import run_training
+    from falcon_jax.train.falcon_task import build_task
+
+    if name not in config.stages:
+        raise ValueError(f"unknown stage {name!r}; config.stages has {sorted(config.stages)}")
+    stage = config.stages[name]
+    task = build_task(config, name)
+    tcfg = trainer_config(config, name, stage)
+    data_cfg = stage_data_config(config, stage, task.model_config)
+    info_box: dict = {}
+
+    def make_train_iterator(seed, process_index, process_count):
+        it, info = make_dataset(data_cfg, tokenizer, seed=seed, process_index=process_index,
+                                process_count=process_count)
+        info_box["info"] = info
+        return it
+
+    stage_dir = os.path.join(workdir, name)
+    sources = None if dry_run else _param_sources(config, name, workdir)
+    if dry_run:
+        return run_training(tcfg, init_params=task.init_params, loss_fn=task.loss_fn,
+                            make_train_iterator=make_train_iterator, workdir=stage_dir, dry_run=True)
+
+    # Filled in two steps: the statistics exist only once the data iterator was built, which
+    # run_training does before it first saves.
+    assets: dict = {}
+    assets["tokenizer"] = tokenizer.to_dict()
+    assets["model_config"] = to_jsonable(task.model_config)
+
+    def iterator_with_assets(**kw):
+        it = make_train_iterator(**kw)
+        info = info_box["info"]
+        assets["statistics"] = info.statistics
+        assets["data_info"] = {"names": info.names, "weights": info.weights, "report": info.report}
+        return it
+
+    return run_training(tcfg, init_params=task.init_params, loss_fn=task.loss_fn,
+                        make_train_iterator=iterator_with_assets, workdir=stage_dir, assets=assets,
+                        param_sources=sources, allow_config_mismatch=allow_config_mismatch)
+
+
+def run_recipe(config: Any, workdir: str, *, stages: Optional[Sequence[str]] = None, dry_run: bool = False,
+               allow_config_mismatch: bool = False) -> dict:
+    """Runs ``stages`` (default ``config.run_stages``) in order. Returns ``{stage: RunResult}``."""
+    from falcon_jax import sim_data
+
+    stages = list(stages or config.run_stages)
+    unknown = [s for s in stages if s not in config.stages]
+    if unknown:
+        raise ValueError(f"unknown stages {unknown}; config.stages has {sorted(config.stages)}")
+    if config.get("prepare") and not dry_run:
+        sim_data.prepare(config.prepare, config.data)
+    os.makedirs(workdir, exist_ok=True)
+    tokenizer = make_tokenizer(config, workdir) if not dry_run or config.get("tokenizer", {}).get("kind") == "kosmos2" \
+        else _dry_run_tokenizer(config)
+    results = {}
+    for name in stages:
+        log.info("=== stage %s (%s) ===", name, config.stages[name]["kind"])
+        results[name] = run_stage(config, name, workdir, tokenizer, dry_run=dry_run,
+                                  allow_config_mismatch=allow_config_mismatch)
+    return results
+
+
+def _dry_run_tokenizer(config):
+    from falcon_jax.models.vlm.tokenizer import WordTokenizer
+
+    return WordTokenizer.from_instructions(["dry run"])
