@@ -85,13 +85,15 @@ def to_pil(fmt: str, payload: Any, shape: Sequence[int] | None) -> Image.Image:
 
 
 def resize_frame(im: Image.Image, size: tuple[int, int], box: CropBox | None = None,
-                 resample: int = Image.BICUBIC) -> np.ndarray:
-    """(Optionally crop and) resize one frame to ``size`` = (H, W) → uint8 (H, W, 3)."""
+                 resample: int = Image.BICUBIC, jitter: ColorJitter | None = None) -> np.ndarray:
+    """(Optionally crop,) resize (and colour-jitter) one frame to ``size`` = (H, W) → uint8."""
     h, w = size
-    if box is None and im.size == (w, h):
-        return np.asarray(im)
-    pil_box = None if box is None else (box.left, box.top, box.right, box.bottom)
-    return np.asarray(im.resize((w, h), resample, box=pil_box))
+    if not (box is None and im.size == (w, h)):
+        pil_box = None if box is None else (box.left, box.top, box.right, box.bottom)
+        im = im.resize((w, h), resample, box=pil_box)
+    if jitter is not None and not jitter.identity:
+        return jitter_pil(im, jitter)
+    return np.asarray(im)
 
 
 def resize_depth(depth: np.ndarray, size: tuple[int, int], box: CropBox | None = None
@@ -128,35 +130,60 @@ def adjust_intrinsics(k: np.ndarray, src_hw: tuple[int, int], size: tuple[int, i
     return out
 
 
-_GRAY = np.array([0.299, 0.587, 0.114], np.float32)
+_GRAY = np.array([0.299, 0.587, 0.114], np.float64)
 # RGB ↔ YIQ: hue is a rotation of the (I, Q) chroma plane.
-_RGB2YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
-                    np.float32)
-_YIQ2RGB = np.linalg.inv(_RGB2YIQ).astype(np.float32)
+_RGB2YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_YIQ2RGB = np.linalg.inv(_RGB2YIQ)
+
+
+def jitter_affine(jitter: ColorJitter, mean_gray: float) -> tuple[np.ndarray, float]:
+    """The colour jitter of one frame as ``y = A·x + b`` on [0, 255] RGB (A (3, 3), b scalar).
+
+    brightness → contrast → saturation → hue, all linear: brightness adds ``255·δ``; contrast
+    blends with the frame's mean grey level (after brightness; as ``tf.image.adjust_contrast``);
+    saturation blends each pixel with its grey level; hue rotates the YIQ chroma plane by
+    ``hue`` turns (a linear stand-in for an HSV hue shift). Saturation and hue keep grey grey,
+    so the offset stays a scalar. One clip at the end (no intermediate clipping).
+    """
+    c, s = jitter.contrast, jitter.saturation
+    sat = s * np.eye(3) + (1.0 - s) * np.outer(np.ones(3), _GRAY)
+    theta = 2.0 * np.pi * jitter.hue
+    rot = np.array([[1, 0, 0], [0, np.cos(theta), -np.sin(theta)],
+                    [0, np.sin(theta), np.cos(theta)]])
+    hue = _YIQ2RGB @ rot @ _RGB2YIQ
+    a = c * (hue @ sat)
+    b = 255.0 * jitter.brightness + (1.0 - c) * mean_gray
+    return a, float(b)
+
+
+_LEVELS = np.arange(256, dtype=np.float64)
+
+
+def mean_gray(frame: np.ndarray | Image.Image) -> float:
+    """Mean grey level of an (H, W, 3) uint8 frame, in [0, 255] (exact, from the histogram —
+    10× cheaper than a float mean over the pixels)."""
+    im = frame if isinstance(frame, Image.Image) else Image.fromarray(frame)
+    hist = np.asarray(im.histogram(), np.float64).reshape(3, 256)
+    return float((hist @ _LEVELS) @ _GRAY / hist[0].sum())
+
+
+def jitter_pil(im: Image.Image, jitter: ColorJitter) -> np.ndarray:
+    """Colour jitter of one PIL frame in C (``Image.convert`` with an affine colour matrix)."""
+    if jitter.identity:
+        return np.asarray(im)
+    a, b = jitter_affine(jitter, mean_gray(im))
+    matrix = tuple(float(v) for row in np.concatenate([a, np.full((3, 1), b)], 1) for v in row)
+    return np.asarray(im.convert("RGB", matrix))
 
 
 def color_jitter(frames: np.ndarray, jitter: ColorJitter) -> np.ndarray:
-    """Applies the same brightness → contrast → saturation → hue change to (…, H, W, 3) uint8.
-
-    Contrast blends with the per-frame mean grey level, saturation with the per-pixel grey
-    level (as torchvision / tf.image); hue rotates the YIQ chroma plane by ``hue`` turns
-    (a linear approximation of an HSV hue shift, exact for grey-preserving rotations).
-    """
+    """Numpy reference of the same jitter on (…, H, W, 3) uint8 (per-frame contrast mean)."""
     if jitter.identity:
         return frames
-    x = frames.astype(np.float32) * (1.0 / 255.0)
-    if jitter.brightness:
-        x = x + jitter.brightness
-    if jitter.contrast != 1.0:
-        mean = (x @ _GRAY).mean(axis=(-1, -2), keepdims=True)[..., None]
-        x = (x - mean) * jitter.contrast + mean
-    if jitter.saturation != 1.0:
-        gray = (x @ _GRAY)[..., None]
-        x = (x - gray) * jitter.saturation + gray
-    if jitter.hue:
-        theta = 2.0 * np.pi * jitter.hue
-        c, s = np.cos(theta), np.sin(theta)
-        rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
-        m = (_YIQ2RGB @ rot @ _RGB2YIQ).T
-        x = x @ m
-    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    out = np.empty_like(flat)
+    for i, f in enumerate(flat):
+        a, b = jitter_affine(jitter, mean_gray(f))
+        y = f.reshape(-1, 3).astype(np.float64) @ a.T + b
+        out[i] = np.clip(np.floor(y + 0.5), 0, 255).astype(np.uint8).reshape(f.shape)
+    return out.reshape(frames.shape)

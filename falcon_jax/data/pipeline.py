@@ -412,18 +412,14 @@ class LoadSample:
             for rec in records[:len(unique_rows)]:
                 fmt, payload, shape = rec[f"image/{view}"]
                 frames.append(img_lib.resize_frame(img_lib.to_pil(fmt, payload, shape), size,
-                                                   box))
-            stack = np.stack(frames)[inverse]
-            if jitter is not None:
-                stack = img_lib.color_jitter(stack, jitter)
-            out[VIEW_KEYS[view]] = stack
+                                                   box, jitter=jitter))
+            out[VIEW_KEYS[view]] = np.stack(frames)[inverse]
             if view == "primary":
                 primary_box, primary_hw = box, hw
             if view == "primary" and cfg.goal_image:
                 fmt, payload, shape = records[-1]["image/primary"]
-                goal = img_lib.resize_frame(img_lib.to_pil(fmt, payload, shape), size, box)
-                out["goal_image_primary"] = goal if jitter is None else \
-                    img_lib.color_jitter(goal, jitter)
+                out["goal_image_primary"] = img_lib.resize_frame(
+                    img_lib.to_pil(fmt, payload, shape), size, box, jitter=jitter)
         for view in src.zero_views:
             out[VIEW_KEYS[view]] = np.zeros((cfg.window, *size, 3), np.uint8)
         if cfg.load_depth:
