@@ -55,3 +55,15 @@ def test_crop_resize_depth_and_intrinsics_agree():
     # the box selects that region (bicubic support reaches 2 source pixels past the border)
     np.testing.assert_array_equal(out[2:-2, 2:-2], 200)
     assert out[0, 0, 0] < 200
+
+
+def test_random_shift_translates_with_edge_replication():
+    frames = np.arange(2 * 5 * 6 * 1, dtype=np.uint8).reshape(2, 5, 6, 1)
+    out = I.shift_frames(frames, 2, (0, 4))  # up 2 rows (replicated), left 2 columns
+    assert out.shape == frames.shape
+    np.testing.assert_array_equal(out[:, 2:, :4], frames[:, :3, 2:])
+    np.testing.assert_array_equal(out[:, 0], out[:, 2])  # replicated top edge
+    np.testing.assert_array_equal(I.shift_frames(frames, 2, (2, 2)), frames)  # zero offset
+    rng = np.random.default_rng(0)
+    shifts = {I.sample_shift(rng, 1) for _ in range(100)}
+    assert shifts == {(a, b) for a in range(3) for b in range(3)}

@@ -247,3 +247,32 @@ def test_config_from_ml_collections_and_unknown_keys(toy_store):
     assert next(it)["action"].shape == (2, 1, 2, 7)
     with pytest.raises(DataValidationError, match=r"config.data: unknown keys \['windw'\]"):
         DataConfig.from_dict({"windw": 2})
+
+
+def test_random_shift_moves_image_depth_and_principal_point_together(tmp_path):
+    from falcon_jax.data.images import shift_frames
+
+    rng = np.random.default_rng(4)
+    ep = toy_episode(rng, 3, "slide the puck", hw=(28, 28), depth=True, camera=True)
+    write_episodes([ep], str(tmp_path), "cam", "train")
+    aug = {"enabled": True, "crop_scale": (1.0, 1.0), "brightness": 0.0, "contrast": (1, 1),
+           "saturation": (1, 1), "hue": 0.0, "shift_pad": 2}
+    cfg = DataConfig.tiny(data_dir=str(tmp_path), datasets=["cam"], window=1, chunk=1,
+                          val_fraction=0.0, image_size=(28, 28), load_depth=True,
+                          load_camera=True, augment=aug, batch_size=8)
+    b = next(make_dataset(cfg, WordTokenizer(), seed=0)[0])
+    shifts_seen = set()
+    for i in range(8):
+        img = b["image_primary"][i, 0]
+        t = next(t for t in range(3)
+                 if any(np.array_equal(img, shift_frames(ep.images["primary"][t], 2, (dy, dx)))
+                        for dy in range(5) for dx in range(5)))
+        dy, dx = next((dy, dx) for dy in range(5) for dx in range(5) if np.array_equal(
+            img, shift_frames(ep.images["primary"][t], 2, (dy, dx))))
+        shifts_seen.add((dy, dx))
+        want_d = shift_frames(ep.depth["primary"][t][..., None], 2, (dy, dx))[..., 0]
+        np.testing.assert_array_equal(b["depth_primary"][i, 0], want_d)
+        k = ep.intrinsics["primary"][t]
+        np.testing.assert_allclose(b["intrinsics_primary"][i, 0, 0, 2], k[0, 2] - (dx - 2))
+        np.testing.assert_allclose(b["intrinsics_primary"][i, 0, 1, 2], k[1, 2] - (dy - 2))
+    assert len(shifts_seen) > 1

@@ -31,6 +31,10 @@ class AugmentConfig:
     saturation: tuple[float, float] = (0.8, 1.2)
     hue: float = 0.05
     wrist_crop: bool = False  # OpenVLA/Octo crop only third-person views
+    # RoboVLMs' CALVIN RandomShiftsAug: pad by this many pixels (edge replicate) at the model
+    # resolution and crop back at a random integer offset; 0 = off (CALVIN: 10 / 4)
+    shift_pad: int = 0
+    wrist_shift_pad: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +70,25 @@ def sample_crop(rng: np.random.Generator, height: int, width: int, cfg: AugmentC
     left = rng.uniform(0, width - w)
     top = rng.uniform(0, height - h)
     return CropBox(float(left), float(top), float(left + w), float(top + h))
+
+
+def sample_shift(rng: np.random.Generator, pad: int) -> tuple[int, int]:
+    """(dy, dx) in [0, 2·pad] for :func:`shift_frames`."""
+    if pad <= 0:
+        return (pad, pad)
+    dy, dx = rng.integers(0, 2 * pad + 1, size=2)
+    return int(dy), int(dx)
+
+
+def shift_frames(frames: np.ndarray, pad: int, shift: tuple[int, int]) -> np.ndarray:
+    """Translates (…, H, W, C) frames by (dy − pad, dx − pad) with edge replication."""
+    if pad <= 0:
+        return frames
+    h, w = frames.shape[-3:-1]
+    widths = [(0, 0)] * (frames.ndim - 3) + [(pad, pad), (pad, pad), (0, 0)]
+    padded = np.pad(frames, widths, mode="edge")
+    dy, dx = shift
+    return np.ascontiguousarray(padded[..., dy:dy + h, dx:dx + w, :])
 
 
 def sample_jitter(rng: np.random.Generator, cfg: AugmentConfig) -> ColorJitter:

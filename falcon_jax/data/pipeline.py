@@ -224,7 +224,7 @@ class _Tokens:
                 _, bare_mask = self._call(part)
             except DataValidationError:
                 raise
-            except Exception as err:  # the tokenizer's own error (e.g. too long)
+            except Exception as err:  # noqa: BLE001 — the tokenizer's own error (e.g. too long)
                 bad = self._find_failing(part, bare=True)
                 raise DataValidationError(
                     f"{where(name, first_episode[bad], 'language')}: tokenizer failed on "
@@ -402,8 +402,9 @@ class LoadSample:
         records = src.store.read_frames(want)
         jitter = img_lib.sample_jitter(rng, cfg.augment) if self.augment else None
         size = cfg.image_size
+        primary_box = None
+        primary_shift = (0, (0, 0))  # (pad, (dy, dx)) of the primary view's RandomShiftsAug
         for view in src.views:
-            fmt, payload, shape = records[0][f"image/{view}"]
             hw = tuple(src.store.meta["image_shapes"][view][:2])
             box = None
             if self.augment and (view != "wrist" or cfg.augment.wrist_crop):
@@ -413,9 +414,17 @@ class LoadSample:
                 fmt, payload, shape = rec[f"image/{view}"]
                 frames.append(img_lib.resize_frame(img_lib.to_pil(fmt, payload, shape), size,
                                                    box, jitter=jitter))
-            out[VIEW_KEYS[view]] = np.stack(frames)[inverse]
+            stack = np.stack(frames)[inverse]
+            pad = (cfg.augment.wrist_shift_pad if view == "wrist" else cfg.augment.shift_pad) \
+                if self.augment else 0
+            if pad > 0:  # one shift per sample, shared by its T frames
+                shift = img_lib.sample_shift(rng, pad)
+                stack = img_lib.shift_frames(stack, pad, shift)
+                if view == "primary":
+                    primary_shift = (pad, shift)
+            out[VIEW_KEYS[view]] = stack
             if view == "primary":
-                primary_box, primary_hw = box, hw
+                primary_box = box
             if view == "primary" and cfg.goal_image:
                 fmt, payload, shape = records[-1]["image/primary"]
                 out["goal_image_primary"] = img_lib.resize_frame(
@@ -423,7 +432,7 @@ class LoadSample:
         for view in src.zero_views:
             out[VIEW_KEYS[view]] = np.zeros((cfg.window, *size, 3), np.uint8)
         if cfg.load_depth:
-            box = primary_box if "primary" in src.views else None
+            box = primary_box
             depth, mask = [], []
             for rec in records[:len(unique_rows)]:
                 d_arr = decode_field(*rec["depth/primary"])
@@ -433,13 +442,19 @@ class LoadSample:
                 else:
                     m = np.isfinite(d_arr) & (d_arr > 0)
                 mask.append(img_lib.resize_depth(m, size, box))
-            out["depth_primary"] = np.stack(depth)[inverse].astype(np.float32)
-            out["depth_mask_primary"] = np.stack(mask)[inverse].astype(bool)
+            depth_arr = np.stack(depth)[inverse].astype(np.float32)[..., None]
+            mask_arr = np.stack(mask)[inverse].astype(bool)[..., None]
+            out["depth_primary"] = img_lib.shift_frames(depth_arr, *primary_shift)[..., 0]
+            out["depth_mask_primary"] = img_lib.shift_frames(mask_arr, *primary_shift)[..., 0]
         if cfg.load_camera:
             hw = tuple(src.store.meta["image_shapes"]["primary"][:2])
-            box = primary_box if "primary" in src.views else None
+            box = primary_box
             k_raw = np.asarray(src.store.array("intrinsics_primary")[rows], np.float32)
-            out["intrinsics_primary"] = img_lib.adjust_intrinsics(k_raw, hw, size, box)
+            k_new = img_lib.adjust_intrinsics(k_raw, hw, size, box)
+            pad, (dy, dx) = primary_shift
+            k_new[..., 0, 2] -= dx - pad  # output pixel u shows input pixel u + dx − pad
+            k_new[..., 1, 2] -= dy - pad
+            out["intrinsics_primary"] = k_new
             out["extrinsics_primary"] = np.asarray(src.store.array("extrinsics_primary")[rows],
                                                    np.float32)
         return out
