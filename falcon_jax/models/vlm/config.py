@@ -1,0 +1,330 @@
+"""Hyper-parameters of the Kosmos-2 vision-language model (HF ``microsoft/kosmos-2-patch14-224``).
+
+``Kosmos2Config`` nests one dataclass per tower (``vision``: the CLIP ViT, ``text``: the decoder) and
+keeps the connector size (``latent_query_num``) and the execution switches (dtypes, remat,
+attention backend) at the top level, mirroring HF's ``Kosmos2Config`` with ``vision_config`` /
+``text_config``. ``from_hf`` reads HF's ``Kosmos2Config.to_dict()``; ``to_dict`` / ``from_dict``
+round-trip through plain dicts (ml_collections configs, checkpoint metadata).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+from falcon_jax.nn.precision import canonical_dtype
+
+_ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+
+
+def _as_dict(d: Any) -> Any:
+    # ml_collections.ConfigDict is not a Mapping; its to_dict() is.
+    if not isinstance(d, Mapping) and callable(getattr(d, "to_dict", None)):
+        return d.to_dict()
+    return d
+
+
+def _reject_unknown(cls, d: Mapping[str, Any], where: str) -> None:
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(known)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Kosmos2VisionConfig:
+    """CLIP ViT image tower of Kosmos-2 (pre-LN, quick-GELU MLP, learned absolute positions).
+
+    Attributes:
+      width: hidden size (HF ``hidden_size``).
+      layers: number of encoder layers.
+      heads: attention heads.
+      mlp_dim: MLP hidden size (HF ``intermediate_size``).
+      image_size: square input resolution the position table is built for (no interpolation).
+      patch_size: patch / convolution stride.
+      num_channels: input channels (RGB).
+      layer_norm_eps: epsilon of every vision LayerNorm.
+      attention_dropout: dropout on the attention probabilities at train time (HF default 0).
+    """
+
+    width: int = 1024
+    layers: int = 24
+    heads: int = 16
+    mlp_dim: int = 4096
+    image_size: int = 224
+    patch_size: int = 14
+    num_channels: int = 3
+    layer_norm_eps: float = 1e-5
+    attention_dropout: float = 0.0
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ValueError(f"vision.width {self.width} is not divisible by vision.heads {self.heads}")
+        if self.image_size % self.patch_size:
+            raise ValueError(
+                f"vision.image_size {self.image_size} is not a multiple of vision.patch_size {self.patch_size}"
+            )
+        if min(self.width, self.layers, self.heads, self.mlp_dim, self.patch_size, self.num_channels) < 1:
+            raise ValueError(f"vision sizes must be positive, got {self}")
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def num_positions(self) -> int:
+        """Patch tokens plus the class token (257 at full size)."""
+        return self.num_patches + 1
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2VisionConfig":
+        d = _as_dict(d)
+        _reject_unknown(cls, d, "Kosmos2Config.vision")
+        return cls(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kosmos2TextConfig:
+    """Kosmos-2 text decoder (Magneto-style sub-LN transformer with fairseq sinusoidal positions).
+
+    Attributes:
+      vocab_size: token embedding rows (65037 = 64002 XLM-R ids + 1035 Kosmos-2 added tokens).
+      width: model width D (HF ``embed_dim``), also the width of the image tokens.
+      layers: decoder blocks.
+      heads: attention heads (head dim = width / heads).
+      ffn_dim: feed-forward hidden size.
+      max_position_embeddings: HF bookkeeping only; positions are computed on the fly, so longer
+        sequences work exactly as HF's growing table does.
+      layer_norm_eps: epsilon of every text LayerNorm.
+      scale_embedding: multiply input embeddings by sqrt(width) (HF ``scale_embedding``).
+      dropout: residual / embedding dropout at train time.
+      attention_dropout: dropout on attention probabilities at train time (also used by the
+        image-to-text connector, as in HF).
+      activation_dropout: dropout after the FFN activation at train time.
+      pad_token_id / bos_token_id / eos_token_id: special ids (1 / 0 / 2); ``pad_token_id`` is also
+        the fairseq ``padding_idx`` of the sinusoidal positions (positions start at pad + 1 = 2).
+    """
+
+    vocab_size: int = 65037
+    width: int = 2048
+    layers: int = 24
+    heads: int = 32
+    ffn_dim: int = 8192
+    max_position_embeddings: int = 2048
+    layer_norm_eps: float = 1e-5
+    scale_embedding: bool = True
+    dropout: float = 0.1
+    attention_dropout: float = 0.1
+    activation_dropout: float = 0.0
+    pad_token_id: int = 1
+    bos_token_id: int = 0
+    eos_token_id: int = 2
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ValueError(f"text.width {self.width} is not divisible by text.heads {self.heads}")
+        if min(self.vocab_size, self.width, self.layers, self.heads, self.ffn_dim) < 1:
+            raise ValueError(f"text sizes must be positive, got {self}")
+        for name in ("dropout", "attention_dropout", "activation_dropout"):
+            rate = getattr(self, name)
+            if not 0.0 <= rate < 1.0:
+                raise ValueError(f"text.{name} must be in [0, 1), got {rate}")
+        for name in ("pad_token_id", "bos_token_id", "eos_token_id"):
+            tid = getattr(self, name)
+            if not 0 <= tid < self.vocab_size:
+                raise ValueError(f"text.{name} {tid} is outside the vocabulary [0, {self.vocab_size})")
+
+    @property
+    def embed_scale(self) -> float:
+        return math.sqrt(self.width) if self.scale_embedding else 1.0
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2TextConfig":
+        d = _as_dict(d)
+        _reject_unknown(cls, d, "Kosmos2Config.text")
+        return cls(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kosmos2Config:
+    """Kosmos-2 = CLIP ViT + image-to-text connector (latent-query cross-attention) + text decoder.
+
+    Attributes:
+      vision: the image tower.
+      text: the text decoder.
+      latent_query_num: image tokens per image produced by the connector (64 at full size).
+      dtype: compute dtype of matmuls / convolutions ("float32" for parity, "bfloat16" on
+        accelerators); LayerNorm, softmax and the residual stream stay float32.
+      param_dtype: storage dtype of the parameters.
+      remat: rematerialise each scanned block in the backward pass (saves activation memory).
+      attention_impl: backend of ``falcon_jax.nn.dot_product_attention`` ("auto", "xla", "cudnn").
+    """
+
+    vision: Kosmos2VisionConfig = dataclasses.field(default_factory=Kosmos2VisionConfig)
+    text: Kosmos2TextConfig = dataclasses.field(default_factory=Kosmos2TextConfig)
+    latent_query_num: int = 64
+    dtype: str = "float32"
+    param_dtype: str = "float32"
+    remat: bool = False
+    attention_impl: str = "auto"
+
+    def __post_init__(self):
+        if isinstance(self.vision, Mapping):
+            object.__setattr__(self, "vision", Kosmos2VisionConfig.from_dict(self.vision))
+        if isinstance(self.text, Mapping):
+            object.__setattr__(self, "text", Kosmos2TextConfig.from_dict(self.text))
+        if not isinstance(self.vision, Kosmos2VisionConfig) or not isinstance(self.text, Kosmos2TextConfig):
+            raise ValueError(
+                "Kosmos2Config.vision / .text must be Kosmos2VisionConfig / Kosmos2TextConfig (or dicts), got "
+                f"{type(self.vision).__name__} / {type(self.text).__name__}"
+            )
+        if self.latent_query_num < 1:
+            raise ValueError(f"Kosmos2Config.latent_query_num must be >= 1, got {self.latent_query_num}")
+        canonical_dtype(self.dtype)
+        canonical_dtype(self.param_dtype)
+        if self.attention_impl not in _ATTENTION_IMPLS:
+            raise ValueError(
+                f"Kosmos2Config.attention_impl must be one of {_ATTENTION_IMPLS}, got {self.attention_impl!r}"
+            )
+
+    # ------------------------------------------------------------------ derived sizes
+
+    @property
+    def image_size(self) -> int:
+        return self.vision.image_size
+
+    @property
+    def num_image_tokens(self) -> int:
+        """Tokens one image occupies in the text sequence (64 at full size)."""
+        return self.latent_query_num
+
+    @property
+    def embed_dim(self) -> int:
+        """Width D of the text decoder, the image tokens and the action feature (2048)."""
+        return self.text.width
+
+    # ------------------------------------------------------------------ constructors
+
+    @classmethod
+    def full(cls, **overrides) -> "Kosmos2Config":
+        """HF ``microsoft/kosmos-2-patch14-224`` sizes (1.66 B parameters)."""
+        return cls(**overrides)
+
+    @classmethod
+    def tiny(cls, **overrides) -> "Kosmos2Config":
+        """A few-thousand-parameter Kosmos-2 for CPU tests (28 px images, 4 image tokens)."""
+        base = dict(
+            vision=Kosmos2VisionConfig(
+                width=32, layers=2, heads=4, mlp_dim=64, image_size=28, patch_size=14
+            ),
+            text=Kosmos2TextConfig(vocab_size=1200, width=32, layers=2, heads=4, ffn_dim=64,
+                                   max_position_embeddings=512),
+            latent_query_num=4,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2Config":
+        """From a (possibly nested) dict or ConfigDict; unknown keys at any level raise, naming them."""
+        d = _as_dict(d)
+        _reject_unknown(cls, d, "Kosmos2Config")
+        d = dict(d)
+        if "vision" in d and not isinstance(d["vision"], Kosmos2VisionConfig):
+            d["vision"] = Kosmos2VisionConfig.from_dict(d["vision"])
+        if "text" in d and not isinstance(d["text"], Kosmos2TextConfig):
+            d["text"] = Kosmos2TextConfig.from_dict(d["text"])
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_hf(cls, config_dict: Mapping[str, Any], **overrides) -> "Kosmos2Config":
+        """From HF ``transformers.Kosmos2Config.to_dict()`` (or the ``config.json`` of a checkpoint).
+
+        Raises on architecture switches falcon_jax does not implement (other activations, layerdrop,
+        cross-attention, a text width that differs from the projection target).
+        """
+        if not isinstance(config_dict, Mapping):
+            raise ValueError(f"hf config: expected a dict, got {type(config_dict).__name__}")
+        for key in ("text_config", "vision_config"):
+            if not isinstance(config_dict.get(key), Mapping):
+                raise ValueError(f"hf config: missing or invalid {key!r} (got {type(config_dict.get(key)).__name__})")
+        t, v = config_dict["text_config"], config_dict["vision_config"]
+
+        def need(section, d, key, expected):
+            got = d.get(key, expected)
+            if got != expected:
+                raise ValueError(f"hf config: {section}.{key} = {got!r} is not supported (expected {expected!r})")
+
+        need("text_config", t, "activation_function", "gelu")
+        need("text_config", t, "layerdrop", 0.0)
+        need("text_config", t, "add_cross_attention", False)
+        need("vision_config", v, "hidden_act", "quick_gelu")
+        image_size, patch_size = v.get("image_size", 224), v.get("patch_size", 14)
+        if isinstance(image_size, (list, tuple)):
+            if len(set(image_size)) != 1:
+                raise ValueError(f"hf config: vision_config.image_size must be square, got {image_size}")
+            image_size = image_size[0]
+        if isinstance(patch_size, (list, tuple)):
+            if len(set(patch_size)) != 1:
+                raise ValueError(f"hf config: vision_config.patch_size must be square, got {patch_size}")
+            patch_size = patch_size[0]
+        eos = t.get("eos_token_id", 2)
+        if isinstance(eos, (list, tuple)):
+            eos = eos[0]
+        vision = Kosmos2VisionConfig(
+            width=v.get("hidden_size", 1024),
+            layers=v.get("num_hidden_layers", 24),
+            heads=v.get("num_attention_heads", 16),
+            mlp_dim=v.get("intermediate_size", 4096),
+            image_size=int(image_size),
+            patch_size=int(patch_size),
+            num_channels=v.get("num_channels", 3),
+            layer_norm_eps=float(v.get("layer_norm_eps", 1e-5)),
+            attention_dropout=float(v.get("attention_dropout", 0.0)),
+        )
+        text = Kosmos2TextConfig(
+            vocab_size=t.get("vocab_size", 65037),
+            width=t.get("embed_dim", 2048),
+            layers=t.get("layers", 24),
+            heads=t.get("attention_heads", 32),
+            ffn_dim=t.get("ffn_dim", 8192),
+            max_position_embeddings=t.get("max_position_embeddings", 2048),
+            layer_norm_eps=float(t.get("layer_norm_eps", 1e-5)),
+            scale_embedding=bool(t.get("scale_embedding", True)),
+            dropout=float(t.get("dropout", 0.1)),
+            attention_dropout=float(t.get("attention_dropout", 0.1)),
+            activation_dropout=float(t.get("activation_dropout", 0.0)),
+            pad_token_id=int(t.get("pad_token_id", 1)),
+            bos_token_id=int(t.get("bos_token_id", 0)),
+            eos_token_id=int(eos),
+        )
+        return cls(vision=vision, text=text, latent_query_num=int(config_dict.get("latent_query_num", 64)),
+                   **overrides)
+
+    def to_hf(self) -> dict:
+        """The matching HF ``Kosmos2Config(**d)`` keyword arguments (for building reference models)."""
+        v, t = self.vision, self.text
+        return dict(
+            latent_query_num=self.latent_query_num,
+            vision_config=dict(
+                hidden_size=v.width, intermediate_size=v.mlp_dim, num_hidden_layers=v.layers,
+                num_attention_heads=v.heads, num_channels=v.num_channels, image_size=v.image_size,
+                patch_size=v.patch_size, hidden_act="quick_gelu", layer_norm_eps=v.layer_norm_eps,
+                attention_dropout=v.attention_dropout,
+            ),
+            text_config=dict(
+                vocab_size=t.vocab_size, embed_dim=t.width, layers=t.layers, attention_heads=t.heads,
+                ffn_dim=t.ffn_dim, max_position_embeddings=t.max_position_embeddings,
+                activation_function="gelu", layer_norm_eps=t.layer_norm_eps,
+                scale_embedding=t.scale_embedding, dropout=t.dropout,
+                attention_dropout=t.attention_dropout, activation_dropout=t.activation_dropout,
+                layerdrop=0.0, pad_token_id=t.pad_token_id, bos_token_id=t.bos_token_id,
+                eos_token_id=t.eos_token_id,
+            ),
+        )
