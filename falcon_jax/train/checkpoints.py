@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -199,7 +200,9 @@ class Checkpointer:
 
     def __init__(self, directory: Union[str, epath.Path], config: Optional[CheckpointConfig] = None, *, read_only: bool = False):
         self.config = config or CheckpointConfig()
-        self.directory = epath.Path(directory).resolve() if not str(directory).startswith("gs://") else epath.Path(directory)
+        path = str(directory)
+        # orbax wants absolute paths; remote ones (gs://...) already are.
+        self.directory = epath.Path(path if "://" in path else os.path.abspath(path))
         options = ocp.CheckpointManagerOptions(
             save_interval_steps=1,  # the trainer decides when (should_save); orbax only keeps/deletes
             max_to_keep=self.config.max_to_keep,
@@ -453,7 +456,7 @@ class LoadReport:
 
 def _params_directory(source: ParamSource) -> epath.Path:
     path = epath.Path(source.checkpoint)
-    if (path / "_METADATA").exists() and path.name == PARAMS:
+    if path.name == PARAMS:
         return path
     if (path / PARAMS).exists():
         return path / PARAMS

@@ -100,7 +100,8 @@ def build_program(
       sharding: parameter sharding rules (default: automatic FSDP for everything).
     """
     sharding = sharding or sharding_lib.ShardingConfig()
-    rng_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    # Raw key data of the default PRNG implementation ((2,) for threefry, (4,) for rbg).
+    rng_shape = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)))
     abstract_params = jax.eval_shape(lambda rng: init_params(jax.random.wrap_key_data(rng)), rng_shape)
     optimizer = optim.make_optimizer(stage, abstract_params)
 
