@@ -104,7 +104,7 @@ def test_kill_and_resume_equals_an_uninterrupted_run_bit_for_bit(tmp_path):
 INTERRUPTED_SAVE = """
     import os, signal, sys
     import jax
-    from orbax.checkpoint._src.path import atomicity
+    from orbax.checkpoint.path import atomicity  # public re-export of the commit classes
     from falcon_jax import train as T
     from falcon_jax.train import testing as toy
     prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(),
@@ -277,8 +277,9 @@ def test_params_only_loading_is_strict(tmp_path):
 
 
 def test_checkpoint_written_on_four_devices_restores_on_one_and_back(tmp_path):
-    four = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), T.make_mesh({"fsdp": 4}), toy.toy_sharding())
-    one = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), T.make_mesh({}, jax.devices()[:1]), toy.toy_sharding())
+    stage = T.StageConfig(name="ema", rules=((".*", "all"),), groups={"all": {"lr": 1e-2}}, ema_decay=0.9)
+    four = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, T.make_mesh({"fsdp": 4}), toy.toy_sharding())
+    one = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, T.make_mesh({}, jax.devices()[:1]), toy.toy_sharding())
     data = toy.ToyIterator(8)
     state4 = four.init(jax.random.PRNGKey(0))
     for _ in range(2):
@@ -298,5 +299,6 @@ def test_checkpoint_written_on_four_devices_restores_on_one_and_back(tmp_path):
         ckpt.save(3, on_one)
     back = T.Checkpointer(tmp_path / "one", read_only=True).restore(four.abstract_state).state
     assert back.opt_state[0].inner_states["all"].inner_state[0].mu["head"]["kernel"].sharding.spec == P("fsdp", None)
+    assert back.ema["head"]["kernel"].sharding.spec == P("fsdp", None)
     assert len(back.params["head"]["kernel"].sharding.device_set) == 4
     toy.assert_trees_bitwise_equal(back, on_one, "1 -> 4")
