@@ -226,6 +226,35 @@ def test_gradient_accumulation_equals_the_big_batch_step():
     assert int(finals[4][0].step) == 3
 
 
+def _masked_loss(params, batch, rng, *, weighted):
+    pred = toy.ToyModel().apply({"params": params}, batch["x"])
+    mask = batch["mask"][:, None] * jnp.ones_like(pred)
+    loss = jnp.sum(mask * jnp.square(pred - batch["y"])) / jnp.sum(mask)
+    return loss, ({"loss_weight": jnp.sum(mask)} if weighted else {})
+
+
+def test_gradient_accumulation_of_a_masked_mean_is_exact_with_loss_weights():
+    mesh = T.make_mesh({}, jax.devices()[:1])
+    batch = next(toy.ToyIterator(16))
+    # Micro-batch i takes rows i, i+4, ...: give the four micro-batches 4, 1, 2 and 3 valid rows.
+    batch["mask"] = np.zeros(16, np.float32)
+    for i, n in enumerate((4, 1, 2, 3)):
+        batch["mask"][[i + 4 * j for j in range(n)]] = 1.0
+    results = {}
+    for k, weighted in ((1, True), (4, True), (4, False)):
+        stage = T.StageConfig(name="m", rules=((".*", "g"),), groups={"g": {"lr": 1e-2}}, grad_accum_steps=k)
+        prog = T.build_program(toy.toy_init_params, lambda p, b, r: _masked_loss(p, b, r, weighted=weighted), stage, mesh)
+        state, m = prog.step(prog.init(jax.random.PRNGKey(0)), prog.global_batch(batch))
+        assert "loss_weight" not in m
+        results[k, weighted] = (float(m["loss"]), float(m["grad_norm"]), jax.device_get(state.params))
+    exact, accumulated, unweighted = results[1, True], results[4, True], results[4, False]
+    np.testing.assert_allclose(accumulated[:2], exact[:2], rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(accumulated[2]), jax.tree.leaves(exact[2])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # Without the weights, the mean of per-micro-batch means is a different (biased) loss.
+    assert abs(unweighted[0] - exact[0]) > 1e-3 * abs(exact[0])
+
+
 def test_grad_accum_rejects_indivisible_batch():
     stage = T.StageConfig(name="acc", rules=((".*", "g"),), groups={"g": {"lr": 1e-3}}, grad_accum_steps=3)
     step = T.make_train_step(toy.toy_loss_fn, T.make_optimizer(stage, _abstract_toy()))

@@ -116,7 +116,7 @@ def train_loop(
         data_state = data_iter.get_state() if has_state else None
         return data_state, program.global_batch(next(data_iter))
 
-    data_state, batch = pull()
+    _, batch = pull()
     global_batch_size = next(iter(jax.tree.leaves(batch))).shape[0]
     # Compiling ahead of time gives the step's FLOPs and pins its input shardings/shapes: a batch of
     # another shape is an error here, never a silent recompilation.
@@ -175,7 +175,7 @@ def train_loop(
             if checkpointer is not None and (checkpointer.should_save(step) or step == config.num_steps):
                 checkpointer.save(step, state, data_state=next_data_state, assets=assets)
                 last_checkpoint = step
-            batch, data_state = next_batch, next_data_state
+            batch = next_batch
     finally:
         pbar.close()
         if writer is not None:

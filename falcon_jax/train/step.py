@@ -3,13 +3,14 @@
 The user supplies ``loss_fn(params, batch, rng) -> (loss, metrics)``: ``params`` the full parameter
 tree, ``batch`` a dict of (micro-)batch arrays with a leading batch axis, ``rng`` a typed PRNG key,
 ``loss`` a scalar mean over the batch, ``metrics`` a dict of scalars (averaged over micro-batches
-and logged). Mixed precision is the model's business (bf16 matmuls inside ``apply``); the step
+and logged). A masked mean (loss summed over valid elements / their count) should also return
+``metrics["loss_weight"] = count`` so that gradient accumulation stays exact (see ``LOSS_WEIGHT``). Mixed precision is the model's business (bf16 matmuls inside ``apply``); the step
 keeps float32 master weights for every trainable parameter.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Mapping
 
 import flax.struct
 import jax
@@ -22,6 +23,10 @@ from falcon_jax.train.sharding import BATCH_AXES
 
 LossFn = Callable[[Any, Mapping[str, jax.Array], jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
 RESERVED_METRICS = ("loss", "grad_norm", "finite")
+# Optional entry of the loss_fn metrics: the weight of a micro-batch's mean loss (e.g. its number of
+# valid, unmasked elements). Micro-batches are then averaged with these weights, which makes
+# accumulation exact for *masked* means too; it is consumed by the step, not logged.
+LOSS_WEIGHT = "loss_weight"
 
 
 @flax.struct.dataclass
@@ -104,8 +109,9 @@ def make_train_step(loss_fn: LossFn, optimizer: StageOptimizer, *, mesh=None) ->
     - Gradients only w.r.t. the trainable leaves; frozen leaves pass through untouched.
     - ``stage.grad_accum_steps = k > 1``: the batch is split into k micro-batches
       (:func:`split_micro_batches`) scanned in sequence; the mean of their gradients is exactly the
-      gradient of the mean loss over the whole batch (micro-batches have equal sizes). Peak
-      activation memory is that of one micro-batch.
+      gradient of the mean loss over the whole batch (micro-batches have equal sizes; for masked
+      means, micro-batches are weighted by ``metrics["loss_weight"]``). Peak activation memory is
+      that of one micro-batch.
     - Non-finite loss or gradients: the returned state is the input state, unchanged (step counter
       included), and ``metrics["finite"]`` is False for the host to act on.
     - ``metrics``: ``loss``, ``grad_norm`` (global norm of the trainable gradients, before
@@ -128,28 +134,32 @@ def make_train_step(loss_fn: LossFn, optimizer: StageOptimizer, *, mesh=None) ->
         grad_fn = jax.value_and_grad(loss_of, has_aux=True)
         if k == 1:
             (loss, metrics), grads = grad_fn(trainable, batch, key)
+            metrics.pop(LOSS_WEIGHT, None)
         else:
             micro = split_micro_batches(batch, k, mesh)
             first = jax.tree.map(lambda x: x[0], micro)
             (loss_shape, metrics_shape), _ = jax.eval_shape(grad_fn, trainable, first, key)
-            zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), tree)
+            metrics_shape.pop(LOSS_WEIGHT, None)
+            f32 = lambda x: jnp.asarray(x, jnp.float32)
 
             def body(carry, xs):
                 i, micro_batch = xs
                 (l, m), g = grad_fn(trainable, micro_batch, jax.random.fold_in(key, i))
-                g_sum, l_sum, m_sum = carry
-                add = lambda a, b: a + b.astype(jnp.float32)
-                return (jax.tree.map(add, g_sum, g), l_sum + l, jax.tree.map(add, m_sum, m)), None
+                w = f32(m.pop(LOSS_WEIGHT, 1.0))
+                g_sum, l_sum, m_sum, w_sum = carry
+                acc = lambda total, x: total + w * f32(x)
+                return (jax.tree.map(acc, g_sum, g), acc(l_sum, l), jax.tree.map(acc, m_sum, m), w_sum + w), None
 
             init = (
                 jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), trainable),
                 jnp.zeros(loss_shape.shape, jnp.float32),
-                zeros(metrics_shape),
+                jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metrics_shape),
+                jnp.zeros((), jnp.float32),
             )
-            (g_sum, l_sum, m_sum), _ = jax.lax.scan(body, init, (jnp.arange(k), micro))
-            grads = jax.tree.map(lambda g, p: (g / k).astype(p.dtype), g_sum, trainable)
-            loss = l_sum / k
-            metrics = jax.tree.map(lambda m: m / k, m_sum)
+            (g_sum, l_sum, m_sum, w_sum), _ = jax.lax.scan(body, init, (jnp.arange(k), micro))
+            grads = jax.tree.map(lambda g, p: (g / w_sum).astype(p.dtype), g_sum, trainable)
+            loss = l_sum / w_sum
+            metrics = jax.tree.map(lambda m: m / w_sum, m_sum)
 
         grad_norm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
