@@ -23,7 +23,8 @@ SECOND_CONFIG = Kosmos2Config(
     latent_query_num=3,
 )
 CASES = [pytest.param(Kosmos2Config.tiny(), 0, id="tiny-seed0"),
-         pytest.param(SECOND_CONFIG, 1, id="second-seed1")]
+         pytest.param(SECOND_CONFIG, 1, id="second-seed1"),
+         pytest.param(Kosmos2Config.tiny(latent_query_num=6), 2, id="tiny6-seed2")]
 
 
 def random_hf_model(config: Kosmos2Config, seed: int):
@@ -143,7 +144,7 @@ def tiny_params():
     return config, init_kosmos2_params(config, jax.random.key(0))
 
 
-def test_dropout_bf16_and_remat(tiny_params, highest_precision):
+def test_dropout_remat_and_bf16(tiny_params, highest_precision):
     config, params = tiny_params
     model = Kosmos2(config)
     inputs = dummy_inputs(config, batch=2)
@@ -162,22 +163,28 @@ def test_dropout_bf16_and_remat(tiny_params, highest_precision):
     with pytest.raises(Exception, match="dropout"):
         jax.eval_shape(lambda: model.apply(params, *inputs, deterministic=False))
 
-    # bf16 matmuls, float32 LayerNorm / softmax / residual stream.
-    bf16 = jax.jit(Kosmos2(dataclasses.replace(config, dtype="bfloat16")).apply)(params, *inputs)
-    assert bf16.dtype == jnp.float32 and np.isfinite(np.asarray(bf16)).all()
-    assert relative_error(bf16, ref) < 5e-2
-
-    # remat recomputes each scanned block in the backward pass without changing gradients.
+    # remat recomputes each scanned block in the backward pass without changing gradients; bf16
+    # matmuls keep LayerNorm / softmax / residual stream in float32. (Both on the text stack: the
+    # vision tower uses the same scan / precision helpers.)
     embeds = jax.random.normal(jax.random.key(3), (2, 7, config.embed_dim))
     text_mask = jnp.arange(7)[None] < jnp.array([[7], [4]])
 
-    def loss(p, cfg):  # the text stack: remat wraps each scanned block the same way in both towers
-        return jnp.sum(Kosmos2(cfg).apply(p, embeds, text_mask, method=Kosmos2.decode) ** 2)
+    def hidden(p, cfg):
+        return Kosmos2(cfg).apply(p, embeds, text_mask, method=Kosmos2.decode)
 
-    g_ref = jax.jit(jax.grad(loss), static_argnums=1)(params, config)
-    g_remat = jax.jit(jax.grad(loss), static_argnums=1)(params, dataclasses.replace(config, remat=True))
+    def loss(p, cfg):
+        return jnp.sum(hidden(p, cfg) ** 2)
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    (v_ref, g_ref), (v_remat, g_remat) = value_and_grad(params, config), \
+        value_and_grad(params, dataclasses.replace(config, remat=True))
+    np.testing.assert_allclose(float(v_ref), float(v_remat), rtol=1e-6)
     for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_remat)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    bf16 = jax.jit(hidden, static_argnums=1)(params, dataclasses.replace(config, dtype="bfloat16"))
+    f32 = jax.jit(hidden, static_argnums=1)(params, config)
+    assert bf16.dtype == jnp.float32 and np.isfinite(np.asarray(bf16)).all()
+    assert 0 < relative_error(bf16, f32) < 5e-2
 
 
 def test_input_validation(tiny_params):

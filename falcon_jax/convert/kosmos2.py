@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import glob
 import os
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Union
 
 import jax
 import jax.numpy as jnp

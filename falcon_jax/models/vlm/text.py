@@ -73,7 +73,7 @@ class TextDecoder(nn.Module):
         # Output float32: the residual stream starts here.
         self.embed_tokens = nn.Embed(t.vocab_size, t.width, embedding_init=dense_init, dtype=jnp.float32,
                                      param_dtype=c.param_dtype)
-        self.layer_norm = layer_norm(t.layer_norm_eps, c.param_dtype, "layer_norm")
+        self.layer_norm = nn.LayerNorm(epsilon=t.layer_norm_eps, dtype=jnp.float32, param_dtype=c.param_dtype)
 
     def embed(self, input_ids: jax.Array) -> jax.Array:
         """(N, L) int ids -> (N, L, D) raw (unscaled) token embeddings, float32."""
