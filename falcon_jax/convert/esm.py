@@ -189,6 +189,34 @@ def official_esm_shapes(config: ESMConfig) -> dict[str, tuple[int, ...]]:
     return out
 
 
+def random_official_esm_state_dict(config: ESMConfig, seed: int = 0) -> dict[str, np.ndarray]:
+    """A random state dict in the official layout, drawn like the golden fixtures (every tensor
+    random, including those the official init sets to 0 / 1 / 0.01): weights N(0, 1/fan_in),
+    biases N(0, 0.1²), LayerNorm weight 1 + N(0, 0.2²), LayerScale N(0, 0.5²), tokens N(0, 0.5²).
+
+    Converting it gives a parameter tree in which every weight matters, without compiling ``init``
+    (tests, benchmarks).
+    """
+    rng = np.random.default_rng(seed)
+    out = {}
+    for key, shape in official_esm_shapes(config).items():
+        if key.endswith(".weight") and len(shape) >= 2:
+            fan_in = int(np.prod(shape[1:]))
+            if "resize_layers.0" in key or "resize_layers.1" in key:  # ConvTranspose [in, out, k, k]
+                fan_in = shape[0]
+            v = rng.standard_normal(shape) / np.sqrt(fan_in)
+        elif key.endswith(".gamma"):
+            v = 0.5 * rng.standard_normal(shape)
+        elif key.endswith(".weight"):  # LayerNorm
+            v = 1.0 + 0.2 * rng.standard_normal(shape)
+        elif key.endswith(".bias"):
+            v = 0.1 * rng.standard_normal(shape)
+        else:  # tokens, placeholders, pos-embed
+            v = 0.5 * rng.standard_normal(shape)
+        out[key] = v.astype(np.float32)
+    return out
+
+
 # ----------------------------------------------------------------------------- conversion
 
 
