@@ -29,6 +29,7 @@ suffix and shape); scalars (counts, the step, the rng) are replicated.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import re
@@ -40,6 +41,8 @@ from jax.experimental import mesh_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from falcon_jax.train import paths as paths_lib
+
+log = logging.getLogger("falcon_jax.train")
 
 MESH_AXES = ("data", "fsdp", "tensor")
 BATCH_AXES = ("data", "fsdp")
@@ -115,8 +118,13 @@ def make_mesh(config: Union[MeshConfig, Mapping[str, int], None] = None, devices
     devices = list(jax.devices() if devices is None else devices)
     shape = config.resolve(len(devices))
     # mesh_utils knows the physical topology of TPU slices / GPU hosts, so that the innermost axes
-    # (tensor, then fsdp) map onto the fastest links.
-    device_array = mesh_utils.create_device_mesh(shape, devices)
+    # (tensor, then fsdp) map onto the fastest links. It refuses some device subsets (e.g. a few
+    # GPUs of a host); a plain reshape is then the honest fallback.
+    try:
+        device_array = mesh_utils.create_device_mesh(shape, devices)
+    except (ValueError, NotImplementedError, AssertionError) as e:
+        log.warning("mesh_utils.create_device_mesh(%s) failed (%s); using the devices in order", shape, e)
+        device_array = np.asarray(devices, dtype=object).reshape(shape)
     auto = (jax.sharding.AxisType.Auto,) * len(MESH_AXES)
     return Mesh(device_array, MESH_AXES, axis_types=auto)
 
