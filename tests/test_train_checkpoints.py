@@ -229,6 +229,16 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path):
     assert int(state.step) == 0
     toy.assert_trees_bitwise_equal(state.params["encoder"], source["encoder"])
 
+    # The same through a config: stage 2 starts from stage 1, trains its head, keeps the rest.
+    config = _config(2, save_every=2)
+    config["stage"] = toy.toy_stage_head_only().to_dict()
+    config["init"] = [{"checkpoint": ckpt_dir, "subtrees": {"encoder": "encoder", "blocks": "blocks"}, "name": "stage1"}]
+    stage2 = _run(config, tmp_path / "stage2")
+    assert stage2.resumed_from is None and stage2.load_report.summary() == report.summary()
+    toy.assert_trees_bitwise_equal(stage2.state.params["encoder"], source["encoder"])
+    toy.assert_trees_bitwise_equal(stage2.state.params["blocks"], source["blocks"])
+    assert int(stage2.state.step) == 2
+
     # An in-memory tree (e.g. converted official weights) under other names, plus a step directory.
     converted = {"backbone": {"enc": source["encoder"]}}
     params, report = T.load_params(
