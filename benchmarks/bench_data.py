@@ -9,7 +9,9 @@ conversion, raw uint8). Prints a table and a JSON line.
     python benchmarks/bench_data.py --quick    # CI smoke run
     python benchmarks/bench_data.py --workers 2 --threads 1 --json out.json
 
-Pin the cores with ``taskset -c 0,1`` to measure "per 2 cores" on a bigger host.
+Pin the cores with ``taskset -c 0,1`` to measure "per 2 cores" on a bigger host. The
+``samples/CPU-s`` column (in-process runs) divides by the CPU time the pipeline actually used,
+so it is the per-core cost even on a shared, oversubscribed machine.
 """
 
 from __future__ import annotations
@@ -84,12 +86,15 @@ def measure(root, label, window, augment, *, batches, batch_size, workers, threa
     # warm-up: worker start-up and the prefetch buffer fill would inflate short runs
     for _ in range(cfg.prefetch_batches + max(workers, 1) * cfg.worker_buffer_size + 1):
         next(it)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(batches):
         next(it)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     del it
-    return batches * batch_size / dt
+    n = batches * batch_size
+    # CPU seconds of this process (all its threads); worker processes are not counted, so the
+    # per-core figure is only reported for in-process runs
+    return n / dt, (n / cpu if workers == 0 and cpu > 0 else float("nan"))
 
 
 def main(argv=None):
@@ -115,18 +120,23 @@ def main(argv=None):
                     if args.quick and (label == "raw256" or (window == 16 and augment)):
                         continue
                     n_batches = (3 if args.quick else (60 if window == 1 else 8))
-                    sps = measure(root, label, window, augment, batches=n_batches,
-                                  batch_size=batch_size, workers=args.workers,
-                                  threads=args.threads)
+                    sps, per_cpu = measure(root, label, window, augment, batches=n_batches,
+                                           batch_size=batch_size, workers=args.workers,
+                                           threads=args.threads)
                     results["rows"].append({"store": label, "window": window,
                                             "augment": augment, "samples_per_s": sps,
-                                            "frames_per_s": sps * window})
+                                            "frames_per_s": sps * window,
+                                            "samples_per_cpu_s": per_cpu})
+    results["loadavg_1min"] = os.getloadavg()[0]
     print(f"data pipeline throughput — {results['affinity']} usable cores, workers="
-          f"{args.workers}, threads={args.threads}, batch {batch_size}, 224², primary view")
-    print(f"{'store':<9} {'window':>6} {'augment':>8} {'samples/s':>10} {'frames/s':>9}")
+          f"{args.workers}, threads={args.threads}, batch {batch_size}, 224², primary view, "
+          f"load average {results['loadavg_1min']:.1f}")
+    print(f"{'store':<9} {'window':>6} {'augment':>8} {'samples/s':>10} {'frames/s':>9} "
+          f"{'samples/CPU-s':>14}")
     for r in results["rows"]:
         print(f"{r['store']:<9} {r['window']:>6} {str(r['augment']):>8} "
-              f"{r['samples_per_s']:>10.1f} {r['frames_per_s']:>9.1f}")
+              f"{r['samples_per_s']:>10.1f} {r['frames_per_s']:>9.1f} "
+              f"{r['samples_per_cpu_s']:>14.1f}")
     print("bytes/frame (2 views):", {k: int(v) for k, v in sizes.items()})
     print(json.dumps(results))
     if args.json:
