@@ -234,3 +234,44 @@ def test_simulated_dataset_loads_with_depth_and_cameras(sim):
     np.testing.assert_allclose(k[1, 2], (23.5 + 0.5) * 28 / 48 - 0.5, rtol=1e-6)
     np.testing.assert_array_equal(b["extrinsics_primary"][0, 0], np.eye(3, 4))
     json.dumps(info.statistics)  # checkpointable
+
+
+def test_custom_rlds_dataset_declared_in_a_config(tmp_path):
+    """A user's own RLDS dataset: key mapping in config.data, converted by the CLI, no code."""
+    from falcon_jax.data.convert import main
+
+    rng = np.random.default_rng(2)
+    eps, raws = zip(*[make_raw_episode("taco_play", rng, 4, t) for t in ("stack cups", "wipe")])
+    build_tfds(tmp_path / "raw", "taco_play", list(eps), name="my_franka")
+    (tmp_path / "my_config.py").write_text(f"""
+import ml_collections
+
+def get_config():
+    return ml_collections.ConfigDict({{"data": {{
+        "data_dir": {str(tmp_path / 'store')!r},
+        "datasets": [{{"name": "my_franka", "weight": 1.0, "spec": {{
+            "images": {{"primary": "rgb_gripper"}},
+            "arm": ["action/rel_actions_world[:6]"],
+            "gripper": "action/rel_actions_world[6]", "gripper_rule": "pm1_to_01",
+            "proprio": ["observation/robot_obs[:7]"],
+            "language": "observation/structured_language_instruction"}}}}],
+        "window": 1, "chunk": 2, "batch_size": 2, "val_fraction": 0.0,
+        "image_size": [28, 28], "verbose": False}}}})
+""")
+    rc = main(["config", "--config", str(tmp_path / "my_config.py"), "--data_dir",
+               str(tmp_path / "raw"), "--out", str(tmp_path / "store"), "--no_progress"])
+    assert rc == 0
+    store = EpisodeStore(tmp_path / "store" / "my_franka" / "train")
+    assert store.meta["views"] == ["primary"] and store.meta["proprio_dim"] == 7
+    assert store.meta["image_shapes"]["primary"] == [84, 84, 3]
+    rows = _by_language(store)
+    for text, raw in zip(("stack cups", "wipe"), raws):
+        got = _episode_actions(store, rows[text])
+        np.testing.assert_array_equal(got[:, 6], (raw["rel"][:, 6] + 1) / 2)
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("cfg", tmp_path / "my_config.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    it, info = make_dataset(mod.get_config(), WordTokenizer(), seed=0)
+    assert next(it)["image_primary"].shape == (2, 1, 28, 28, 3)

@@ -8,6 +8,8 @@ Usage::
     python -m falcon_jax.data.convert rlds --data_dir /data/oxe --mix oxe_magic_soup --out /data/store
     # a custom RLDS dataset declared by a spec (JSON with the DatasetSpec fields)
     python -m falcon_jax.data.convert rlds --data_dir /data --name my_robot --spec my_robot.json ...
+    # every dataset of a training config (custom datasets declare their spec in config.data)
+    python -m falcon_jax.data.convert config --config configs/oxe.py --data_dir /data/oxe --out /data/store
     # CALVIN (ABC→D: training = envs A, B, C; validation = env D)
     python -m falcon_jax.data.convert calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
 
@@ -123,6 +125,42 @@ def convert_calvin(task_dir: str, out: str, *, name: str = "calvin",
     return metas
 
 
+def convert_config(config: Any, raw_data_dir: str, *, out: str | None = None,
+                   **kw) -> dict[str, dict[str, dict]]:
+    """Converts every RLDS dataset of a ``config.data`` (its mix and explicit entries), using
+    each entry's ``spec`` when it declares one — a custom dataset needs no code, only config.
+
+    ``out`` defaults to ``config.data.data_dir``. Returns ``{name: {split: meta}}``.
+    """
+    from falcon_jax.data.pipeline import _as_config, _entries
+
+    cfg = _as_config(config)
+    out = out or cfg.data_dir
+    if not out:
+        raise DataValidationError("convert_config: config.data.data_dir is empty and no out given")
+    metas = {}
+    for name, _, entry in _entries(cfg):
+        spec = entry.spec if entry is not None and entry.spec else None
+        metas[name] = convert_rlds(raw_data_dir, name, out, spec=spec,
+                                   skip_unlabeled=cfg.skip_unlabeled, **kw)
+    return metas
+
+
+def _load_config_file(path: str):
+    """``configs/x.py[:arg]`` → its ``get_config(arg)`` (ml_collections convention)."""
+    import importlib.util
+
+    file, _, arg = path.partition(":")
+    spec = importlib.util.spec_from_file_location("_falcon_data_config", file)
+    if spec is None or spec.loader is None:
+        raise DataValidationError(f"--config {file!r}: cannot import this file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise DataValidationError(f"--config {file!r}: defines no get_config()")
+    return module.get_config(arg) if arg else module.get_config()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m falcon_jax.data.convert",
                                      description=__doc__.split("\n\n")[0])
@@ -157,11 +195,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--no_depth", action="store_true")
     c.add_argument("--max_segments", type=int, default=None)
 
+    k = sub.add_parser("config", parents=[common],
+                       help="every RLDS dataset of a training config's config.data")
+    k.add_argument("--config", required=True, help="configs/x.py[:arg] defining get_config()")
+    k.add_argument("--data_dir", required=True, help="the raw TFDS data dir")
+
     args = parser.parse_args(argv)
     kw = dict(image_encoding=args.image_encoding, image_size=args.image_size,
               jpeg_quality=args.jpeg_quality, progress=not args.no_progress)
     try:
-        if args.source == "calvin":
+        if args.source == "config":
+            metas = convert_config(_load_config_file(args.config), args.data_dir,
+                                   out=args.out, **kw)
+        elif args.source == "calvin":
             metas = {args.name: convert_calvin(args.task_dir, args.out, name=args.name,
                                                splits=args.split, with_depth=not args.no_depth,
                                                max_segments=args.max_segments, **kw)}
