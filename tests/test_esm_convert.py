@@ -1,6 +1,5 @@
 """ESM converter: full-size key list, strictness, layouts, parameter counts."""
 
-import json
 
 import jax.numpy as jnp
 import numpy as np

@@ -1,6 +1,5 @@
 """DINOv2-with-registers patch embed against Hugging Face ``Dinov2WithRegistersModel`` (torch CPU)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -263,6 +263,7 @@ def test_bad_inputs_raise_clear_errors(model, kwargs, message):
 # ----------------------------------------------------------------------------- training
 
 
+@pytest.mark.slow
 def test_forward_backward_finite_with_all_heads():
     from falcon_jax.models.esm_losses import esm_loss
 
@@ -290,3 +291,17 @@ def test_forward_backward_finite_with_all_heads():
     # The whole ESM trains: DINO, aggregator blocks and all three heads receive gradient.
     for part in ("'patch_embed'", "'aa_layers'", "'camera_head'", "'depth_head'", "'point_head'"):
         assert max(v for k, v in norms.items() if part in k) > 0, part
+
+
+def test_bfloat16_policy_with_remat(model):
+    """bf16 matmuls, float32 residual stream / LayerNorm / heads: outputs float32, ~1e-2 from float32."""
+    cfg, _, variables, _, run_plain = model
+    m16 = EmbodiedSpatialModel(small_config(dtype="bfloat16", remat=True))
+    images = random_inputs(np.random.default_rng(6), 2, 3, 28, 42)[0]
+    out16 = jax.jit(lambda v, x: m16.apply(v, x, heads=("camera",)))(variables, images)
+    ref = run_plain(variables, images)
+    for k in ("spatial_tokens", "pose_enc"):
+        assert out16[k].dtype == jnp.float32
+        a, b = np.asarray(ref[k]), np.asarray(out16[k])
+        assert np.all(np.isfinite(b))
+        assert np.abs(a - b).max() / np.abs(a).max() < 5e-2

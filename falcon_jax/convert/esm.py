@@ -28,9 +28,17 @@ from falcon_jax.convert.common import (
     check_tree_shapes,
     count_params,
     flatten_tree,
+    to_numpy,
     unflatten_tree,
 )
-from falcon_jax.models.esm import EmbodiedSpatialModel, ESMConfig, esm_param_shapes, frames_to_mask, rope_positions
+from falcon_jax.models.esm import (
+    EmbodiedSpatialModel,
+    ESMConfig,
+    esm_param_shapes,
+    frames_to_mask,
+    rope_positions,
+    validate_esm_inputs,
+)
 from falcon_jax.nn.precision import canonical_dtype
 
 ALLOWED_UNUSED = (r"aggregator\.camera_placeholder", r"aggregator\.patch_embed\.mask_token")
@@ -304,8 +312,6 @@ def dinov2_hf_to_official(hf: Mapping[str, Any], prefix: str = "") -> dict[str, 
     """Hugging Face ``Dinov2WithRegistersModel`` tensors (transformers 5 names; 4.x ``attention.attention``
     names too) → the official DINOv2 names used by the ESM (fused ``qkv``), e.g. to start ESM
     pre-training from public DINOv2-reg weights. Unknown keys are an error."""
-    from falcon_jax.convert.common import to_numpy
-
     src = {k[len(prefix):]: to_numpy(v) for k, v in hf.items() if k.startswith(prefix)}
     out: dict[str, np.ndarray] = {}
     used = set()
@@ -417,11 +423,8 @@ class OfficialESM:
             k = np.asarray(intrinsics, np.float32)
             idx = range(s) if camera_frames is None else camera_frames
             cmask = frames_to_mask(idx, b, s, "camera_frames")
-            from falcon_jax.models.esm import check_rigid_extrinsics
-            check_rigid_extrinsics(e, cmask, name="extrinsics")
         elif camera_frames:
             raise ValueError("camera_frames given without extrinsics / intrinsics")
-        from falcon_jax.models.esm import validate_esm_inputs
         validate_esm_inputs(self.config, imgs, d, dm, k, e, dmask, cmask, ("camera", "depth"))
         out, inter = self._run(self.params, imgs, d, dm, e, k, dmask, cmask, debug=debug)
         res = {
