@@ -35,6 +35,14 @@ ADAPTER = r"head/(spatial_injector|cross_attn)/.*"
 PREDICTOR = r"head/(mlp|rnn|actions|gripper)/.*"
 ESM_BACKBONE = r"esm/aggregator/.*"
 ESM_HEADS = r"esm/(camera_head|depth_head|point_head)/.*"
+# Parameters stacked on a leading layer axis by nn.scan: FSDP never shards that axis.
+SCANNED_PARAMS = (
+    r"esm/aggregator/aa_layers/.*",
+    r"esm/aggregator/patch_embed/blocks/.*",
+    r"esm/camera_head/trunk/.*",
+    r"vlm/text_model/layers/.*",
+    r"vlm/vision_model/layers/.*",
+)
 
 
 def stage_rules(kind: str, *, train_action_token: bool = True, train_vision: bool = True) -> tuple[list, list]:
@@ -49,8 +57,8 @@ def stage_rules(kind: str, *, train_action_token: bool = True, train_vision: boo
         return [(ADAPTER, "adapter"), token, (r"vlm/.*", "frozen"), (r"esm/.*", "frozen"),
                 (PREDICTOR, "frozen")], ["adapter"]
     if kind == "stage2":
-        vision = [(r"vlm/vision/.*", "vlm" if train_vision else "frozen"),
-                  (r"vlm/(?!vision/).*", "vlm")]
+        vision = [(r"vlm/vision_model/.*", "vlm" if train_vision else "frozen"),
+                  (r"vlm/(?!vision_model/).*", "vlm")]
         return [(ADAPTER, "vlm"), token, *vision, (r"esm/.*", "frozen"), (PREDICTOR, "frozen")], ["vlm"]
     raise ValueError(f"unknown stage kind {kind!r}")
 
@@ -126,6 +134,8 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
         losses = action_loss(out["arm"], out["gripper"], labels[..., :6], labels[..., 6], mask,
                              arm_loss=arm_loss, gripper_weight=gripper_weight)
         metrics = {k: v for k, v in losses.items() if k != "loss"}
+        # The loss is a masked mean: weight micro-batches by their valid rows under accumulation.
+        metrics["loss_weight"] = jnp.sum(mask.astype(jnp.float32))
         return losses["loss"], metrics
 
     return FalconTask(kind=kind, model_config=mc, init_params=init_params, loss_fn=loss_fn)

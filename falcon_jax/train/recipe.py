@@ -138,6 +138,14 @@ def stage_data_config(config: Any, stage: Any, model_config) -> dict:
     return data
 
 
+def _sharding(config: Any) -> dict:
+    from falcon_jax.train.falcon_task import SCANNED_PARAMS
+
+    sharding = dict(to_jsonable(config.get("sharding", {})))
+    sharding.setdefault("scanned", list(SCANNED_PARAMS))
+    return sharding
+
+
 def trainer_config(config: Any, name: str, stage: Any) -> dict:
     """The generic trainer's config dict for one stage."""
     from falcon_jax.train.falcon_task import stage_config
@@ -145,7 +153,7 @@ def trainer_config(config: Any, name: str, stage: Any) -> dict:
     return {
         "seed": int(config.get("seed", 0)),
         "mesh": to_jsonable(config.get("mesh", {})),
-        "sharding": to_jsonable(config.get("sharding", {})),
+        "sharding": _sharding(config),
         "stage": stage_config(name, to_jsonable(stage)),
         "train": {
             "num_steps": int(stage["steps"]),
@@ -210,13 +218,13 @@ def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool 
 def run_recipe(config: Any, workdir: str, *, stages: Optional[Sequence[str]] = None, dry_run: bool = False,
                allow_config_mismatch: bool = False) -> dict:
     """Runs ``stages`` (default ``config.run_stages``) in order. Returns ``{stage: RunResult}``."""
-    from falcon_jax import sim_data
-
     stages = list(stages or config.run_stages)
     unknown = [s for s in stages if s not in config.stages]
     if unknown:
         raise ValueError(f"unknown stages {unknown}; config.stages has {sorted(config.stages)}")
     if config.get("prepare") and not dry_run:
+        from falcon_jax import sim_data
+
         sim_data.prepare(config.prepare, config.data)
     os.makedirs(workdir, exist_ok=True)
     tokenizer = make_tokenizer(config, workdir) if not dry_run or config.get("tokenizer", {}).get("kind") == "kosmos2" \

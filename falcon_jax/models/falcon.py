@@ -1,0 +1,263 @@
+"""FALCON and Kosmos-VLA-2D, composed from the three model families.
+
+Data flow per sample (B batch, T history frames):
+
+    image_primary (B,T,H,W,3) uint8 ─┬─ CLIP-normalise ─ Kosmos-2 vision + connector ─ 64 tokens/frame ─┐
+    image_wrist   (B,T,H,W,3) uint8 ─┘                                                                 │
+    text_ids (B,L) ─ token embeddings ─────────────────────────────────────────────────────────────────┤
+    action_token (D,) ─────────────────────────────────────────────────────────────────────────────────┤
+                       [BOS][wrist 64][static 64][text][ACT][EOS] ─ Kosmos-2 text decoder ─ ACT state (B,T,D)
+    image_primary ─ [0,1] ─ ESM (+ depth, pose) ─ spatial tokens (B,T,P,Ds) ─ pool ─ adapter ─(+)─ predictor
+                                                                                                 ─ arm (B,T,C,6), gripper (B,T,C,1)
+
+The VLM sees every history frame as an independent sequence (official ``history_type="post"``);
+the ESM sees the T frames of a sample jointly (S = T). Parameters: ``vlm``, ``action_token``,
+``esm`` (absent for Kosmos-VLA-2D) and ``head``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from falcon_jax.models.esm import EmbodiedSpatialModel, ESMConfig
+from falcon_jax.models.head import HeadConfig, SpatialActionHead
+from falcon_jax.models.vlm.config import Kosmos2Config
+from falcon_jax.models.vlm.kosmos2 import Kosmos2
+from falcon_jax.models.vlm.sequence import build_falcon_sequence
+
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+ESM_PIXEL_RANGES = ("unit", "byte")
+PLACEMENTS = ("before_eos", "official")
+
+
+@dataclasses.dataclass(frozen=True)
+class FalconConfig:
+    """The composed policy.
+
+    Attributes:
+      vlm: Kosmos-2 hyper-parameters.
+      esm: ESM hyper-parameters; ``None`` builds Kosmos-VLA-2D (the paper's 2D baseline).
+      head: action-head hyper-parameters (``head.use_spatial`` must agree with ``esm``).
+      use_wrist: the VLM also reads the wrist view (official CALVIN configs; SimplerEnv: off).
+      action_token_placement: "before_eos" (ours: ACT right before each sample's own EOS, identical
+        for padded and unpadded text) or "official" (B9: at padded length − 1).
+      esm_pixel_range: "unit" feeds the ESM images in [0, 1] (SimplerEnv / README path); "byte"
+        feeds 0–255 as the official CALVIN wrapper does (B1) — required for parity with the released
+        CALVIN checkpoints.
+      esm_depth / esm_camera: condition the ESM on depth / camera pose when the batch provides them.
+      esm_depth_fraction / esm_camera_fraction: official ``depth_gt_pt`` / ``camera_gt_pt``: the first
+        ``round(T · fraction)`` frames get the condition (unless the batch carries explicit
+        ``depth_frames`` / ``camera_frames`` masks, which take precedence).
+      esm_frozen: stop gradients into the ESM (stage 1/2; the optimiser masks freeze it anyway, this
+        also skips its backward pass when the ESM is not being trained).
+    """
+
+    vlm: Kosmos2Config
+    esm: Optional[ESMConfig]
+    head: HeadConfig
+    use_wrist: bool = False
+    action_token_placement: str = "before_eos"
+    esm_pixel_range: str = "unit"
+    esm_depth: bool = False
+    esm_camera: bool = False
+    esm_depth_fraction: float = 1.0
+    esm_camera_fraction: float = 1.0
+    esm_frozen: bool = True
+
+    def __post_init__(self):
+        if self.action_token_placement not in PLACEMENTS:
+            raise ValueError(f"action_token_placement must be one of {PLACEMENTS}, got {self.action_token_placement!r}")
+        if self.esm_pixel_range not in ESM_PIXEL_RANGES:
+            raise ValueError(f"esm_pixel_range must be one of {ESM_PIXEL_RANGES}, got {self.esm_pixel_range!r}")
+        if (self.esm is None) == self.head.use_spatial:
+            raise ValueError(
+                "head.use_spatial must be True exactly when an ESM is configured "
+                f"(esm={'set' if self.esm is not None else 'None'}, head.use_spatial={self.head.use_spatial})"
+            )
+        if self.head.feature_dim != self.vlm.embed_dim:
+            raise ValueError(f"head.feature_dim {self.head.feature_dim} != VLM width {self.vlm.embed_dim}")
+        if self.esm is not None and self.head.spatial_dim != self.esm.token_dim:
+            raise ValueError(f"head.spatial_dim {self.head.spatial_dim} != ESM token width {self.esm.token_dim}")
+        for name in ("esm_depth_fraction", "esm_camera_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+    @property
+    def is_2d(self) -> bool:
+        return self.esm is None
+
+    @property
+    def image_size(self) -> int:
+        return self.vlm.image_size
+
+    @property
+    def window(self) -> int:
+        return self.head.window
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "FalconConfig":
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown model config keys {unknown}; known keys: {sorted(known)}")
+        vlm = d.pop("vlm")
+        esm = d.pop("esm", None)
+        head = d.pop("head")
+        return cls(
+            vlm=vlm if isinstance(vlm, Kosmos2Config) else Kosmos2Config.from_dict(vlm),
+            esm=None if esm is None else (esm if isinstance(esm, ESMConfig) else ESMConfig.from_dict(esm)),
+            head=head if isinstance(head, HeadConfig) else HeadConfig.from_dict(head),
+            **d,
+        )
+
+
+def official_prefix_mask(num_frames: int, fraction: float, batch: int) -> jax.Array:
+    """(B, T) mask selecting the first ``int(round(T·fraction))`` frames (Python rounding, B7)."""
+    n = int(round(num_frames * fraction))
+    return jnp.broadcast_to(jnp.arange(num_frames) < n, (batch, num_frames))
+
+
+class FALCON(nn.Module):
+    """FALCON (``config.esm`` set) or Kosmos-VLA-2D (``config.esm is None``)."""
+
+    config: FalconConfig
+
+    def setup(self):
+        c = self.config
+        self.vlm = Kosmos2(c.vlm)
+        self.action_token = self.param("action_token", nn.initializers.zeros, (c.vlm.embed_dim,), jnp.float32)
+        if c.esm is not None:
+            self.esm = EmbodiedSpatialModel(c.esm)
+        self.head = SpatialActionHead(c.head)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _check_batch(self, batch: Mapping[str, jax.Array]) -> tuple[int, int]:
+        c = self.config
+        for key in ("image_primary", "text_ids", "text_mask"):
+            if key not in batch:
+                raise ValueError(f"batch is missing {key!r} (has {sorted(batch)})")
+        img = batch["image_primary"]
+        s = c.image_size
+        if img.ndim != 5 or img.shape[2:] != (s, s, 3):
+            raise ValueError(f"image_primary: expected (B, T, {s}, {s}, 3), got {img.shape}")
+        b, t = img.shape[:2]
+        if c.use_wrist:
+            if "image_wrist" not in batch:
+                raise ValueError("config.use_wrist is on but the batch has no 'image_wrist'")
+            if batch["image_wrist"].shape != img.shape:
+                raise ValueError(f"image_wrist: expected {img.shape}, got {batch['image_wrist'].shape}")
+        if batch["text_ids"].ndim != 2 or batch["text_ids"].shape[0] != b:
+            raise ValueError(f"text_ids: expected (B={b}, L), got {batch['text_ids'].shape}")
+        if batch["text_mask"].shape != batch["text_ids"].shape:
+            raise ValueError(f"text_mask {batch['text_mask'].shape} != text_ids {batch['text_ids'].shape}")
+        return b, t
+
+    @staticmethod
+    def clip_pixels(images: jax.Array) -> jax.Array:
+        """uint8 (..., H, W, 3) → CLIP-normalised float32."""
+        x = images.astype(jnp.float32) / 255.0
+        return (x - jnp.asarray(CLIP_MEAN)) / jnp.asarray(CLIP_STD)
+
+    def esm_pixels(self, images: jax.Array) -> jax.Array:
+        """uint8 (..., H, W, 3) → ESM input ([0, 1], or 0–255 under the official CALVIN scaling B1)."""
+        x = images.astype(jnp.float32)
+        return x if self.config.esm_pixel_range == "byte" else x / 255.0
+
+    # ------------------------------------------------------------------ branches
+
+    def spatial_tokens(self, batch: Mapping[str, jax.Array], *, heads=(), train: bool = False) -> dict:
+        """ESM on the T frames of each sample → dict with 'spatial_tokens' (B, T, P, Ds) (+ heads)."""
+        c = self.config
+        img = batch["image_primary"]
+        b, t = img.shape[:2]
+        kwargs: dict = {}
+        if c.esm_depth and "depth_primary" in batch:
+            if "depth_mask_primary" not in batch:
+                raise ValueError("batch has 'depth_primary' but no 'depth_mask_primary'")
+            kwargs["depth"] = batch["depth_primary"]
+            kwargs["depth_mask"] = batch["depth_mask_primary"]
+            kwargs["depth_frames"] = batch.get("depth_frames", official_prefix_mask(t, c.esm_depth_fraction, b))
+        if c.esm_camera and "extrinsics_primary" in batch:
+            if "intrinsics_primary" not in batch:
+                raise ValueError("batch has 'extrinsics_primary' but no 'intrinsics_primary'")
+            kwargs["extrinsics"] = batch["extrinsics_primary"]
+            kwargs["intrinsics"] = batch["intrinsics_primary"]
+            kwargs["camera_frames"] = batch.get("camera_frames", official_prefix_mask(t, c.esm_camera_fraction, b))
+        out = self.esm(self.esm_pixels(img), heads=heads, train=train, **kwargs)
+        if c.esm_frozen:
+            out = jax.tree_util.tree_map(jax.lax.stop_gradient, out)
+        return out
+
+    def action_features(self, batch: Mapping[str, jax.Array], extra_tokens: Optional[jax.Array] = None,
+                        *, deterministic: bool = True) -> jax.Array:
+        """VLM → the action token's final hidden state (B, T, D).
+
+        Args:
+          extra_tokens: optional (B, T, K, D) tokens inserted after the image tokens
+            ("vlm_tokens" fusion).
+        """
+        c = self.config
+        img = batch["image_primary"]
+        b, t = img.shape[:2]
+        n = b * t
+        frames = [img]
+        if c.use_wrist:
+            frames = [batch["image_wrist"], img]  # official order: wrist block before static block
+        image_blocks = [
+            self.vlm.encode_images(self.clip_pixels(f.reshape(n, *f.shape[2:])), deterministic=deterministic)
+            for f in frames
+        ]
+        if extra_tokens is not None:
+            image_blocks.append(extra_tokens.reshape(n, *extra_tokens.shape[2:]))
+        ids, mask = batch["text_ids"], batch["text_mask"].astype(bool)
+        tok = self.vlm.embed_tokens(ids)  # (B, L, D), embedded once per sample, shared by its T frames
+        tok = jnp.broadcast_to(tok[:, None], (b, t) + tok.shape[1:]).reshape(n, *tok.shape[1:])
+        mask = jnp.broadcast_to(mask[:, None], (b, t) + mask.shape[1:]).reshape(n, mask.shape[-1])
+        act = jnp.broadcast_to(self.action_token.astype(tok.dtype), (n, 1, tok.shape[-1]))
+        embeds, attn_mask, act_pos = build_falcon_sequence(
+            tok, mask, image_blocks, act, placement=c.action_token_placement
+        )
+        hidden = self.vlm.decode(embeds, attn_mask, deterministic=deterministic)  # (N, L', D)
+        feat = jnp.take_along_axis(hidden, act_pos[:, :, None], axis=1)[:, 0]  # (N, D)
+        return feat.reshape(b, t, -1)
+
+    def __call__(self, batch: Mapping[str, jax.Array], *, deterministic: bool = True,
+                 lstm_state: Optional[tuple] = None, esm_heads: tuple = ()) -> dict:
+        """Full policy forward.
+
+        Args:
+          batch: the training-batch dict of docs/design.md (``image_primary``, ``text_ids``,
+            ``text_mask``, optional ``image_wrist``, depth / camera keys).
+          deterministic: disable dropout (inference); training passes False with a 'dropout' rng.
+          lstm_state: optional carried LSTM state (inference).
+          esm_heads: ESM heads to run as well (none on the policy path; ``init`` creates every
+            head's parameters regardless).
+
+        Returns:
+          dict with ``arm`` (B, T, C, 6), ``gripper`` (B, T, C, 1), ``action_feature`` (B, T, D),
+          ``fused`` and, for FALCON, ``spatial_tokens`` (B, T, P, Ds) and the head intermediates.
+        """
+        c = self.config
+        self._check_batch(batch)
+        spatial = None
+        out: dict = {}
+        if c.esm is not None:
+            esm_out = self.spatial_tokens(batch, heads=tuple(esm_heads))
+            spatial = esm_out["spatial_tokens"]
+            out.update({k: v for k, v in esm_out.items() if k != "spatial_tokens" and k != "tokens_last"})
+            out["spatial_tokens"] = spatial
+        extra = None
+        if c.esm is not None and c.head.fusion == "vlm_tokens":
+            extra = self.head.vlm_tokens(spatial)
+        feat = self.action_features(batch, extra, deterministic=deterministic)
+        out["action_feature"] = feat
+        out.update(self.head(feat, spatial, lstm_state))
+        return out

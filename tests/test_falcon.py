@@ -1,0 +1,156 @@
+"""FALCON composition: every variant forward + backward, zero-init equivalence to Kosmos-VLA-2D,
+input validation, and the full-size parameter counts (eval_shape only)."""
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from falcon_jax.models.esm import ESMConfig
+from falcon_jax.models.example import example_batch
+from falcon_jax.models.falcon import FALCON, FalconConfig
+from falcon_jax.models.head import HeadConfig
+from falcon_jax.models.losses import action_loss
+from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def micro_config(*, esm=True, predictor="mlp", fusion="add", depth=False, camera=False, wrist=False) -> FalconConfig:
+    """The smallest FALCON that still has every part (1 layer per stack, 28² images)."""
+    vlm = Kosmos2Config(
+        vision=Kosmos2VisionConfig(width=16, layers=1, heads=2, mlp_dim=32, image_size=28, patch_size=14),
+        text=Kosmos2TextConfig(vocab_size=64, width=16, layers=1, heads=2, ffn_dim=32, dropout=0.0,
+                               attention_dropout=0.0),
+        latent_query_num=2,
+    )
+    esm_cfg = ESMConfig.tiny(embed_dim=16, num_heads=2, depth=1, dino_depth=1, dino_num_heads=2,
+                             camera_trunk_depth=1, camera_num_heads=2, dpt_features=8,
+                             dpt_out_channels=(8, 8, 8, 8), dpt_layers=(0, 0, 0, 0)) if esm else None
+    head = HeadConfig.tiny(feature_dim=16, spatial_dim=32, chunk=2, hidden_size=8, adapter_widths=(8, 8),
+                           mlp_head_widths=(8, 8, 8), predictor=predictor, window=2 if predictor == "lstm" else 1,
+                           fusion=fusion, use_spatial=esm, cross_attention_heads=2, vlm_tokens=2)
+    return FalconConfig(vlm=vlm, esm=esm_cfg, head=head, use_wrist=wrist, esm_depth=depth, esm_camera=camera)
+
+
+def _init(model, batch, seed=0):
+    return jax.jit(lambda r: model.init({"params": r}, batch))(jax.random.PRNGKey(seed))["params"]
+
+
+def _loss(model, params, batch):
+    out = model.apply({"params": params}, batch)
+    mask = batch["action_mask"] & batch["frame_mask"][..., None]
+    return action_loss(out["arm"], out["gripper"], batch["action"][..., :6], batch["action"][..., 6], mask)["loss"], out
+
+
+FUSIONS = ("add", "film", "cross_attention", "vlm_tokens")
+CONDITIONING = ((False, False), (True, False), (True, True))  # RGB, RGB-D, RGB-D + pose
+# Every (fusion, conditioning) pair once, with the predictor alternating so that every
+# (fusion, predictor) and (predictor, conditioning) pair occurs as well: all pairwise
+# interactions of the three axes in 12 compiles instead of 24 (the head-level tests cover
+# fusion × predictor exhaustively and cheaply).
+VARIANTS = [
+    dict(predictor=("mlp", "lstm")[(i + j) % 2], fusion=f, depth=d, camera=c)
+    for i, f in enumerate(FUSIONS) for j, (d, c) in enumerate(CONDITIONING)
+]
+
+
+def test_variant_design_covers_every_pair():
+    pairs = lambda a, b: {(v[a], v[b]) for v in VARIANTS}  # noqa: E731
+    cond = [dict(zip(("depth", "camera"), dc)) for dc in CONDITIONING]
+    assert pairs("fusion", "predictor") == {(f, p) for f in FUSIONS for p in ("mlp", "lstm")}
+    assert {(v["fusion"], (v["depth"], v["camera"])) for v in VARIANTS} == {(f, dc) for f in FUSIONS for dc in CONDITIONING}
+    assert {(v["predictor"], (v["depth"], v["camera"])) for v in VARIANTS} == \
+        {(p, (c["depth"], c["camera"])) for p in ("mlp", "lstm") for c in cond}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", VARIANTS + [dict(esm=False, predictor="mlp"), dict(esm=False, predictor="lstm")],
+                         ids=lambda v: "-".join(f"{k}={v[k]}" for k in v))
+def test_every_variant_forward_backward(variant):
+    mc = micro_config(**variant)
+    model = FALCON(mc)
+    batch = example_batch(mc, 2, text_len=8, seed=1)
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    params = _init(model, batch)
+    (loss, out), grads = jax.jit(jax.value_and_grad(lambda p: _loss(model, p, batch), has_aux=True))(params)
+    t = mc.window
+    assert out["arm"].shape == (2, t, 2, 6) and out["gripper"].shape == (2, t, 2, 1)
+    assert out["action_feature"].shape == (2, t, 16)
+    assert np.isfinite(float(loss))
+    flat = jax.tree_util.tree_leaves(grads)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in flat)
+    # The VLM always receives gradient (it produces the action feature).
+    assert float(jnp.max(jnp.abs(grads["vlm"]["text_model"]["layer_norm"]["scale"]))) > 0
+    assert float(jnp.max(jnp.abs(grads["action_token"]))) > 0
+    if mc.esm is not None:
+        assert out["spatial_tokens"].shape == (2, t, 4, 32)
+        # The ESM is frozen inside FALCON (stop_gradient): exactly zero gradient.
+        assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree_util.tree_leaves(grads["esm"]))
+
+
+def test_zero_init_adapter_gives_the_2d_actions_and_learns():
+    mc3 = micro_config(esm=True)
+    mc2 = micro_config(esm=False)
+    batch = {k: jnp.asarray(v) for k, v in example_batch(mc3, 3, text_len=8, seed=2).items()}
+    p3 = _init(FALCON(mc3), batch, 0)
+    p2 = _init(FALCON(mc2), batch, 1)
+    shared = dict(p3, vlm=p2["vlm"], action_token=p2["action_token"], head={**p3["head"], **p2["head"]})
+    out3 = jax.jit(FALCON(mc3).apply)({"params": shared}, batch)
+    out2 = jax.jit(FALCON(mc2).apply)({"params": p2}, batch)
+    np.testing.assert_array_equal(np.asarray(out3["arm"]), np.asarray(out2["arm"]))
+    np.testing.assert_array_equal(np.asarray(out3["gripper"]), np.asarray(out2["gripper"]))
+    assert float(jnp.max(jnp.abs(out3["spatial_feat"]))) > 0  # the spatial branch did run
+
+    grads = jax.jit(jax.grad(lambda p: _loss(FALCON(mc3), p, batch)[0]))(shared)
+    g = grads["head"]["spatial_injector"]["proj1_0"]["kernel"]
+    assert float(jnp.max(jnp.abs(g))) > 0
+    import optax
+
+    tx = optax.sgd(0.1)
+    updates, _ = tx.update(grads, tx.init(shared))
+    moved = optax.apply_updates(shared, updates)
+    assert float(jnp.max(jnp.abs(moved["head"]["spatial_injector"]["proj1_0"]["kernel"]))) > 0
+
+
+def test_bad_batches_are_rejected():
+    mc = micro_config(wrist=True)
+    model = FALCON(mc)
+    batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=8).items()}
+    params = _init(model, batch)
+    bad = dict(batch, image_primary=jnp.zeros((1, 1, 30, 28, 3), jnp.uint8))
+    with pytest.raises(ValueError, match=r"image_primary: expected \(B, T, 28, 28, 3\), got \(1, 1, 30, 28, 3\)"):
+        jax.jit(model.apply)({"params": params}, bad)
+    no_wrist = {k: v for k, v in batch.items() if k != "image_wrist"}
+    with pytest.raises(ValueError, match="use_wrist is on but the batch has no 'image_wrist'"):
+        jax.jit(model.apply)({"params": params}, no_wrist)
+    with pytest.raises(ValueError, match="batch is missing 'text_ids'"):
+        jax.jit(model.apply)({"params": params}, {k: v for k, v in batch.items() if k != "text_ids"})
+    with pytest.raises(ValueError, match="head.use_spatial must be True exactly when an ESM is configured"):
+        FalconConfig(vlm=mc.vlm, esm=None, head=mc.head)
+    with pytest.raises(ValueError, match="unknown model config keys"):
+        FalconConfig.from_dict({"vlm": {}, "head": {}, "use_wirst": True})
+
+
+@pytest.mark.slow
+def test_full_size_parameter_counts_match_the_official_model():
+    """python -m falcon_jax.summary --config configs/oxe.py --json (jax.eval_shape, nothing allocated)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "falcon_jax.summary", "--config", "configs/oxe.py", "--json"],
+                          cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    counts = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(counts) >= {"vlm", "esm", "adapter", "action_head", "total"}
+    assert counts["vlm"] == 1_664_485_376
+    assert abs(counts["esm"] - 1_158_356_212) / 1_158_356_212 < 1e-3
+    # adapter 2048→512→1024→1024→2048 with two LayerNorms
+    assert counts["adapter"] == (2048 * 512 + 512) + 2 * 512 + (512 * 1024 + 1024) + 2 * 1024 \
+        + (1024 * 1024 + 1024) + (1024 * 2048 + 2048)
+    assert 2.8e9 < counts["total"] < 2.95e9  # the paper rounds to "2.9 B"
+    assert counts["total"] == sum(v for k, v in counts.items() if k not in ("total", "esm_point_head"))
