@@ -103,6 +103,37 @@ def decode_image(fmt: str, payload: Any, shape: Sequence[int] | None = None) -> 
 
 
 # --------------------------------------------------------------------------- writer
+class _NpyAppender:
+    """Streams rows of a fixed trailing shape to disk, then publishes a ``.npy`` — conversion
+    memory stays O(1) in the number of frames (DROID has 27 M)."""
+
+    def __init__(self, path: str, dtype=np.float32):
+        self.path, self.dtype = path, np.dtype(dtype)
+        self._tmp = open(path + ".part", "wb")
+        self.rows, self.shape = 0, None
+
+    def append(self, arr: np.ndarray) -> None:
+        arr = np.ascontiguousarray(arr, self.dtype)
+        if self.shape is None:
+            self.shape = arr.shape[1:]
+        elif arr.shape[1:] != self.shape:
+            raise DataValidationError(
+                f"{os.path.basename(self.path)}: rows of shape {arr.shape[1:]} after "
+                f"{self.shape}")
+        self._tmp.write(arr.tobytes())
+        self.rows += arr.shape[0]
+
+    def close(self) -> None:
+        self._tmp.close()
+        header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
+                  "shape": (self.rows, *(self.shape or ()))}
+        with open(self.path, "wb") as out, open(self.path + ".part", "rb") as src:
+            np.lib.format.write_array_header_1_0(out, header)
+            while chunk := src.read(1 << 24):
+                out.write(chunk)
+        os.remove(self.path + ".part")
+
+
 class StoreWriter:
     """Writes one (dataset, split) directory; call :meth:`close` to publish ``meta.json``.
 
@@ -126,9 +157,9 @@ class StoreWriter:
         self.image_size = tuple(image_size) if image_size else None
         self._writer = ArrayRecordWriter(os.path.join(self.dir, "frames.array_record"),
                                          "group_size:1")
-        self._actions: list[np.ndarray] = []
-        self._proprio: list[np.ndarray] = []
-        self._cams: dict[str, list[np.ndarray]] = {}
+        self._actions = _NpyAppender(os.path.join(self.dir, "action.npy"))
+        self._proprio = _NpyAppender(os.path.join(self.dir, "proprio.npy"))
+        self._cams: dict[str, _NpyAppender] = {}
         self._episodes: list[tuple[int, int]] = []
         self._language: list[str] = []
         self._frames = 0
@@ -179,12 +210,18 @@ class StoreWriter:
                     m = np.asarray(ep.depth_mask[v][t], bool)
                     fields[f"depth_mask/{v}"] = ("bits", np.packbits(m).tobytes(), m.shape)
             self._writer.write(pack_record(fields))
-        self._actions.append(ep.action.astype(np.float32))
-        self._proprio.append(ep.proprio.astype(np.float32))
-        for v, arr in ep.intrinsics.items():
-            self._cams.setdefault(f"intrinsics_{v}", []).append(arr.astype(np.float32))
-        for v, arr in ep.extrinsics.items():
-            self._cams.setdefault(f"extrinsics_{v}", []).append(arr.astype(np.float32))
+        self._actions.append(ep.action)
+        self._proprio.append(ep.proprio)
+        cams = {**{f"intrinsics_{v}": a for v, a in ep.intrinsics.items()},
+                **{f"extrinsics_{v}": a for v, a in ep.extrinsics.items()}}
+        if sorted(cams) != self._cam_keys:
+            raise DataValidationError(
+                f"{where(self.name, episode, split=self.split)}: camera arrays {sorted(cams)} "
+                f"differ from the first episode's {self._cam_keys}")
+        for k, arr in cams.items():
+            if k not in self._cams:
+                self._cams[k] = _NpyAppender(os.path.join(self.dir, f"{k}.npy"))
+            self._cams[k].append(arr)
         self._hash.update(ep.action.astype(np.float32).tobytes())
         self._hash.update(ep.proprio.astype(np.float32).tobytes())
         self._frames += n
@@ -213,10 +250,8 @@ class StoreWriter:
             raise DataValidationError(
                 f"{where(self.name, split=self.split)}: no episodes were written")
         np.save(os.path.join(self.dir, "episodes.npy"), np.asarray(self._episodes, np.int64))
-        np.save(os.path.join(self.dir, "action.npy"), np.concatenate(self._actions))
-        np.save(os.path.join(self.dir, "proprio.npy"), np.concatenate(self._proprio))
-        for k, parts in self._cams.items():
-            np.save(os.path.join(self.dir, f"{k}.npy"), np.concatenate(parts))
+        for appender in [self._actions, self._proprio, *self._cams.values()]:
+            appender.close()
         with open(os.path.join(self.dir, "language.json"), "w") as f:
             json.dump(self._language, f)
         meta = {
