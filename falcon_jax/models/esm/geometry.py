@@ -195,17 +195,27 @@ def depth_to_world_points(depth: jax.Array, intrinsics: jax.Array, extrinsics: j
     return jnp.einsum("bsij,bshwj->bshwi", r, cam, precision=_HI) + t[:, :, None, None, :]
 
 
+def concrete_value(x) -> Optional[np.ndarray]:
+    """``x`` as numpy, or None when it is traced (inside ``jit`` / ``grad``): public-API test."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
 def check_rigid_extrinsics(extrinsics, frame_mask=None, *, name: str = "extrinsics", tol: float = 1e-3) -> None:
     """Raises ValueError unless every selected (B, S, 3, 4) extrinsic has a proper rotation.
 
     Checks max|RᵀR − I| ≤ tol and det(R) = +1 within tol, on concrete (numpy-convertible) values
     only; traced values are skipped (validate the data pipeline's output instead).
     """
-    if isinstance(extrinsics, jax.core.Tracer) or isinstance(frame_mask, jax.core.Tracer):
+    e = concrete_value(extrinsics)
+    sel = np.ones(np.shape(extrinsics)[:2], bool) if frame_mask is None else concrete_value(frame_mask)
+    if e is None or sel is None:
         return
-    e = np.asarray(extrinsics, np.float64)
+    e = e.astype(np.float64)
+    sel = sel.astype(bool)
     r = e[..., :3, :3]
-    sel = np.ones(e.shape[:2], bool) if frame_mask is None else np.asarray(frame_mask, bool)
     if not np.all(np.isfinite(e[sel])):
         b, s = np.argwhere(sel & ~np.all(np.isfinite(e), axis=(-1, -2)))[0]
         raise ValueError(f"{name}[{b}, {s}] is not finite")

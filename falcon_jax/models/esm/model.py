@@ -15,6 +15,7 @@ from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.dpt_head import DPTHead
 from falcon_jax.models.esm.geometry import (
     check_rigid_extrinsics,
+    concrete_value,
     extrinsics_to_pose_encoding,
     normalize_depth,
     normalize_extrinsics,
@@ -26,7 +27,7 @@ HEADS = ("camera", "depth", "point")
 
 
 def _is_concrete(x) -> bool:
-    return x is not None and not isinstance(x, jax.core.Tracer)
+    return x is not None and concrete_value(x) is not None
 
 
 def validate_esm_inputs(config: ESMConfig, images, depth=None, depth_mask=None, intrinsics=None,
@@ -71,7 +72,7 @@ def validate_esm_inputs(config: ESMConfig, images, depth=None, depth_mask=None, 
         raise ValueError("extrinsics and intrinsics must be given together (the pose encoding needs both)")
     if camera_frames is not None and extrinsics is None:
         raise ValueError("camera_frames given without extrinsics / intrinsics")
-    if extrinsics is not None and _is_concrete(extrinsics) and (camera_frames is None or _is_concrete(camera_frames)):
+    if _is_concrete(extrinsics) and (camera_frames is None or _is_concrete(camera_frames)):
         check_rigid_extrinsics(extrinsics, camera_frames, name="extrinsics")
 
 
