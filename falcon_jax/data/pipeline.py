@@ -199,8 +199,13 @@ class _Tokens:
         self.rows: dict[str, int] = {}
         self.ids: list[np.ndarray] = []
         self.mask: list[np.ndarray] = []
-        ids0, mask0 = self._call([""])
-        self.empty_count = int(np.asarray(mask0).sum())
+        try:
+            _, mask0 = self._call([""])
+            self.empty_count = int(np.asarray(mask0).sum())
+        except DataValidationError:
+            raise
+        except Exception:  # noqa: BLE001 — tokenizers that reject empty text (the real ones)
+            self.empty_count = 2  # <s> and </s>: what an empty instruction would still produce
 
     def _call(self, texts: list[str]):
         ids, mask = self.tokenizer.batch(texts, self.cfg.text_length)

@@ -157,7 +157,7 @@ def image_formats(builder, spec: DatasetSpec) -> dict[str, str]:
 def iter_episodes(builder, split: str, spec: DatasetSpec,
                   max_episodes: int | None = None) -> Iterator[tuple[int, dict, dict]]:
     """Yields ``(episode_index, batched_steps, episode_metadata)`` as numpy, in file order."""
-    tf = _tf()
+    _tf()
     import tensorflow_datasets as tfds
 
     if split not in builder.info.splits:
@@ -169,10 +169,13 @@ def iter_episodes(builder, split: str, spec: DatasetSpec,
     for i, ep in enumerate(ds):
         if max_episodes is not None and i >= max_episodes:
             break
+        # TFDS decodes an episode's steps as one sequence and slices it, so the cardinality is
+        # known and batching them all is one cheap op (tf.data preallocates a batch: never
+        # batch by a huge constant); count only as a fallback
         steps_ds = ep["steps"]
         n = int(steps_ds.cardinality().numpy())
-        if n == 0 or n == tf.data.UNKNOWN_CARDINALITY:
-            n = sum(1 for _ in steps_ds)
+        if n < 0:  # unknown / infinite cardinality
+            n = int(steps_ds.reduce(0, lambda c, _: c + 1).numpy())
         if n == 0:
             raise DataValidationError(f"{where(spec.name, i, split=split)}: empty episode (0 steps)")
         steps = next(iter(tfds.as_numpy(steps_ds.batch(n))))
