@@ -172,10 +172,12 @@ def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
             camera_frames=camera_frames,
         )
         losses = esm_losses.esm_loss(
-            out, depth=batch["depth_primary"], depth_mask=valid,
-            extrinsics=batch["extrinsics_primary"], intrinsics=batch["intrinsics_primary"],
-            image_hw=(size, size),
+            out,
+            {"extrinsics": batch["extrinsics_primary"], "intrinsics": batch["intrinsics_primary"],
+             "depth": batch["depth_primary"], "point_mask": valid},
+            frame_mask=batch["frame_mask"],
         )
-        return losses["loss"], {k: v for k, v in losses.items() if k != "loss"}
+        metrics = {k: v for k, v in losses.items() if k != "objective" and jnp.ndim(v) == 0}
+        return losses["objective"], metrics
 
     return FalconTask(kind="esm_pretrain", model_config=mc, init_params=init_params, loss_fn=loss_fn)

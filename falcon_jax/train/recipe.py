@@ -161,7 +161,7 @@ def trainer_config(config: Any, name: str, stage: Any) -> dict:
             "progress_bar": bool(config.get("progress_bar", True)),
         },
         "checkpoint": to_jsonable(config.get("checkpoint", {})),
-        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every"],
+        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every", "stage_spec/steps"],
         # Provenance of the run (stored with the checkpoint, checked on resume).
         "model": to_jsonable(config.model),
         "data": to_jsonable(config.data),
