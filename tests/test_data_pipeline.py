@@ -276,3 +276,13 @@ def test_random_shift_moves_image_depth_and_principal_point_together(tmp_path):
         np.testing.assert_allclose(b["intrinsics_primary"][i, 0, 0, 2], k[0, 2] - (dx - 2))
         np.testing.assert_allclose(b["intrinsics_primary"][i, 0, 1, 2], k[1, 2] - (dy - 2))
     assert len(shifts_seen) > 1
+
+
+def test_config_round_trips_through_ml_collections():
+    import ml_collections
+
+    cfg = DataConfig.full(data_dir="/x", mix="bridge", datasets=[("alpha", 2.0)],
+                          augment={"enabled": True, "shift_pad": 10}, views=("primary", "wrist"))
+    back = DataConfig.from_dict(ml_collections.ConfigDict(cfg.to_dict()))
+    assert back == cfg
+    assert DataConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg

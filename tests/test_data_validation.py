@@ -175,3 +175,22 @@ def test_bad_spec_rejected():
     with pytest.raises(DataValidationError, match=r"gripper_rule 'flip' unknown"):
         DatasetSpec(name="x", images={"primary": "im"}, arm=("action[:6]",), gripper="action[6]",
                     gripper_rule="flip")
+
+
+def test_with_the_project_tokenizer(tmp_path):
+    """falcon_jax.models.vlm.tokenizer rejects empty text and exposes its special ids: prompts
+    are tokenised with it, and an instruction of unknown words only is reported as empty."""
+    from falcon_jax.data import falcon_prompt
+    from falcon_jax.models.vlm.tokenizer import WordTokenizer as ProjectWordTokenizer
+
+    tok = ProjectWordTokenizer.build(["<grounding>An image of a robot", "pick it", "good one"])
+    cfg = _store(tmp_path / "ok", language="pick it")
+    it, _ = make_dataset(cfg, tok, seed=0)
+    b = next(it)
+    want = {tuple(tok.batch([falcon_prompt(t)], 16)[0][0]) for t in ("pick it", "good one")}
+    assert {tuple(r) for r in b["text_ids"]} <= want
+    cfg = _store(tmp_path / "unk", language="zzz qqq")
+    with pytest.raises(DataValidationError, match=r"dataset 'toy' episode 1 key 'language': "
+                                                  r"instruction 'zzz qqq' tokenises to nothing "
+                                                  r"\(only special tokens\)"):
+        make_dataset(cfg, tok, seed=0)

@@ -199,13 +199,26 @@ class _Tokens:
         self.rows: dict[str, int] = {}
         self.ids: list[np.ndarray] = []
         self.mask: list[np.ndarray] = []
-        try:
-            _, mask0 = self._call([""])
-            self.empty_count = int(np.asarray(mask0).sum())
-        except DataValidationError:
-            raise
-        except Exception:  # noqa: BLE001 — tokenizers that reject empty text (the real ones)
-            self.empty_count = 2  # <s> and </s>: what an empty instruction would still produce
+        # "Tokenises to nothing" = no token other than the tokenizer's special ids (when it
+        # exposes bos/eos/pad/unk ids, as falcon_jax.models.vlm.tokenizer does), else no more
+        # tokens than the empty string gets. A tokenizer may reject "" itself (the Kosmos one
+        # does): its own error is then reported for the offending instruction.
+        self.special_ids = {int(getattr(tokenizer, a)) for a in ("bos_id", "eos_id", "pad_id",
+                                                                "unk_id")
+                            if isinstance(getattr(tokenizer, a, None), (int, np.integer))}
+        self.empty_count: int | None = None
+        if not self.special_ids:
+            try:
+                self.empty_count = int(self._call([""])[1].sum())
+            except DataValidationError:
+                raise
+            except Exception:  # noqa: BLE001 — the tokenizer rejects empty text
+                self.empty_count = None
+
+    def _tokenises_to_nothing(self, ids: np.ndarray, mask: np.ndarray) -> bool:
+        if self.special_ids:
+            return not any(int(i) not in self.special_ids for i in ids[mask])
+        return self.empty_count is not None and int(mask.sum()) <= self.empty_count
 
     def _call(self, texts: list[str]):
         ids, mask = self.tokenizer.batch(texts, self.cfg.text_length)
@@ -226,7 +239,7 @@ class _Tokens:
         for i in range(0, len(new), 512):
             part = new[i:i + 512]
             try:
-                _, bare_mask = self._call(part)
+                bare_ids, bare_mask = self._call(part)
             except DataValidationError:
                 raise
             except Exception as err:  # noqa: BLE001 — the tokenizer's own error (e.g. too long)
@@ -234,11 +247,13 @@ class _Tokens:
                 raise DataValidationError(
                     f"{where(name, first_episode[bad], 'language')}: tokenizer failed on "
                     f"{bad!r}: {err}") from err
-            for t, m in zip(part, bare_mask):
-                if int(m.sum()) <= self.empty_count:
+            for t, a, m in zip(part, bare_ids, bare_mask):
+                if self._tokenises_to_nothing(a, m):
+                    what = ("only special tokens" if self.special_ids
+                            else "no tokens beyond those of the empty string")
                     raise DataValidationError(
                         f"{where(name, first_episode[t], 'language')}: instruction {t!r} "
-                        f"tokenises to nothing (no tokens beyond those of the empty string)")
+                        f"tokenises to nothing ({what})")
             prompts = [falcon_prompt(t, self.cfg.prompt_template) for t in part]
             try:
                 ids, mask = self._call(prompts)
