@@ -49,7 +49,8 @@ def head_config_from_official(
         kw["lstm_layers"] = int(hp.get("num_layers", 4))
         kw["window"] = int(hp.get("window_size", 1))
     else:
-        kw["fc_mlp_width"] = int(shapes["mlp.0.weight"][0])
+        width = int(shapes["mlp.0.weight"][0])
+        kw["fc_mlp_width"] = 0 if width == feature_dim // 2 else width  # 0 = the official D / 2
     if spatial:
         kw["spatial_dim"] = int(shapes["spatial_injector.proj0.0.weight"][1])
         kw["adapter_widths"] = (
@@ -88,17 +89,34 @@ def convert_head(sd: StateDict, config: HeadConfig) -> dict:
     return out
 
 
-def head_param_keys(config: HeadConfig) -> list[str]:
-    """The official keys (relative to ``act_head.``) a head of this config has, excluding the ESM."""
-    keys = []
-    if config.use_spatial:
-        for _, theirs in _ADAPTER + _ADAPTER_LN:
-            keys += [f"spatial_injector.{theirs}.weight", f"spatial_injector.{theirs}.bias"]
-    if config.predictor == "mlp":
-        keys += [f"mlp.{i}.{p}" for i in (0, 2) for p in ("weight", "bias")]
+def official_head_shapes(config: HeadConfig) -> dict[str, tuple]:
+    """``{official key: PyTorch shape}`` of a head of this config (relative to ``act_head.``)."""
+    c = config
+    shapes: dict[str, tuple] = {}
+
+    def linear(name, fan_in, fan_out):
+        shapes[f"{name}.weight"] = (fan_out, fan_in)
+        shapes[f"{name}.bias"] = (fan_out,)
+
+    if c.use_spatial:
+        w0, w1 = c.adapter_widths
+        linear("spatial_injector.proj0.0", c.spatial_dim, w0)
+        shapes["spatial_injector.proj0.1.weight"] = shapes["spatial_injector.proj0.1.bias"] = (w0,)
+        linear("spatial_injector.adapter.0", w0, w1)
+        shapes["spatial_injector.adapter.2.weight"] = shapes["spatial_injector.adapter.2.bias"] = (w1,)
+        linear("spatial_injector.adapter.3", w1, w1)
+        linear("spatial_injector.proj1.0", w1, c.feature_dim)
+    if c.predictor == "mlp":
+        linear("mlp.0", c.feature_dim, c.fc_width)
+        linear("mlp.2", c.fc_width, c.hidden_size)
     else:
-        for k in range(config.lstm_layers):
-            keys += [f"rnn.weight_ih_l{k}", f"rnn.weight_hh_l{k}", f"rnn.bias_ih_l{k}", f"rnn.bias_hh_l{k}"]
-    for name in ("actions", "gripper"):
-        keys += [f"{name}.mlp.{i}.{p}" for i in (0, 2, 4, 6) for p in ("weight", "bias")]
-    return keys
+        for k in range(c.lstm_layers):
+            shapes[f"rnn.weight_ih_l{k}"] = (4 * c.hidden_size, c.feature_dim if k == 0 else c.hidden_size)
+            shapes[f"rnn.weight_hh_l{k}"] = (4 * c.hidden_size, c.hidden_size)
+            shapes[f"rnn.bias_ih_l{k}"] = shapes[f"rnn.bias_hh_l{k}"] = (4 * c.hidden_size,)
+    widths = (c.hidden_size,) + tuple(c.mlp_head_widths)
+    for name, out in (("actions", c.arm_dim * c.chunk), ("gripper", c.chunk)):
+        for i in range(3):
+            linear(f"{name}.mlp.{2 * i}", widths[i], widths[i + 1])
+        linear(f"{name}.mlp.6", widths[3], out)
+    return shapes
