@@ -32,6 +32,7 @@ def get_config() -> ConfigDict:
     c.model = model_section(vlm, esm, head, use_wrist=True, esm_pixel_range="unit")
     c.tokenizer = dict(kind="kosmos2", path="")
     c.esm_checkpoint = ""
+    c.kosmos2_checkpoint = ""
     c.vla_init = ""
     c.data = DataConfig.full(data_dir="", datasets=["calvin_abc_d"], window=16, chunk=10, batch_size=128,
                              views=("primary", "wrist"), pad_history=False, normalization="fixed",
@@ -43,7 +44,8 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        vla_2d=stage("vla_2d", steps=40_000, batch_size=128, lr=2e-5, warmup_steps=2000),
+        vla_2d=stage("vla_2d", steps=40_000, batch_size=128, lr=2e-5, warmup_steps=2000,
+                      init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])]),
         stage1=stage("stage1", steps=40_000, batch_size=128, lr=1e-4, frozen_dtype="bfloat16", init_from=[
             dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
             dict(source="$esm_checkpoint", paths=["esm"]),

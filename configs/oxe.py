@@ -11,6 +11,7 @@ schedule, AdamW — paper App. B / Tab. 7.
         --config.esm_checkpoint=/ckpt/esm_1b_converted
     python train.py --config configs/oxe.py --workdir /tmp/plan --dry_run   # memory plan only
 
+``kosmos2_checkpoint`` is HF Kosmos-2 converted with ``python -m falcon_jax.convert kosmos2``;
 ``esm_checkpoint`` is the official esm-1b converted with ``python -m falcon_jax.convert esm``
 (or the checkpoints of an ``esm_pretrain`` stage). ``vla_init`` optionally starts stage 1 from an
 existing Kosmos-VLA-2D checkpoint (e.g. a converted official one) instead of the vla_2d stage.
@@ -37,6 +38,7 @@ def get_config() -> ConfigDict:
     c.model = model_section(vlm, esm, head, use_wrist=False, esm_pixel_range="unit")
     c.tokenizer = dict(kind="kosmos2", path="")
     c.esm_checkpoint = ""
+    c.kosmos2_checkpoint = ""
     c.vla_init = ""
     c.data = DataConfig.full(data_dir="", mix="oxe_magic_soup", window=1, chunk=5, batch_size=128,
                              text_length=64, num_workers=8, read_threads=8).to_dict()
@@ -47,7 +49,8 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        vla_2d=stage("vla_2d", steps=150_000, batch_size=128, lr=2e-5, warmup_steps=2500),
+        vla_2d=stage("vla_2d", steps=150_000, batch_size=128, lr=2e-5, warmup_steps=2500,
+                      init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])]),
         stage1=stage("stage1", steps=150_000, batch_size=128, lr=1e-4, frozen_dtype="bfloat16", init_from=[
             dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
             dict(source="$esm_checkpoint", paths=["esm"]),

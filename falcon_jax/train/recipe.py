@@ -227,17 +227,11 @@ def run_recipe(config: Any, workdir: str, *, stages: Optional[Sequence[str]] = N
 
         sim_data.prepare(config.prepare, config.data)
     os.makedirs(workdir, exist_ok=True)
-    tokenizer = make_tokenizer(config, workdir) if not dry_run or config.get("tokenizer", {}).get("kind") == "kosmos2" \
-        else _dry_run_tokenizer(config)
+    # A dry run builds no data iterator, so it needs no tokenizer (nor the files one reads).
+    tokenizer = None if dry_run else make_tokenizer(config, workdir)
     results = {}
     for name in stages:
         log.info("=== stage %s (%s) ===", name, config.stages[name]["kind"])
         results[name] = run_stage(config, name, workdir, tokenizer, dry_run=dry_run,
                                   allow_config_mismatch=allow_config_mismatch)
     return results
-
-
-def _dry_run_tokenizer(config):
-    from falcon_jax.models.vlm.tokenizer import WordTokenizer
-
-    return WordTokenizer.from_instructions(["dry run"])
