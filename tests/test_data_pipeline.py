@@ -286,3 +286,43 @@ def test_config_round_trips_through_ml_collections():
     back = DataConfig.from_dict(ml_collections.ConfigDict(cfg.to_dict()))
     assert back == cfg
     assert DataConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_idle_anchor_filter_matches_reference(tmp_path):
+    from falcon_jax.data.windows import SampleIndex, active_anchors
+
+    rng = np.random.default_rng(6)
+    eps = []
+    for n in (9, 5, 12):
+        ep = toy_episode(rng, n, "wipe the table", hw=(14, 14))
+        ep.action[:, :6] = rng.normal(size=(n, 6))
+        ep.action[rng.random(n) < 0.6, :6] = 0.0  # idle steps (gripper may still be set)
+        eps.append(ep)
+    eps[1].action[:, :6] = 0.0  # a fully idle episode
+    write_episodes(eps, str(tmp_path), "idle", "train")
+    C = 3
+    want = []
+    for e, ep in enumerate(eps):
+        moving = np.abs(ep.action[:, :6]).max(1) > 1e-5
+        want += [(e, t) for t in range(len(ep)) if moving[t:t + C].any()]
+    cfg = DataConfig.tiny(data_dir=str(tmp_path), datasets=["idle"], skip_idle=("idle",),
+                          window=1, chunk=C, val_fraction=0.0, image_size=(14, 14),
+                          normalization="none", batch_size=8)
+    it, info = make_dataset(cfg, WordTokenizer(), seed=0)
+    assert info.report[0]["samples"] == len(want)
+    assert info.report[0]["skipped_idle_anchors"] == sum(len(e) for e in eps) - len(want)
+    # the rank/select index enumerates exactly the kept anchors, across bitmap blocks too
+    lengths = np.array([len(e) for e in eps])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    acts = np.concatenate([e.action for e in eps])
+    keep = active_anchors(acts, np.stack([starts, lengths], 1), first_anchor=0, chunk=C)
+    idx = SampleIndex(lengths, np.arange(3), history=1, keep=keep)
+    assert [idx.locate(k) for k in range(len(idx))] == want
+    big = np.random.default_rng(0).random(10_000) < 0.3
+    bidx = SampleIndex(np.array([10_000]), np.array([0]), history=1, keep=big)
+    picks = [bidx.locate(k)[1] for k in (0, 1, 1500, len(bidx) - 1)]
+    assert picks == list(np.flatnonzero(big)[[0, 1, 1500, -1]])
+    for _ in range(3):
+        b = next(it)
+        chunk_moves = np.abs(b["action"][:, 0, :, :6]).max(-1) * b["action_mask"][:, 0]
+        assert chunk_moves.max(-1).min() > 0  # no sampled chunk is all idle

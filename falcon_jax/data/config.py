@@ -82,6 +82,9 @@ class DataConfig:
     text_length: int = 64  # L
     prompt_template: str = FALCON_PROMPT  # must contain "{instruction}"
     skip_unlabeled: bool = False  # drop episodes with empty instructions (reported)
+    # datasets whose anchors with an all-zero arm-action chunk are dropped (OpenVLA's DROID
+    # zero-action filter; counted in the report)
+    skip_idle: tuple[str, ...] = ("droid",)
     normalization: str = "bounds_q99"  # bounds_q99 | bounds | normal | fixed | none
     fixed_bounds: tuple[float, float] = (-0.65, 0.65)  # for "fixed" (CALVIN / RoboVLMs)
     normalize_proprio: bool = True
@@ -101,6 +104,7 @@ class DataConfig:
         object.__setattr__(self, "datasets",
                            tuple(DatasetEntry.from_any(d) for d in self.datasets))
         object.__setattr__(self, "views", tuple(self.views))
+        object.__setattr__(self, "skip_idle", tuple(self.skip_idle))
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
         object.__setattr__(self, "fixed_bounds", tuple(float(s) for s in self.fixed_bounds))
         if isinstance(self.augment, Mapping):
@@ -181,7 +185,7 @@ def _from_dict(cls, d: Any, where_: str):
         raise DataValidationError(f"{where_}: unknown keys {unknown}; known keys: {sorted(names)}")
     kw = dict(d)
     for k in ("crop_scale", "crop_ratio", "contrast", "saturation", "image_size", "views",
-              "fixed_bounds", "datasets"):
+              "fixed_bounds", "datasets", "skip_idle"):
         if k in kw and isinstance(kw[k], list):
             kw[k] = tuple(kw[k])
     return cls(**kw)

@@ -40,7 +40,7 @@ from falcon_jax.data.stats import (
     normalize_actions,
 )
 from falcon_jax.data.store import EpisodeStore, available_splits, decode_field, store_path
-from falcon_jax.data.windows import SampleIndex, window_rows
+from falcon_jax.data.windows import SampleIndex, active_anchors, window_rows
 
 
 @dataclasses.dataclass
@@ -345,8 +345,18 @@ def _build_sources(cfg: DataConfig, tokenizer, *, role: str,
         else:
             stats = _statistics(cfg, train, train_eps, name, normalization)
         full_stats[name] = stats
+        keep, idle_skipped = None, 0
+        if name in cfg.skip_idle:
+            keep = active_anchors(store.actions, store.episodes[episodes],
+                                  first_anchor=0 if cfg.pad_history else cfg.window - 1,
+                                  chunk=cfg.chunk)
+            idle_skipped = int((~keep).sum())
         index = SampleIndex(store.episodes[episodes, 1], episodes, history=cfg.window,
-                            pad_history=cfg.pad_history)
+                            pad_history=cfg.pad_history, keep=keep)
+        if len(index) == 0 and idle_skipped:
+            raise DataValidationError(
+                f"{where(name, split=split)}: every anchor has an all-zero action chunk "
+                f"(config.data.skip_idle lists this dataset)")
         if len(index) == 0:
             raise DataValidationError(
                 f"{where(name, split=split)}: no sample fits window={cfg.window} with "
@@ -362,7 +372,8 @@ def _build_sources(cfg: DataConfig, tokenizer, *, role: str,
         report.append({
             "dataset": name, "dataset_id": d_id, "split": split, "episodes": int(episodes.size),
             "frames": int(store.episodes[episodes, 1].sum()), "samples": len(index),
-            "skipped_unlabeled": len(unlabeled), "cameras": meta["views"],
+            "skipped_unlabeled": len(unlabeled), "skipped_idle_anchors": idle_skipped,
+            "cameras": meta["views"],
             "image_shapes": meta["image_shapes"], "image_formats": meta["image_formats"],
             "depth": meta["depth_views"], "action_dim": meta["action_dim"],
             "proprio_dim": meta["proprio_dim"], "weight": float(weight),
@@ -516,7 +527,9 @@ def _print_report(report: list[dict], role: str) -> None:
               f"{r['samples']:>9} {r['sampling_probability']:>6.3f}  {r['cameras']} / "
               f"{r['depth']} / {r['action_dim']} / {r['proprio_dim']}"
               + (f"  (skipped {r['skipped_unlabeled']} unlabeled)" if r['skipped_unlabeled']
-                 else ""))
+                 else "")
+              + (f"  (skipped {r['skipped_idle_anchors']} idle anchors)"
+                 if r['skipped_idle_anchors'] else ""))
 
 
 def _grain_seed(seed: int, *salt: int) -> int:
