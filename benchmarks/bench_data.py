@@ -17,7 +17,6 @@ so it is the per-core cost even on a shared, oversubscribed machine.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
