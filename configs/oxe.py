@@ -41,7 +41,8 @@ def get_config() -> ConfigDict:
     c.kosmos2_checkpoint = ""
     c.vla_init = ""
     c.data = DataConfig.full(data_dir="", mix="oxe_magic_soup", window=1, chunk=5, batch_size=128,
-                             text_length=64, num_workers=8, read_threads=8).to_dict()
+                             text_length=64, num_workers=8, read_threads=8,
+                             skip_unlabeled=True).to_dict()
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
     c.mesh = dict(fsdp=-1)
     c.sharding = dict()
