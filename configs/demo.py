@@ -1,0 +1,70 @@
+"""The embedded demo: simulated tabletop demonstrations → tiny FALCON → closed-loop evaluation, on a
+2-core CPU in minutes (the README's first command: ``make demo``).
+
+Pipeline (``python train.py --config configs/demo.py --workdir runs/demo``):
+
+1. ``prepare``: the scripted experts of the MJX suite collect demonstrations of a few easy tasks
+   (side RGB-D + wrist camera, 56² images), written as RLDS and converted into the store under
+   ``data/`` (cached; re-runs reuse it).
+2. ``esm_pretrain``: a tiny ESM learns depth and camera pose with the VGGT losses and stochastic
+   depth / pose conditioning (the simulator gives exact depth and cameras).
+3. ``vla_2d``: the tiny Kosmos-VLA-2D (VLM + action token + MLP head) learns the tasks.
+4. ``stage1`` (adapter only) and ``stage2`` (VLM + adapter): FALCON on top of the 2D model and ESM.
+5. ``eval``: FALCON against a no-op and a random policy in the same closed loop; prints the table,
+   writes runs/demo/eval/{results.md, results.json, success.png, videos/}.
+"""
+
+from ml_collections import ConfigDict
+
+from falcon_jax.configs_lib import model_section, stage
+from falcon_jax.data import DataConfig
+from falcon_jax.models.esm import ESMConfig
+from falcon_jax.models.head import HeadConfig
+from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+
+RESOLUTION = 56
+TASKS = ("lift", "light_on", "open_drawer")
+PREDICTOR = ["vlm", "action_token", "head/mlp", "head/actions", "head/gripper"]
+
+
+def get_config() -> ConfigDict:
+    c = ConfigDict()
+    c.name = "demo"
+    c.seed = 0
+    vlm = Kosmos2Config(
+        vision=Kosmos2VisionConfig(width=64, layers=2, heads=4, mlp_dim=128, image_size=RESOLUTION, patch_size=14),
+        text=Kosmos2TextConfig(vocab_size=256, width=64, layers=2, heads=4, ffn_dim=128, dropout=0.0,
+                               attention_dropout=0.0, max_position_embeddings=256),
+        latent_query_num=8,
+    )
+    esm = ESMConfig.tiny(img_size=RESOLUTION, embed_dim=48, num_heads=4, depth=2, dino_depth=2, dino_num_heads=4,
+                         camera_trunk_depth=1, camera_num_heads=4, dpt_features=16,
+                         dpt_out_channels=(16, 16, 32, 32), dpt_layers=(0, 0, 1, 1))
+    head = HeadConfig.tiny(feature_dim=vlm.embed_dim, spatial_dim=esm.token_dim, chunk=4, hidden_size=64,
+                           adapter_widths=(64, 64), mlp_head_widths=(128, 64, 64))
+    c.model = model_section(vlm, esm, head, esm_depth=True, esm_camera=True)
+    c.tokenizer = dict(kind="word", corpus=[])
+    c.prepare = dict(name="falcon_sim_demo", tasks=list(TASKS), episodes=40, resolution=RESOLUTION, seed=0,
+                     variations=["default"], rlds_dir="data/sim")
+    c.data = DataConfig.tiny(data_dir="data/store", datasets=["falcon_sim_demo"], window=1, chunk=4,
+                             image_size=(RESOLUTION, RESOLUTION), batch_size=32, text_length=24,
+                             val_fraction=0.0, load_depth=True, load_camera=True, verbose=True).to_dict()
+    c.loss = dict(arm="huber", gripper_weight=0.01, dropout=False)
+    c.mesh = dict()
+    c.sharding = dict()
+    c.checkpoint = dict(save_every=500, max_to_keep=1, async_save=False)
+    c.log_every = 50
+    c.progress_bar = True
+    c.stages = dict(
+        esm_pretrain=stage("esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3),
+        vla_2d=stage("vla_2d", steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
+        stage1=stage("stage1", steps=200, batch_size=32, lr=1e-3, init_from=[
+            dict(source="stage:vla_2d", paths=PREDICTOR), dict(source="stage:esm_pretrain", paths=["esm"])]),
+        stage2=stage("stage2", steps=400, batch_size=32, lr=3e-4,
+                     init_from=[dict(source="stage:stage1", paths=[""])]),
+    )
+    c.run_stages = ("esm_pretrain", "vla_2d", "stage1", "stage2")
+    c.eval = dict(tasks=list(TASKS), variations=["default"], episodes=16, batch_size=16, chains=0,
+                  resolution=RESOLUTION, execution=dict(mode="receding", replan_every=2),
+                  baselines=["noop", "random"], videos=3, seed=1234)
+    return c

@@ -1,0 +1,44 @@
+"""Evaluate a FALCON checkpoint in the MJX tabletop suite: ``python eval.py --config configs/demo.py
+--checkpoint runs/demo/stage2/checkpoints --out runs/demo/eval``.
+
+Runs ``config.eval`` (tasks × variations, CALVIN-style chains, baselines) with policy and simulator
+in one jitted loop; writes results.json / results.md / success.png / videos under ``--out`` and
+prints the table. Override anything: ``--config.eval.episodes=64 --config.eval.execution.mode=chunk``.
+``--checkpoint`` may be a stage's ``checkpoints/`` directory or a converted official checkpoint.
+"""
+
+import logging
+import os
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+config_flags.DEFINE_config_file("config", "configs/demo.py", "ml_collections config file with an 'eval' section")
+flags.DEFINE_string("checkpoint", None, "checkpoint directory (default: <workdir>/<last stage>/checkpoints)")
+flags.DEFINE_string("workdir", None, "run directory, used to find the default checkpoint")
+flags.DEFINE_string("out", None, "where results go (default: <checkpoint>/../../eval)")
+FLAGS = flags.FLAGS
+
+
+def main(argv):
+    del argv
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout)
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    from falcon_jax.policy.evaluate import evaluate_from_config
+
+    config = FLAGS.config
+    if "eval" not in config:
+        raise SystemExit(f"config has no 'eval' section (keys: {sorted(config)})")
+    ckpt = FLAGS.checkpoint
+    if ckpt is None:
+        workdir = FLAGS.workdir or os.path.join("runs", config.get("name", "run"))
+        ckpt = os.path.join(workdir, list(config.run_stages)[-1], "checkpoints")
+    if not os.path.isdir(ckpt):
+        raise SystemExit(f"checkpoint directory not found: {ckpt}")
+    out = FLAGS.out or os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(ckpt))), "eval")
+    evaluate_from_config(config, ckpt, out)
+
+
+if __name__ == "__main__":
+    app.run(main)
