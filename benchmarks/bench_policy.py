@@ -1,0 +1,393 @@
+"""FALCON policy latency: one ``FalconPolicy.step`` (one action chunk) at the real dimensions.
+
+    python benchmarks/bench_policy.py --size full                  # GPU: every variant, JSON + table
+    python benchmarks/bench_policy.py --size full --isolate        # one process per variant (exact peaks)
+    python benchmarks/bench_policy.py --size full --dry_run        # CPU: eval_shape + analytic floors only
+    python benchmarks/bench_policy.py --size tiny --quick          # CI smoke run
+
+Parameters are random (no checkpoint needed): the tree of FALCON's init (``jax.eval_shape``, with
+the ESM camera / depth / point heads the policy never runs left out) filled by one jitted generator
+directly on the device in bf16 (``common.random_params``; a 2.8 B float32 copy never exists). Each
+variant compiles ``jax.jit(policy.step, donate_argnums=1)`` ahead of time and times it per call
+(blocking on the actions, as a control loop does):
+
+=================  ==================================================================================
+fc_rgb             configs/oxe.py model (FC head, window 1, chunk 5), one side view 224², RGB, batch 1
+fc_rgbd_pose       the same with depth and camera-pose conditioning of the ESM
+calvin_lstm        configs/calvin.py model (LSTM, history 16, chunk 10, side + wrist views into the
+                   VLM): single-step inference with the 15 cached VLM features, ESM on the 16-frame window
+fc_rgb_b8 / _b64   fc_rgb at batch 8 / 64 (throughput)
+=================  ==================================================================================
+
+Reported per variant: median / p90 ms per call on device-resident inputs, the same end to end
+(numpy observations in, numpy actions out), Hz, samples/s, the resident device memory (weights +
+XLA's plan of the step), the device's peak memory (GPU), the analytic floor (FLOPs and weight bytes
+from the configs) and the ratio to it, which attention layers reach cuDNN, and the invariants the
+policy path must keep (no ESM head traced, no host callback, the VLM encodes only the newest frame).
+``--breakdown`` also times the VLM, the ESM, DINOv2 alone and the head as separate calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+from common import BenchmarkError  # noqa: E402
+
+from falcon_jax.configs_lib import model_config_from  # noqa: E402
+from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
+from falcon_jax.models.falcon import FALCON  # noqa: E402
+from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
+
+NAME = "policy"
+# Normalisation statistics of a 7-D action space (values only matter for un-normalisation).
+STATS = {"action": {"normalization": "bounds_q99", "q01": [-0.05] * 3 + [-0.25] * 3 + [0.0],
+                    "q99": [0.05] * 3 + [0.25] * 3 + [1.0], "mask": [True] * 6 + [False]}}
+ESM_UNUSED_HEADS = ("camera_head", "depth_head", "point_head")
+# name -> (model, batch, depth, camera)
+VARIANTS = {
+    "fc_rgb": ("fc", 1, False, False),
+    "fc_rgbd_pose": ("fc", 1, True, True),
+    "calvin_lstm": ("lstm", 1, False, False),
+    "fc_rgb_b8": ("fc", 8, False, False),
+    "fc_rgb_b64": ("fc", 64, False, False),
+}
+OBS_KEYS = {"image_primary": "image", "image_wrist": "wrist_image", "depth_primary": "depth",
+            "depth_mask_primary": "depth_mask", "intrinsics_primary": "intrinsics",
+            "extrinsics_primary": "extrinsics"}
+
+
+def model_configs(size: str) -> dict:
+    """{'fc', 'lstm'} FalconConfigs: configs/oxe.py and configs/calvin.py at full size; at tiny
+    size configs/tiny.py and its LSTM / wrist counterpart (history 4)."""
+    if size == "full":
+        return {"fc": model_config_from(common.load_config("oxe")),
+                "lstm": model_config_from(common.load_config("calvin"))}
+    fc = model_config_from(common.load_config("tiny"))
+    lstm = dataclasses.replace(fc, use_wrist=True,
+                               head=dataclasses.replace(fc.head, predictor="lstm", window=4, chunk=4))
+    return {"fc": fc, "lstm": lstm}
+
+
+def text_length(size: str) -> int:
+    return int((common.load_config("oxe") if size == "full" else common.load_config("tiny")).data.text_length)
+
+
+def prune_inference_params(params: dict) -> dict:
+    """The tree without the ESM heads the policy never calls (Flax looks parameters up lazily)."""
+    out = dict(params)
+    if "esm" in out:
+        out["esm"] = {k: v for k, v in out["esm"].items() if k not in ESM_UNUSED_HEADS}
+    return out
+
+
+def inference_param_shapes(mc, text_len: int, dtype):
+    """ShapeDtypeStructs of the inference tree: FALCON's parameters (``jax.eval_shape`` of its
+    init, nothing allocated) without the unused ESM heads, floats in ``dtype``."""
+    model = FALCON(mc)
+    spec = batch_spec(mc, 1, text_len=text_len, depth=True, camera=True)
+
+    def init(rng):
+        batch = {k: jnp.zeros(s.shape, s.dtype) for k, s in spec.items()}
+        params = prune_inference_params(model.init({"params": rng, "dropout": rng}, batch)["params"])
+        return jax.tree.map(lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p, params)
+
+    return jax.eval_shape(init, jax.random.key(0))
+
+
+def observations(mc, batch: int, text_len: int, depth: bool, camera: bool, seed: int):
+    """(obs dict of numpy arrays with the simulator's keys, text_ids, text_mask)."""
+    ex = example_batch(mc, batch, seed=seed, window=1, text_len=text_len, depth=depth, camera=camera)
+    obs = {OBS_KEYS[k]: v[:, 0] for k, v in ex.items() if k in OBS_KEYS}
+    return obs, ex["text_ids"], ex["text_mask"]
+
+
+def run_variant(name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int) -> dict:
+    kind, batch, depth, camera = VARIANTS[name]
+    mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
+    policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
+                          ExecutionConfig(mode="chunk"), text_length=text_len)
+    obs_np, ids_np, mask_np = observations(mc, batch, text_len, depth, camera, args.seed)
+    state0 = policy.init_state(batch)
+    result: dict = {
+        "model": kind, "batch": batch, "depth": depth, "camera": camera, "window": mc.window,
+        "chunk": mc.head.chunk, "views": 2 if mc.use_wrist else 1, "image_size": mc.image_size,
+        "text_length": text_len, "dtype": args.dtype,
+    }
+
+    # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
+    costs = common.falcon_forward_cost(mc, batch=batch, window=mc.window, text_len=text_len, vlm_frames=1,
+                                       depth=depth, camera=camera, abstract_params=abstract_params)
+    bpp = jnp.dtype(args.dtype).itemsize
+    result["analytic"] = common.roofline(costs, bytes_per_param=bpp)
+
+    # Invariants and the attention audit, from one abstract trace of the step.
+    abstract_args = (abstract_params, jax.eval_shape(lambda: state0), obs_np, ids_np, mask_np)
+    simulate = jax.default_backend() == "cpu"
+    with common.attention_audit(simulate_gpu=simulate) as audit:
+        jaxpr, out_shape = jax.make_jaxpr(policy.step, return_shape=True)(*abstract_args)
+    expect = (batch, policy.steps_per_call, 7)
+    if tuple(out_shape[1].shape) != expect:
+        raise BenchmarkError(f"{name}: actions have shape {out_shape[1].shape}, expected {expect}")
+    heads_traced = sorted({m for m in audit["modules"] if any(f"esm/{h}" in m for h in ESM_UNUSED_HEADS)})
+    if heads_traced:
+        raise BenchmarkError(f"{name}: the policy path traces ESM heads it never uses: {heads_traced}")
+    callbacks = common.jaxpr_callbacks(jaxpr)
+    if callbacks:
+        raise BenchmarkError(f"{name}: host callbacks inside the jitted step: {callbacks}")
+    images_per_call = sum(m["args"][0][0] for m in audit["methods"] if m["method"] == "encode_images")
+    if images_per_call != batch * result["views"]:
+        raise BenchmarkError(f"{name}: the VLM encodes {images_per_call} images per call, expected "
+                             f"{batch * result['views']} (newest frame only, history features cached)")
+    result["checks"] = {"esm_heads_traced": heads_traced, "host_callbacks": callbacks,
+                        "vlm_images_per_call": images_per_call}
+    result["attention"] = common.summarize_attention(audit, simulated=simulate)
+    result["attention_audit"] = "simulated GPU trace on a CPU host (static cuDNN checks)" if simulate else \
+        f"traced on {jax.default_backend()}"
+    result["params"] = common.tree_count(abstract_params)
+    result["param_bytes"] = common.tree_bytes(abstract_params)
+    if params is None:  # dry run
+        return result
+
+    device = jax.local_devices()[0]
+    state = jax.device_put(state0, device)
+    obs = jax.device_put(obs_np, device)
+    ids, mask = jax.device_put(ids_np, device), jax.device_put(mask_np, device)
+    step = jax.jit(policy.step, donate_argnums=(1,))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+        compiled, compile_s = common.compile_timed(step, params, state, obs, ids, mask)
+        result["compile_s"] = compile_s
+        plan = common.compiled_memory(compiled)
+        result["memory_plan"] = plan
+        if plan is not None:
+            # jit drops arguments the step never reads (e.g. the depth / pose embeddings of an RGB
+            # call) from its plan, but the whole inference tree stays resident on the device.
+            inputs = common.tree_bytes((state, obs, ids, mask))
+            result["resident_bytes"] = (result["param_bytes"] + inputs + plan["temp_bytes"]
+                                        + plan["output_bytes"] - plan["alias_bytes"])
+        result["cudnn_fmha_custom_calls"] = common.count_cudnn_attention(compiled)
+
+        def call(carry):
+            st, _ = carry
+            return compiled(params, st, obs, ids, mask)
+
+        (state, actions), times = common.time_calls(call, (state, None), iters=iters, warmup=warmup)
+        common.check_finite(f"{name} actions", actions)
+        lat = common.summarize(times)
+
+        def call_e2e(carry):  # host observations in, host actions out
+            st, _ = carry
+            st, act = compiled(params, st, obs_np, ids_np, mask_np)
+            return st, np.asarray(act)
+
+        (state, actions_np), times_e2e = common.time_calls(call_e2e, (state, None), iters=iters, warmup=1)
+        common.check_finite(f"{name} actions (end to end)", actions_np)
+    result["latency"] = lat
+    result["latency_end_to_end"] = common.summarize(times_e2e)
+    result["hz"] = 1e3 / lat["median_ms"]
+    result["samples_per_s"] = batch * 1e3 / lat["median_ms"]
+    result["ratio_to_floor"] = lat["median_ms"] / result["analytic"]["floor_ms"]
+    result["achieved_tflops"] = result["analytic"]["flops"] / (lat["median_ms"] * 1e-3) / 1e12
+    result["device_memory"] = common.device_memory(device)
+    if name in args.breakdown:
+        result["breakdown"] = breakdown(policy, mc, params, obs_np, ids_np, mask_np, result["analytic"],
+                                        iters, warmup)
+    del state, actions
+    return result
+
+
+# Components of the breakdown and the analytic components they cover.
+BREAKDOWN = {"vlm": ("clip_vision", "connector", "text_decoder"), "esm": ("dino", "aggregator"),
+             "dino": ("dino",), "head": ("adapter", "predictor")}
+
+
+def breakdown(policy, mc, params, obs_np, ids_np, mask_np, analytic: dict, iters: int, warmup: int) -> dict:
+    """Times the policy's parts separately (each its own jitted call, on device inputs):
+
+    ``vlm`` (CLIP + connector + text decoder on the newest frame), ``esm`` (spatial tokens of the
+    window), ``dino`` (the ESM's per-frame DINOv2 patch embed alone, on the window's frames: what
+    caching per-frame tokens across calls would save (S − 1)/S of) and ``head``. Each entry has its
+    median ms and the analytic floor of the components it covers.
+    """
+    from falcon_jax.models.esm.dino import DinoPatchEmbed
+
+    model = policy.model
+    device = jax.local_devices()[0]
+    b, s = obs_np["image"].shape[0], mc.window
+    frame = {"image_primary": obs_np["image"][:, None], "text_ids": ids_np, "text_mask": mask_np}
+    if mc.use_wrist:
+        frame["image_wrist"] = obs_np["wrist_image"][:, None]
+    window = {"image_primary": np.repeat(obs_np["image"][:, None], s, axis=1)}
+    if s == 1:  # the FC path conditions the ESM on depth / pose when configured (the LSTM path never)
+        for key, ours in (("depth", "depth_primary"), ("depth_mask", "depth_mask_primary"),
+                          ("intrinsics", "intrinsics_primary"), ("extrinsics", "extrinsics_primary")):
+            if key in obs_np:
+                window[ours] = obs_np[key][:, None]
+    fns = {
+        "vlm": (lambda p, x: model.apply({"params": p}, x, method=FALCON.action_features), frame),
+        "esm": (lambda p, x: model.apply({"params": p}, x, method=FALCON.spatial_tokens)["spatial_tokens"], window),
+    }
+    out: dict = {}
+    if mc.esm is not None:
+        dino = DinoPatchEmbed(mc.esm)
+        size = mc.image_size
+        images = np.random.default_rng(0).normal(size=(b * s, size, size, 3)).astype(np.float32)
+        fns["dino"] = (lambda p, x: dino.apply({"params": p["esm"]["aggregator"]["patch_embed"]}, x), images)
+    else:
+        del fns["esm"]
+    results = {}
+    for name, (fn, x) in fns.items():
+        jitted = jax.jit(fn)
+        x = jax.device_put(x, device)
+        _, times = common.time_calls(lambda c: jitted(params, x), None, iters=iters, warmup=max(warmup, 1))
+        results[name] = jitted(params, x)
+        out[name] = {"median_ms": common.summarize(times)["median_ms"]}
+    feat = jnp.zeros((b, s, mc.vlm.embed_dim), jnp.float32)
+    spatial = results.get("esm")
+    head = jax.jit(lambda p, f, sp: model.apply({"params": p}, f, sp, method=lambda m, f_, s_: m.head(f_, s_))["arm"])
+    _, times = common.time_calls(lambda c: head(params, feat, spatial), None, iters=iters, warmup=max(warmup, 1))
+    out["head"] = {"median_ms": common.summarize(times)["median_ms"]}
+    for name, entry in out.items():
+        comps = analytic["components"]
+        covered = [c for c in BREAKDOWN[name] if c in comps]
+        entry["floor_ms"] = sum(max(comps[c]["compute_ms"], comps[c]["memory_ms"]) for c in covered)
+        entry["flops"] = sum(comps[c]["flops"] for c in covered)
+    if "dino" in out:
+        out["dino_cache_saving_ms"] = out["dino"]["median_ms"] * (s - 1) / s
+    return out
+
+
+def print_report(payload: dict) -> None:
+    rows = []
+    for name, r in payload["variants"].items():
+        a = r["analytic"]
+        lat = r.get("latency", {})
+        dev = r.get("device_memory") or {}
+        rows.append({
+            "name": name, "batch": r["batch"], "gflop": a["flops"] / 1e9, "wgb": a["weight_bytes"] / 1e9,
+            "floor": a["floor_ms"], "med": lat.get("median_ms"), "p90": lat.get("p90_ms"),
+            "e2e": (r.get("latency_end_to_end") or {}).get("median_ms"), "hz": r.get("hz"),
+            "sps": r.get("samples_per_s"), "ratio": r.get("ratio_to_floor"),
+            "mem": common.gb(r.get("resident_bytes")), "peak": common.gb(dev.get("peak_bytes_in_use")),
+        })
+    print(f"\nFALCON policy step ({payload['size']}, {payload['env']['device_kind']}, "
+          f"{payload['variants'][next(iter(payload['variants']))]['dtype']})")
+    print(common.format_table(rows, [
+        ("name", "variant", ""), ("batch", "B", "d"), ("gflop", "GFLOP", ".4g"), ("wgb", "weights GB", ".3g"),
+        ("floor", "floor ms", ".3g"), ("med", "median ms", ".3f"), ("p90", "p90 ms", ".3f"),
+        ("e2e", "e2e ms", ".3f"), ("hz", "Hz", ".1f"), ("sps", "samples/s", ".1f"), ("ratio", "x floor", ".2f"),
+        ("mem", "memory GB", ".3g"), ("peak", "peak GB", ".3g"),
+    ]))
+    a = payload["assumptions"]
+    print(f"floor: per component max(FLOPs / {a['flops_per_s'] / 1e12:.0f} TFLOP/s, weight bytes / "
+          f"{a['bytes_per_s'] / 1e12:.1f} TB/s), summed; activations ignored")
+    for name, r in payload["variants"].items():
+        if "breakdown" in r:
+            bd = r["breakdown"]
+            parts = ", ".join(f"{k} {v['median_ms']:.3f} ms (floor {v['floor_ms']:.3f})"
+                              for k, v in bd.items() if isinstance(v, dict))
+            print(f"breakdown [{name}]: {parts}; caching DINO tokens would save "
+                  f"~{bd['dino_cache_saving_ms']:.3f} ms per call" if bd.get("dino_cache_saving_ms")
+                  else f"breakdown [{name}]: {parts}")
+    first = payload["variants"][next(iter(payload["variants"]))]
+    print(f"\nattention backends ({first['attention_audit']}):")
+    groups: dict = {}
+    for name, r in payload["variants"].items():  # variants differing only in shapes share a table
+        key = json.dumps([(a["module"], a["backend"], a.get("why_not_cudnn")) for a in r["attention"]])
+        groups.setdefault(key, []).append(name)
+    for names in groups.values():
+        print(f"[{', '.join(names)}]")
+        print(common.format_attention(payload["variants"][names[0]]["attention"]))
+
+
+def main() -> int:
+    p = common.base_parser(NAME, __doc__)
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
+    p.add_argument("--dtype", default="bfloat16", help="storage dtype of the inference weights")
+    p.add_argument("--isolate", action="store_true", help="run each variant in its own process")
+    p.add_argument("--breakdown", default="", help="comma list of variants whose parts (VLM, ESM, DINO, head) "
+                   "are also timed separately")
+    p.add_argument("--only", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    names = [v for v in (args.only or args.variants).split(",") if v]
+    args.breakdown = [v for v in args.breakdown.split(",") if v]
+    unknown = [v for v in names + args.breakdown if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
+    if args.isolate and not args.only:
+        argv = [a for a in sys.argv[1:] if a != "--isolate"]
+        argv = _drop_flag(argv, "--out")
+        payload = common.run_isolated(os.path.abspath(__file__), argv, names, args.out, "variants")
+        payload["env"] = dict(common.environment(), isolated=True)
+        common.write_json(args.out, payload)
+        print_report(payload)
+        print(f"\nwrote {args.out}")
+        return 0
+
+    iters, warmup = common.iteration_counts(args, full=(50, 5), tiny=(20, 2))
+    text_len = text_length(args.size)
+    configs = model_configs(args.size)
+    dtype = jnp.dtype(args.dtype)
+    payload = {"benchmark": NAME, "size": args.size, "quick": args.quick, "dry_run": args.dry_run,
+               "iters": iters, "warmup": warmup, "env": common.environment(),
+               "assumptions": {"flops_per_s": common.FLOOR_FLOPS, "bytes_per_s": common.FLOOR_BANDWIDTH},
+               "variants": {}}
+    # Variants sharing a model share its parameters; models are built one at a time.
+    for kind in ("fc", "lstm"):
+        todo = [n for n in names if VARIANTS[n][0] == kind]
+        if not todo:
+            continue
+        mc = configs[kind]
+        abstract = inference_param_shapes(mc, text_len, dtype)
+        params = None
+        if not args.dry_run:
+            t0 = time.perf_counter()
+            device = jax.local_devices()[0]
+            params = jax.jit(lambda seed: common.random_params(abstract, seed),
+                             out_shardings=jax.sharding.SingleDeviceSharding(device))(np.float32(args.seed))
+            jax.block_until_ready(params)
+            init_s = time.perf_counter() - t0
+        for name in todo:
+            print(f"[{name}] ...", flush=True)
+            r = run_variant(name, mc, params, abstract, args, text_len, iters, warmup)
+            if params is not None:
+                r["init_s"] = init_s
+            payload["variants"][name] = r
+        del params
+        common.free_memory()
+    common.write_json(args.out, payload)
+    print_report(payload)
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def _drop_flag(argv: list, flag: str) -> list:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a == flag:
+            skip = True
+            continue
+        if a.startswith(flag + "="):
+            continue
+        out.append(a)
+    return out
+
+
+if __name__ == "__main__":
+    common.run_main(main)

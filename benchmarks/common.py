@@ -1,0 +1,810 @@
+"""Shared pieces of the FALCON benchmarks: CLI flags, timing, memory, JSON, an analytic cost model
+(FLOPs and weight bytes per component, roofline floors, training FLOPs) and an attention audit.
+
+Nothing here is timed by tests; ``tests/test_benchmarks.py`` runs the scripts and checks their JSON.
+
+The cost model counts what matters for speed at the real sizes:
+
+- ``linear``: FLOPs of every matmul / convolution that has parameters (2·m·n·k), and
+- ``attention``: FLOPs of the QKᵀ and AV products (4·Tq·Tk·width per layer and sequence, causal
+  attention counted in full, as XLA executes it);
+
+LayerNorms, activations, softmax, RoPE and gathers are left out (a few percent at full size; see
+``tests/test_benchmarks.py`` for the check against XLA's own count on one-layer models). Weight
+bytes are the parameters a call actually reads: the ESM camera / depth / point heads (skipped on
+the policy path) and the rows of the 65 k-token embedding table that are not looked up are excluded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import datetime
+import gc
+import importlib.util
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if REPO not in sys.path:
+    sys.path.insert(0, REPO)
+
+# Roofline assumptions for the analytic floor (one H100 SXM): what dense bf16 matmuls reach in
+# practice (~80 % of the 989 TFLOP/s data-sheet peak) and HBM3 bandwidth in practice (3.35 TB/s peak).
+FLOOR_FLOPS = 800e12
+FLOOR_BANDWIDTH = 3.0e12
+# MFU denominator when the device kind is not in falcon_jax.train.PEAK_BF16_FLOPS' table.
+H100_SXM_PEAK = 989e12
+
+
+class BenchmarkError(RuntimeError):
+    """A benchmark produced an invalid result (non-finite output, failed run, broken invariant)."""
+
+
+# ----------------------------------------------------------------------------- CLI / environment
+
+
+def base_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """Flags every benchmark shares: --size, --quick, --dry_run, --iters, --warmup, --out, --seed."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--size", choices=("tiny", "full"), default="tiny",
+                   help="model size: configs/tiny.py-style CPU models or the paper's full size")
+    p.add_argument("--quick", action="store_true", help="few iterations (CI smoke run)")
+    p.add_argument("--dry_run", action="store_true",
+                   help="build, jax.eval_shape and print the analytic floors; allocate no model")
+    p.add_argument("--iters", type=int, default=None, help="timed calls per measurement")
+    p.add_argument("--warmup", type=int, default=None, help="untimed calls after compilation")
+    p.add_argument("--out", default=os.path.join(REPO, "benchmarks", "results", f"{name}.json"),
+                   help="JSON output path (default benchmarks/results/%(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def iteration_counts(args, *, full: tuple[int, int], tiny: tuple[int, int], quick: tuple[int, int] = (3, 1)):
+    """(iters, warmup) from the flags: explicit values win, then --quick, then the size default."""
+    iters, warmup = quick if args.quick else (full if args.size == "full" else tiny)
+    if args.iters is not None:
+        iters = args.iters
+    if args.warmup is not None:
+        warmup = args.warmup
+    if iters < 1 or warmup < 0:
+        raise ValueError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")
+    return iters, warmup
+
+
+def git_commit() -> dict:
+    """{'commit', 'dirty'} of the checkout (``'unknown'`` where git or .git is unavailable)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return {"commit": "unknown", "dirty": None}
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "falcon_jax", "benchmarks", "configs"],
+                               cwd=REPO, capture_output=True, text=True, timeout=10)
+        return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown", "dirty": None}
+
+
+def environment() -> dict:
+    """Where and with what a result was measured."""
+    import flax
+
+    dev = jax.devices()[0]
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "backend": jax.default_backend(),
+        "device_kind": dev.device_kind,
+        "device_count": jax.device_count(),
+        "jax": jax.__version__,
+        "flax": flax.__version__,
+        "python": platform.python_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "argv": sys.argv[1:],
+        **git_commit(),
+    }
+
+
+def load_config(name: str):
+    """``configs/<name>.py``'s ``get_config()`` (an ml_collections ConfigDict)."""
+    path = os.path.join(REPO, "configs", f"{name}.py")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no config file {path}")
+    spec = importlib.util.spec_from_file_location(f"falcon_bench_config_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def summarize(seconds: Sequence[float]) -> dict:
+    """Per-call times → {'median_ms', 'p90_ms', 'mean_ms', 'min_ms', 'n'}."""
+    if not seconds:
+        raise BenchmarkError("no timed calls")
+    ms = np.asarray(seconds, np.float64) * 1e3
+    return {
+        "median_ms": float(np.median(ms)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "mean_ms": float(np.mean(ms)),
+        "min_ms": float(np.min(ms)),
+        "n": int(ms.size),
+    }
+
+
+def time_calls(call: Callable[[Any], Any], carry: Any, *, iters: int, warmup: int,
+               block: Callable[[Any], Any] = jax.block_until_ready) -> tuple[Any, list[float]]:
+    """Runs ``carry = call(carry)`` ``warmup + iters`` times, blocking after every call.
+
+    Blocking per call measures latency (what a control loop sees), not pipelined throughput.
+    Returns the last carry and the ``iters`` per-call wall times in seconds.
+    """
+    for _ in range(warmup):
+        carry = call(carry)
+        block(carry)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        carry = call(carry)
+        block(carry)
+        times.append(time.perf_counter() - t0)
+    return carry, times
+
+
+def compile_timed(jitted, *args) -> tuple[Any, float]:
+    """AOT ``lower(*args).compile()`` → (compiled, seconds)."""
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def random_params(abstract: Any, seed: jax.Array, dtype: Any = None) -> Any:
+    """Pseudo-random values for a parameter tree of ShapeDtypeStructs; jit it with ``out_shardings``
+    (and a traced ``seed``) to create them directly on the device.
+
+    Speed does not depend on the values, so they come from an elementwise hash of the element index
+    (``frac(sin(i·12.9898 + seed·78.233)·43758.5453)``): it compiles in seconds, where threefry per
+    leaf or the model's own initialiser (every ESM head, DPT convolutions, ...) take minutes on a
+    2-core CPU and long at full size. Matrices are uniform with std 1/sqrt(fan-in dim), LayerNorm /
+    LayerScale scales ones, other vectors zeros: activations stay finite. ``dtype`` overrides the
+    floating dtype.
+    """
+    from falcon_jax.train.paths import leaves_with_paths
+
+    seed = jnp.asarray(seed, jnp.float32)
+    out = []
+    for i, (path, leaf) in enumerate(leaves_with_paths(abstract)):
+        dt = leaf.dtype if dtype is None or not jnp.issubdtype(leaf.dtype, jnp.floating) else dtype
+        if len(leaf.shape) >= 2:
+            idx = jax.lax.iota(jnp.float32, math.prod(leaf.shape)).reshape(leaf.shape)
+            h = jnp.sin(idx * 12.9898 + (seed + i) * 78.233) * 43758.5453
+            std = 1.0 / math.sqrt(max(leaf.shape[-2], 1))
+            x = (2.0 * (h - jnp.floor(h)) - 1.0) * (std * math.sqrt(3.0))
+        elif path.endswith(("scale", "gamma")):
+            x = jnp.ones(leaf.shape, jnp.float32)
+        else:
+            x = jnp.zeros(leaf.shape, jnp.float32)
+        out.append(x.astype(dt))
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(abstract), out)
+
+
+# ----------------------------------------------------------------------------- memory
+
+
+def tree_bytes(tree: Any) -> int:
+    """Bytes of every array (or ShapeDtypeStruct) leaf of ``tree``."""
+    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree)))
+
+
+def tree_count(tree: Any) -> int:
+    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def compiled_memory(compiled) -> Optional[dict]:
+    """XLA's static memory plan of a compiled call: arguments, outputs, temporaries, aliasing.
+
+    ``plan_bytes`` = arguments + outputs + temporaries − donated (aliased) bytes: the live device
+    memory of one call, parameters included. Exact on every backend (also on CPU).
+    """
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # some backends do not implement it
+        return None
+    if ma is None:
+        return None
+    out = {
+        "argument_bytes": int(ma.argument_size_in_bytes),
+        "output_bytes": int(ma.output_size_in_bytes),
+        "temp_bytes": int(ma.temp_size_in_bytes),
+        "alias_bytes": int(ma.alias_size_in_bytes),
+    }
+    out["plan_bytes"] = out["argument_bytes"] + out["output_bytes"] + out["temp_bytes"] - out["alias_bytes"]
+    return out
+
+
+def device_memory(device=None) -> Optional[dict]:
+    """``device.memory_stats()`` essentials (GPU / TPU); None where the backend has none (CPU).
+
+    ``peak_bytes_in_use`` is the process-wide peak since start-up, not per measurement.
+    """
+    device = device or jax.local_devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:
+        return None
+    if not stats:
+        return None
+    keys = ("bytes_in_use", "peak_bytes_in_use", "bytes_limit")
+    return {k: int(stats[k]) for k in keys if k in stats}
+
+
+def free_memory() -> None:
+    gc.collect()
+
+
+def count_cudnn_attention(compiled) -> int:
+    """Number of cuDNN fused-attention custom calls in a compiled program (0 off GPU)."""
+    try:
+        text = compiled.as_text()
+    except Exception:
+        return 0
+    return len(re.findall(r"custom_call_target=\"__cudnn\$fmha", text))
+
+
+# ----------------------------------------------------------------------------- results
+
+
+def check_finite(name: str, tree: Any) -> None:
+    """Raises BenchmarkError naming the first non-finite floating leaf of ``tree``."""
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
+        x = np.asarray(leaf)
+        if np.issubdtype(x.dtype, np.floating) or x.dtype == jnp.bfloat16:
+            x = x.astype(np.float32)
+            if not np.all(np.isfinite(x)):
+                bad = int(np.sum(~np.isfinite(x)))
+                raise BenchmarkError(f"{name}{jax.tree_util.keystr(path)}: {bad} non-finite values of {x.size}")
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, float) and not math.isfinite(x):
+        raise BenchmarkError(f"refusing to write a non-finite number ({x}) to the results")
+    return x
+
+
+def write_json(path: str, payload: Mapping[str, Any]) -> str:
+    """Writes ``payload`` (atomically) and returns the path."""
+    data = _jsonable(dict(payload))  # raises on a non-finite number before anything is written
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=False)
+        f.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
+    """Fixed-width table. ``columns``: (key, header, format spec); missing values print as '-'."""
+    cells = [[h for _, h, _ in columns]]
+    for row in rows:
+        line = []
+        for key, _, fmt in columns:
+            v = row.get(key)
+            line.append("-" if v is None else format(v, fmt) if fmt else str(v))
+        cells.append(line)
+    widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
+    out = []
+    for j, r in enumerate(cells):
+        out.append("  ".join(c.rjust(w) if j and i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))))
+        if j == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def gb(n: Optional[float]) -> Optional[float]:
+    return None if n is None else n / 1e9
+
+
+def run_main(main: Callable[[], int]) -> None:
+    """Runs ``main`` and turns any failure into a non-zero exit with a one-line reason."""
+    try:
+        code = main()
+    except BenchmarkError as e:
+        print(f"BENCHMARK FAILED: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(code or 0)
+
+
+def run_isolated(script: str, argv: Sequence[str], names: Sequence[str], out: str, key: str) -> dict:
+    """Runs ``script argv --only <name>`` in a fresh process per name and merges their ``key``
+    sections (so each measurement's device-memory peak is its own)."""
+    merged: dict = {}
+    base = None
+    for name in names:
+        part = f"{out}.{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}.part"
+        cmd = [sys.executable, script, *argv, "--only", name, "--out", part]
+        print("isolated run:", " ".join(cmd), flush=True)
+        proc = subprocess.run(cmd)
+        if proc.returncode != 0:
+            raise BenchmarkError(f"isolated run {name!r} failed with exit code {proc.returncode}")
+        with open(part) as f:
+            data = json.load(f)
+        os.remove(part)
+        base = base or data
+        merged.update(data[key])
+    assert base is not None
+    base[key] = merged
+    return base
+
+
+# ----------------------------------------------------------------------------- cost model
+
+
+@dataclasses.dataclass(frozen=True)
+class Cost:
+    """FLOPs and parameters of one component for one call.
+
+    Attributes:
+      linear: matmul / convolution FLOPs of parametrised layers (2·m·n·k).
+      attention: FLOPs of the QKᵀ and AV products.
+      params: parameters the call reads (weight bytes = params × bytes per parameter).
+      recompute: FLOPs a backward pass recomputes when the component's blocks are rematerialised
+        (what the backward needs again: every matmul of a block except the second MLP projection,
+        whose output only feeds the residual sum, so XLA drops it).
+    """
+
+    linear: float = 0.0
+    attention: float = 0.0
+    params: int = 0
+    recompute: float = 0.0
+
+    @property
+    def flops(self) -> float:
+        return self.linear + self.attention
+
+    def __add__(self, other: "Cost") -> "Cost":
+        return Cost(self.linear + other.linear, self.attention + other.attention, self.params + other.params,
+                    self.recompute + other.recompute)
+
+
+def _transformer(seqs: float, seq_len: int, width: int, mlp: int, layers: int,
+                 *, kv_len: Optional[int] = None) -> tuple[float, float]:
+    """(linear, attention) FLOPs of ``layers`` pre-norm blocks (qkv + out projections, 2-layer MLP)."""
+    tokens = seqs * seq_len
+    kv = seq_len if kv_len is None else kv_len
+    linear = 2.0 * tokens * (4 * width * width + 2 * width * mlp) * layers
+    attention = 4.0 * seqs * seq_len * kv * width * layers
+    return linear, attention
+
+
+def _remat_share(width: int, mlp: int) -> float:
+    """Share of a block's linear FLOPs a rematerialised backward recomputes: everything but the
+    second MLP projection (whose output only feeds the residual sum)."""
+    return (4 * width * width + width * mlp) / (4 * width * width + 2 * width * mlp)
+
+
+def _param_groups(abstract_params: Any) -> dict[str, int]:
+    """Parameter counts of the components the cost model knows, from the real parameter tree."""
+    from falcon_jax.train.paths import leaves_with_paths
+
+    groups: dict[str, int] = {}
+
+    def add(name, n):
+        groups[name] = groups.get(name, 0) + n
+
+    for path, leaf in leaves_with_paths(abstract_params):
+        n = math.prod(leaf.shape)
+        if path.startswith("vlm/vision_model/"):
+            add("clip_vision", n)
+        elif path.startswith("vlm/image_to_text_projection/"):
+            add("connector", n)
+        elif path.startswith("vlm/text_model/embed_tokens/"):
+            add("embedding_table", n)
+        elif path.startswith("vlm/text_model/"):
+            add("text_decoder", n)
+        elif path.startswith("esm/aggregator/patch_embed/"):
+            add("dino", n)
+        elif path.startswith("esm/aggregator/depth_patch_embed/"):
+            add("depth_embed", n)
+        elif path.startswith("esm/aggregator/pose_embedding/"):
+            add("pose_embed", n)
+        elif path.startswith("esm/aggregator/"):
+            add("aggregator", n)
+        elif path.startswith("esm/"):
+            add("esm_heads", n)  # camera / depth / point heads: never on the policy / stage 1–2 path
+        elif path.startswith(("head/spatial_injector/", "head/cross_attn/")):
+            add("adapter", n)
+        elif path.startswith("head/") or path == "action_token":
+            add("predictor", n)
+        else:
+            raise BenchmarkError(f"cost model: parameter {path!r} belongs to no known component")
+    return groups
+
+
+def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frames: Optional[int] = None,
+                        depth: bool = False, camera: bool = False, abstract_params: Any = None) -> dict[str, Cost]:
+    """Per-component :class:`Cost` of one FALCON forward pass.
+
+    Args:
+      mc: the :class:`~falcon_jax.models.falcon.FalconConfig`.
+      batch: B samples.
+      window: T history frames: the ESM sees T frames jointly per sample and the head runs over T
+        steps.
+      text_len: L padded instruction tokens.
+      vlm_frames: frames per sample the VLM encodes (training: T; the policy: 1, the other T − 1
+        action features are cached). Default T.
+      depth / camera: the ESM gets depth / pose conditioning.
+      abstract_params: the parameter tree (``falcon_jax.summary.abstract_params(mc)``); computed
+        when omitted.
+    """
+    from falcon_jax.summary import abstract_params as _abstract
+
+    params = _param_groups(abstract_params if abstract_params is not None else _abstract(mc))
+    vf = window if vlm_frames is None else vlm_frames
+    vlm, v, t = mc.vlm, mc.vlm.vision, mc.vlm.text
+    views = 2 if mc.use_wrist else 1
+    n_seq = batch * vf
+    n_img = n_seq * views
+    q = vlm.latent_query_num
+    tv = v.num_patches + 1
+    d = t.width
+    out: dict[str, Cost] = {}
+
+    lin, att = _transformer(n_img, tv, v.width, v.mlp_dim, v.layers)
+    recompute = lin * _remat_share(v.width, v.mlp_dim) + att
+    lin += 2.0 * n_img * v.num_patches * (v.patch_size ** 2 * v.num_channels) * v.width
+    out["clip_vision"] = Cost(lin, att, params["clip_vision"], recompute)
+
+    lin = n_img * (2.0 * tv * v.width * d + 2.0 * q * d * d * 2 + 2.0 * (tv + q) * d * d * 2)
+    att = n_img * 4.0 * q * (tv + q) * d
+    out["connector"] = Cost(lin, att, params["connector"])
+
+    extra_tokens = 0
+    if mc.esm is not None and mc.head.fusion == "vlm_tokens":
+        extra_tokens = mc.head.vlm_tokens
+    seq = text_len + q * views + extra_tokens + 1  # [BOS .. text .. EOS] + image blocks + ACT
+    lin, att = _transformer(n_seq, seq, d, t.ffn_dim, t.layers)
+    # Only the looked-up rows of the embedding table are read.
+    rows = min(t.vocab_size, n_seq * text_len)
+    out["text_decoder"] = Cost(lin, att, params["text_decoder"] + rows * d, lin * _remat_share(d, t.ffn_dim) + att)
+
+    head = mc.head
+    steps = batch * window
+    if mc.esm is not None:
+        e = mc.esm
+        p = e.patch_size
+        grid = (mc.image_size // p) ** 2
+        frames = batch * window
+        td = 1 + e.dino_num_register_tokens + grid
+        lin, att = _transformer(frames, td, e.embed_dim, int(e.embed_dim * e.dino_mlp_ratio), e.dino_depth)
+        lin += 2.0 * frames * grid * (p * p * 3) * e.embed_dim
+        out["dino"] = Cost(lin, att, params["dino"])
+
+        ta = e.num_special_tokens + grid
+        mlp = int(e.embed_dim * e.mlp_ratio)
+        lin_f, att_f = _transformer(frames, ta, e.embed_dim, mlp, e.depth)
+        lin_g, att_g = _transformer(batch, window * ta, e.embed_dim, mlp, e.depth)
+        agg = Cost(lin_f + lin_g, att_f + att_g, params["aggregator"])
+        if depth:
+            agg = agg + Cost(2.0 * frames * grid * (p * p * 2) * e.embed_dim, 0.0, params.get("depth_embed", 0))
+        if camera:
+            agg = agg + Cost(2.0 * frames * e.pose_dim * e.embed_dim, 0.0, params.get("pose_embed", 0))
+        out["aggregator"] = agg
+
+        w0, w1 = head.adapter_widths
+        ds = head.spatial_dim
+        if head.fusion == "cross_attention":
+            ntok = steps * grid
+            adapter_out = head.feature_dim
+        elif head.fusion == "vlm_tokens":
+            ntok = batch * head.vlm_tokens  # the policy injects the newest frame's tokens only
+            adapter_out = head.feature_dim
+        else:
+            ntok = steps
+            adapter_out = 2 * head.feature_dim if head.fusion == "film" else head.feature_dim
+        lin = 2.0 * ntok * (ds * w0 + w0 * w1 + w1 * w1 + w1 * adapter_out)
+        att = 0.0
+        if head.fusion == "cross_attention":
+            lin += 2.0 * steps * head.feature_dim ** 2 * 2 + 2.0 * ntok * head.feature_dim ** 2 * 2
+            att = 4.0 * steps * grid * head.feature_dim
+        out["adapter"] = Cost(lin, att, params.get("adapter", 0))
+
+    hidden = head.hidden_size
+    if head.predictor == "mlp":
+        lin = 2.0 * steps * (head.feature_dim * head.fc_width + head.fc_width * hidden)
+    else:
+        lin = 0.0
+        for k in range(head.lstm_layers):
+            inp = head.feature_dim if k == 0 else hidden
+            lin += 2.0 * steps * (inp + hidden) * 4 * hidden
+    a, b_, c_ = head.mlp_head_widths
+    trunk = hidden * a + a * b_ + b_ * c_
+    lin += 2.0 * steps * ((trunk + c_ * head.arm_dim * head.chunk) + (trunk + c_ * head.chunk))
+    out["predictor"] = Cost(lin, 0.0, params["predictor"])
+    return out
+
+
+def total(costs: Mapping[str, Cost]) -> Cost:
+    acc = Cost()
+    for c in costs.values():
+        acc = acc + c
+    return acc
+
+
+def roofline(costs: Mapping[str, Cost], *, bytes_per_param: float = 2.0, flops_per_s: float = FLOOR_FLOPS,
+             bytes_per_s: float = FLOOR_BANDWIDTH) -> dict:
+    """Analytic floor of one call: each component takes max(FLOPs / compute, weight bytes / bandwidth).
+
+    Returns {'flops', 'weight_bytes', 'compute_ms', 'memory_ms', 'floor_ms' (sum over components of
+    the per-component maximum), 'floor_hz', 'components': {name: {..., 'bound'}}}. Activation
+    traffic is ignored, so the true floor is somewhat higher.
+    """
+    comps = {}
+    floor = 0.0
+    for name, c in costs.items():
+        wbytes = c.params * bytes_per_param
+        tc, tm = c.flops / flops_per_s, wbytes / bytes_per_s
+        floor += max(tc, tm)
+        comps[name] = {"flops": c.flops, "linear_flops": c.linear, "attention_flops": c.attention,
+                       "params": c.params, "weight_bytes": wbytes, "compute_ms": 1e3 * tc, "memory_ms": 1e3 * tm,
+                       "bound": "compute" if tc >= tm else "memory"}
+    tot = total(costs)
+    return {
+        "flops": tot.flops,
+        "weight_bytes": tot.params * bytes_per_param,
+        "compute_ms": 1e3 * tot.flops / flops_per_s,
+        "memory_ms": 1e3 * tot.params * bytes_per_param / bytes_per_s,
+        "floor_ms": 1e3 * floor,
+        "floor_hz": 1.0 / floor if floor > 0 else None,
+        "assumptions": {"flops_per_s": flops_per_s, "bytes_per_s": bytes_per_s, "bytes_per_param": bytes_per_param},
+        "components": comps,
+    }
+
+
+# Which components a stage trains ("trainable") and which only pass gradients back ("grad").
+def stage_gradient_paths(kind: str, *, train_vision: bool = True, train_action_token: bool = True) -> dict:
+    """{'trainable': set, 'grad': set} of components for a FALCON stage kind.
+
+    stage2 trains the VLM and the adapter; the loss reaches them through the frozen predictor.
+    stage1 trains the adapter and the action token; the action token's gradient flows back through
+    the whole (frozen) text decoder. The ESM is frozen (and stop-gradient) in both.
+    """
+    if kind == "stage2":
+        trainable = {"connector", "text_decoder", "adapter"} | ({"clip_vision"} if train_vision else set())
+        return {"trainable": trainable, "grad": trainable | {"predictor"}}
+    if kind == "stage1":
+        grad = {"adapter", "predictor"} | ({"text_decoder"} if train_action_token else set())
+        return {"trainable": {"adapter"}, "grad": grad}
+    if kind == "vla_2d":
+        trainable = {"clip_vision", "connector", "text_decoder", "predictor"}
+        return {"trainable": trainable, "grad": trainable}
+    raise ValueError(f"stage kind must be 'stage1', 'stage2' or 'vla_2d', got {kind!r}")
+
+
+def train_step_flops(costs: Mapping[str, Cost], kind: str, *, remat: bool, train_vision: bool = True,
+                     train_action_token: bool = True) -> dict:
+    """FLOPs of one training step from the forward costs.
+
+    ``model_flops``: forward of every component + backward where the gradient flows: input
+    gradients (1× the forward's linear FLOPs) everywhere on the gradient path, weight gradients
+    (another 1×) on trainable components, 2× the attention products for their input gradients.
+    ``hardware_flops`` adds what rematerialisation recomputes (:attr:`Cost.recompute` of the
+    scanned VLM blocks on the gradient path). MFU uses ``model_flops``.
+    """
+    paths = stage_gradient_paths(kind, train_vision=train_vision, train_action_token=train_action_token)
+    fwd = sum(c.flops for c in costs.values())
+    bwd = 0.0
+    recompute = 0.0
+    for name, c in costs.items():
+        if name not in paths["grad"]:
+            continue
+        bwd += c.linear * (2.0 if name in paths["trainable"] else 1.0) + 2.0 * c.attention
+        if remat:
+            recompute += c.recompute
+    return {"forward_flops": fwd, "backward_flops": bwd, "model_flops": fwd + bwd,
+            "hardware_flops": fwd + bwd + recompute, "trainable": sorted(paths["trainable"]),
+            "gradient_path": sorted(paths["grad"])}
+
+
+# ----------------------------------------------------------------------------- attention audit
+
+
+def _cudnn_static_check(q, k, mask, bias, is_causal: bool, training: bool, hopper: bool = True) -> Optional[str]:
+    """Why jax's cuDNN attention would reject these arguments (its trace-time checks), or None."""
+    if jnp.dtype(q.dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
+        return f"dtype {jnp.dtype(q.dtype).name} (cuDNN needs bf16 / fp16)"
+    tq, hd = q.shape[1], q.shape[3]
+    tk = k.shape[1]
+    h_max = 256 if hopper else 128
+    if hd > h_max or hd % 8:
+        return f"head dim {hd} (cuDNN needs <= {h_max} and a multiple of 8)"
+    for name, x in (("mask", mask), ("bias", bias)):
+        if x is not None:
+            shape = (1,) * (4 - len(x.shape)) + tuple(x.shape)
+            if shape[2] != tq or shape[3] != tk:
+                return (f"{name} of shape {tuple(x.shape)} is not a full (Tq={tq}, Tk={tk}) bias "
+                        "(jax turns a mask into a bias and cuDNN checks its last two dims)")
+    if training and (mask is not None or bias is not None) and (tq % 2 or tk % 2):
+        return f"training with a bias needs even sequence lengths, got Tq={tq}, Tk={tk}"
+    return None
+
+
+@contextlib.contextmanager
+def attention_audit(*, simulate_gpu: bool = False, training: bool = False):
+    """Records every attention computed while tracing inside the block.
+
+    Yields a dict filled on exit with:
+      ``calls``: one record per ``jax.nn.dot_product_attention`` call (module path, shapes, dtype,
+        mask / bias / causal, requested implementation, whether it traced, the error otherwise,
+        and — for cuDNN requests — the reason jax's cuDNN checks would reject it, if any);
+      ``modules``: every Flax module path called (to check which parts run at all);
+      ``methods``: calls of other module methods (``encode_images``, ...) with their argument shapes;
+      ``explicit``: attention modules that computed attention without ``jax.nn.dot_product_attention``
+        (the explicit-math path with dropout on the probabilities).
+
+    ``simulate_gpu`` makes ``jax.default_backend()`` answer "gpu" while tracing, so that on a CPU
+    host the "auto" backend choice of ``falcon_jax.nn.dot_product_attention`` is audited as it would
+    be made on a GPU; the cuDNN verdict then comes from the static checks above.
+    """
+    import flax.linen as nn
+
+    report: dict = {"calls": [], "modules": [], "methods": [], "explicit": []}
+    stack: list[tuple[str, str]] = []
+    real_dpa = jax.nn.dot_product_attention
+    real_backend = jax.default_backend
+
+    def interceptor(next_fun, args, kwargs, context):
+        path = "/".join(context.module.path)
+        cls = type(context.module).__name__
+        if context.method_name == "__call__":
+            report["modules"].append(path)
+        elif context.method_name != "setup":
+            shapes = [list(a.shape) for a in args if hasattr(a, "shape")]
+            report["methods"].append({"module": path, "class": cls, "method": context.method_name, "args": shapes})
+        is_attention = cls in ("Attention", "MultiHeadAttention", "CrossAttentionFusion") and \
+            context.method_name == "__call__"
+        stack.append((path, cls))
+        before = len(report["calls"])
+        try:
+            return next_fun(*args, **kwargs)
+        finally:
+            stack.pop()
+            if is_attention and len(report["calls"]) == before:
+                report["explicit"].append({"module": path, "class": cls})
+
+    def recording_dpa(query, key, value, bias=None, mask=None, *args, **kwargs):
+        impl = kwargs.get("implementation")
+        rec = {
+            "module": stack[-1][0] if stack else "",
+            "class": stack[-1][1] if stack else "",
+            "query": list(query.shape), "key": list(key.shape), "dtype": jnp.dtype(query.dtype).name,
+            "mask": None if mask is None else list(mask.shape),
+            "bias": None if bias is None else list(bias.shape),
+            "is_causal": bool(kwargs.get("is_causal", False)),
+            "implementation": impl,
+        }
+        if impl == "cudnn":
+            rec["cudnn_rejects"] = _cudnn_static_check(query, key, mask, bias, rec["is_causal"], training)
+        try:
+            out = real_dpa(query, key, value, bias, mask, *args, **kwargs)
+            rec["traced"] = True
+            return out
+        except Exception as e:
+            rec["traced"] = False
+            rec["error"] = f"{type(e).__name__}: {e}"[:300]
+            raise
+        finally:
+            report["calls"].append(rec)
+
+    jax.nn.dot_product_attention = recording_dpa
+    if simulate_gpu:
+        jax.default_backend = lambda: "gpu"
+    try:
+        with nn.intercept_methods(interceptor):
+            yield report
+    finally:
+        jax.nn.dot_product_attention = real_dpa
+        jax.default_backend = real_backend
+
+
+def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[dict]:
+    """One row per attention call site: which backend it ends up on, and why not cuDNN if not.
+
+    On a GPU trace ``falcon_jax.nn.dot_product_attention`` tries cuDNN and falls back to XLA when
+    jax rejects the call, so a cuDNN request followed by an XLA call at the same site is a fallback.
+    Under ``simulated`` (CPU host) the cuDNN verdict is the static check's.
+    """
+    rows: list[dict] = []
+    calls = list(report["calls"])
+    i = 0
+    while i < len(calls):
+        c = calls[i]
+        row = {"module": _collapse(c["module"]), "query": c["query"], "key": c["key"], "dtype": c["dtype"],
+               "mask": c["mask"], "is_causal": c["is_causal"]}
+        if c["implementation"] == "cudnn":
+            fell_back = (i + 1 < len(calls) and calls[i + 1]["module"] == c["module"]
+                         and calls[i + 1]["implementation"] == "xla")
+            if simulated:
+                reason = c.get("cudnn_rejects")
+            else:
+                reason = None if c.get("traced") else c.get("error", "cuDNN call failed")
+            row["backend"] = "xla" if reason else "cudnn"
+            row["why_not_cudnn"] = reason
+            i += 2 if fell_back else 1
+        else:
+            row["backend"] = c["implementation"] or "xla"
+            row["why_not_cudnn"] = ("implementation='xla' requested by the layer" if c["implementation"] == "xla"
+                                    and c["dtype"] in ("bfloat16", "float16") else
+                                    f"{c['dtype']} compute (auto picks cuDNN for bf16 / fp16 only)")
+            i += 1
+        rows.append(row)
+    for e in report["explicit"]:
+        rows.append({"module": _collapse(e["module"]), "backend": "explicit",
+                     "why_not_cudnn": "dropout on the attention probabilities (explicit softmax path)"})
+    # Deduplicate identical call sites (e.g. the two views' CLIP towers).
+    seen, unique = set(), []
+    for r in rows:
+        k = json.dumps(r, sort_keys=True)
+        if k not in seen:
+            seen.add(k)
+            unique.append(r)
+    return unique
+
+
+def _collapse(path: str) -> str:
+    """Readable component name of a module path (scan bodies share one trace)."""
+    return path.replace("/attn", "").replace("/self_attn", "").replace("/x_attn", "")
+
+
+def format_attention(rows: Iterable[Mapping[str, Any]]) -> str:
+    rows = list(rows)
+    return format_table(
+        [dict(r, q="x".join(map(str, r.get("query") or [])) or None, why=r.get("why_not_cudnn") or "")
+         for r in rows],
+        [("module", "attention layer", ""), ("q", "query (B,T,N,H)", ""), ("backend", "backend", ""),
+         ("why", "why not cuDNN", "")],
+    )
+
+
+def jaxpr_callbacks(closed_jaxpr) -> list[str]:
+    """Names of host-callback primitives anywhere in a (closed) jaxpr (should be empty)."""
+    found: list[str] = []
+
+    def visit(jaxpr):
+        for eqn in jaxpr.eqns:
+            if "callback" in eqn.primitive.name:
+                found.append(eqn.primitive.name)
+            for v in eqn.params.values():
+                for sub in (v if isinstance(v, (list, tuple)) else [v]):
+                    if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+                        visit(sub.jaxpr)
+                    elif hasattr(sub, "eqns"):
+                        visit(sub)
+
+    visit(getattr(closed_jaxpr, "jaxpr", closed_jaxpr))
+    return found

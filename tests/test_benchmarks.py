@@ -1,0 +1,306 @@
+"""The benchmark scripts end to end on CPU (tiny models, --quick; full size as --dry_run), their
+JSON, their failure modes, and the analytic cost model against XLA's own FLOP count.
+
+The scripts run as subprocesses on one CPU device with XLA's optimisation passes reduced: these
+are smoke tests of the plumbing and of the reported invariants, not speed measurements.
+"""
+
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import bench_train  # noqa: E402
+import common  # noqa: E402
+
+from falcon_jax.configs_lib import model_section  # noqa: E402
+from falcon_jax.models.esm import ESMConfig  # noqa: E402
+from falcon_jax.models.example import batch_spec  # noqa: E402
+from falcon_jax.models.falcon import FALCON  # noqa: E402
+from falcon_jax.models.head import HeadConfig  # noqa: E402
+from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig  # noqa: E402
+from falcon_jax.summary import abstract_params  # noqa: E402
+
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+POLICY_VARIANTS = {"fc_rgb", "fc_rgbd_pose", "calvin_lstm", "fc_rgb_b8", "fc_rgb_b64"}
+TRAIN_RUNS = {"stage2", "stage2_noremat", "stage1", "stage1_noremat"}
+
+
+def run_script(script: str, *args: str, timeout: int = 600, expect_ok: bool = True) -> subprocess.CompletedProcess:
+    env = dict(os.environ, XLA_FLAGS=FAST_COMPILE, JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, str(BENCH / script), *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    if expect_ok:
+        assert proc.returncode == 0, f"{script} {args} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def assert_positive(d: dict, *keys: str, where: str = "") -> None:
+    for k in keys:
+        assert k in d, f"{where}: missing {k!r} (has {sorted(d)})"
+        assert positive(d[k]), f"{where}[{k!r}] = {d[k]!r} is not a finite positive number"
+
+
+def assert_timing(t: dict, where: str) -> None:
+    assert_positive(t, "median_ms", "p90_ms", "mean_ms", "min_ms", "n", where=where)
+    assert t["min_ms"] <= t["median_ms"] <= t["p90_ms"], f"{where}: inconsistent order statistics {t}"
+
+
+# ----------------------------------------------------------------------------- the scripts
+
+
+@pytest.mark.slow
+def test_bench_policy_tiny_quick(tmp_path):
+    out = tmp_path / "policy.json"
+    proc = run_script("bench_policy.py", "--size", "tiny", "--quick", "--breakdown", "calvin_lstm", "--out", str(out))
+    assert "median ms" in proc.stdout and "attention backends" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "policy" and data["size"] == "tiny" and not data["dry_run"]
+    assert set(data["variants"]) == POLICY_VARIANTS
+    assert data["env"]["backend"] == "cpu" and data["env"]["device_count"] == 1
+    for name, r in data["variants"].items():
+        assert_timing(r["latency"], f"{name}.latency")
+        assert_timing(r["latency_end_to_end"], f"{name}.latency_end_to_end")
+        assert_positive(r, "hz", "samples_per_s", "ratio_to_floor", "compile_s", "init_s", "achieved_tflops",
+                        "param_bytes", where=name)
+        assert r["hz"] == pytest.approx(1e3 / r["latency"]["median_ms"])
+        assert r["samples_per_s"] == pytest.approx(r["batch"] * r["hz"])
+        assert_positive(r["analytic"], "flops", "weight_bytes", "floor_ms", "floor_hz", where=f"{name}.analytic")
+        assert_positive(r["memory_plan"], "plan_bytes", "argument_bytes", where=f"{name}.memory_plan")
+        # jit's plan drops the weights a call never reads; the resident estimate keeps the whole tree.
+        assert r["memory_plan"]["argument_bytes"] <= r["resident_bytes"]
+        assert r["resident_bytes"] > r["param_bytes"]
+        assert r["checks"] == {"esm_heads_traced": [], "host_callbacks": [],
+                               "vlm_images_per_call": r["batch"] * r["views"]}, name
+        modules = {a["module"] for a in r["attention"]}
+        for layer in ("esm/aggregator/patch_embed/blocks", "esm/aggregator/aa_layers/frame_blocks",
+                      "esm/aggregator/aa_layers/global_blocks", "vlm/vision_model/layers",
+                      "vlm/image_to_text_projection", "vlm/text_model/layers"):
+            assert layer in modules, f"{name}: no attention recorded for {layer} (got {sorted(modules)})"
+    v = data["variants"]
+    bd = v["calvin_lstm"]["breakdown"]
+    for part in ("vlm", "esm", "dino", "head"):
+        assert_positive(bd[part], "median_ms", "floor_ms", "flops", where=f"breakdown.{part}")
+    assert bd["dino_cache_saving_ms"] == pytest.approx(bd["dino"]["median_ms"] * 3 / 4)
+    assert all("breakdown" not in r for n, r in v.items() if n != "calvin_lstm")
+    assert v["calvin_lstm"]["views"] == 2 and v["calvin_lstm"]["window"] == 4 and v["fc_rgb"]["window"] == 1
+    # Work grows with the batch; the weights read per call do not (only embedding rows looked up).
+    assert v["fc_rgb_b8"]["analytic"]["flops"] == pytest.approx(8 * v["fc_rgb"]["analytic"]["flops"], rel=1e-9)
+    assert v["fc_rgb_b8"]["analytic"]["weight_bytes"] < 1.2 * v["fc_rgb"]["analytic"]["weight_bytes"]
+    assert v["fc_rgbd_pose"]["analytic"]["flops"] > v["fc_rgb"]["analytic"]["flops"]
+
+
+@pytest.mark.slow
+def test_bench_train_tiny_quick(tmp_path):
+    out = tmp_path / "train.json"
+    proc = run_script("bench_train.py", "--size", "tiny", "--quick", "--peak_tflops", "1.0", "--out", str(out))
+    assert "MFU against 1 TFLOP/s (--peak_tflops)" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "train" and set(data["runs"]) == TRAIN_RUNS
+    for name, r in data["runs"].items():
+        assert_timing(r["step"], f"{name}.step")
+        assert_positive(r, "batch", "samples_per_s", "mfu", "hfu", "achieved_tflops", "peak_flops", "compile_s",
+                        "trainable_params", "frozen_params", where=name)
+        assert_positive(r["analytic"], "forward_flops", "backward_flops", "model_flops", "hardware_flops",
+                        where=f"{name}.analytic")
+        assert_positive(r["memory_plan"], "plan_bytes", where=f"{name}.memory_plan")
+        assert math.isfinite(r["loss_first"]) and math.isfinite(r["loss_last"])
+        step_s = r["step"]["median_ms"] * 1e-3
+        assert r["mfu"] == pytest.approx(r["analytic"]["model_flops"] / step_s / 1e12)
+        assert r["samples_per_s"] == pytest.approx(r["batch"] / step_s)
+        assert r["remat"] == (not name.endswith("_noremat"))
+        assert r["esm_heads_traced"] == []
+    runs = data["runs"]
+    # Rematerialisation recomputes the VLM forward: more hardware FLOPs, the same model FLOPs.
+    for stage in ("stage2", "stage1"):
+        a, b = runs[stage]["analytic"], runs[stage + "_noremat"]["analytic"]
+        assert a["model_flops"] == b["model_flops"] and a["hardware_flops"] > b["hardware_flops"]
+        assert b["hardware_flops"] == b["model_flops"]
+    # Stage 1 trains the adapter (+ action token) only; stage 2 the VLM as well.
+    assert runs["stage1"]["trainable_params"] < runs["stage2"]["trainable_params"]
+    assert runs["stage1"]["analytic"]["backward_flops"] < runs["stage2"]["analytic"]["backward_flops"]
+    assert runs["stage1"]["analytic"]["gradient_path"] == ["adapter", "predictor", "text_decoder"]
+
+
+@pytest.mark.slow
+def test_full_size_dry_runs_allocate_nothing_and_report_the_floors(tmp_path):
+    out = tmp_path / "policy_full.json"
+    proc = run_script("bench_policy.py", "--size", "full", "--dry_run", "--out", str(out))
+    assert "floor ms" in proc.stdout
+    v = json.loads(out.read_text())["variants"]
+    assert set(v) == POLICY_VARIANTS and all("latency" not in r for r in v.values())
+    fc = v["fc_rgb"]
+    # ~1 TFLOP of matmuls and ~4.9 GB of bf16 weights per call (ESM heads and unused embedding rows excluded).
+    assert 0.9e12 < fc["analytic"]["flops"] < 1.1e12
+    assert 4.5e9 < fc["analytic"]["weight_bytes"] < 5.3e9
+    assert 1.2 < fc["analytic"]["floor_ms"] < 2.5
+    assert fc["params"] == pytest.approx(2.585e9, rel=0.01)  # 2.83 B minus the ESM camera / depth heads
+    assert fc["checks"]["esm_heads_traced"] == []
+    # CALVIN: the ESM re-runs on the 16-frame window every call -> an order of magnitude more work.
+    assert v["calvin_lstm"]["analytic"]["flops"] > 8 * fc["analytic"]["flops"]
+    by_layer = {a["module"]: a for a in fc["attention"]}
+    for layer in ("esm/aggregator/patch_embed/blocks", "esm/aggregator/aa_layers/frame_blocks",
+                  "esm/aggregator/aa_layers/global_blocks", "vlm/vision_model/layers", "vlm/image_to_text_projection"):
+        assert by_layer[layer]["backend"] == "cudnn", (layer, by_layer[layer])
+    text = by_layer["vlm/text_model/layers"]
+    assert text["backend"] == "xla" and "mask of shape (1, 1, 1, 129)" in text["why_not_cudnn"]
+
+    out = tmp_path / "train_full.json"
+    proc = run_script("bench_train.py", "--size", "full", "--dry_run", "--remat", "on", "--out", str(out))
+    runs = json.loads(out.read_text())["runs"]
+    assert set(runs) == {"stage2", "stage1"}
+    assert runs["stage2"]["trainable_params"] == pytest.approx(1.669e9, rel=0.01)
+    assert runs["stage1"]["trainable_params"] == pytest.approx(4.73e6, rel=0.01)
+    # Frozen parts are stored in bf16 (frozen_dtype of configs/oxe.py stages 1 and 2).
+    assert runs["stage1"]["frozen_dtype"] == "bfloat16" and runs["stage1"]["state_bytes"]["params_bfloat16"] > 5e9
+    explicit = {a["module"] for a in runs["stage2"]["attention"] if a["backend"] == "explicit"}
+    assert explicit == {"vlm/text_model/layers", "vlm/image_to_text_projection"}  # dropout on the probabilities
+
+
+@pytest.mark.slow
+def test_bench_esm_tiny():
+    proc = run_script("bench_esm.py", "--size", "tiny", "--frames", "2", "--iters", "2")
+    m = re.search(r"median step ([0-9.]+) ms", proc.stdout)
+    assert m and float(m.group(1)) > 0, proc.stdout
+
+
+def test_bench_data_quick(tmp_path):
+    out = tmp_path / "data.json"
+    run_script("bench_data.py", "--quick", "--json", str(out))
+    data = json.loads(out.read_text())
+    assert data["rows"]
+    for row in data["rows"]:
+        assert_positive(row, "samples_per_s", "frames_per_s", "samples_per_cpu_s",
+                        where=f"{row['store']}/{row['window']}")
+
+
+def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
+    proc = run_script("bench_policy.py", "--variants", "fc_rgb,nope", "--dry_run", expect_ok=False)
+    assert proc.returncode != 0 and "unknown ['nope']" in proc.stderr
+    proc = run_script("bench_train.py", "--batch", "0", "--dry_run", expect_ok=False)
+    assert proc.returncode != 0 and "--batch must be a positive integer or 'auto'" in proc.stderr
+
+    def fails():
+        common.check_finite("actions", {"arm": np.array([0.0, np.nan])})
+
+    with pytest.raises(SystemExit) as e:
+        common.run_main(fails)
+    assert e.value.code == 2
+    with pytest.raises(common.BenchmarkError, match=r"actions\['arm'\]: 1 non-finite values of 2"):
+        fails()
+    with pytest.raises(common.BenchmarkError, match="non-finite number"):
+        common.write_json(str(tmp_path / "r.json"), {"hz": float("inf")})
+    assert not list(tmp_path.iterdir())
+
+
+# ----------------------------------------------------------------------------- the cost model
+
+
+def one_layer_config(*, lstm: bool = False, remat: bool = False):
+    """Every stack at one layer (XLA's cost analysis counts an nn.scan body once: exact at length 1)
+    and widths large enough that matmuls dominate, as at full size."""
+    w = 256
+    vlm = Kosmos2Config(
+        vision=Kosmos2VisionConfig(width=w, layers=1, heads=4, mlp_dim=4 * w, image_size=56, patch_size=14),
+        text=Kosmos2TextConfig(vocab_size=500, width=w, layers=1, heads=4, ffn_dim=4 * w, dropout=0.0,
+                               attention_dropout=0.0),
+        latent_query_num=8, remat=remat)
+    esm = ESMConfig.tiny(embed_dim=w // 2, num_heads=4, depth=1, dino_depth=1, dino_num_heads=4, img_size=56,
+                         camera_trunk_depth=1, camera_num_heads=4, dpt_layers=(0, 0, 0, 0))
+    head = HeadConfig.tiny(feature_dim=w, spatial_dim=w, chunk=3, hidden_size=64,
+                           predictor="lstm" if lstm else "mlp", window=3 if lstm else 1)
+    return vlm, esm, head, dict(use_wrist=lstm)
+
+
+@pytest.mark.parametrize("lstm", [False, True])
+def test_forward_cost_model_matches_xla(lstm):
+    from falcon_jax.models.falcon import FalconConfig
+
+    vlm, esm, head, opts = one_layer_config(lstm=lstm)
+    mc = FalconConfig(vlm=vlm, esm=esm, head=head, **opts)
+    b, length = 2, 16
+    params = abstract_params(mc)
+    model = FALCON(mc)
+    forward = jax.jit(lambda p, x: model.apply({"params": p}, x)["arm"])
+    lowered = forward.lower(params, batch_spec(mc, b, text_len=length))
+    xla = lowered.cost_analysis()["flops"]
+    costs = common.falcon_forward_cost(mc, batch=b, window=mc.window, text_len=length, abstract_params=params)
+    # The model leaves out LayerNorms, activations and softmax: a few percent below XLA, never above.
+    assert 0.92 < common.total(costs).flops / xla < 1.0
+
+
+@pytest.mark.parametrize("stage,remat", [("stage2", False), ("stage1", False), ("stage2", True)])
+def test_train_step_flops_match_xla(stage, remat):
+    """Backward accounting (weight vs input gradients, stage 1's path through the frozen text
+    decoder, rematerialised recompute) against XLA's count of the real trainer's step."""
+    vlm, esm, head, opts = one_layer_config(remat=remat)
+    cfg = common.load_config("tiny")
+    cfg.model = ml_collections.ConfigDict(model_section(vlm, esm, head, **opts))
+    task, _, program = bench_train.build_run(cfg, stage, jax.devices()[0])
+    b, length = 4, 16
+    batch = bench_train.abstract_batch(program, task.model_config, b, length)
+    lowered = program.step.lower(program.abstract_state, batch)
+    xla = lowered.cost_analysis()["flops"]
+    costs = common.falcon_forward_cost(task.model_config, batch=b, window=1, text_len=length)
+    flops = common.train_step_flops(costs, stage, remat=remat)
+    assert 0.92 < flops["hardware_flops"] / xla < 1.0
+    if not remat:
+        assert flops["hardware_flops"] == flops["model_flops"]
+
+
+def test_batch_search_doubles_and_halves_to_the_largest_fitting_batch(monkeypatch):
+    """--batch auto: compiled memory plans (here: 1 GB + 0.5 GB per sample) against 90 % of the limit."""
+    from falcon_jax.models.falcon import FalconConfig
+
+    vlm, esm, head, opts = one_layer_config()
+    mc = FalconConfig(vlm=vlm, esm=esm, head=head, **opts)
+    compiled_batches = []
+
+    class Plan:
+        def __init__(self, b):
+            self.argument_size_in_bytes, self.output_size_in_bytes = int(1e9), 0
+            self.temp_size_in_bytes, self.alias_size_in_bytes = int(0.5e9 * b), 0
+
+    class Lowered:
+        def __init__(self, b):
+            self.b = b
+
+        def compile(self):
+            compiled_batches.append(self.b)
+            if self.b >= 64:
+                raise RuntimeError("RESOURCE_EXHAUSTED: XLA refuses to build this program")
+            return type("Compiled", (), {"memory_analysis": lambda _: Plan(self.b)})()
+
+    step = type("Step", (), {"lower": staticmethod(lambda state, batch: Lowered(batch["image_primary"].shape[0]))})
+    program = type("Program", (), {"step": step, "abstract_state": None, "batch_sharding": None})
+    monkeypatch.setattr(common, "device_memory", lambda device=None: {"bytes_limit": int(10e9)})
+    # 90 % of 10 GB = 9 GB: batch 16 (9 GB) fits, 32 does not.
+    assert bench_train.search_batch(program, mc, 16, 2, 256, None, 0.9)[0] == 16
+    assert compiled_batches == [2, 4, 8, 16, 32]
+    compiled_batches.clear()
+    best, tried = bench_train.search_batch(program, mc, 16, 64, 256, None, 0.9)
+    assert best == 16 and compiled_batches == [64, 32, 16]
+    assert [t["fits"] for t in tried] == [False, False, True] and tried[0]["plan_bytes"] is None
+    monkeypatch.setattr(common, "device_memory", lambda device=None: {"bytes_limit": int(1e9)})
+    with pytest.raises(common.BenchmarkError, match="not even batch 1 fits"):
+        bench_train.search_batch(program, mc, 16, 4, 256, None, 0.9)
+    monkeypatch.setattr(common, "device_memory", lambda device=None: None)
+    with pytest.raises(common.BenchmarkError, match="--batch auto needs a device"):
+        bench_train.search_batch(program, mc, 16, 4, 256, None, 0.9)
