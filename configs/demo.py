@@ -56,7 +56,7 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        esm_pretrain=stage("esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3),
+        esm_pretrain=stage("esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3, grad_clip=1.0),
         vla_2d=stage("vla_2d", steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
         stage1=stage("stage1", steps=200, batch_size=32, lr=1e-3, init_from=[
             dict(source="stage:vla_2d", paths=PREDICTOR), dict(source="stage:esm_pretrain", paths=["esm"])]),

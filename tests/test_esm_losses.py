@@ -142,3 +142,26 @@ def test_esm_loss_total_uses_vggt_weights():
     expected = 5.0 * out["loss_camera"] + out["loss_conf_depth"] + out["loss_reg_depth"] + out["loss_grad_depth"]
     assert float(out["objective"]) == pytest.approx(float(expected))
     assert float(out["loss_camera"]) > 0 and "loss_conf_point" not in out
+
+
+def test_dense_loss_gradients_stay_finite_at_zero_error_and_overflow():
+    """Masked pixels where prediction == target, and exploding depth logits, must not give NaN
+    gradients (sqrt'(0) = inf and exp overflow would, through the NaN guards, as 0 · inf)."""
+    import jax
+
+    from falcon_jax.models.esm.dpt_head import safe_exp
+    from falcon_jax.models.esm_losses import depth_loss
+
+    gt = jnp.ones((1, 1, 12, 12)) * 2.0
+    mask = jnp.ones((1, 1, 12, 12), bool).at[0, 0, :3].set(False)
+
+    def loss(logits):
+        pred = safe_exp(logits)[..., None]
+        out = depth_loss(pred, 1.0 + safe_exp(logits * 0.0), gt, mask)
+        return out["loss_conf_depth"] + out["loss_reg_depth"] + out["loss_grad_depth"]
+
+    logits = jnp.full((1, 1, 12, 12), jnp.log(2.0))  # prediction == target everywhere
+    logits = logits.at[0, 0, 0, 0].set(500.0)          # and one exploding logit (masked pixel)
+    g = jax.grad(loss)(logits)
+    assert bool(jnp.all(jnp.isfinite(g)))
+    assert bool(jnp.isfinite(loss(logits)))

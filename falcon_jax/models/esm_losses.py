@@ -33,6 +33,14 @@ def fix_inf_nan(x: jax.Array, hard_max: Optional[float] = HARD_MAX) -> jax.Array
     return x if hard_max is None else jnp.clip(x, -hard_max, hard_max)
 
 
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """‖x‖ over the last axis with a finite gradient at 0 (sqrt's derivative is infinite there;
+    masked-out pixels where prediction == target would otherwise turn 0 · inf into NaN)."""
+    sq = jnp.sum(x * x, axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
 def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     m = jnp.broadcast_to(mask, x.shape).astype(x.dtype)
     return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
@@ -203,7 +211,7 @@ def regression_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array, conf: jax.A
       e = ‖gt − pred‖ (both means after the quantile filter when ``valid_range`` > 0).
     """
     b, s, h, w, c = pred.shape
-    err = fix_inf_nan(jnp.linalg.norm(gt - pred, axis=-1))
+    err = fix_inf_nan(_safe_norm(gt - pred))
     conf_term = fix_inf_nan(gamma * err * conf - alpha * jnp.log(conf))
     if valid_range > 0:
         loss_conf = quantile_filtered_mean(conf_term, mask, valid_range)

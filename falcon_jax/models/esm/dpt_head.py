@@ -80,8 +80,19 @@ def uv_pos_embed(grid_h: int, grid_w: int, channels: int, aspect_ratio: float) -
 
 
 def inverse_log(x: jax.Array) -> jax.Array:
-    """sign(x)·(exp|x| − 1), the point head's ``inv_log`` activation."""
-    return jnp.sign(x) * jnp.expm1(jnp.abs(x))
+    """sign(x)·(exp|x| − 1), the point head's ``inv_log`` activation (exponent clamped, see safe_exp)."""
+    return jnp.sign(x) * jnp.expm1(jnp.minimum(jnp.abs(x), MAX_EXPONENT))
+
+
+# exp(80) ≈ 5.5e34 is still finite in float32. The official activations do not clamp; the clamp
+# changes nothing for |x| < 80 (any trained model) but keeps an exploding early-training step from
+# producing inf, whose gradient (inf · 0 through the losses' NaN guards) would be NaN.
+MAX_EXPONENT = 80.0
+
+
+def safe_exp(x: jax.Array) -> jax.Array:
+    """exp(min(x, MAX_EXPONENT))."""
+    return jnp.exp(jnp.minimum(x, MAX_EXPONENT))
 
 
 # ----------------------------------------------------------------------------- layers
@@ -250,5 +261,5 @@ class DPTHead(nn.Module):
         out = out + 0.1 * jnp.asarray(uv_pos_embed(h, w, out.shape[-1], ar))
         out = self.scratch.output(out).astype(jnp.float32).reshape(b, s, h, w, self.output_dim)
         values, conf = out[..., :-1], out[..., -1]
-        values = jnp.exp(values) if self.activation == "exp" else inverse_log(values)
-        return values, 1.0 + jnp.exp(conf)
+        values = safe_exp(values) if self.activation == "exp" else inverse_log(values)
+        return values, 1.0 + safe_exp(conf)
