@@ -328,8 +328,7 @@ def main() -> int:
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
     if args.isolate and not args.only:
-        argv = [a for a in sys.argv[1:] if a != "--isolate"]
-        argv = _drop_flag(argv, "--out")
+        argv = common.drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
         payload = common.run_isolated(os.path.abspath(__file__), argv, names, args.out, "variants")
         payload["env"] = dict(common.environment(), isolated=True)
         common.write_json(args.out, payload)
@@ -356,8 +355,7 @@ def main() -> int:
         if not args.dry_run:
             t0 = time.perf_counter()
             device = jax.local_devices()[0]
-            params = jax.jit(lambda seed: common.random_params(abstract, seed),
-                             out_shardings=jax.sharding.SingleDeviceSharding(device))(np.float32(args.seed))
+            params = common.random_params_on_device(abstract, jax.sharding.SingleDeviceSharding(device), args.seed)
             jax.block_until_ready(params)
             init_s = time.perf_counter() - t0
         for name in todo:
@@ -372,21 +370,6 @@ def main() -> int:
     print_report(payload)
     print(f"\nwrote {args.out}")
     return 0
-
-
-def _drop_flag(argv: list, flag: str) -> list:
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-            continue
-        if a == flag:
-            skip = True
-            continue
-        if a.startswith(flag + "="):
-            continue
-        out.append(a)
-    return out
 
 
 if __name__ == "__main__":

@@ -157,8 +157,7 @@ def search_batch(program, mc, text_len: int, start: int, max_batch: int, device,
 
 def timed_steps(program, mc, batch_size: int, text_len: int, seed: int, iters: int, warmup: int):
     """Fresh state + fixed batch → (compiled step, compile s, per-step seconds, metrics of every step)."""
-    params = jax.jit(lambda s: common.random_params(program.abstract_state.params, s),
-                     out_shardings=program.state_shardings.params)(np.float32(seed))
+    params = common.random_params_on_device(program.abstract_state.params, program.state_shardings.params, seed)
     state = program.init_from_params(params, jax.random.key_data(jax.random.key(seed)))
     batch = program.global_batch(example_batch(mc, batch_size, seed=seed, window=mc.window, text_len=text_len))
     history: list = []
@@ -332,9 +331,7 @@ def main() -> int:
     remats = {"both": ("", "_noremat"), "on": ("",), "off": ("_noremat",)}[args.remat]
     names = [args.only] if args.only else [s + r for s in stages for r in remats]
     if args.isolate and not args.only:
-        argv = [a for a in sys.argv[1:] if a != "--isolate"]
-        argv = [a for i, a in enumerate(argv) if a != "--out" and not a.startswith("--out=")
-                and (i == 0 or argv[i - 1] != "--out")]
+        argv = common.drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
         payload = common.run_isolated(os.path.abspath(__file__), argv, names, args.out, "runs")
         payload["env"] = dict(common.environment(), isolated=True)
         common.write_json(args.out, payload)

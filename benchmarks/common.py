@@ -205,6 +205,20 @@ def random_params(abstract: Any, seed: jax.Array, dtype: Any = None) -> Any:
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(abstract), out)
 
 
+_RANDOM_INITS: dict = {}
+
+
+def random_params_on_device(abstract: Any, shardings: Any, seed: int = 0, dtype: Any = None) -> Any:
+    """:func:`random_params` jitted with ``out_shardings``, born on the devices; the compiled
+    generator is reused for every later tree of the same shapes, dtypes and shardings."""
+    leaves, treedef = jax.tree_util.tree_flatten(abstract)
+    key = (str(treedef), tuple((tuple(x.shape), jnp.dtype(x.dtype).name) for x in leaves), str(dtype),
+           str(jax.tree_util.tree_leaves(shardings)))
+    if key not in _RANDOM_INITS:
+        _RANDOM_INITS[key] = jax.jit(lambda s: random_params(abstract, s, dtype), out_shardings=shardings)
+    return _RANDOM_INITS[key](np.float32(seed))
+
+
 # ----------------------------------------------------------------------------- memory
 
 
@@ -338,6 +352,19 @@ def run_main(main: Callable[[], int]) -> None:
         print(f"BENCHMARK FAILED: {e}", file=sys.stderr)
         sys.exit(2)
     sys.exit(code or 0)
+
+
+def drop_flag(argv: Sequence[str], flag: str) -> list:
+    """``argv`` without ``flag`` and its value (``--flag v`` or ``--flag=v``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == flag:
+            skip = True
+        elif not a.startswith(flag + "="):
+            out.append(a)
+    return out
 
 
 def run_isolated(script: str, argv: Sequence[str], names: Sequence[str], out: str, key: str) -> dict:

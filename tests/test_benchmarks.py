@@ -159,6 +159,7 @@ def test_full_size_dry_runs_allocate_nothing_and_report_the_floors(tmp_path):
     for layer in ("esm/aggregator/patch_embed/blocks", "esm/aggregator/aa_layers/frame_blocks",
                   "esm/aggregator/aa_layers/global_blocks", "vlm/vision_model/layers", "vlm/image_to_text_projection"):
         assert by_layer[layer]["backend"] == "cudnn", (layer, by_layer[layer])
+    # The one layer jax's cuDNN path rejects (update this when the padding mask reaches cuDNN).
     text = by_layer["vlm/text_model/layers"]
     assert text["backend"] == "xla" and "mask of shape (1, 1, 1, 129)" in text["why_not_cudnn"]
 
@@ -304,3 +305,8 @@ def test_batch_search_doubles_and_halves_to_the_largest_fitting_batch(monkeypatc
     monkeypatch.setattr(common, "device_memory", lambda device=None: None)
     with pytest.raises(common.BenchmarkError, match="--batch auto needs a device"):
         bench_train.search_batch(program, mc, 16, 4, 256, None, 0.9)
+
+
+def test_isolated_children_get_the_parent_flags_without_its_output():
+    argv = ["--size", "full", "--out", "a.json", "--iters", "3", "--out=b.json", "--breakdown", "fc_rgb"]
+    assert common.drop_flag(argv, "--out") == ["--size", "full", "--iters", "3", "--breakdown", "fc_rgb"]
