@@ -785,8 +785,8 @@ def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[d
             i += 2 if fell_back else 1
         else:
             row["backend"] = c["implementation"] or "xla"
-            row["why_not_cudnn"] = ("implementation='xla' requested by the layer" if c["implementation"] == "xla"
-                                    and c["dtype"] in ("bfloat16", "float16") else
+            row["why_not_cudnn"] = ("implementation='xla' (asked for by the layer, or not a GPU backend)"
+                                    if c["dtype"] in ("bfloat16", "float16") else
                                     f"{c['dtype']} compute (auto picks cuDNN for bf16 / fp16 only)")
             i += 1
         rows.append(row)
