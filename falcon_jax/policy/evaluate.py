@@ -315,7 +315,7 @@ def _save_videos(videos, flat_t, *, grid_names, out_dir, name, batch_size, limit
             if len(paths) >= limit:
                 return paths
             obs = {k: v[:, w] for k, v in flat.items()}
-            rgb = np.stack([side_by_side({k: v[t] for k, v in obs.items()}, upscale=2) for t in range(obs["image"].shape[0])])
+            rgb = side_by_side(obs, upscale=2)
             task = grid_names[int(flat_t[i * batch_size + w])]
             paths.append(save_video(rgb, os.path.join(out_dir, "videos", f"{name}_{task}_{i}_{w}.gif")))
     return paths
