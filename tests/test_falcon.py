@@ -135,3 +135,23 @@ def test_full_size_parameter_counts_match_the_official_model():
         + (1024 * 1024 + 1024) + (1024 * 2048 + 2048)
     assert 2.8e9 < counts["total"] < 2.95e9  # the paper rounds to "2.9 B"
     assert counts["total"] == sum(v for k, v in counts.items() if k not in ("total", "esm_point_head"))
+
+
+@pytest.mark.slow
+def test_unrolled_layer_stacks_compute_the_same_model(highest_precision):
+    """``scan_unroll`` (serving) changes the program, not the parameters or the function."""
+    from falcon_jax.policy.policy import serving_config
+
+    mc = micro_config(esm=True)
+    import dataclasses
+
+    mc = dataclasses.replace(mc, vlm=dataclasses.replace(mc.vlm, text=dataclasses.replace(mc.vlm.text, layers=3)),
+                             esm=dataclasses.replace(mc.esm, depth=3, dino_depth=2))
+    batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 2, text_len=8, seed=4).items()}
+    params = _init(FALCON(mc), batch)
+    fast = serving_config(mc)
+    assert fast.vlm.scan_unroll == 3 and fast.esm.scan_unroll == 3
+    a = jax.jit(FALCON(mc).apply)({"params": params}, batch)
+    b = jax.jit(FALCON(fast).apply)({"params": params}, batch)
+    np.testing.assert_allclose(np.asarray(a["arm"]), np.asarray(b["arm"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a["spatial_tokens"]), np.asarray(b["spatial_tokens"]), rtol=1e-5, atol=1e-5)

@@ -62,15 +62,38 @@ def dot_product_attention(
             f"query {query.shape}, key {key.shape}, value {value.shape}"
         )
     impl = _resolve_impl(implementation, query.dtype)
-    if impl is None:
+    if impl is None and mask is None and bias is None:
         try:
-            return jax.nn.dot_product_attention(
-                query, key, value, bias=bias, mask=mask, scale=scale, is_causal=is_causal,
-                implementation="cudnn",
-            )
+            return _cudnn_even(query, key, value, scale=scale, is_causal=is_causal, implementation="cudnn")
         except Exception:  # unsupported shape/dtype for cuDNN: fall back to the XLA math
             impl = "xla"
+    elif impl is None:
+        # cuDNN only takes full (Tq, Tk) biases; a padding mask goes to the XLA math.
+        impl = "xla"
     return jax.nn.dot_product_attention(
         query, key, value, bias=bias, mask=mask, scale=scale, is_causal=is_causal,
         implementation=impl,
     )
+
+
+def _cudnn_even(query, key, value, *, scale, is_causal, implementation):
+    """Fused attention with odd sequence lengths padded to even ones.
+
+    cuDNN's training kernels reject odd lengths (e.g. 257 CLIP tokens, 261 ESM tokens), and under
+    ``nn.remat`` that rejection happens when the backward pass re-traces the forward — too late for
+    a try/except at the call. Padding one query / key row and declaring the true lengths
+    (``*_seq_lengths``: cuDNN's padding mask, no bias tensor) gives the same result for every length.
+    """
+    tq, tk = query.shape[1], key.shape[1]
+    pq, pk = tq % 2, tk % 2
+    if not (pq or pk):
+        return jax.nn.dot_product_attention(query, key, value, scale=scale, is_causal=is_causal,
+                                            implementation=implementation)
+    pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0)))  # noqa: E731
+    b = query.shape[0]
+    out = jax.nn.dot_product_attention(
+        pad(query, pq), pad(key, pk), pad(value, pk), scale=scale, is_causal=is_causal,
+        query_seq_lengths=jnp.full((b,), tq, jnp.int32), key_value_seq_lengths=jnp.full((b,), tk, jnp.int32),
+        implementation=implementation,
+    )
+    return out[:, :tq]

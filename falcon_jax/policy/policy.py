@@ -61,6 +61,16 @@ class PolicyState:
     ensemble: EnsembleState
 
 
+def serving_config(mc: FalconConfig) -> FalconConfig:
+    """``mc`` with every scanned layer stack fully unrolled (same parameters, faster serving)."""
+    import dataclasses
+
+    vlm = dataclasses.replace(mc.vlm, scan_unroll=max(mc.vlm.vision.layers, mc.vlm.text.layers))
+    esm = None if mc.esm is None else dataclasses.replace(
+        mc.esm, scan_unroll=max(mc.esm.depth, mc.esm.dino_depth, mc.esm.camera_trunk_depth))
+    return dataclasses.replace(mc, vlm=vlm, esm=esm)
+
+
 class FalconPolicy:
     """See module docstring.
 
@@ -71,10 +81,16 @@ class FalconPolicy:
       statistics: the action statistics the data pipeline normalised with (``{"action": {...}}``).
       execution: chunk execution mode.
       text_length: token budget of the instruction (as in training).
+      unroll_scans: serve with the layer stacks unrolled (default: on GPUs); same parameters.
     """
 
     def __init__(self, model_config: FalconConfig, params: Any, tokenizer, statistics: Mapping[str, Any],
-                 execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64):
+                 execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64,
+                 unroll_scans: Optional[bool] = None):
+        if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
+            unroll_scans = jax.default_backend() == "gpu"
+        if unroll_scans:
+            model_config = serving_config(model_config)
         self.model_config = model_config
         self.params = params
         self.tokenizer = tokenizer

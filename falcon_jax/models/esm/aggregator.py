@@ -141,6 +141,7 @@ class Aggregator(nn.Module):
             split_rngs={"params": True},
             in_axes=(0, nn.broadcast, nn.broadcast),
             length=cfg.depth,
+            unroll=min(max(int(cfg.scan_unroll), 1), cfg.depth),
         )
         (_, kept), _ = scanned(cfg, name="aa_layers")((tokens, kept), jnp.asarray(slots), rope_frame, rope_global)
         return {i: kept[j] for j, i in enumerate(keep)}

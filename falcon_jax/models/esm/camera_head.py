@@ -42,7 +42,7 @@ class CameraHead(nn.Module):
             dict(num_heads=cfg.camera_num_heads, mlp_ratio=cfg.camera_mlp_ratio, eps=1e-5,
                  init_values=cfg.camera_init_values, qk_norm=False, dtype=dt, param_dtype=pdt,
                  attention_impl=cfg.attention_impl),
-            cfg.remat, name="trunk",
+            cfg.remat, name="trunk", unroll=cfg.scan_unroll,
         )
         trunk_norm = layer_norm(1e-5, "trunk_norm", pdt)
         pose_branch = Mlp(d // 2, cfg.pose_dim, dt, pdt, name="pose_branch")

@@ -42,6 +42,9 @@ class ESMConfig:
       param_dtype: storage dtype of the parameters.
       head_dtype: compute dtype of the camera / DPT heads (the release runs them in float32).
       remat: rematerialise every transformer block in the backward pass (``nn.remat``).
+      scan_unroll: layers per iteration of the scanned stacks (1 = a compact loop, fastest to
+        compile; the layer count = fully unrolled, the fastest serving step on GPUs). The
+        parameter layout is the same either way.
       attention_impl: backend of :func:`falcon_jax.nn.dot_product_attention`.
     """
 
@@ -75,6 +78,7 @@ class ESMConfig:
     param_dtype: str = "float32"
     head_dtype: str = "float32"
     remat: bool = False
+    scan_unroll: int = 1
     attention_impl: str = "auto"
 
     def __post_init__(self):

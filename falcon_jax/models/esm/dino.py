@@ -103,7 +103,7 @@ class DinoPatchEmbed(nn.Module):
             dict(num_heads=cfg.dino_num_heads, mlp_ratio=cfg.dino_mlp_ratio, eps=1e-6,
                  init_values=cfg.dino_init_values, qk_norm=False, dtype=dt, param_dtype=pdt,
                  attention_impl=cfg.attention_impl),
-            cfg.remat, name="blocks",
+            cfg.remat, name="blocks", unroll=cfg.scan_unroll,
         )(x)
         x = layer_norm(1e-6, "norm", pdt)(x)
         return x[:, 1 + cfg.dino_num_register_tokens:]

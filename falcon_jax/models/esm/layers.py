@@ -194,7 +194,7 @@ def _scan_body(block: nn.Module, x, _, rope_cos, rope_sin):
     return block(x, rope_cos, rope_sin), None
 
 
-def block_stack(num_layers: int, block_kwargs: dict, remat: bool, name: str):
+def block_stack(num_layers: int, block_kwargs: dict, remat: bool, name: str, unroll: int = 1):
     """``num_layers`` :class:`Block`s with parameters stacked on a leading layer axis.
 
     Returns ``run(x, rope_cos=None, rope_sin=None) -> x``; the stack is one ``nn.scan`` (one compiled
@@ -209,6 +209,7 @@ def block_stack(num_layers: int, block_kwargs: dict, remat: bool, name: str):
         split_rngs={"params": True},
         in_axes=(0, nn.broadcast, nn.broadcast),
         length=num_layers,
+        unroll=min(max(int(unroll), 1), num_layers),
     )
 
     def run(x, rope_cos=None, rope_sin=None):

@@ -160,6 +160,8 @@ class Kosmos2Config:
         accelerators); LayerNorm, softmax and the residual stream stay float32.
       param_dtype: storage dtype of the parameters.
       remat: rematerialise each scanned block in the backward pass (saves activation memory).
+      scan_unroll: layers per iteration of the scanned stacks (1 = compact loop; the layer count =
+        fully unrolled, the fastest serving step on GPUs); the parameter layout is unchanged.
       attention_impl: backend of ``falcon_jax.nn.dot_product_attention`` ("auto", "xla", "cudnn").
     """
 
@@ -169,6 +171,7 @@ class Kosmos2Config:
     dtype: str = "float32"
     param_dtype: str = "float32"
     remat: bool = False
+    scan_unroll: int = 1
     attention_impl: str = "auto"
 
     def __post_init__(self):

@@ -149,7 +149,8 @@ def _attention_with_dropout(q, k, v, mask, is_causal, dropout: nn.Dropout):
     return jnp.einsum("bnqk,bknh->bqnh", probs.astype(v.dtype), v)
 
 
-def scanned(block: Callable[..., nn.Module], *, length: int, remat: bool, name: str, **block_kwargs):
+def scanned(block: Callable[..., nn.Module], *, length: int, remat: bool, name: str, unroll: int = 1,
+            **block_kwargs):
     """``length`` copies of ``block`` as one ``nn.scan`` (parameters stacked on a leading axis).
 
     The block's ``__call__(carry, key_mask) -> (carry, None)`` receives the same ``key_mask`` in
@@ -163,4 +164,5 @@ def scanned(block: Callable[..., nn.Module], *, length: int, remat: bool, name: 
         split_rngs={"params": True, "dropout": True},
         in_axes=nn.broadcast,
         length=length,
+        unroll=min(max(int(unroll), 1), length),
     )(name=name, **block_kwargs)

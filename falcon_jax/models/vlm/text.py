@@ -121,6 +121,6 @@ class TextDecoder(nn.Module):
         # HF applies the embedding dropout twice (in forward_embedding and again in forward).
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
-        x, _ = scanned(TextBlock, length=t.layers, remat=c.remat, name="layers",
+        x, _ = scanned(TextBlock, length=t.layers, remat=c.remat, name="layers", unroll=c.scan_unroll,
                        config=c, deterministic=deterministic)(x, attention_mask.astype(bool))
         return self.layer_norm(x)

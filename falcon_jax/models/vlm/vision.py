@@ -78,6 +78,6 @@ class VisionTower(nn.Module):
         cls = jnp.broadcast_to(class_embedding.astype(jnp.float32), (n, 1, v.width))
         x = jnp.concatenate([cls, patches], axis=1) + positions.astype(jnp.float32)[None]
         x = layer_norm(v.layer_norm_eps, c.param_dtype, "pre_layernorm")(x)
-        x, _ = scanned(VisionLayer, length=v.layers, remat=c.remat, name="layers",
+        x, _ = scanned(VisionLayer, length=v.layers, remat=c.remat, name="layers", unroll=c.scan_unroll,
                        config=c, deterministic=deterministic)(x, None)
         return layer_norm(v.layer_norm_eps, c.param_dtype, "post_layernorm")(x)
