@@ -44,6 +44,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
+import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.configs_lib import model_config_from  # noqa: E402
@@ -117,14 +118,16 @@ def observations(mc, batch: int, text_len: int, depth: bool, camera: bool, seed:
 def run_variant(name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int) -> dict:
     kind, batch, depth, camera = VARIANTS[name]
     mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
+    unroll = {"auto": None, "on": True, "off": False}[args.unroll]
     policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
-                          ExecutionConfig(mode="chunk"), text_length=text_len)
+                          ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll)
     obs_np, ids_np, mask_np = observations(mc, batch, text_len, depth, camera, args.seed)
     state0 = policy.init_state(batch)
     result: dict = {
         "model": kind, "batch": batch, "depth": depth, "camera": camera, "window": mc.window,
         "chunk": mc.head.chunk, "views": 2 if mc.use_wrist else 1, "image_size": mc.image_size,
         "text_length": text_len, "dtype": args.dtype,
+        "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
     }
 
     # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
@@ -195,6 +198,9 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
 
         (state, actions_np), times_e2e = common.time_calls(call_e2e, (state, None), iters=iters, warmup=1)
         common.check_finite(f"{name} actions (end to end)", actions_np)
+        if args.profile:
+            (state, _), result["profile"] = profiling.profile_calls(
+                call, (state, None), args.profile, os.path.join(args.profile_dir, name))
     result["latency"] = lat
     result["latency_end_to_end"] = common.summarize(times_e2e)
     result["hz"] = 1e3 / lat["median_ms"]
@@ -302,6 +308,9 @@ def print_report(payload: dict) -> None:
             print(f"breakdown [{name}]: {parts}; caching DINO tokens would save "
                   f"~{bd['dino_cache_saving_ms']:.3f} ms per call" if bd.get("dino_cache_saving_ms")
                   else f"breakdown [{name}]: {parts}")
+    for name, r in payload["variants"].items():
+        if r.get("profile"):
+            print(profiling.format_profile(name, r["profile"]))
     first = payload["variants"][next(iter(payload["variants"]))]
     print(f"\nattention backends ({first['attention_audit']}):")
     groups: dict = {}
@@ -320,6 +329,11 @@ def main() -> int:
     p.add_argument("--isolate", action="store_true", help="run each variant in its own process")
     p.add_argument("--breakdown", default="", help="comma list of variants whose parts (VLM, ESM, DINO, head) "
                    "are also timed separately")
+    p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
+                   help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also trace N calls per variant with jax.profiler and summarise the device timeline")
+    p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))
     p.add_argument("--only", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     names = [v for v in (args.only or args.variants).split(",") if v]

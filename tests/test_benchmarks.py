@@ -310,3 +310,24 @@ def test_batch_search_doubles_and_halves_to_the_largest_fitting_batch(monkeypatc
 def test_isolated_children_get_the_parent_flags_without_its_output():
     argv = ["--size", "full", "--out", "a.json", "--iters", "3", "--out=b.json", "--breakdown", "fc_rgb"]
     assert common.drop_flag(argv, "--out") == ["--size", "full", "--iters", "3", "--breakdown", "fc_rgb"]
+
+
+def test_trainer_gets_the_analytic_model_flops_of_each_stage():
+    """train.py's MFU uses the cost model (XLA counts one layer per scanned stack), per global batch."""
+    from falcon_jax.models.cost import falcon_forward_cost as forward_cost, train_step_flops
+    from falcon_jax.train.falcon_task import build_task
+    from falcon_jax.train.recipe import trainer_config
+
+    cfg = common.load_config("tiny")
+    for name, stage in cfg.stages.items():
+        mc = build_task(cfg, name).model_config
+        train = trainer_config(cfg, name, stage, mc)["train"]
+        if stage["kind"] not in ("stage1", "stage2", "vla_2d"):
+            assert "model_flops_per_step" not in train, name
+            continue
+        costs = forward_cost(mc, batch=stage["batch_size"], window=mc.window, text_len=cfg.data.text_length)
+        expected = train_step_flops(costs, stage["kind"], remat=False)["model_flops"]
+        assert train["model_flops_per_step"] == pytest.approx(expected), name
+        # Twice the batch, twice the FLOPs (nothing per-step is batch independent).
+        double = dict(stage, batch_size=2 * stage["batch_size"])
+        assert trainer_config(cfg, name, double, mc)["train"]["model_flops_per_step"] == pytest.approx(2 * expected)

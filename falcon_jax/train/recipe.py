@@ -146,22 +146,34 @@ def _sharding(config: Any) -> dict:
     return sharding
 
 
-def trainer_config(config: Any, name: str, stage: Any) -> dict:
-    """The generic trainer's config dict for one stage."""
+def trainer_config(config: Any, name: str, stage: Any, model_config=None) -> dict:
+    """The generic trainer's config dict for one stage.
+
+    With ``model_config`` (the stage's FalconConfig) the trainer gets the analytic model FLOPs of a
+    step for MFU (``falcon_jax.models.cost``), which unlike XLA's count sees all scanned layers.
+    """
+    from falcon_jax.models.cost import stage_model_flops
     from falcon_jax.train.falcon_task import stage_config
 
+    train = {
+        "num_steps": int(stage["steps"]),
+        "log_every": int(config.get("log_every", 50)),
+        "progress_bar": bool(config.get("progress_bar", True)),
+    }
+    if model_config is not None:
+        flops = stage_model_flops(model_config, stage, batch=int(stage["batch_size"]),
+                                  text_len=int(config.data.text_length))
+        if flops:
+            train["model_flops_per_step"] = float(flops)
     return {
         "seed": int(config.get("seed", 0)),
         "mesh": to_jsonable(config.get("mesh", {})),
         "sharding": _sharding(config),
         "stage": stage_config(name, to_jsonable(stage)),
-        "train": {
-            "num_steps": int(stage["steps"]),
-            "log_every": int(config.get("log_every", 50)),
-            "progress_bar": bool(config.get("progress_bar", True)),
-        },
+        "train": train,
         "checkpoint": to_jsonable(config.get("checkpoint", {})),
-        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every", "stage_spec/steps"],
+        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every", "train/model_flops_per_step",
+                          "stage_spec/steps"],
         # Provenance of the run (stored with the checkpoint, checked on resume).
         "model": to_jsonable(config.model),
         "data": to_jsonable(config.data),
@@ -181,7 +193,7 @@ def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool 
         raise ValueError(f"unknown stage {name!r}; config.stages has {sorted(config.stages)}")
     stage = config.stages[name]
     task = build_task(config, name)
-    tcfg = trainer_config(config, name, stage)
+    tcfg = trainer_config(config, name, stage, task.model_config)
     data_cfg = stage_data_config(config, stage, task.model_config)
     info_box: dict = {}
 
