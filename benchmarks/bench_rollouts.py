@@ -1,0 +1,130 @@
+"""Closed-loop rollout throughput: FALCON policy + MJX simulator (+ rendering) in one jitted loop.
+
+    python benchmarks/bench_rollouts.py --batch 1024                 # GPU: policy + sim, sim only
+    python benchmarks/bench_rollouts.py --quick                      # CI smoke run (B = 2, 1 call)
+
+Each run jits ``falcon_jax.policy.evaluate.make_episode_rollout`` — exactly what ``eval.py``
+runs: ``vmap(env.reset)``, then a ``lax.scan`` over policy calls, each executing the action chunk
+with a ``lax.scan`` of ``vmap(env.step)`` (10 Hz control, 5 physics sub-steps, side RGB-D + wrist
+RGB rendered every step because the policy reads them) — and times a second call after the
+compiling one. Runs:
+
+==============  ==================================================================================
+policy          the ``configs/demo.py`` FALCON (tiny ESM + Kosmos + FC head, random weights,
+                chunk 5), images at ``--resolution``
+sim             the same loop with the uniform-random baseline actor (no model): the simulator and
+                renderer alone, one action per step
+==============  ==================================================================================
+
+env-steps/s = B × executed control steps / seconds of the timed call. Writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402
+from common import BenchmarkError  # noqa: E402
+
+from falcon_jax.configs_lib import model_config_from  # noqa: E402
+from falcon_jax.models.example import example_batch  # noqa: E402
+from falcon_jax.models.falcon import FALCON  # noqa: E402
+from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
+from falcon_jax.policy.evaluate import BaselineActor, PolicyActor, make_episode_rollout  # noqa: E402
+
+NAME = "rollouts"
+STATS = {"action": {"normalization": "bounds_q99", "q01": [-1.0] * 6 + [0.0], "q99": [1.0] * 6 + [1.0],
+                    "mask": [True] * 6 + [False]}}
+
+
+def build_policy(resolution: int, seed: int):
+    cfg = common.load_config("demo")
+    mc = model_config_from(cfg)
+    if mc.image_size != resolution:
+        raise BenchmarkError(f"--resolution {resolution}: the demo model reads {mc.image_size}² images")
+    text_len = int(cfg.data.text_length)
+    batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
+    params = jax.jit(FALCON(mc).init)({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)},
+                                      batch)["params"]
+    policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len)
+    return policy, params, text_len, mc
+
+
+def run(name: str, env, actor, params, text_table, *, batch: int, calls: int, seed: int) -> dict:
+    rollout = jax.jit(make_episode_rollout(env, actor, text_table, num_calls=calls, record=0))
+    tasks = jnp.asarray(np.arange(batch) % len(env.task_names), jnp.int32)
+    variations = jnp.zeros((batch,), jnp.int32)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(rollout(params, jax.random.PRNGKey(seed), tasks, variations))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    success, error, _ = jax.block_until_ready(rollout(params, jax.random.PRNGKey(seed + 1), tasks, variations))
+    seconds = time.perf_counter() - t0
+    del out
+    error = np.asarray(error)
+    if error.any():
+        raise BenchmarkError(f"{name}: simulation error in {int((error != 0).sum())} of {batch} episodes: "
+                             f"{env.error_message(int(np.bitwise_or.reduce(error)))}")
+    steps = calls * actor.steps_per_call
+    return {"run": name, "batch": batch, "control_steps": steps, "policy_calls": calls,
+            "first_call_s": first, "seconds": seconds, "env_steps_per_s": batch * steps / seconds,
+            "success_rate": float(np.asarray(success).mean())}
+
+
+def main() -> int:
+    p = common.base_parser(NAME, __doc__)
+    p.add_argument("--batch", type=int, nargs="+", default=None, help="environments per run (default 1024; quick: 2)")
+    p.add_argument("--calls", type=int, default=None, help="policy calls per rollout (default 10; quick: 1)")
+    p.add_argument("--resolution", type=int, default=56, help="rendered image side (the demo model's input)")
+    p.add_argument("--runs", default="policy,sim", help="comma list of policy, sim")
+    args = p.parse_args()
+    if args.size != "tiny":
+        raise SystemExit("--size: bench_rollouts measures the tiny (demo) policy; full-size policy latency is "
+                         "bench_policy.py's")
+    runs = [r for r in args.runs.split(",") if r]
+    unknown = [r for r in runs if r not in ("policy", "sim")]
+    if unknown:
+        raise SystemExit(f"--runs: unknown {unknown}; choose from policy, sim")
+    batches = args.batch or ([2] if args.quick else [1024])
+    calls = args.calls or (1 if args.quick else 10)
+
+    from falcon_jax.envs.env import EnvConfig, make_env
+
+    env = make_env(EnvConfig(resolution=args.resolution))
+    policy, params, text_len, mc = build_policy(args.resolution, args.seed)
+    n_instr = len(env.instructions)
+    vocab = mc.vlm.text.vocab_size  # token ids past the table would embed as NaN
+    ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(np.int32)
+    text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
+    payload = {"benchmark": NAME, "size": "tiny", "quick": args.quick, "env": common.environment(),
+               "resolution": args.resolution, "model": dataclasses.asdict(mc.head) | {"image_size": mc.image_size},
+               "runs": []}
+    for b in batches:
+        for name in runs:
+            print(f"[{name} B={b}] ...", flush=True)
+            if name == "policy":
+                r = run(name, env, PolicyActor(policy), params, text_table, batch=b, calls=calls, seed=args.seed)
+            else:  # as many control steps as the policy run executes
+                r = run(name, env, BaselineActor("random"), None, text_table, batch=b,
+                        calls=calls * policy.steps_per_call, seed=args.seed)
+            payload["runs"].append(r)
+    common.write_json(args.out, payload)
+    print(f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.resolution}² RGB-D + wrist RGB)")
+    print(common.format_table(payload["runs"], [
+        ("run", "run", ""), ("batch", "B", "d"), ("control_steps", "steps", "d"),
+        ("env_steps_per_s", "env-steps/s", ".1f"), ("seconds", "timed s", ".3f"), ("first_call_s", "first call s", ".1f"),
+    ]))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    common.run_main(main)
