@@ -182,6 +182,20 @@ def test_bench_esm_tiny():
     assert m and float(m.group(1)) > 0, proc.stdout
 
 
+@pytest.mark.slow
+def test_bench_rollouts_quick(tmp_path):
+    """The closed loop eval.py runs (demo policy + MJX + rendering), timed, with its invariants."""
+    out = tmp_path / "rollouts.json"
+    proc = run_script("bench_rollouts.py", "--quick", "--runs", "policy", "--out", str(out))
+    assert "env-steps/s" in proc.stdout
+    (r,) = json.loads(out.read_text())["runs"]
+    assert r["run"] == "policy" and r["batch"] == 2 and r["policy_calls"] == 1
+    assert r["control_steps"] == 4  # one call executes the demo model's whole chunk
+    assert_positive(r, "env_steps_per_s", "seconds", "first_call_s", where="policy")
+    assert r["env_steps_per_s"] == pytest.approx(r["batch"] * r["control_steps"] / r["seconds"])
+    assert 0.0 <= r["success_rate"] <= 1.0
+
+
 def test_bench_data_quick(tmp_path):
     out = tmp_path / "data.json"
     run_script("bench_data.py", "--quick", "--json", str(out))
@@ -197,6 +211,8 @@ def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
     assert proc.returncode != 0 and "unknown ['nope']" in proc.stderr
     proc = run_script("bench_train.py", "--batch", "0", "--dry_run", expect_ok=False)
     assert proc.returncode != 0 and "--batch must be a positive integer or 'auto'" in proc.stderr
+    proc = run_script("bench_rollouts.py", "--runs", "policy,nope", expect_ok=False)
+    assert proc.returncode != 0 and "--runs: unknown ['nope']" in proc.stderr
 
     def fails():
         common.check_finite("actions", {"arm": np.array([0.0, np.nan])})
