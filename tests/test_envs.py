@@ -70,6 +70,41 @@ def test_vmapped_reset_equals_single_resets(env, jitted):
     assert _leaves_equal(jax.tree_util.tree_map(lambda x: x[i], batch), single)
 
 
+def test_vmapped_step_equals_single_steps(env, jitted):
+  # A batch mixing tasks and variations (and so different parked slots per world) must evolve like
+  # the same worlds stepped one at a time: per-world model fields (sizes, parked-slot gravity
+  # compensation) must not leak between worlds, and parked slots must touch nothing.
+  n, n_steps = 4, 5
+  keys = jax.random.split(jax.random.PRNGKey(5), n)
+  tasks = jnp.array([T.task_id(t) for t in ("stack", "pick_place", "push_left", "lift")], jnp.int32)
+  variations = jnp.array([T.variation_id(v) for v in ("default", "clutter", "height_6cm",
+                                                      "scale_large")], jnp.int32)
+  actions = jax.random.uniform(jax.random.PRNGKey(1), (n_steps, n, 7), minval=-1.0, maxval=1.0)
+  actions = actions.at[..., 2].add(-0.5)  # mostly downwards, towards the objects
+  batch = jitted["vreset"](keys, tasks, variations)
+  singles = [jitted["reset"](keys[i], tasks[i], variations[i]) for i in range(n)]
+  idx = env.index
+
+  def parked_qpos(s):  # (n_parked, 7) free-joint positions and quaternions of the parked slots
+    adr = np.asarray(idx.obj_qpos)[~np.asarray(s.episode.active)]
+    return np.stack([np.asarray(s.data.qpos)[a:a + 7] for a in adr])
+
+  parked0 = [parked_qpos(s) for s in singles]
+  for t in range(n_steps):
+    batch = jitted["vstep"](batch, actions[t])
+    singles = [jitted["step"](s, actions[t, i]) for i, s in enumerate(singles)]
+    for i, s in enumerate(singles):
+      b = jax.tree_util.tree_map(lambda x: x[i], batch)
+      np.testing.assert_allclose(b.data.qpos, s.data.qpos, atol=1e-4, err_msg=f"step {t} world {i}")
+      np.testing.assert_allclose(b.data.qvel, s.data.qvel, atol=1e-2, err_msg=f"step {t} world {i}")
+      np.testing.assert_allclose(b.obs["state"], s.obs["state"], atol=1e-4)
+      assert bool(b.done) == bool(s.done) and int(b.info["error"]) == int(s.info["error"]) == 0
+  for s, p0 in zip(singles, parked0):
+    # parked slots float in place, upright (gravity compensated, no contacts)
+    np.testing.assert_allclose(parked_qpos(s), p0, atol=1e-5)
+    np.testing.assert_allclose(p0[:, 3:], np.tile([1.0, 0.0, 0.0, 0.0], (len(p0), 1)), atol=1e-6)
+
+
 def _axis_fields(env, s):
   idx = env.index
   ep = s.episode

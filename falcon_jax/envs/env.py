@@ -234,7 +234,10 @@ class TabletopEnv:
     dyn[self.index.obj_geom] = True
     dyn[self.index.pedestal_geom] = True
     rbound = jnp.where(jnp.asarray(dyn), rbound, static_rbound)
-    return self.mjx_model.replace(geom_size=size, geom_rbound=rbound)
+    # Inactive (parked) slots float with their weight compensated, so they rest without contacts.
+    gravcomp = jnp.asarray(self.mj_model.body_gravcomp, jnp.float32).at[self.index.obj_body].set(
+        jnp.where(episode.active, 0.0, 1.0))
+    return self.mjx_model.replace(geom_size=size, geom_rbound=rbound, body_gravcomp=gravcomp)
 
   # ------------------------------------------------------------------ reset
   def reset(self, rng: jax.Array, task=0, variation=0, paraphrase=-1) -> State:
@@ -326,7 +329,7 @@ class TabletopEnv:
     plate_active = jnp.broadcast_to(is_task("pick_place") | chain, (S.N_PLATES,))
 
     # --- positions: sequential rejection sampling over fixed candidate sets ---------------------------
-    n_cand = 48
+    n_cand = 64
     # items: A, B, plate0, plate1, D0, D1, D2
     item_slot = jnp.concatenate([jnp.stack([slot_a, slot_b, -1, -1]), dist_slots])
     item_on = jnp.concatenate([jnp.stack([slot_a >= 0, slot_b >= 0]), plate_active, dist_on])
@@ -345,10 +348,14 @@ class TabletopEnv:
     placed = jnp.zeros((7, 2))
     for i in range(7):
       c = cand[i]
-      ok = jnp.ones((n_cand,), bool)
+      # The open drawer (and its knob) reaches into the back-left corner of the workspace; keep
+      # everything out of it so the drawer never sweeps objects and the fingers never land on it.
+      ok = ~((c[:, 0] > S.DRAWER_KEEPOUT[0]) & (c[:, 1] > S.DRAWER_KEEPOUT[1]))
+      slack = jnp.full((n_cand,), jnp.inf)
       for j in range(i):
         d = jnp.linalg.norm(c - placed[j], axis=-1)
-        ok &= ~item_on[j] | (d > item_r[i] + item_r[j] + 0.03)
+        slack = jnp.minimum(slack, jnp.where(item_on[j], d - (item_r[i] + item_r[j] + 0.03),
+                                             jnp.inf))
       if i > 0:
         # Keep the push corridor of A free.
         rel = c - placed[0]
@@ -359,7 +366,11 @@ class TabletopEnv:
         # move_near starts with A and B apart.
         far = jnp.linalg.norm(c - placed[0], axis=-1) > 0.17
         ok &= ~is_task("move_near") | far
-      pick = jnp.argmax(ok)
+      # The first candidate that keeps every clearance (uniform over the free area); in a crowded
+      # scene where none does, the one with the largest clearance.
+      free = ok & (slack > 0)
+      pick = jnp.where(jnp.any(free), jnp.argmax(free),
+                       jnp.argmax(jnp.where(ok, slack, -jnp.inf)))
       placed = placed.at[i].set(c[pick])
     yaw = jax.random.uniform(keys[7], (N_OBJ,), minval=-0.6, maxval=0.6)
 
@@ -372,7 +383,7 @@ class TabletopEnv:
       obj_xy = jnp.where((slots == s)[:, None] & item_on[i], placed[i][None], obj_xy)
     park = jnp.stack([S.PARK_X - S.PARK_SPACING * slots, jnp.zeros(N_OBJ)], -1).astype(jnp.float32)
     obj_xy = jnp.where(active[:, None], obj_xy, park)
-    base_z = jnp.where((slots == slot_a) & active, support, 0.0)
+    base_z = jnp.where(active, jnp.where(slots == slot_a, support, 0.0), S.PARK_Z)
     # 0.5 mm of clearance: objects settle onto all four corners at once instead of starting in
     # an exactly-touching (numerically degenerate) contact.
     obj_z = base_z + obj_half[:, 2] + 5e-4
@@ -408,7 +419,9 @@ class TabletopEnv:
                       jnp.asarray(mocap[idx.plate_mocap[p]]))
       mocap = mocap.at[idx.plate_mocap[p]].set(pos)
     use_pedestal = (support > 1e-4) & (slot_a >= 0)
-    ped_pos = jnp.where(use_pedestal, jnp.array([placed[0, 0], placed[0, 1], support / 2]),
+    # Pushes run along a raised slab instead (the block would fall off a pedestal).
+    ped_y = placed[0, 1] + push_dir * S.PUSH_SLAB_OFFSET
+    ped_pos = jnp.where(use_pedestal, jnp.stack([placed[0, 0], ped_y, support / 2]),
                         mocap[idx.pedestal_mocap])
     mocap = mocap.at[idx.pedestal_mocap].set(ped_pos)
 
@@ -420,8 +433,8 @@ class TabletopEnv:
     can_len = obj_half[S.N_BLOCKS:, 2] - can_r
     geom_size = geom_size.at[can_vis].set(jnp.stack([can_r, can_len, jnp.zeros_like(can_r)], -1))
     ped_half = jnp.where(use_pedestal, support / 2, 0.015)
-    geom_size = geom_size.at[idx.pedestal_geom].set(jnp.array([0.032, 0.032, 0.0]).at[2].set(
-        ped_half))
+    ped_xy = jnp.where(push_dir != 0, jnp.array(S.PUSH_SLAB_HALF), jnp.array(S.PEDESTAL_HALF))
+    geom_size = geom_size.at[idx.pedestal_geom].set(jnp.concatenate([ped_xy, ped_half[None]]))
     rgb = jnp.asarray(T.COLOR_RGB)
     geom_rgba = jnp.asarray(self.mj_model.geom_rgba, jnp.float32)
     obj_rgba = jnp.concatenate([rgb[color], jnp.ones((N_OBJ, 1))], -1)
@@ -530,11 +543,15 @@ class TabletopEnv:
     rot_t = jnp.clip(rot_t, -lim, lim)
     command = jnp.where(bad, state.info["command"], jnp.where(a[6] > 0, 1.0, -1.0))
     finger = jnp.where(command > 0, S.FINGER_MAX, 0.0)
-    ctrl = jnp.concatenate([pos_t, rot_t, jnp.stack([finger, finger])])
-    d = d.replace(ctrl=ctrl)
     m = self._model(ep)
+    finger_step = S.FINGER_SPEED * S.SIM_DT
 
     def substep(dd, _):
+      # The finger targets move at FINGER_SPEED (like a real gripper's rate limit): a target that
+      # jumps would close the fingers by centimetres per physics step and squeeze objects out.
+      f_prev = dd.ctrl[6:8]
+      f_target = f_prev + jnp.clip(finger - f_prev, -finger_step, finger_step)
+      dd = dd.replace(ctrl=jnp.concatenate([pos_t, rot_t, f_target]))
       return mjx.step(m, dd), None
 
     d_new, _ = jax.lax.scan(substep, d, None, length=self.config.n_substeps)
@@ -581,11 +598,14 @@ class TabletopEnv:
     pos, _ = self.object_poses(state)
     half = state.episode.obj_half[s]
     tcp = self.tcp(state)
-    width = 2 * jnp.minimum(half[0], half[1])
     opening = self.finger_opening(state)
     near = (jnp.linalg.norm(tcp[:2] - pos[s, :2]) < 0.03) & (jnp.abs(tcp[2] - pos[s, 2]) <
                                                              half[2] + 0.02)
-    gripping = (opening < width + 0.008) & (opening > width - 0.02)
+    # Closed on it: the fingers stopped on the object, whichever faces they pinch: not wider than
+    # its longest side (+ 8 mm), not narrower than its shortest side less 1 cm a side (the soft
+    # contacts let the fingers sink in by ~5 mm, see scene.FINGER_FORCE), never fully closed.
+    lo = jnp.maximum(2 * jnp.minimum(half[0], half[1]) - 0.02, 0.004)
+    gripping = (opening < 2 * jnp.maximum(half[0], half[1]) + 0.008) & (opening > lo)
     return (slot >= 0) & near & gripping
 
   def predicates(self, state: State) -> jax.Array:

@@ -23,6 +23,8 @@ from falcon_jax.envs import tasks as T
 
 N_PHASES = 16
 CARRY_Z = 0.23  # TCP height while carrying (objects then clear the shelf's high tier)
+PUSH_DISTANCE = 0.115  # how far pushes move the block (success needs 8 cm)
+PUSH_STEP = 0.012  # push pace: TCP target this far ahead per control step (m)
 
 
 @struct.dataclass
@@ -160,16 +162,22 @@ def _programs(env: E.TabletopEnv, ex: ExpertState, state: E.State):
                                                             / 2, S.SHELF_Y]),
                                      S.SHELF_LOW["top"]).finish()
   for name, sign in (("push_left", 1.0), ("push_right", -1.0)):
-    w = jnp.maximum(ha[0], ha[1])
+    # Approach behind the block with closed fingers, then push at a steady pace while steering the
+    # pad onto the block's *current* centre line (a push off-centre turns and deflects the block),
+    # until the block has moved PUSH_DISTANCE; then back off upwards.
+    w = jnp.maximum(ha[0], ha[1]) * 1.42  # half extent of a block turned by up to 45°
     push_z = start_a[2] - ha[2] + 0.03
-    y0 = start_a[1] - sign * (w + 0.03)
-    y1 = start_a[1] + sign * (0.125 - w - 0.01)
-    x = start_a[0] + ex.grasp_offset[0]
+    y0 = start_a[1] - sign * (w + 0.025)
+    x0 = start_a[0] + ex.grasp_offset[0]
+    moved = sign * (pa[1] - start_a[1]) >= PUSH_DISTANCE
+    push_to = jnp.stack([pa[0] + ex.grasp_offset[0], tcp[1] + sign * PUSH_STEP, push_z])
+    push_to = jnp.where(moved, tcp, push_to)
     prog = _Program()
-    prog.add(jnp.array([x, y0, push_z + 0.08]), 0.0, CLOSE, tol=0.01, max_steps=30)
-    prog.add(jnp.array([x, y0, push_z]), 0.0, CLOSE, tol=0.006, max_steps=15)
-    prog.add(jnp.array([x, y1, push_z]), 0.0, CLOSE, tol=0.008, max_steps=35)
-    prog.add(jnp.array([x, y1 - sign * 0.03, push_z + 0.1]), 0.0, OPEN, tol=0.02, max_steps=12)
+    prog.add(jnp.array([x0, y0, push_z + 0.08]), 0.0, CLOSE, tol=0.01, max_steps=30)
+    prog.add(jnp.array([x0, y0, push_z]), 0.0, CLOSE, tol=0.006, max_steps=15)
+    prog.add(push_to, 0.0, CLOSE, tol=0.004, max_steps=40)
+    prog.add(jnp.stack([pa[0], pa[1] - sign * (w + 0.04), push_z + 0.1]), 0.0, OPEN, tol=0.02,
+             max_steps=12)
     progs[name] = prog.finish()
   bx, by = S.BUTTON_XY
   cap_top = 2 * S.BUTTON_BASE_HALF[2] + 2 * S.BUTTON_CAP_HALF[2]

@@ -37,6 +37,14 @@ FLOOR_Z = -0.75
 # Free workspace where task objects and targets are placed (in front of the furniture).
 WORK_X = (-0.16, 0.08)
 WORK_Y = (-0.24, 0.24)
+# Object and target centres never lie at x > DRAWER_KEEPOUT[0] and y > DRAWER_KEEPOUT[1]: the open
+# drawer, its knob and an open gripper's fingers around an object there would overlap.
+DRAWER_KEEPOUT = (-0.07, 0.12)
+# Support-height axis: a pedestal under A; for pushes a slab along the push (centre offset along
+# the push direction), so the block stays raised while it moves.
+PEDESTAL_HALF = (0.032, 0.032)
+PUSH_SLAB_HALF = (0.05, 0.125)
+PUSH_SLAB_OFFSET = 0.075
 
 GRIPPER_HOME = (-0.05, 0.0, 0.22)
 # Reach of the end effector (TCP) in world coordinates; the position servos are clipped to it.
@@ -44,6 +52,15 @@ EE_LOW = (-0.30, -0.42, 0.005)
 EE_HIGH = (0.40, 0.42, 0.40)
 ROT_LIMIT = (0.6, 0.6, 3.2)  # |roll|, |pitch|, |yaw| limits of the wrist (rad)
 FINGER_MAX = 0.045  # each finger's travel: opening = 2 * q, up to 9 cm
+# The finger joints' limits lie this far outside the servo's target range, so an open or empty
+# closed gripper rests on its servo, not on a limit constraint (fewer rows for the solver).
+FINGER_LIMIT_MARGIN = 0.004
+FINGER_SPEED = 0.12  # m/s of each finger's servo target (full close in ~0.4 s)
+# Grip force limit of each finger (N). Contacts are soft at 20 ms steps (~600 N/m against a 60 g
+# block), so the fingers sink into what they hold by force / stiffness: ~5 mm a side on a 4 cm
+# block at 3 N (~9 mm before, when the 500 N/m servo spring gave ~5 N), ~2 mm on a can; 2 fingers
+# × 3 N × friction 1.6 still hold ten times an 80 g can's weight.
+FINGER_FORCE = 3.0
 
 # Drawer cabinet (back left); the drawer slides out towards -x.
 CABINET_CENTER = (0.29, 0.31)
@@ -79,8 +96,12 @@ CAN_HALF_HEIGHT = 0.05  # 10 cm tall cans
 CAN_CORE_HALF = 0.021  # square collision core inside the rounded can
 N_PLATES = 2
 PLATE_HALF = (0.055, 0.055, 0.002)  # cloth / plate targets: visual only
-PARK_X = -1.2  # inactive slots wait here (x = PARK_X - 0.3 i), behind the side camera
+# Inactive slots wait at x = PARK_X - PARK_SPACING * i, behind the side camera, floating PARK_Z
+# above the table plane with their gravity compensated (per world, see TabletopEnv._model): they
+# touch nothing, so they add no contacts to the solver and cannot be disturbed.
+PARK_X = -1.2
 PARK_SPACING = 0.3
+PARK_Z = 0.15
 PARK_X_MIN = -3.8
 
 # Cameras. The side camera looks at the workspace from the front-right, like CALVIN's static one.
@@ -174,8 +195,8 @@ def build_spec() -> mujoco.MjSpec:
   opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
   opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
   opt.solver = mujoco.mjtSolver.mjSOL_CG
-  opt.iterations = 8
-  opt.ls_iterations = 6
+  opt.iterations = 16
+  opt.ls_iterations = 8
   opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
   # mjx.ray indexes material colours, so the model needs at least one material.
   spec.add_material(name="default")
@@ -184,9 +205,9 @@ def build_spec() -> mujoco.MjSpec:
   spec.add_numeric(name="max_contact_points", data=[48])
 
   world = spec.worldbody
-  # Collision: an infinite plane at the table top; it also carries the parked objects. (A huge
-  # box instead would make every pair box-box, but MJX's box-box test misses contacts against a
-  # box that much larger than the object.)
+  # Collision: an infinite plane at the table top. (A huge box instead would make every pair
+  # box-box, but MJX's box-box test misses contacts against a box that much larger than the
+  # object.)
   world.add_geom(name="table_collider", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
                  contype=SURF, conaffinity=0, group=GROUP_COLLISION, friction=[1.0, 0.01, 0.001])
   tx, ty = TABLE_X, TABLE_Y
@@ -302,8 +323,9 @@ def build_spec() -> mujoco.MjSpec:
   for side, sign in (("left", 1.0), ("right", -1.0)):
     f = hand.add_body(name=f"finger_{side}", gravcomp=1.0)
     f.add_joint(name=f"finger_{side}_slide", type=mujoco.mjtJoint.mjJNT_SLIDE,
-                axis=[0, sign, 0], range=[0.0, FINGER_MAX], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                armature=0.2, damping=6.0)
+                axis=[0, sign, 0], range=[-FINGER_LIMIT_MARGIN, FINGER_MAX + FINGER_LIMIT_MARGIN],
+                limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+                armature=0.2, damping=12.0)
     _box(f, f"finger_{side}_geom", (0.014, 0.005, 0.026), (0, sign * 0.005, 0.0),
          (0.7, 0.72, 0.75, 1), contype=FINGER, conaffinity=OBJ | SURF | BUTTON, mass=0.03,
          friction=[1.6, 0.02, 0.002], condim=3)
@@ -329,7 +351,8 @@ def build_spec() -> mujoco.MjSpec:
   for name, lim in (("ee_yaw", ROT_LIMIT[2]), ("ee_pitch", ROT_LIMIT[1]), ("ee_roll", ROT_LIMIT[0])):
     servo(f"act_{name}", name, 30.0, 0.0, -lim, lim)
   for side in ("left", "right"):
-    servo(f"act_finger_{side}", f"finger_{side}_slide", 500.0, 0.0, 0.0, FINGER_MAX, force=18.0)
+    servo(f"act_finger_{side}", f"finger_{side}_slide", 500.0, 0.0, 0.0, FINGER_MAX,
+          force=FINGER_FORCE)
 
   spec.worldbody.add_camera(name="side", pos=list(SIDE_CAM_POS),
                             quat=list(_look_at_quat(SIDE_CAM_POS, SIDE_CAM_TARGET)),
