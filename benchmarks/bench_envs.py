@@ -15,15 +15,16 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from falcon_jax.envs import env as E
-from falcon_jax.envs import experts as X
-from falcon_jax.envs import tasks as T
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository root
+from falcon_jax.envs import env as E  # noqa: E402
+from falcon_jax.envs import experts as X  # noqa: E402
+from falcon_jax.envs import tasks as T  # noqa: E402
 
 
 def _bench(batch: int, resolution: int, render: bool, steps: int) -> dict:
