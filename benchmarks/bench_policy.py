@@ -342,13 +342,7 @@ def main() -> int:
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
     if args.isolate and not args.only:
-        argv = common.drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
-        payload = common.run_isolated(os.path.abspath(__file__), argv, names, args.out, "variants")
-        payload["env"] = dict(common.environment(), isolated=True)
-        common.write_json(args.out, payload)
-        print_report(payload)
-        print(f"\nwrote {args.out}")
-        return 0
+        return common.isolated_main(os.path.abspath(__file__), names, args.out, "variants", print_report)
 
     iters, warmup = common.iteration_counts(args, full=(50, 5), tiny=(20, 2))
     text_len = text_length(args.size)

@@ -331,13 +331,7 @@ def main() -> int:
     remats = {"both": ("", "_noremat"), "on": ("",), "off": ("_noremat",)}[args.remat]
     names = [args.only] if args.only else [s + r for s in stages for r in remats]
     if args.isolate and not args.only:
-        argv = common.drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
-        payload = common.run_isolated(os.path.abspath(__file__), argv, names, args.out, "runs")
-        payload["env"] = dict(common.environment(), isolated=True)
-        common.write_json(args.out, payload)
-        print_report(payload)
-        print(f"\nwrote {args.out}")
-        return 0
+        return common.isolated_main(os.path.abspath(__file__), names, args.out, "runs", print_report)
 
     iters, warmup = common.iteration_counts(args, full=(10, 2), tiny=(5, 1), quick=(2, 1))
     device = jax.local_devices()[0]

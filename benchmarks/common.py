@@ -385,6 +385,19 @@ def run_isolated(script: str, argv: Sequence[str], names: Sequence[str], out: st
     return base
 
 
+def isolated_main(script: str, names: Sequence[str], out: str, key: str,
+                  report: Callable[[dict], None]) -> int:
+    """``--isolate``: :func:`run_isolated` over ``names`` with this process's flags (less
+    ``--isolate`` / ``--out``), then the merged JSON at ``out`` and the script's report."""
+    argv = drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
+    payload = run_isolated(script, argv, names, out, key)
+    payload["env"] = dict(environment(), isolated=True)
+    write_json(out, payload)
+    report(payload)
+    print(f"\nwrote {out}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- cost model
 # The model itself (Cost, falcon_forward_cost, train_step_flops) lives in falcon_jax.models.cost.
 

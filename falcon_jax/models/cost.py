@@ -66,41 +66,38 @@ def _remat_share(width: int, mlp: int) -> float:
     return (4 * width * width + width * mlp) / (4 * width * width + 2 * width * mlp)
 
 
+# Parameter path prefixes → cost-model component, first match wins (more specific prefixes first).
+COMPONENT_PREFIXES = (
+    ("vlm/vision_model/", "clip_vision"),
+    ("vlm/image_to_text_projection/", "connector"),
+    ("vlm/text_model/embed_tokens/", "embedding_table"),
+    ("vlm/text_model/", "text_decoder"),
+    ("esm/aggregator/patch_embed/", "dino"),
+    ("esm/aggregator/depth_patch_embed/", "depth_embed"),
+    ("esm/aggregator/pose_embedding/", "pose_embed"),
+    ("esm/aggregator/", "aggregator"),
+    ("esm/", "esm_heads"),  # camera / depth / point heads: never on the policy / stage 1–2 path
+    ("head/spatial_injector/", "adapter"),
+    ("head/cross_attn/", "adapter"),
+    ("head/", "predictor"),
+    ("action_token", "predictor"),
+)
+
+
 def param_groups(abstract_params: Any) -> dict[str, int]:
     """Parameter counts of the components the cost model knows, from the real parameter tree."""
     from falcon_jax.train.paths import leaves_with_paths
 
+    def component(path: str) -> str:
+        for prefix, name in COMPONENT_PREFIXES:  # "x/" matches the subtree, "x" the leaf itself
+            if path == prefix or (prefix.endswith("/") and path.startswith(prefix)):
+                return name
+        raise ValueError(f"cost model: parameter {path!r} belongs to no known component")
+
     groups: dict[str, int] = {}
-
-    def add(name, n):
-        groups[name] = groups.get(name, 0) + n
-
     for path, leaf in leaves_with_paths(abstract_params):
-        n = math.prod(leaf.shape)
-        if path.startswith("vlm/vision_model/"):
-            add("clip_vision", n)
-        elif path.startswith("vlm/image_to_text_projection/"):
-            add("connector", n)
-        elif path.startswith("vlm/text_model/embed_tokens/"):
-            add("embedding_table", n)
-        elif path.startswith("vlm/text_model/"):
-            add("text_decoder", n)
-        elif path.startswith("esm/aggregator/patch_embed/"):
-            add("dino", n)
-        elif path.startswith("esm/aggregator/depth_patch_embed/"):
-            add("depth_embed", n)
-        elif path.startswith("esm/aggregator/pose_embedding/"):
-            add("pose_embed", n)
-        elif path.startswith("esm/aggregator/"):
-            add("aggregator", n)
-        elif path.startswith("esm/"):
-            add("esm_heads", n)  # camera / depth / point heads: never on the policy / stage 1–2 path
-        elif path.startswith(("head/spatial_injector/", "head/cross_attn/")):
-            add("adapter", n)
-        elif path.startswith("head/") or path == "action_token":
-            add("predictor", n)
-        else:
-            raise ValueError(f"cost model: parameter {path!r} belongs to no known component")
+        name = component(path)
+        groups[name] = groups.get(name, 0) + math.prod(leaf.shape)
     return groups
 
 
