@@ -1,6 +1,8 @@
 """Closed-loop rollout throughput: FALCON policy + MJX simulator (+ rendering) in one jitted loop.
 
-    python benchmarks/bench_rollouts.py --batch 1024                 # GPU: policy + sim, sim only
+    python benchmarks/bench_rollouts.py --batch 1024                 # GPU: tiny policy + sim, sim only
+    python benchmarks/bench_rollouts.py --size full --batch 1024 --calls 2 --runs policy
+    python benchmarks/bench_rollouts.py --runs sim --resolution 224  # simulator + renderer only
     python benchmarks/bench_rollouts.py --quick                      # CI smoke run (B = 2, 1 call)
 
 Each run jits ``falcon_jax.policy.evaluate.make_episode_rollout`` — exactly what ``eval.py``
@@ -10,10 +12,11 @@ RGB rendered every step because the policy reads them) — and times a second ca
 compiling one. Runs:
 
 ==============  ==================================================================================
-policy          the ``configs/demo.py`` FALCON (tiny ESM + Kosmos + FC head, random weights,
-                chunk 5), images at ``--resolution``
+policy          ``--size tiny``: the ``configs/demo.py`` FALCON (tiny ESM + Kosmos + FC head,
+                random weights, chunk 4) at 56²; ``--size full``: the ``configs/oxe.py`` FALCON
+                (full ESM + Kosmos-2 + FC head, random bf16 weights, layer stacks scanned) at 224²
 sim             the same loop with the uniform-random baseline actor (no model): the simulator and
-                renderer alone, one action per step
+                renderer alone, one action per step; alone (``--runs sim``) at any ``--resolution``
 ==============  ==================================================================================
 
 env-steps/s = B × executed control steps / seconds of the timed call. Writes JSON (``--out``).
@@ -45,16 +48,29 @@ STATS = {"action": {"normalization": "bounds_q99", "q01": [-1.0] * 6 + [0.0], "q
                     "mask": [True] * 6 + [False]}}
 
 
-def build_policy(resolution: int, seed: int):
-    cfg = common.load_config("demo")
+def build_policy(size: str, resolution: int, seed: int):
+    """(policy, params, text_len, model config) with random weights: the demo model (tiny) or the
+    paper-size ``configs/oxe.py`` model with bf16 inference weights (full)."""
+    cfg = common.load_config("demo" if size == "tiny" else "oxe")
     mc = model_config_from(cfg)
     if mc.image_size != resolution:
-        raise BenchmarkError(f"--resolution {resolution}: the demo model reads {mc.image_size}² images")
+        raise BenchmarkError(f"--resolution {resolution}: the {size} policy reads {mc.image_size}² images "
+                             f"(pass --resolution {mc.image_size}, or --runs sim for the simulator alone)")
     text_len = int(cfg.data.text_length)
-    batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
-    params = jax.jit(FALCON(mc).init)({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)},
-                                      batch)["params"]
-    policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len)
+    if size == "tiny":
+        batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
+        params = jax.jit(FALCON(mc).init)({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)},
+                                          batch)["params"]
+    else:  # never materialise float32 weights of 3 B parameters: random bf16 leaves on the device
+        from bench_policy import inference_param_shapes
+
+        abstract = inference_param_shapes(mc, text_len, jnp.bfloat16)
+        device = jax.local_devices()[0]
+        params = common.random_params_on_device(abstract, jax.sharding.SingleDeviceSharding(device), seed)
+    # Throughput at B = 1024 is bound by matmul work, not per-layer launches: keep the stacks scanned
+    # (unrolling the full model costs minutes of compile time for nothing here).
+    policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len,
+                          unroll_scans=False)
     return policy, params, text_len, mc
 
 
@@ -83,30 +99,39 @@ def main() -> int:
     p = common.base_parser(NAME, __doc__)
     p.add_argument("--batch", type=int, nargs="+", default=None, help="environments per run (default 1024; quick: 2)")
     p.add_argument("--calls", type=int, default=None, help="policy calls per rollout (default 10; quick: 1)")
-    p.add_argument("--resolution", type=int, default=56, help="rendered image side (the demo model's input)")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="rendered image side (default: the policy's input, 56 tiny / 224 full)")
     p.add_argument("--runs", default="policy,sim", help="comma list of policy, sim")
     args = p.parse_args()
-    if args.size != "tiny":
-        raise SystemExit("--size: bench_rollouts measures the tiny (demo) policy; full-size policy latency is "
-                         "bench_policy.py's")
     runs = [r for r in args.runs.split(",") if r]
     unknown = [r for r in runs if r not in ("policy", "sim")]
     if unknown:
         raise SystemExit(f"--runs: unknown {unknown}; choose from policy, sim")
+    if args.quick and args.size == "full":
+        raise SystemExit("--quick: the smoke run uses the tiny policy; drop --size full")
     batches = args.batch or ([2] if args.quick else [1024])
     calls = args.calls or (1 if args.quick else 10)
+    resolution = args.resolution or (56 if args.size == "tiny" else 224)
 
     from falcon_jax.envs.env import EnvConfig, make_env
 
-    env = make_env(EnvConfig(resolution=args.resolution))
-    policy, params, text_len, mc = build_policy(args.resolution, args.seed)
+    env = make_env(EnvConfig(resolution=resolution))
+    if "policy" in runs:
+        policy, params, text_len, mc = build_policy(args.size, resolution, args.seed)
+        steps_per_call, vocab = policy.steps_per_call, mc.vlm.text.vocab_size
+        model = dataclasses.asdict(mc.head) | {"image_size": mc.image_size}
+    else:  # the simulator alone: the demo model's chunk sets the step count, no model is built
+        cfg = common.load_config("demo")
+        chunk = model_config_from(cfg).head.chunk
+        text_len, vocab, model = int(cfg.data.text_length), 1000, None
+        steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(chunk)
+        params = policy = None
     n_instr = len(env.instructions)
-    vocab = mc.vlm.text.vocab_size  # token ids past the table would embed as NaN
+    # token ids past the embedding table would embed as NaN
     ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(np.int32)
     text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
-    payload = {"benchmark": NAME, "size": "tiny", "quick": args.quick, "env": common.environment(),
-               "resolution": args.resolution, "model": dataclasses.asdict(mc.head) | {"image_size": mc.image_size},
-               "runs": []}
+    payload = {"benchmark": NAME, "size": args.size, "quick": args.quick, "env": common.environment(),
+               "resolution": resolution, "model": model, "runs": []}
     for b in batches:
         for name in runs:
             print(f"[{name} B={b}] ...", flush=True)
@@ -114,10 +139,11 @@ def main() -> int:
                 r = run(name, env, PolicyActor(policy), params, text_table, batch=b, calls=calls, seed=args.seed)
             else:  # as many control steps as the policy run executes
                 r = run(name, env, BaselineActor("random"), None, text_table, batch=b,
-                        calls=calls * policy.steps_per_call, seed=args.seed)
+                        calls=calls * steps_per_call, seed=args.seed)
             payload["runs"].append(r)
     common.write_json(args.out, payload)
-    print(f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.resolution}² RGB-D + wrist RGB)")
+    print(f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.size} policy, "
+          f"{resolution}² RGB-D + wrist RGB)")
     print(common.format_table(payload["runs"], [
         ("run", "run", ""), ("batch", "B", "d"), ("control_steps", "steps", "d"),
         ("env_steps_per_s", "env-steps/s", ".1f"), ("seconds", "timed s", ".3f"), ("first_call_s", "first call s", ".1f"),

@@ -43,6 +43,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
+import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
@@ -155,8 +156,10 @@ def search_batch(program, mc, text_len: int, start: int, max_batch: int, device,
     raise BenchmarkError(f"not even batch 1 fits in {limit / 1e9:.1f} GB")
 
 
-def timed_steps(program, mc, batch_size: int, text_len: int, seed: int, iters: int, warmup: int):
-    """Fresh state + fixed batch → (compiled step, compile s, per-step seconds, metrics of every step)."""
+def timed_steps(program, mc, batch_size: int, text_len: int, seed: int, iters: int, warmup: int,
+                profile: int = 0, profile_dir: str = ""):
+    """Fresh state + fixed batch → (compiled step, compile s, per-step seconds, metrics of every
+    step, device-timeline summary of ``profile`` further traced steps or None)."""
     params = common.random_params_on_device(program.abstract_state.params, program.state_shardings.params, seed)
     state = program.init_from_params(params, jax.random.key_data(jax.random.key(seed)))
     batch = program.global_batch(example_batch(mc, batch_size, seed=seed, window=mc.window, text_len=text_len))
@@ -170,8 +173,11 @@ def timed_steps(program, mc, batch_size: int, text_len: int, seed: int, iters: i
             history.append(metrics)
             return new_state, metrics
 
-        _, times = common.time_calls(call, (state, None), iters=iters, warmup=warmup)
-    return compiled, compile_s, times, history
+        carry, times = common.time_calls(call, (state, None), iters=iters, warmup=warmup)
+        summary = None
+        if profile:
+            carry, summary = profiling.profile_calls(call, carry, profile, profile_dir)
+    return compiled, compile_s, times, history, summary
 
 
 def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
@@ -229,8 +235,9 @@ def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
                                          args.memory_fraction)
     while True:
         try:
-            compiled, compile_s, times, history = timed_steps(program, mc, batch_size, text_len, args.seed,
-                                                              iters, warmup)
+            compiled, compile_s, times, history, profile = timed_steps(
+                program, mc, batch_size, text_len, args.seed, iters, warmup,
+                profile=args.profile, profile_dir=os.path.join(args.profile_dir, f"{name}_b{batch_size}"))
             break
         except Exception as e:
             if args.batch == "auto" and _is_oom(e) and batch_size > 1:
@@ -263,6 +270,8 @@ def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
         "xla_flops_scan_bodies_once": compiled_flops_per_device(compiled),
         "loss_first": losses[0], "loss_last": losses[-1],
     })
+    if profile is not None:
+        result["profile"] = profile
     del compiled, history
     common.free_memory()
     return result
@@ -298,6 +307,9 @@ def print_report(payload: dict) -> None:
         print(f"MFU not reported: {first['peak_source']}")
     print(f"\nattention backends in the train step ({first['attention_audit']}):")
     print(common.format_attention(first["attention"]))
+    for name, r in payload["runs"].items():
+        if r.get("profile"):
+            print(profiling.format_profile(name, r["profile"]))
 
 
 def main() -> int:
@@ -319,6 +331,9 @@ def main() -> int:
                    help="training dropout (off: every attention layer can use the fused kernel)")
     p.add_argument("--peak_tflops", type=float, default=None, help="MFU denominator per device (default: device table)")
     p.add_argument("--isolate", action="store_true", help="run each stage / remat setting in its own process")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also trace N steps per run with jax.profiler and summarise the device timeline")
+    p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))
     p.add_argument("--only", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.batch is None:

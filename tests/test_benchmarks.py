@@ -110,8 +110,10 @@ def test_bench_policy_tiny_quick(tmp_path):
 @pytest.mark.slow
 def test_bench_train_tiny_quick(tmp_path):
     out = tmp_path / "train.json"
-    proc = run_script("bench_train.py", "--size", "tiny", "--quick", "--peak_tflops", "1.0", "--out", str(out))
+    proc = run_script("bench_train.py", "--size", "tiny", "--quick", "--peak_tflops", "1.0", "--out", str(out),
+                      "--profile", "1", "--profile_dir", str(tmp_path / "traces"))
     assert "MFU against 1 TFLOP/s (--peak_tflops)" in proc.stdout
+    assert "profile [stage2]:" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "train" and set(data["runs"]) == TRAIN_RUNS
     for name, r in data["runs"].items():
@@ -127,6 +129,10 @@ def test_bench_train_tiny_quick(tmp_path):
         assert r["samples_per_s"] == pytest.approx(r["batch"] / step_s)
         assert r["remat"] == (not name.endswith("_noremat"))
         assert r["esm_heads_traced"] == []
+        # one traced step, summarised from the trace jax.profiler wrote under --profile_dir
+        prof = r["profile"]
+        assert "error" not in prof, prof
+        assert prof["kernels_per_call"] > 0 and prof["trace"].startswith(str(tmp_path / "traces" / name))
     runs = data["runs"]
     # Rematerialisation recomputes the VLM forward: more hardware FLOPs, the same model FLOPs.
     for stage in ("stage2", "stage1"):
@@ -213,6 +219,10 @@ def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
     assert proc.returncode != 0 and "--batch must be a positive integer or 'auto'" in proc.stderr
     proc = run_script("bench_rollouts.py", "--runs", "policy,nope", expect_ok=False)
     assert proc.returncode != 0 and "--runs: unknown ['nope']" in proc.stderr
+    proc = run_script("bench_rollouts.py", "--runs", "policy", "--resolution", "70", expect_ok=False)
+    assert proc.returncode != 0 and "--resolution 70: the tiny policy reads 56² images" in proc.stderr
+    proc = run_script("bench_rollouts.py", "--size", "full", "--quick", expect_ok=False)
+    assert proc.returncode != 0 and "--quick: the smoke run uses the tiny policy" in proc.stderr
 
     def fails():
         common.check_finite("actions", {"arm": np.array([0.0, np.nan])})
