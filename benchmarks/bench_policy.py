@@ -119,8 +119,14 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     kind, batch, depth, camera = VARIANTS[name]
     mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
     unroll = {"auto": None, "on": True, "off": False}[args.unroll]
+    fuse = {"auto": None, "on": True, "off": False}[args.fuse_qkv]
     policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
-                          ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll)
+                          ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll,
+                          fuse_qkv=fuse)
+    # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
+    serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
+    if params is not None:
+        params = policy.params
     obs_np, ids_np, mask_np = observations(mc, batch, text_len, depth, camera, args.seed)
     state0 = policy.init_state(batch)
     result: dict = {
@@ -128,6 +134,7 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
         "chunk": mc.head.chunk, "views": 2 if mc.use_wrist else 1, "image_size": mc.image_size,
         "text_length": text_len, "dtype": args.dtype,
         "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
+        "fused_qkv": policy.model_config.vlm.fused_qkv,
     }
 
     # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
@@ -137,7 +144,7 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     result["analytic"] = common.roofline(costs, bytes_per_param=bpp)
 
     # Invariants and the attention audit, from one abstract trace of the step.
-    abstract_args = (abstract_params, jax.eval_shape(lambda: state0), obs_np, ids_np, mask_np)
+    abstract_args = (serving_abstract, jax.eval_shape(lambda: state0), obs_np, ids_np, mask_np)
     simulate = jax.default_backend() == "cpu"
     with common.attention_audit(simulate_gpu=simulate) as audit:
         jaxpr, out_shape = jax.make_jaxpr(policy.step, return_shape=True)(*abstract_args)
@@ -331,6 +338,8 @@ def main() -> int:
                    "are also timed separately")
     p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
                    help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)")
+    p.add_argument("--fuse_qkv", choices=("auto", "on", "off"), default="auto",
+                   help="Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls per variant with jax.profiler and summarise the device timeline")
     p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))

@@ -149,9 +149,18 @@ def test_unrolled_layer_stacks_compute_the_same_model(highest_precision):
                              esm=dataclasses.replace(mc.esm, depth=3, dino_depth=2))
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 2, text_len=8, seed=4).items()}
     params = _init(FALCON(mc), batch)
-    fast = serving_config(mc)
-    assert fast.vlm.scan_unroll == 3 and fast.esm.scan_unroll == 3
+    unrolled = serving_config(mc, fuse_qkv=False)
+    assert unrolled.vlm.scan_unroll == 3 and unrolled.esm.scan_unroll == 3 and not unrolled.vlm.fused_qkv
     a = jax.jit(FALCON(mc).apply)({"params": params}, batch)
-    b = jax.jit(FALCON(fast).apply)({"params": params}, batch)
+    b = jax.jit(FALCON(unrolled).apply)({"params": params}, batch)
     np.testing.assert_allclose(np.asarray(a["arm"]), np.asarray(b["arm"]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(a["spatial_tokens"]), np.asarray(b["spatial_tokens"]), rtol=1e-5, atol=1e-5)
+    # The full serving layout (unrolled + fused q/k/v) on the fused tree: the same function again.
+    from falcon_jax.models.vlm import fuse_qkv_params
+
+    serving = serving_config(mc)
+    assert serving.vlm.fused_qkv
+    c = jax.jit(FALCON(serving).apply)({"params": fuse_qkv_params(params)}, batch)
+    np.testing.assert_allclose(np.asarray(a["arm"]), np.asarray(c["arm"]), rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match="qkv_proj"):  # the serving model does not read the HF layout
+        FALCON(serving).apply({"params": params}, batch)

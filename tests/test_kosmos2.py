@@ -238,3 +238,34 @@ def test_clip_normalize_matches_the_official_transform():
 
 def test_full_size_parameter_count():
     assert kosmos2_param_count(Kosmos2Config.full()) == 1_664_485_376
+
+
+def test_fused_qkv_serving_layout_computes_the_same_model(tiny_params, highest_precision):
+    """``fuse_qkv_params`` + ``fused_qkv=True``: one (W, 3W) projection per self-attention, the
+    same outputs; the connector's cross-attention keeps q/k/v; bad trees are named."""
+    from falcon_jax.models.vlm import fuse_qkv_params
+
+    config, params = tiny_params
+    fused_config = dataclasses.replace(config, fused_qkv=True)
+    fused = fuse_qkv_params(params)
+    w = config.text.width
+    text_attn = fused["params"]["text_model"]["layers"]["self_attn"]
+    assert "q_proj" not in text_attn and text_attn["qkv_proj"]["kernel"].shape == (config.text.layers, w, 3 * w)
+    src = params["params"]["text_model"]["layers"]["self_attn"]
+    np.testing.assert_array_equal(np.asarray(text_attn["qkv_proj"]["kernel"][..., w:2 * w]),
+                                  np.asarray(src["k_proj"]["kernel"]))
+    assert "qkv_proj" in fused["params"]["vision_model"]["layers"]["self_attn"]
+    assert "q_proj" in fused["params"]["image_to_text_projection"]["x_attn"]  # cross-attention
+    assert jax.tree.structure(fuse_qkv_params(fused)) == jax.tree.structure(fused)  # idempotent
+    abstract = fuse_qkv_params(jax.eval_shape(lambda: params))
+    assert jax.tree.map(lambda x: (x.shape, x.dtype), abstract) == jax.tree.map(lambda x: (x.shape, x.dtype), fused)
+
+    inputs = dummy_inputs(config, batch=2)
+    ref = jax.jit(Kosmos2(config).apply)(params, *inputs)
+    got = jax.jit(Kosmos2(fused_config).apply)(fused, *inputs)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-5)
+
+    broken = jax.tree.map(lambda x: x, params)
+    broken["params"]["text_model"]["layers"]["self_attn"]["v_proj"] = {"kernel": src["v_proj"]["kernel"]}
+    with pytest.raises(ValueError, match=r"params/text_model/layers/self_attn: q/k/v projections must all have a 'bias'"):
+        fuse_qkv_params(broken)

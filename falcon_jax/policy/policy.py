@@ -34,6 +34,7 @@ import numpy as np
 
 from falcon_jax.data.stats import unnormalize_actions
 from falcon_jax.models.falcon import FALCON, FalconConfig
+from falcon_jax.models.vlm.fuse import fuse_qkv_params
 from falcon_jax.policy.executor import (
     EnsembleState,
     ExecutionConfig,
@@ -61,13 +62,16 @@ class PolicyState:
     ensemble: EnsembleState
 
 
-def serving_config(mc: FalconConfig) -> FalconConfig:
-    """``mc`` with every scanned layer stack fully unrolled (same parameters, faster serving)."""
-    import dataclasses
-
-    vlm = dataclasses.replace(mc.vlm, scan_unroll=max(mc.vlm.vision.layers, mc.vlm.text.layers))
-    esm = None if mc.esm is None else dataclasses.replace(
-        mc.esm, scan_unroll=max(mc.esm.depth, mc.esm.dino_depth, mc.esm.camera_trunk_depth))
+def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True) -> FalconConfig:
+    """``mc`` laid out for serving: every scanned layer stack fully unrolled (same parameters) and
+    Kosmos-2's q/k/v projections fused (parameters through :func:`fuse_qkv_params`)."""
+    vlm, esm = mc.vlm, mc.esm
+    if unroll:
+        vlm = dataclasses.replace(vlm, scan_unroll=max(vlm.vision.layers, vlm.text.layers))
+        esm = None if esm is None else dataclasses.replace(
+            esm, scan_unroll=max(esm.depth, esm.dino_depth, esm.camera_trunk_depth))
+    if fuse_qkv:
+        vlm = dataclasses.replace(vlm, fused_qkv=True)
     return dataclasses.replace(mc, vlm=vlm, esm=esm)
 
 
@@ -82,15 +86,22 @@ class FalconPolicy:
       execution: chunk execution mode.
       text_length: token budget of the instruction (as in training).
       unroll_scans: serve with the layer stacks unrolled (default: on GPUs); same parameters.
+      fuse_qkv: serve Kosmos-2's self-attention with one fused q/k/v projection (default: on
+        GPUs); ``params`` are given in the trained (HF) layout and ``self.params`` holds the
+        fused tree that :meth:`step` takes.
     """
 
     def __init__(self, model_config: FalconConfig, params: Any, tokenizer, statistics: Mapping[str, Any],
                  execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64,
-                 unroll_scans: Optional[bool] = None):
+                 unroll_scans: Optional[bool] = None, fuse_qkv: Optional[bool] = None):
+        on_gpu = jax.default_backend() == "gpu"
         if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
-            unroll_scans = jax.default_backend() == "gpu"
-        if unroll_scans:
-            model_config = serving_config(model_config)
+            unroll_scans = on_gpu
+        if fuse_qkv is None:  # at batch 1 each GEMM costs a launch and a partly idle GPU
+            fuse_qkv = on_gpu
+        model_config = serving_config(model_config, unroll=unroll_scans, fuse_qkv=fuse_qkv)
+        if model_config.vlm.fused_qkv:  # idempotent: an already fused tree passes through
+            params = fuse_qkv_params(params)
         self.model_config = model_config
         self.params = params
         self.tokenizer = tokenizer

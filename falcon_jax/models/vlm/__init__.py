@@ -4,6 +4,7 @@ See docs/vlm.md. The converter from HF weights lives in ``falcon_jax.convert.kos
 """
 
 from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+from falcon_jax.models.vlm.fuse import fuse_qkv_params
 from falcon_jax.models.vlm.kosmos2 import (
     Kosmos2,
     init_kosmos2_params,
@@ -34,6 +35,7 @@ __all__ = [
     "build_falcon_sequence",
     "clip_normalize",
     "falcon_prompt",
+    "fuse_qkv_params",
     "gather_positions",
     "init_kosmos2_params",
     "kosmos2_param_count",

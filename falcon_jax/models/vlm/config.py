@@ -163,6 +163,10 @@ class Kosmos2Config:
       scan_unroll: layers per iteration of the scanned stacks (1 = compact loop; the layer count =
         fully unrolled, the fastest serving step on GPUs); the parameter layout is unchanged.
       attention_impl: backend of ``falcon_jax.nn.dot_product_attention`` ("auto", "xla", "cudnn").
+      fused_qkv: the CLIP and text-decoder self-attentions read one ``qkv_proj`` (kernel (W, 3W),
+        columns q | k | v) instead of HF's ``q_proj`` / ``k_proj`` / ``v_proj``: one GEMM instead
+        of three per layer (the serving layout, :func:`falcon_jax.models.vlm.fuse_qkv_params`
+        builds it from a trained tree; training and checkpoints keep the HF layout).
     """
 
     vision: Kosmos2VisionConfig = dataclasses.field(default_factory=Kosmos2VisionConfig)
@@ -173,6 +177,7 @@ class Kosmos2Config:
     remat: bool = False
     scan_unroll: int = 1
     attention_impl: str = "auto"
+    fused_qkv: bool = False
 
     def __post_init__(self):
         if isinstance(self.vision, Mapping):

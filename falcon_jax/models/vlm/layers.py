@@ -78,6 +78,8 @@ class MultiHeadAttention(nn.Module):
       deterministic: disables dropout.
       dtype / param_dtype: compute / storage dtypes.
       attention_impl: ``falcon_jax.nn.dot_product_attention`` backend.
+      fused_qkv: self-attention projects q, k and v with one ``qkv_proj`` (kernel (W, 3W), columns
+        q | k | v; see :func:`fuse_qkv_params`) — one GEMM instead of three.
     """
 
     width: int
@@ -89,6 +91,7 @@ class MultiHeadAttention(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     attention_impl: str = "auto"
+    fused_qkv: bool = False
 
     @nn.compact
     def __call__(
@@ -108,19 +111,27 @@ class MultiHeadAttention(nn.Module):
         Returns:
           (B, Tq, W) float32.
         """
-        if inputs_kv is None:
+        self_attention = inputs_kv is None
+        if self.fused_qkv and not self_attention:
+            raise ValueError(f"{self.name}: fused_qkv projects self-attention only; this call attends "
+                             "over separate inputs_kv")
+        if self_attention:
             inputs_kv = inputs_q
         head_dim = self.width // self.heads
 
-        def proj(name):
-            return nn.Dense(self.width, dtype=self.dtype, param_dtype=self.param_dtype,
+        def proj(name, width=self.width):
+            return nn.Dense(width, dtype=self.dtype, param_dtype=self.param_dtype,
                             kernel_init=dense_init, name=name)
 
         b, tq, _ = inputs_q.shape
         tk = inputs_kv.shape[1]
-        q = proj("q_proj")(inputs_q).reshape(b, tq, self.heads, head_dim)
-        k = proj("k_proj")(inputs_kv).reshape(b, tk, self.heads, head_dim)
-        v = proj("v_proj")(inputs_kv).reshape(b, tk, self.heads, head_dim)
+        if self.fused_qkv:
+            qkv = proj("qkv_proj", 3 * self.width)(inputs_q).reshape(b, tq, 3, self.heads, head_dim)
+            q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        else:
+            q = proj("q_proj")(inputs_q).reshape(b, tq, self.heads, head_dim)
+            k = proj("k_proj")(inputs_kv).reshape(b, tk, self.heads, head_dim)
+            v = proj("v_proj")(inputs_kv).reshape(b, tk, self.heads, head_dim)
         mask = None if key_mask is None else key_mask.astype(bool)[:, None, None, :]
 
         if self.deterministic or self.dropout_rate == 0.0:

@@ -51,7 +51,7 @@ class TextBlock(nn.Module):
         h = MultiHeadAttention(
             width=t.width, heads=t.heads, inner_layernorm=True, layer_norm_eps=t.layer_norm_eps,
             dropout_rate=t.attention_dropout, deterministic=self.deterministic, dtype=c.dtype,
-            param_dtype=c.param_dtype, attention_impl=c.attention_impl, name="self_attn",
+            param_dtype=c.param_dtype, attention_impl=c.attention_impl, fused_qkv=c.fused_qkv, name="self_attn",
         )(h, key_mask=key_mask, is_causal=True)
         x = x + nn.Dropout(t.dropout)(h, deterministic=self.deterministic)
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "final_layer_norm")(x)

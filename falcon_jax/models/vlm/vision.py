@@ -38,7 +38,7 @@ class VisionLayer(nn.Module):
         h = MultiHeadAttention(
             width=v.width, heads=v.heads, dropout_rate=v.attention_dropout,
             deterministic=self.deterministic, dtype=c.dtype, param_dtype=c.param_dtype,
-            attention_impl=c.attention_impl, name="self_attn",
+            attention_impl=c.attention_impl, fused_qkv=c.fused_qkv, name="self_attn",
         )(h)
         x = x + h
         h = layer_norm(v.layer_norm_eps, c.param_dtype, "layer_norm2")(x)
