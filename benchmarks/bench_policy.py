@@ -122,7 +122,7 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     fuse = {"auto": None, "on": True, "off": False}[args.fuse_qkv]
     policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
                           ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll,
-                          fuse_qkv=fuse)
+                          fuse_qkv=fuse, forward_attention=args.attention == "serve")
     # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
     serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
     if params is not None:
@@ -134,7 +134,7 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
         "chunk": mc.head.chunk, "views": 2 if mc.use_wrist else 1, "image_size": mc.image_size,
         "text_length": text_len, "dtype": args.dtype,
         "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
-        "fused_qkv": policy.model_config.vlm.fused_qkv,
+        "fused_qkv": policy.model_config.vlm.fused_qkv, "attention_impl": policy.model_config.vlm.attention_impl,
     }
 
     # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
@@ -340,6 +340,9 @@ def main() -> int:
                    help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)")
     p.add_argument("--fuse_qkv", choices=("auto", "on", "off"), default="auto",
                    help="Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)")
+    p.add_argument("--attention", choices=("serve", "auto"), default="serve",
+                   help="serve: forward-only cuDNN attention, odd lengths unpadded (FalconPolicy's default); "
+                        "auto: the training form (odd lengths padded to even)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls per variant with jax.profiler and summarise the device timeline")
     p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))

@@ -27,3 +27,23 @@ def test_wrapper_rejects_bad_ranks_and_impls():
     y = jnp.zeros((1, 3, 2, 4))
     with pytest.raises(ValueError, match="attention implementation must be one of"):
         dot_product_attention(y, y, y, implementation="flash")
+
+
+def test_serving_form_hands_odd_lengths_to_cudnn_unpadded(monkeypatch):
+    """On a GPU in bf16, "auto" pads 257 tokens to 258 for cuDNN's training kernels; "serve" (the
+    policy's forward-only programs) passes 257 as they are; masked calls take the XLA math."""
+    import falcon_jax.nn.attention as attention
+
+    calls = []
+
+    def recorder(q, k, v, **kw):
+        calls.append((kw["implementation"], q.shape[1], k.shape[1], "query_seq_lengths" in kw))
+        return jnp.zeros(q.shape, q.dtype)
+
+    monkeypatch.setattr(attention.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(attention.jax.nn, "dot_product_attention", recorder)
+    x = jnp.zeros((1, 257, 2, 8), jnp.bfloat16)
+    dot_product_attention(x, x, x, implementation="auto")
+    dot_product_attention(x, x, x, implementation="serve")
+    dot_product_attention(x, x, x, mask=jnp.ones((1, 1, 1, 257), bool), implementation="serve")
+    assert calls == [("cudnn", 258, 258, True), ("cudnn", 257, 257, False), ("xla", 257, 257, False)]

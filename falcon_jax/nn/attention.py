@@ -12,8 +12,8 @@ from typing import Literal, Optional
 import jax
 import jax.numpy as jnp
 
-AttentionImpl = Literal["auto", "xla", "cudnn"]
-_VALID_IMPLS = ("auto", "xla", "cudnn")
+AttentionImpl = Literal["auto", "serve", "xla", "cudnn"]
+_VALID_IMPLS = ("auto", "serve", "xla", "cudnn")
 
 
 def _resolve_impl(impl: str, dtype) -> Optional[str]:
@@ -23,7 +23,7 @@ def _resolve_impl(impl: str, dtype) -> Optional[str]:
         return "xla"
     if impl == "cudnn":
         return "cudnn"
-    # auto: cuDNN flash attention only exists for half precision on NVIDIA GPUs.
+    # auto / serve: cuDNN flash attention only exists for half precision on NVIDIA GPUs.
     on_gpu = jax.default_backend() == "gpu"
     if on_gpu and jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
         return None  # let JAX pick cuDNN when it supports the shapes, XLA otherwise
@@ -51,7 +51,9 @@ def dot_product_attention(
       bias: optional additive bias broadcastable to (B, N, Tq, Tk).
       scale: logit scale, default ``H ** -0.5``.
       is_causal: apply a causal mask (query i attends to keys <= i).
-      implementation: "auto" (cuDNN for bf16/fp16 on GPU, XLA otherwise), "xla" or "cudnn".
+      implementation: "auto" (cuDNN for bf16/fp16 on GPU, XLA otherwise), "serve" (as auto for
+        forward-only programs: odd lengths go to cuDNN's inference kernel unpadded; not for
+        differentiation), "xla" or "cudnn".
 
     Returns:
       (B, Tq, N, H) attention output in the dtype of ``query``.
@@ -63,8 +65,11 @@ def dot_product_attention(
         )
     impl = _resolve_impl(implementation, query.dtype)
     if impl is None and mask is None and bias is None:
+        # Training kernels need even lengths (padded here); the forward-only kernel a serving
+        # program runs takes any length, and each pad / slice is a kernel of its own at batch 1.
+        fused = jax.nn.dot_product_attention if implementation == "serve" else _cudnn_even
         try:
-            return _cudnn_even(query, key, value, scale=scale, is_causal=is_causal, implementation="cudnn")
+            return fused(query, key, value, scale=scale, is_causal=is_causal, implementation="cudnn")
         except Exception:  # unsupported shape/dtype for cuDNN: fall back to the XLA math
             impl = "xla"
     elif impl is None:

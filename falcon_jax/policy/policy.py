@@ -62,9 +62,11 @@ class PolicyState:
     ensemble: EnsembleState
 
 
-def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True) -> FalconConfig:
-    """``mc`` laid out for serving: every scanned layer stack fully unrolled (same parameters) and
-    Kosmos-2's q/k/v projections fused (parameters through :func:`fuse_qkv_params`)."""
+def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True,
+                   forward_attention: bool = True) -> FalconConfig:
+    """``mc`` laid out for serving: every scanned layer stack fully unrolled (same parameters),
+    Kosmos-2's q/k/v projections fused (parameters through :func:`fuse_qkv_params`) and "auto"
+    attention switched to its forward-only form ("serve": no padding of odd lengths)."""
     vlm, esm = mc.vlm, mc.esm
     if unroll:
         vlm = dataclasses.replace(vlm, scan_unroll=max(vlm.vision.layers, vlm.text.layers))
@@ -72,6 +74,11 @@ def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = Tr
             esm, scan_unroll=max(esm.depth, esm.dino_depth, esm.camera_trunk_depth))
     if fuse_qkv:
         vlm = dataclasses.replace(vlm, fused_qkv=True)
+    # Forward-only program: cuDNN's inference kernel takes odd token counts (257, 261) unpadded.
+    if forward_attention and vlm.attention_impl == "auto":
+        vlm = dataclasses.replace(vlm, attention_impl="serve")
+    if forward_attention and esm is not None and esm.attention_impl == "auto":
+        esm = dataclasses.replace(esm, attention_impl="serve")
     return dataclasses.replace(mc, vlm=vlm, esm=esm)
 
 
@@ -89,17 +96,21 @@ class FalconPolicy:
       fuse_qkv: serve Kosmos-2's self-attention with one fused q/k/v projection (default: on
         GPUs); ``params`` are given in the trained (HF) layout and ``self.params`` holds the
         fused tree that :meth:`step` takes.
+      forward_attention: "auto" attention in its forward-only form (default on): no padding of
+        odd sequence lengths for cuDNN (the policy is never differentiated).
     """
 
     def __init__(self, model_config: FalconConfig, params: Any, tokenizer, statistics: Mapping[str, Any],
                  execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64,
-                 unroll_scans: Optional[bool] = None, fuse_qkv: Optional[bool] = None):
+                 unroll_scans: Optional[bool] = None, fuse_qkv: Optional[bool] = None,
+                 forward_attention: bool = True):
         on_gpu = jax.default_backend() == "gpu"
         if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
             unroll_scans = on_gpu
         if fuse_qkv is None:  # at batch 1 each GEMM costs a launch and a partly idle GPU
             fuse_qkv = on_gpu
-        model_config = serving_config(model_config, unroll=unroll_scans, fuse_qkv=fuse_qkv)
+        model_config = serving_config(model_config, unroll=unroll_scans, fuse_qkv=fuse_qkv,
+                                      forward_attention=forward_attention)
         if model_config.vlm.fused_qkv:  # idempotent: an already fused tree passes through
             params = fuse_qkv_params(params)
         self.model_config = model_config

@@ -7,7 +7,7 @@ from typing import Any, Mapping, Optional
 
 from falcon_jax.nn.precision import canonical_dtype
 
-_ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+_ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 _CAMERA_NORMS = ("official", "robust")
 
 

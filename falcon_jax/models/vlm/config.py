@@ -15,7 +15,7 @@ from typing import Any, Mapping
 
 from falcon_jax.nn.precision import canonical_dtype
 
-_ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+_ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 
 
 def _as_dict(d: Any) -> Any:
@@ -162,7 +162,8 @@ class Kosmos2Config:
       remat: rematerialise each scanned block in the backward pass (saves activation memory).
       scan_unroll: layers per iteration of the scanned stacks (1 = compact loop; the layer count =
         fully unrolled, the fastest serving step on GPUs); the parameter layout is unchanged.
-      attention_impl: backend of ``falcon_jax.nn.dot_product_attention`` ("auto", "xla", "cudnn").
+      attention_impl: backend of ``falcon_jax.nn.dot_product_attention`` ("auto", "serve" —
+        forward-only programs, set by the policy's serving layout —, "xla", "cudnn").
       fused_qkv: the CLIP and text-decoder self-attentions read one ``qkv_proj`` (kernel (W, 3W),
         columns q | k | v) instead of HF's ``q_proj`` / ``k_proj`` / ``v_proj``: one GEMM instead
         of three per layer (the serving layout, :func:`falcon_jax.models.vlm.fuse_qkv_params`
