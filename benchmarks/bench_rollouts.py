@@ -15,8 +15,9 @@ compiling one. Runs:
 policy          ``--size tiny``: the ``configs/demo.py`` FALCON (tiny ESM + Kosmos + FC head,
                 random weights, chunk 4) at 56²; ``--size full``: the ``configs/oxe.py`` FALCON
                 (full ESM + Kosmos-2 + FC head, random bf16 weights, layer stacks scanned) at 224²
-sim             the same loop with the uniform-random baseline actor (no model): the simulator and
-                renderer alone, one action per step; alone (``--runs sim``) at any ``--resolution``
+sim             the same loop with the uniform-random baseline actor (no model) reading the rendered
+                images: the simulator and renderer alone, one action per step; alone
+                (``--runs sim``) at any ``--resolution``
 ==============  ==================================================================================
 
 env-steps/s = B × executed control steps / seconds of the timed call. Writes JSON (``--out``).
@@ -72,6 +73,21 @@ def build_policy(size: str, resolution: int, seed: int):
     policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len,
                           unroll_scans=False)
     return policy, params, text_len, mc
+
+
+class ViewingRandomActor(BaselineActor):
+    """The uniform-random baseline made to read every rendered observation: its actions depend on
+    a (never taken) branch of the images' means, so XLA cannot drop the renderer from the loop —
+    the plain random actor ignores ``obs`` and its rollout compiles to physics alone."""
+
+    def __init__(self):
+        super().__init__("random")
+
+    def step(self, params, state, obs, text_ids, text_mask, rng):
+        state, a = super().step(params, state, obs, text_ids, text_mask, rng)
+        probe = sum(jnp.mean(obs[k].astype(jnp.float32), axis=tuple(range(1, obs[k].ndim)))
+                    for k in ("image", "depth", "wrist_image") if k in obs)  # (B,), always >= 0
+        return state, a.at[..., 0].add(jnp.where(probe < -1.0, 1e-3, 0.0)[:, None])
 
 
 def run(name: str, env, actor, params, text_table, *, batch: int, calls: int, seed: int) -> dict:
@@ -136,9 +152,11 @@ def main() -> int:
         for name in runs:
             print(f"[{name} B={b}] ...", flush=True)
             if name == "policy":
-                r = run(name, env, PolicyActor(policy), params, text_table, batch=b, calls=calls, seed=args.seed)
+                # the policy's own (serving-layout) weights: fused q/k/v on GPUs
+                r = run(name, env, PolicyActor(policy), policy.params, text_table, batch=b, calls=calls,
+                        seed=args.seed)
             else:  # as many control steps as the policy run executes
-                r = run(name, env, BaselineActor("random"), None, text_table, batch=b,
+                r = run(name, env, ViewingRandomActor(), None, text_table, batch=b,
                         calls=calls * steps_per_call, seed=args.seed)
             payload["runs"].append(r)
     common.write_json(args.out, payload)
