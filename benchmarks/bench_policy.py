@@ -122,7 +122,8 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     fuse = {"auto": None, "on": True, "off": False}[args.fuse_qkv]
     policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
                           ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll,
-                          fuse_qkv=fuse, forward_attention=args.attention == "serve")
+                          fuse_qkv=fuse, forward_attention=args.attention == "serve",
+                          cache_esm_tokens={"auto": None, "on": True, "off": False}[args.esm_cache])
     # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
     serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
     if params is not None:
@@ -135,10 +136,12 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
         "text_length": text_len, "dtype": args.dtype,
         "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
         "fused_qkv": policy.model_config.vlm.fused_qkv, "attention_impl": policy.model_config.vlm.attention_impl,
+        "esm_token_cache": policy.cache_esm_tokens,
     }
 
     # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
     costs = common.falcon_forward_cost(mc, batch=batch, window=mc.window, text_len=text_len, vlm_frames=1,
+                                       dino_frames=1 if policy.cache_esm_tokens else None,
                                        depth=depth, camera=camera, abstract_params=abstract_params)
     bpp = jnp.dtype(args.dtype).itemsize
     result["analytic"] = common.roofline(costs, bytes_per_param=bpp)
@@ -216,8 +219,11 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     result["achieved_tflops"] = result["analytic"]["flops"] / (lat["median_ms"] * 1e-3) / 1e12
     result["device_memory"] = common.device_memory(device)
     if name in args.breakdown:
-        result["breakdown"] = breakdown(policy, mc, params, obs_np, ids_np, mask_np, result["analytic"],
-                                        iters, warmup)
+        # The parts run uncached (the ESM part computes DINOv2 on every frame of the window).
+        uncached = common.roofline(common.falcon_forward_cost(
+            mc, batch=batch, window=mc.window, text_len=text_len, vlm_frames=1, depth=depth, camera=camera,
+            abstract_params=abstract_params), bytes_per_param=bpp)
+        result["breakdown"] = breakdown(policy, mc, params, obs_np, ids_np, mask_np, uncached, iters, warmup)
     del state, actions
     return result
 
@@ -231,9 +237,10 @@ def breakdown(policy, mc, params, obs_np, ids_np, mask_np, analytic: dict, iters
     """Times the policy's parts separately (each its own jitted call, on device inputs):
 
     ``vlm`` (CLIP + connector + text decoder on the newest frame), ``esm`` (spatial tokens of the
-    window), ``dino`` (the ESM's per-frame DINOv2 patch embed alone, on the window's frames: what
-    caching per-frame tokens across calls would save (S − 1)/S of) and ``head``. Each entry has its
-    median ms and the analytic floor of the components it covers.
+    window, every frame through DINOv2), ``dino`` (the ESM's per-frame DINOv2 patch embed alone, on
+    the window's frames: the policy's token cache saves (S − 1)/S of it) and ``head``. Each entry
+    has its median ms and the analytic floor (``analytic``: the uncached forward) of the
+    components it covers.
     """
     from falcon_jax.models.esm.dino import DinoPatchEmbed
 
@@ -312,7 +319,7 @@ def print_report(payload: dict) -> None:
             bd = r["breakdown"]
             parts = ", ".join(f"{k} {v['median_ms']:.3f} ms (floor {v['floor_ms']:.3f})"
                               for k, v in bd.items() if isinstance(v, dict))
-            print(f"breakdown [{name}]: {parts}; caching DINO tokens would save "
+            print(f"breakdown [{name}]: {parts}; caching DINO tokens saves "
                   f"~{bd['dino_cache_saving_ms']:.3f} ms per call" if bd.get("dino_cache_saving_ms")
                   else f"breakdown [{name}]: {parts}")
     for name, r in payload["variants"].items():
@@ -343,6 +350,9 @@ def main() -> int:
     p.add_argument("--attention", choices=("serve", "auto"), default="serve",
                    help="serve: forward-only cuDNN attention, odd lengths unpadded (FalconPolicy's default); "
                         "auto: the training form (odd lengths padded to even)")
+    p.add_argument("--esm_cache", choices=("auto", "on", "off"), default="auto",
+                   help="cache the ESM's per-frame DINOv2 tokens across calls (auto: when the window > 1, "
+                        "as FalconPolicy does)")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="also trace N calls per variant with jax.profiler and summarise the device timeline")
     p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))

@@ -159,7 +159,10 @@ def main() -> int:
                 r = run(name, env, ViewingRandomActor(), None, text_table, batch=b,
                         calls=calls * steps_per_call, seed=args.seed)
             payload["runs"].append(r)
-    common.write_json(args.out, payload)
+            # each run as it ends: a long GPU job killed later keeps what it measured
+            print(f"[{name} B={b}] {r['env_steps_per_s']:.1f} env-steps/s ({r['seconds']:.3f} s timed, "
+                  f"first call {r['first_call_s']:.1f} s)", flush=True)
+            common.write_json(args.out, payload)
     print(f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.size} policy, "
           f"{resolution}² RGB-D + wrist RGB)")
     print(common.format_table(payload["runs"], [

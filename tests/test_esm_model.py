@@ -191,6 +191,23 @@ def test_policy_path_traces_no_head(model):
     np.testing.assert_allclose(np.asarray(out["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), atol=1e-5)
 
 
+def test_cached_dino_tokens_give_the_same_spatial_tokens(model):
+    """``patch_tokens`` (per frame) + ``dino_tokens=`` is the policy's cache: same outputs, and a
+    frame's tokens do not depend on the other frames of its window."""
+    cfg, m, variables, _, _ = model
+    images = np.random.default_rng(5).integers(0, 256, (2, 3, 28, 42, 3), dtype=np.uint8)
+    tokens = jax.jit(lambda v, x: m.apply(v, x, method=m.patch_tokens))(variables, images)
+    assert tokens.shape == (2, 3, 6, cfg.embed_dim)
+    one = jax.jit(lambda v, x: m.apply(v, x, method=m.patch_tokens))(variables, images[:, 1:2])
+    np.testing.assert_allclose(np.asarray(one[:, 0]), np.asarray(tokens[:, 1]), rtol=1e-5, atol=1e-6)
+    run = jax.jit(lambda v, x, t: m.apply(v, x, heads=(), dino_tokens=t))
+    ref = jax.jit(lambda v, x: m.apply(v, x, heads=()))(variables, images)
+    got = run(variables, images, tokens)
+    np.testing.assert_allclose(np.asarray(got["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"dino_tokens: expected \(B, S, P, C\) = \(2, 3, 6, 32\)"):
+        run(variables, images, tokens[:, :, :5])
+
+
 def test_init_creates_every_parameter():
     cfg = small_config(point_head=True)
     shapes = esm_param_shapes(cfg)

@@ -83,6 +83,15 @@ def test_lstm_history_equals_the_model_on_the_padded_window():
         arm = np.asarray(out["arm"][:, -1])
         q01, q99 = np.array(STATS["action"]["q01"][:6]), np.array(STATS["action"]["q99"][:6])
         np.testing.assert_allclose(got[t][..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-4, atol=1e-5)
+    # The ESM's per-frame DINOv2 tokens come from the policy's cache (the newest frame computed per
+    # call): the comparison above is against the model computing every frame of the window.
+    assert policy.cache_esm_tokens
+    cached = np.asarray(policy._state.esm_tokens)
+    recent = np.stack([frames[1]["image"][0], frames[2]["image"][0]])[None]
+    fresh = jax.jit(FALCON(mc).apply, static_argnames="method")(
+        {"params": policy.params}, jnp.asarray(recent), method=FALCON.esm_patch_tokens)
+    assert cached.shape == fresh.shape == (1, 2, (28 // mc.esm.patch_size) ** 2, mc.esm.embed_dim)
+    np.testing.assert_allclose(cached, np.asarray(fresh), rtol=1e-5, atol=1e-6)
     # a new instruction starts a new episode: the history is the new frame only
     again = policy(frames[2], ["pick up the red block"])
     ids2, mask2 = policy.tokenize(["pick up the red block"])

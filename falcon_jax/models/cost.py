@@ -103,7 +103,7 @@ def param_groups(abstract_params: Any) -> dict[str, int]:
 
 def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frames: Optional[int] = None,
                         depth: bool = False, camera: bool = False, abstract_params: Any = None,
-                        with_params: bool = True) -> dict[str, Cost]:
+                        with_params: bool = True, dino_frames: Optional[int] = None) -> dict[str, Cost]:
     """Per-component :class:`Cost` of one FALCON forward pass.
 
     Args:
@@ -114,6 +114,8 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
       text_len: L padded instruction tokens.
       vlm_frames: frames per sample the VLM encodes (training: T; the policy: 1, the other T − 1
         action features are cached). Default T.
+      dino_frames: frames per sample the ESM's DINOv2 patch embed runs on (a policy caching the
+        per-frame tokens: 1). Default T.
       depth / camera: the ESM gets depth / pose conditioning.
       abstract_params: the parameter tree (``falcon_jax.summary.abstract_params(mc)``); computed
         when omitted.
@@ -160,9 +162,10 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
         p = e.patch_size
         grid = (mc.image_size // p) ** 2
         frames = batch * window
+        dino_n = batch * (window if dino_frames is None else dino_frames)
         td = 1 + e.dino_num_register_tokens + grid
-        lin, att = _transformer(frames, td, e.embed_dim, int(e.embed_dim * e.dino_mlp_ratio), e.dino_depth)
-        lin += 2.0 * frames * grid * (p * p * 3) * e.embed_dim
+        lin, att = _transformer(dino_n, td, e.embed_dim, int(e.embed_dim * e.dino_mlp_ratio), e.dino_depth)
+        lin += 2.0 * dino_n * grid * (p * p * 3) * e.embed_dim
         out["dino"] = Cost(lin, att, params["dino"])
 
         ta = e.num_special_tokens + grid

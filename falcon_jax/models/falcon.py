@@ -173,8 +173,16 @@ class FALCON(nn.Module):
 
     # ------------------------------------------------------------------ branches
 
-    def spatial_tokens(self, batch: Mapping[str, jax.Array], *, heads=(), train: bool = False) -> dict:
-        """ESM on the T frames of each sample → dict with 'spatial_tokens' (B, T, P, Ds) (+ heads)."""
+    def esm_patch_tokens(self, images: jax.Array) -> jax.Array:
+        """uint8 (B, T, H, W, 3) third-view frames → (B, T, P, C) DINOv2 patch tokens of the ESM
+        (per frame; what :meth:`spatial_tokens` takes as ``dino_tokens``)."""
+        return self.esm.patch_tokens(self.esm_pixels(images))
+
+    def spatial_tokens(self, batch: Mapping[str, jax.Array], *, heads=(), train: bool = False,
+                       dino_tokens: Optional[jax.Array] = None) -> dict:
+        """ESM on the T frames of each sample → dict with 'spatial_tokens' (B, T, P, Ds) (+ heads).
+
+        ``dino_tokens`` (B, T, P, C): the frames' :meth:`esm_patch_tokens`, computed earlier."""
         c = self.config
         img = batch["image_primary"]
         b, t = img.shape[:2]
@@ -191,7 +199,7 @@ class FALCON(nn.Module):
             kwargs["extrinsics"] = batch["extrinsics_primary"]
             kwargs["intrinsics"] = batch["intrinsics_primary"]
             kwargs["camera_frames"] = batch.get("camera_frames", official_prefix_mask(t, c.esm_camera_fraction, b))
-        out = self.esm(self.esm_pixels(img), heads=heads, train=train, **kwargs)
+        out = self.esm(self.esm_pixels(img), heads=heads, train=train, dino_tokens=dino_tokens, **kwargs)
         if c.esm_frozen:
             out = jax.tree_util.tree_map(jax.lax.stop_gradient, out)
         return out

@@ -54,12 +54,15 @@ class PolicyState:
       features: (B, H, D) cached VLM action features of the last H frames (oldest first).
       images: (B, H, S, S, 3) uint8 last H third-view frames for the ESM (oldest first).
       ensemble: last chunks for temporal ensembling.
+      esm_tokens: (B, H, P, C) float32 DINOv2 patch tokens of those frames when the policy caches
+        them (``cache_esm_tokens``), else (B, 0).
     """
 
     t: jax.Array
     features: jax.Array
     images: jax.Array
     ensemble: EnsembleState
+    esm_tokens: jax.Array
 
 
 def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True,
@@ -98,12 +101,16 @@ class FalconPolicy:
         fused tree that :meth:`step` takes.
       forward_attention: "auto" attention in its forward-only form (default on): no padding of
         odd sequence lengths for cuDNN (the policy is never differentiated).
+      cache_esm_tokens: keep the DINOv2 patch tokens of the last H frames in the state, so a call
+        runs the ESM's per-frame patch embed on the newest frame only (default: on when the ESM
+        sees a history, H > 1; same outputs; P·C·4 bytes per frame and environment, 16 MB per
+        environment for the full-size CALVIN window).
     """
 
     def __init__(self, model_config: FalconConfig, params: Any, tokenizer, statistics: Mapping[str, Any],
                  execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64,
                  unroll_scans: Optional[bool] = None, fuse_qkv: Optional[bool] = None,
-                 forward_attention: bool = True):
+                 forward_attention: bool = True, cache_esm_tokens: Optional[bool] = None):
         on_gpu = jax.default_backend() == "gpu"
         if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
             unroll_scans = on_gpu
@@ -125,6 +132,9 @@ class FalconPolicy:
             raise ValueError("z-score ('normal') action statistics cannot invert bounded tanh outputs")
         self.chunk = model_config.head.chunk
         self.window = model_config.window
+        if cache_esm_tokens is None:  # a single-frame ESM has no history to reuse
+            cache_esm_tokens = self.window > 1
+        self.cache_esm_tokens = bool(cache_esm_tokens) and model_config.esm is not None
         self.steps_per_call = execution.steps_per_call(self.chunk)
         self._jit_step = jax.jit(self.step)
         self._state: Optional[PolicyState] = None
@@ -184,22 +194,24 @@ class FalconPolicy:
         s = self.model_config.image_size
         d = self.model_config.vlm.embed_dim
         e = self.execution.ensemble_size if self.execution.mode == "ensemble" else 1
+        if self.cache_esm_tokens:
+            esm = self.model_config.esm
+            tokens = jnp.zeros((batch, self.window, (s // esm.patch_size) ** 2, esm.embed_dim), jnp.float32)
+        else:
+            tokens = jnp.zeros((batch, 0), jnp.float32)
         return PolicyState(
             t=jnp.zeros((batch,), jnp.int32),
             features=jnp.zeros((batch, self.window, d), jnp.float32),
             images=jnp.zeros((batch, self.window, s, s, 3), jnp.uint8),
             ensemble=init_ensemble(batch, e, self.chunk),
+            esm_tokens=tokens,
         )
 
     def reset(self, state: PolicyState, done: jax.Array) -> PolicyState:
         """Forgets the history of environments where ``done`` (B,) is True (episode or sub-task change)."""
         keep = ~done
-        return PolicyState(
-            t=jnp.where(keep, state.t, 0),
-            features=state.features,
-            images=state.images,
-            ensemble=reset_where(state.ensemble, done),
-        )
+        # t = 0 makes the next call overwrite every history buffer with its frame.
+        return state.replace(t=jnp.where(keep, state.t, 0), ensemble=reset_where(state.ensemble, done))
 
     def _resize(self, images: jax.Array) -> jax.Array:
         s = self.model_config.image_size
@@ -234,9 +246,14 @@ class FalconPolicy:
             esm_batch = dict(batch, image_primary=images)
             if self.window > 1:  # the LSTM head conditions its ESM on RGB only (B4)
                 esm_batch = {k: v for k, v in esm_batch.items() if not k.startswith(("depth", "intrinsics", "extrinsics"))}
-            spatial = self.model.apply(variables, esm_batch, method=FALCON.spatial_tokens)["spatial_tokens"]
+            tokens = state.esm_tokens
+            if self.cache_esm_tokens:  # per-frame DINOv2 on the newest frame only, the rest from the cache
+                newest = self.model.apply(variables, image[:, None], method=FALCON.esm_patch_tokens)[:, 0]
+                tokens = self._push_history(tokens, newest, state.t)
+            spatial = self.model.apply(variables, esm_batch, method=FALCON.spatial_tokens,
+                                       dino_tokens=tokens if self.cache_esm_tokens else None)["spatial_tokens"]
         else:
-            images = state.images
+            images, tokens = state.images, state.esm_tokens
         extra = None
         if mc.esm is not None and mc.head.fusion == "vlm_tokens":
             extra = self.model.apply(variables, spatial[:, -1:], method=lambda m, s: m.head.vlm_tokens(s))
@@ -248,7 +265,7 @@ class FalconPolicy:
         vote = (open_prob > 0.5).astype(jnp.float32)
         # Un-normalise with the training statistics; the gripper dim is masked out there.
         chunk = unnormalize_actions(jnp.concatenate([arm, vote], axis=-1), self.statistics)
-        new_state = state.replace(features=features, images=images)
+        new_state = state.replace(features=features, images=images, esm_tokens=tokens)
         return new_state, chunk
 
     def step(self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask):

@@ -69,7 +69,8 @@ class Aggregator(nn.Module):
     @nn.compact
     def __call__(self, images: jax.Array, *, depth_input: Optional[jax.Array] = None,
                  depth_frames: Optional[jax.Array] = None, pose_encoding: Optional[jax.Array] = None,
-                 camera_frames: Optional[jax.Array] = None, keep_layers: Sequence[int] = ()) -> dict:
+                 camera_frames: Optional[jax.Array] = None, keep_layers: Sequence[int] = (),
+                 dino_tokens: Optional[jax.Array] = None, patch_tokens_only: bool = False):
         """Runs the aggregator.
 
         Args:
@@ -79,9 +80,12 @@ class Aggregator(nn.Module):
           pose_encoding: (B, S, 9) normalised GT pose encodings, or None.
           camera_frames: (B, S) bool, frames whose camera token is replaced (with ``pose_encoding``).
           keep_layers: indices of the aggregated layers to return (static).
+          dino_tokens: (B, S, P, C) DINOv2 patch tokens of ``images`` computed earlier (a policy's
+            per-frame cache); the patch embed is skipped and ``images`` only gives the shapes.
+          patch_tokens_only: return the (B, S, P, C) DINOv2 patch tokens and stop there.
 
         Returns:
-          dict layer index → (B, S, T, 2C) float32, T = 1 + R + P.
+          dict layer index → (B, S, T, 2C) float32, T = 1 + R + P (or the patch tokens).
         """
         cfg = self.config
         b, s, h, w, _ = images.shape
@@ -91,8 +95,16 @@ class Aggregator(nn.Module):
         dt = canonical_dtype(cfg.dtype)
         pdt = canonical_dtype(cfg.param_dtype)
 
-        patch_tokens = DinoPatchEmbed(cfg, name="patch_embed")(images.reshape(b * s, h, w, 3))
-        patch_tokens = patch_tokens.reshape(b, s, gh * gw, c)
+        if dino_tokens is None:
+            patch_tokens = DinoPatchEmbed(cfg, name="patch_embed")(images.reshape(b * s, h, w, 3))
+            patch_tokens = patch_tokens.reshape(b, s, gh * gw, c)
+            if patch_tokens_only:
+                return patch_tokens
+        else:
+            if tuple(dino_tokens.shape) != (b, s, gh * gw, c):
+                raise ValueError(f"dino_tokens: expected (B, S, P, C) = {(b, s, gh * gw, c)} for images "
+                                 f"{tuple(images.shape)}, got {tuple(dino_tokens.shape)}")
+            patch_tokens = dino_tokens.astype(jnp.float32)
         self.sow("intermediates", "dino_patch_tokens", patch_tokens)
 
         # Depth conditioning: depth token on depth frames, learned placeholder on every other frame.

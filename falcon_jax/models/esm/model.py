@@ -93,9 +93,14 @@ class EmbodiedSpatialModel(nn.Module):
         if self.config.point_head:
             self.point_head = DPTHead(self.config, output_dim=4, activation="inv_log")
 
+    def patch_tokens(self, images) -> jax.Array:
+        """(B, S, H, W, 3) images (as :meth:`__call__` reads them) → (B, S, P, C) DINOv2 patch
+        tokens: the per-frame part of the ESM, which a policy caches across calls."""
+        return self.aggregator(imagenet_normalize(images), patch_tokens_only=True)
+
     def __call__(self, images, *, depth=None, depth_mask=None, intrinsics=None, extrinsics=None,
                  depth_frames=None, camera_frames=None, heads: Sequence[str] = ("camera", "depth"),
-                 return_layers: bool = False, train: bool = False) -> dict:
+                 return_layers: bool = False, train: bool = False, dino_tokens=None) -> dict:
         """Runs the ESM.
 
         Args:
@@ -109,6 +114,8 @@ class EmbodiedSpatialModel(nn.Module):
           heads: subset of ("camera", "depth", "point"); ``()`` runs (and traces) no head at all.
           return_layers: also return every aggregated layer.
           train: unused (the ESM has no dropout); accepted for a uniform model signature.
+          dino_tokens: optional (B, S, P, C) output of :meth:`patch_tokens` for these images;
+            the DINOv2 patch embed is then skipped (same result).
 
         Returns:
           dict with ``spatial_tokens`` (B, S, P, 2C), ``tokens_last`` (B, S, 5 + P, 2C), ``layers``
@@ -136,11 +143,7 @@ class EmbodiedSpatialModel(nn.Module):
                 intrinsics = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, s, 3, 3))
                 camera_frames = jnp.zeros((b, s), bool)
 
-        if jnp.issubdtype(images.dtype, jnp.integer):
-            images = images.astype(jnp.float32) / 255.0
-        mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
-        std = jnp.asarray(IMAGENET_STD, jnp.float32)
-        images = (images.astype(jnp.float32) - mean) / std
+        images = imagenet_normalize(images)
 
         depth_input = None
         if depth is not None:
@@ -168,7 +171,7 @@ class EmbodiedSpatialModel(nn.Module):
             keep |= set(cfg.dpt_layers)
         layers = self.aggregator(images, depth_input=depth_input, depth_frames=depth_frames,
                                  pose_encoding=pose_encoding, camera_frames=camera_frames,
-                                 keep_layers=tuple(sorted(keep)))
+                                 keep_layers=tuple(sorted(keep)), dino_tokens=dino_tokens)
         tokens_last = layers[cfg.depth - 1]
         out = {
             "spatial_tokens": tokens_last[:, :, cfg.num_special_tokens:],
@@ -193,6 +196,16 @@ class EmbodiedSpatialModel(nn.Module):
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def imagenet_normalize(images: jax.Array) -> jax.Array:
+    """ESM input → DINOv2 input: uint8 read as 0–255 pixels and scaled to [0, 1], floats used as
+    given; then the ImageNet mean / std."""
+    if jnp.issubdtype(images.dtype, jnp.integer):
+        images = images.astype(jnp.float32) / 255.0
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    return (images.astype(jnp.float32) - mean) / std
 
 
 def _init_inputs(config: ESMConfig, num_frames: int, image_hw: Optional[tuple[int, int]]):
