@@ -206,6 +206,8 @@ def test_cached_dino_tokens_give_the_same_spatial_tokens(model):
     np.testing.assert_allclose(np.asarray(got["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match=r"dino_tokens: expected \(B, S, P, C\) = \(2, 3, 6, 32\)"):
         run(variables, images, tokens[:, :, :5])
+    with pytest.raises(ValueError, match=r"images: expected \(B, S, H, W, 3\), got shape \(2, 28, 42, 3\)"):
+        m.apply(variables, images[:, 0], method=m.patch_tokens)
 
 
 def test_init_creates_every_parameter():

@@ -96,6 +96,7 @@ class EmbodiedSpatialModel(nn.Module):
     def patch_tokens(self, images) -> jax.Array:
         """(B, S, H, W, 3) images (as :meth:`__call__` reads them) → (B, S, P, C) DINOv2 patch
         tokens: the per-frame part of the ESM, which a policy caches across calls."""
+        validate_esm_inputs(self.config, images)
         return self.aggregator(imagenet_normalize(images), patch_tokens_only=True)
 
     def __call__(self, images, *, depth=None, depth_mask=None, intrinsics=None, extrinsics=None,
