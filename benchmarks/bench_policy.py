@@ -118,12 +118,12 @@ def observations(mc, batch: int, text_len: int, depth: bool, camera: bool, seed:
 def run_variant(name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int) -> dict:
     kind, batch, depth, camera = VARIANTS[name]
     mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
-    unroll = {"auto": None, "on": True, "off": False}[args.unroll]
-    fuse = {"auto": None, "on": True, "off": False}[args.fuse_qkv]
+    auto_on_off = {"auto": None, "on": True, "off": False}  # None: FalconPolicy's default
     policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
-                          ExecutionConfig(mode="chunk"), text_length=text_len, unroll_scans=unroll,
-                          fuse_qkv=fuse, forward_attention=args.attention == "serve",
-                          cache_esm_tokens={"auto": None, "on": True, "off": False}[args.esm_cache])
+                          ExecutionConfig(mode="chunk"), text_length=text_len,
+                          unroll_scans=auto_on_off[args.unroll], fuse_qkv=auto_on_off[args.fuse_qkv],
+                          forward_attention=args.attention == "serve",
+                          cache_esm_tokens=auto_on_off[args.esm_cache])
     # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
     serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
     if params is not None:

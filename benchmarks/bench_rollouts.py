@@ -50,8 +50,9 @@ STATS = {"action": {"normalization": "bounds_q99", "q01": [-1.0] * 6 + [0.0], "q
 
 
 def build_policy(size: str, resolution: int, seed: int):
-    """(policy, params, text_len, model config) with random weights: the demo model (tiny) or the
-    paper-size ``configs/oxe.py`` model with bf16 inference weights (full)."""
+    """(policy, text_len, model config) with random weights: the demo model (tiny) or the
+    paper-size ``configs/oxe.py`` model with bf16 inference weights (full). The policy holds the
+    weights in its serving layout (``policy.params``)."""
     cfg = common.load_config("demo" if size == "tiny" else "oxe")
     mc = model_config_from(cfg)
     if mc.image_size != resolution:
@@ -72,7 +73,7 @@ def build_policy(size: str, resolution: int, seed: int):
     # (unrolling the full model costs minutes of compile time for nothing here).
     policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len,
                           unroll_scans=False)
-    return policy, params, text_len, mc
+    return policy, text_len, mc
 
 
 class ViewingRandomActor(BaselineActor):
@@ -133,7 +134,7 @@ def main() -> int:
 
     env = make_env(EnvConfig(resolution=resolution))
     if "policy" in runs:
-        policy, params, text_len, mc = build_policy(args.size, resolution, args.seed)
+        policy, text_len, mc = build_policy(args.size, resolution, args.seed)
         steps_per_call, vocab = policy.steps_per_call, mc.vlm.text.vocab_size
         model = dataclasses.asdict(mc.head) | {"image_size": mc.image_size}
     else:  # the simulator alone: the demo model's chunk sets the step count, no model is built
@@ -141,7 +142,6 @@ def main() -> int:
         chunk = model_config_from(cfg).head.chunk
         text_len, vocab, model = int(cfg.data.text_length), 1000, None
         steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(chunk)
-        params = policy = None
     n_instr = len(env.instructions)
     # token ids past the embedding table would embed as NaN
     ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(np.int32)
