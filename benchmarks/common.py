@@ -109,6 +109,8 @@ def environment() -> dict:
         "flax": flax.__version__,
         "python": platform.python_version(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # the dropout masks' generator (JAX_DEFAULT_PRNG_IMPL=rbg changes training step time)
+        "prng_impl": str(jax.config.jax_default_prng_impl),
         "argv": sys.argv[1:],
         **git_commit(),
     }

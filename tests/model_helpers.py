@@ -1,5 +1,7 @@
 """Model configs shared by the model, policy and evaluation tests (no tests here)."""
 
+import jax
+
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.falcon import FalconConfig
 from falcon_jax.models.head import HeadConfig
@@ -23,3 +25,14 @@ def micro_config(*, esm=True, predictor="mlp", fusion="add", depth=False, camera
     return FalconConfig(vlm=vlm, esm=esm_cfg, head=head, use_wrist=wrist, esm_depth=depth, esm_camera=camera)
 
 
+
+
+def init_params(model, batch, seed: int = 0):
+    """``model.init(...)["params"]``, jitted, from an ``rbg`` key.
+
+    Why rbg: XLA's CPU backend compiles every parameter's threefry hash as its own kernel (about
+    50 ms each, 12 s for a micro FALCON's 243 leaves); the RngBitGenerator-based keys halve the
+    compile. Only test initialisation uses them; the library's init and dropout keep threefry.
+    """
+    key = jax.random.key(seed, impl="rbg")
+    return jax.jit(lambda k: model.init({"params": k}, batch))(key)["params"]

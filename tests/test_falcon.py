@@ -15,13 +15,13 @@ import pytest
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
 from falcon_jax.models.losses import action_loss
-from model_helpers import micro_config
+from model_helpers import init_params, micro_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _init(model, batch, seed=0):
-    return jax.jit(lambda r: model.init({"params": r}, batch))(jax.random.PRNGKey(seed))["params"]
+    return init_params(model, batch, seed)
 
 
 def _loss(model, params, batch):

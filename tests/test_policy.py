@@ -10,7 +10,7 @@ from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
 from falcon_jax.policy.executor import ensemble_push, gripper_command, init_ensemble, reset_where
-from model_helpers import micro_config
+from model_helpers import init_params, micro_config
 
 STATS = {"action": {"normalization": "bounds_q99", "q01": [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6, 0.0],
                     "q99": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0], "mask": [True] * 6 + [False]}}
@@ -40,7 +40,7 @@ def _policy(mc, execution, seed=0):
     from falcon_jax.models.example import example_batch
 
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
-    params = jax.jit(lambda r: model.init({"params": r}, batch))(jax.random.PRNGKey(seed))["params"]
+    params = init_params(model, batch, seed)
     tok = WordTokenizer.from_instructions(["pick up the red block", "open the drawer"])
     return FalconPolicy(mc, params, tok, STATS, execution, text_length=16)
 
