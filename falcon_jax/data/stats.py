@@ -240,6 +240,22 @@ def _bounds(block: Mapping[str, Any], mode: str):
     raise ValueError(mode)
 
 
+def _normalization_setup(actions, stats, mask, mode, key):
+    """(array module, statistics block, checked mode, (D,) bool mask) of a (un)normalisation
+    (module and mask None for mode 'none')."""
+    block = _block(stats, key)
+    mode = mode or block.get("normalization", "bounds_q99")
+    if mode not in NORMALIZATIONS:
+        raise DataValidationError(f"normalization {mode!r} unknown; expected {NORMALIZATIONS}")
+    if mode == "none":  # the identity reads no mask
+        return None, block, mode, None
+    dim = actions.shape[-1]
+    m = np.asarray(block.get("mask", [True] * dim) if mask is None else mask, bool)
+    if m.shape != (dim,):
+        raise DataValidationError(f"mask has shape {m.shape}, actions have {dim} dims")
+    return _xp(actions), block, mode, m
+
+
 def normalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | None = None, *,
                       mode: str | None = None, key: str = "action"):
     """Raw actions (…, D) → normalised (see the module docstring). numpy- and jnp-friendly.
@@ -251,17 +267,9 @@ def normalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | 
       mode: ``bounds_q99`` (default, or the block's ``normalization``), ``bounds``, ``normal``,
         ``none``.
     """
-    xp = _xp(actions)
-    block = _block(stats, key)
-    mode = mode or block.get("normalization", "bounds_q99")
-    if mode not in NORMALIZATIONS:
-        raise DataValidationError(f"normalization {mode!r} unknown; expected {NORMALIZATIONS}")
+    xp, block, mode, m = _normalization_setup(actions, stats, mask, mode, key)
     if mode == "none":
         return actions
-    dim = actions.shape[-1]
-    m = np.asarray(block.get("mask", [True] * dim) if mask is None else mask, bool)
-    if m.shape != (dim,):
-        raise DataValidationError(f"mask has shape {m.shape}, actions have {dim} dims")
     x = xp.asarray(actions, xp.float32)
     if mode == "normal":
         mean = np.asarray(block["mean"], np.float32)
@@ -280,17 +288,9 @@ def normalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | 
 def unnormalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | None = None, *,
                         mode: str | None = None, key: str = "action"):
     """Inverse of :func:`normalize_actions` (inside the clipping range)."""
-    xp = _xp(actions)
-    block = _block(stats, key)
-    mode = mode or block.get("normalization", "bounds_q99")
-    if mode not in NORMALIZATIONS:
-        raise DataValidationError(f"normalization {mode!r} unknown; expected {NORMALIZATIONS}")
+    xp, block, mode, m = _normalization_setup(actions, stats, mask, mode, key)
     if mode == "none":
         return actions
-    dim = actions.shape[-1]
-    m = np.asarray(block.get("mask", [True] * dim) if mask is None else mask, bool)
-    if m.shape != (dim,):
-        raise DataValidationError(f"mask has shape {m.shape}, actions have {dim} dims")
     y = xp.asarray(actions, xp.float32)
     if mode == "normal":
         mean = np.asarray(block["mean"], np.float32)
