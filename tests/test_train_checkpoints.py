@@ -3,6 +3,7 @@ params-only loading, restoring onto another mesh."""
 
 import glob
 import json
+import logging
 import os
 import pathlib
 import signal
@@ -206,7 +207,7 @@ def test_run_training_resume_checks_the_stored_config(tmp_path):
     assert "opt_state/0/inner_states/head/inner_state/0/mu/head/kernel (16, 4)" in msg
 
 
-def test_params_only_loading_from_another_stage_and_from_memory(tmp_path):
+def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog):
     source_run = _run(_config(2, save_every=2), tmp_path / "stage1")
     source = jax.device_get(source_run.state.params)
     mesh = T.make_mesh({"fsdp": 4})
@@ -214,9 +215,13 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path):
     fresh = prog.init(jax.random.PRNGKey(7))
     fresh_head = jax.device_get(fresh.params["head"])
     ckpt_dir = str(tmp_path / "stage1" / "checkpoints")
-    params, report = T.load_params(
-        fresh.params, [T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"}, name="stage1")]
-    )
+    with caplog.at_level(logging.WARNING):
+        params, report = T.load_params(
+            fresh.params, [T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"}, name="stage1")]
+        )
+    # a clean read warns about nothing (orbax by default warns on a read-only manager and on an
+    # item directory read without its step's metadata file)
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
     toy.assert_trees_bitwise_equal(params["encoder"], source["encoder"])
     toy.assert_trees_bitwise_equal(params["blocks"], source["blocks"])
     toy.assert_trees_bitwise_equal(params["head"], fresh_head)

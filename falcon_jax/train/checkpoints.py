@@ -23,6 +23,9 @@ import os
 import re
 from typing import Any, Mapping, Optional, Sequence, Union
 
+import contextlib
+import logging
+
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
@@ -32,6 +35,36 @@ from falcon_jax.train import paths as paths_lib
 from falcon_jax.train.step import TrainState
 
 PARAMS, TRAIN_STATE, DATA_STATE, ASSETS = "params", "train_state", "data_state", "assets"
+
+
+class _DropBenignOrbaxWarnings(logging.Filter):
+    """Orbax warns on two reads this module does on purpose: a step's ``params/`` item read on its
+    own has no ``_CHECKPOINT_METADATA`` (that file belongs to the step directory one level up),
+    and a manager opened read-only says so. Neither is a problem worth a user's attention."""
+
+    BENIGN = ("Metadata file does not exist", "Given directory is read only")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not any(b in message for b in self.BENIGN)
+
+
+@contextlib.contextmanager
+def _quiet_orbax():
+    absl_logger = logging.getLogger("absl")  # orbax logs through absl's Python logger
+    quiet = _DropBenignOrbaxWarnings()
+    absl_logger.addFilter(quiet)
+    try:
+        yield
+    finally:
+        absl_logger.removeFilter(quiet)
+
+
+@contextlib.contextmanager
+def _item_checkpointer():
+    """A ``PyTreeCheckpointer`` for one item directory of a step (params-only loading)."""
+    with _quiet_orbax(), ocp.PyTreeCheckpointer() as ckptr:
+        yield ckptr
 
 
 class CheckpointMismatchError(ValueError):
@@ -204,15 +237,21 @@ class Checkpointer:
         # orbax wants absolute paths; remote ones (gs://...) already are.
         self.directory = epath.Path(path if "://" in path else os.path.abspath(path))
         options = ocp.CheckpointManagerOptions(
-            save_interval_steps=1,  # the trainer decides when (should_save); orbax only keeps/deletes
-            max_to_keep=self.config.max_to_keep,
-            keep_period=self.config.keep_period,
+            # the trainer decides when (should_save); orbax only keeps/deletes. A reader keeps,
+            # saves and deletes nothing (orbax would reset these itself, with a warning each).
+            save_interval_steps=0 if read_only else 1,
+            max_to_keep=None if read_only else self.config.max_to_keep,
+            keep_period=None if read_only else self.config.keep_period,
             enable_async_checkpointing=self.config.async_save,
             create=not read_only,
             read_only=read_only,
             cleanup_tmp_directories=not read_only,
         )
-        self._manager = ocp.CheckpointManager(
+        with _quiet_orbax():
+            self._manager = self._open_manager(options)
+
+    def _open_manager(self, options):
+        return ocp.CheckpointManager(
             self.directory,
             options=options,
             item_handlers={
@@ -502,7 +541,7 @@ def load_params(target_params: Any, sources: Sequence[ParamSource]) -> tuple[Any
     for source in sources:
         if source.checkpoint is not None:
             params_dir = _params_directory(source)
-            with ocp.PyTreeCheckpointer() as ckptr:
+            with _item_checkpointer() as ckptr:
                 md = _metadata_tree(ckptr.metadata(params_dir))
             src_shapes = _array_leaves(md)
         else:
@@ -558,7 +597,7 @@ def load_params(target_params: Any, sources: Sequence[ParamSource]) -> tuple[Any
 
 def _read_checkpoint_leaves(params_dir, mapping, target_leaves, target_index) -> dict:
     """Restores only the mapped leaves of an orbax params directory, onto the targets' shardings."""
-    with ocp.PyTreeCheckpointer() as ckptr:
+    with _item_checkpointer() as ckptr:
         md = _metadata_tree(ckptr.metadata(params_dir))
         flat, treedef = jax.tree_util.tree_flatten_with_path(md, is_leaf=lambda x: hasattr(x, "shape"))
         items, restore_args = [], []
