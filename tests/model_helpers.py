@@ -25,8 +25,6 @@ def micro_config(*, esm=True, predictor="mlp", fusion="add", depth=False, camera
     return FalconConfig(vlm=vlm, esm=esm_cfg, head=head, use_wrist=wrist, esm_depth=depth, esm_camera=camera)
 
 
-
-
 def init_params(model, batch, seed: int = 0):
     """``model.init(...)["params"]``, jitted, from an ``rbg`` key.
 

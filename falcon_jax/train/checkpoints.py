@@ -17,14 +17,13 @@ cleaned up by the next manager) and never replaces the last good step.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
 import os
 import re
 from typing import Any, Mapping, Optional, Sequence, Union
-
-import contextlib
-import logging
 
 import jax
 import numpy as np
