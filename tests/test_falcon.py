@@ -20,10 +20,6 @@ from model_helpers import init_params, micro_config
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _init(model, batch, seed=0):
-    return init_params(model, batch, seed)
-
-
 def _loss(model, params, batch):
     out = model.apply({"params": params}, batch)
     mask = batch["action_mask"] & batch["frame_mask"][..., None]
@@ -59,7 +55,7 @@ def test_every_variant_forward_backward(variant):
     model = FALCON(mc)
     batch = example_batch(mc, 2, text_len=8, seed=1)
     batch = {k: jnp.asarray(v) for k, v in batch.items()}
-    params = _init(model, batch)
+    params = init_params(model, batch)
     (loss, out), grads = jax.jit(jax.value_and_grad(lambda p: _loss(model, p, batch), has_aux=True))(params)
     t = mc.window
     assert out["arm"].shape == (2, t, 2, 6) and out["gripper"].shape == (2, t, 2, 1)
@@ -80,8 +76,8 @@ def test_zero_init_adapter_gives_the_2d_actions_and_learns():
     mc3 = micro_config(esm=True)
     mc2 = micro_config(esm=False)
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc3, 3, text_len=8, seed=2).items()}
-    p3 = _init(FALCON(mc3), batch, 0)
-    p2 = _init(FALCON(mc2), batch, 1)
+    p3 = init_params(FALCON(mc3), batch, 0)
+    p2 = init_params(FALCON(mc2), batch, 1)
     shared = dict(p3, vlm=p2["vlm"], action_token=p2["action_token"], head={**p3["head"], **p2["head"]})
     out3 = jax.jit(FALCON(mc3).apply)({"params": shared}, batch)
     out2 = jax.jit(FALCON(mc2).apply)({"params": p2}, batch)
@@ -104,7 +100,7 @@ def test_bad_batches_are_rejected():
     mc = micro_config(wrist=True)
     model = FALCON(mc)
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=8).items()}
-    params = _init(model, batch)
+    params = init_params(model, batch)
     bad = dict(batch, image_primary=jnp.zeros((1, 1, 30, 28, 3), jnp.uint8))
     with pytest.raises(ValueError, match=r"image_primary: expected \(B, T, 28, 28, 3\), got \(1, 1, 30, 28, 3\)"):
         jax.jit(model.apply)({"params": params}, bad)
@@ -148,7 +144,7 @@ def test_unrolled_layer_stacks_compute_the_same_model(highest_precision):
     mc = dataclasses.replace(mc, vlm=dataclasses.replace(mc.vlm, text=dataclasses.replace(mc.vlm.text, layers=3)),
                              esm=dataclasses.replace(mc.esm, depth=3, dino_depth=2))
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 2, text_len=8, seed=4).items()}
-    params = _init(FALCON(mc), batch)
+    params = init_params(FALCON(mc), batch)
     unrolled = serving_config(mc, fuse_qkv=False)
     assert unrolled.vlm.scan_unroll == 3 and unrolled.esm.scan_unroll == 3 and not unrolled.vlm.fused_qkv
     a = jax.jit(FALCON(mc).apply)({"params": params}, batch)

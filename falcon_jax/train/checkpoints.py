@@ -247,19 +247,16 @@ class Checkpointer:
             cleanup_tmp_directories=not read_only,
         )
         with _quiet_orbax():
-            self._manager = self._open_manager(options)
-
-    def _open_manager(self, options):
-        return ocp.CheckpointManager(
-            self.directory,
-            options=options,
-            item_handlers={
-                PARAMS: ocp.StandardCheckpointHandler(),
-                TRAIN_STATE: ocp.StandardCheckpointHandler(),
-                DATA_STATE: DataStateHandler(),
-                ASSETS: ocp.JsonCheckpointHandler(filename="assets.json"),
-            },
-        )
+            self._manager = ocp.CheckpointManager(
+                self.directory,
+                options=options,
+                item_handlers={
+                    PARAMS: ocp.StandardCheckpointHandler(),
+                    TRAIN_STATE: ocp.StandardCheckpointHandler(),
+                    DATA_STATE: DataStateHandler(),
+                    ASSETS: ocp.JsonCheckpointHandler(filename="assets.json"),
+                },
+            )
 
     # -- queries ---------------------------------------------------------------------------
     def latest_step(self) -> Optional[int]:
