@@ -14,8 +14,12 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-config_flags.DEFINE_config_file("config", "configs/demo.py", "ml_collections config file with an 'eval' section")
-flags.DEFINE_string("checkpoint", None, "checkpoint directory (default: <workdir>/<last stage>/checkpoints)")
+config_flags.DEFINE_config_file(
+    "config", "configs/demo.py", "ml_collections config file with an 'eval' section"
+)
+flags.DEFINE_string(
+    "checkpoint", None, "checkpoint directory (default: <workdir>/<last stage>/checkpoints)"
+)
 flags.DEFINE_string("workdir", None, "run directory, used to find the default checkpoint")
 flags.DEFINE_string("out", None, "where results go (default: <checkpoint>/../../eval)")
 FLAGS = flags.FLAGS
@@ -23,7 +27,9 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout
+    )
     logging.getLogger("absl").setLevel(logging.WARNING)
     from falcon_jax.policy.evaluate import evaluate_from_config
 

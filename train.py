@@ -29,15 +29,24 @@ FLAGS = flags.FLAGS
 
 def main(argv):
     del argv
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout)
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout
+    )
     logging.getLogger("absl").setLevel(logging.WARNING)
     from falcon_jax.train.recipe import run_recipe
 
     config = FLAGS.config
-    workdir = FLAGS.workdir or config.get("workdir") or os.path.join("runs", config.get("name", "run"))
+    workdir = (
+        FLAGS.workdir or config.get("workdir") or os.path.join("runs", config.get("name", "run"))
+    )
     stages = [s for s in FLAGS.stages.split(",") if s] or None
-    results = run_recipe(config, workdir, stages=stages, dry_run=FLAGS.dry_run,
-                         allow_config_mismatch=FLAGS.allow_config_mismatch)
+    results = run_recipe(
+        config,
+        workdir,
+        stages=stages,
+        dry_run=FLAGS.dry_run,
+        allow_config_mismatch=FLAGS.allow_config_mismatch,
+    )
     if FLAGS.dry_run:
         for name, res in results.items():
             print(f"\n=== {name} ===\n{res.dry_run_report}")
@@ -46,8 +55,9 @@ def main(argv):
         from falcon_jax.policy.evaluate import evaluate_from_config
 
         final = list(config.run_stages)[-1]
-        evaluate_from_config(config, os.path.join(workdir, final, "checkpoints"),
-                             os.path.join(workdir, "eval"))
+        evaluate_from_config(
+            config, os.path.join(workdir, final, "checkpoints"), os.path.join(workdir, "eval")
+        )
 
 
 if __name__ == "__main__":

@@ -60,27 +60,50 @@ def build_store(root, episodes, steps, hw=(256, 256)):
     rng = np.random.default_rng(0)
     eps = []
     for e in range(episodes):
-        eps.append(StandardEpisode(
-            images={"primary": _frames(rng, steps, hw), "secondary": _frames(rng, steps, hw)},
-            image_formats={"primary": "raw", "secondary": "raw"},
-            action=rng.normal(size=(steps, 7)).astype(np.float32),
-            proprio=rng.normal(size=(steps, 8)).astype(np.float32),
-            language=f"put the object {e % 7} in the bowl"))
+        eps.append(
+            StandardEpisode(
+                images={"primary": _frames(rng, steps, hw), "secondary": _frames(rng, steps, hw)},
+                image_formats={"primary": "raw", "secondary": "raw"},
+                action=rng.normal(size=(steps, 7)).astype(np.float32),
+                proprio=rng.normal(size=(steps, 8)).astype(np.float32),
+                language=f"put the object {e % 7} in the bowl",
+            )
+        )
     sizes = {}
-    for label, enc, size in (("jpeg256", "jpeg", None), ("jpeg224", "jpeg", (224, 224)),
-                             ("raw256", "raw", None)):
-        write_episodes(eps, root, f"bench_{label}", "train", image_encoding=enc,
-                       image_size=size, jpeg_quality=95)
+    for label, enc, size in (
+        ("jpeg256", "jpeg", None),
+        ("jpeg224", "jpeg", (224, 224)),
+        ("raw256", "raw", None),
+    ):
+        write_episodes(
+            eps,
+            root,
+            f"bench_{label}",
+            "train",
+            image_encoding=enc,
+            image_size=size,
+            jpeg_quality=95,
+        )
         path = os.path.join(root, f"bench_{label}", "train", "frames.array_record")
         sizes[label] = os.path.getsize(path) / (episodes * steps)
     return sizes
 
 
 def measure(root, label, window, augment, *, batches, batch_size, workers, threads):
-    cfg = DataConfig(data_dir=root, datasets=[f"bench_{label}"], batch_size=batch_size,
-                     window=window, chunk=5, image_size=(224, 224), val_fraction=0.0,
-                     augment={"enabled": augment}, num_workers=workers, read_threads=threads,
-                     prefetch_batches=max(2, threads), verbose=False)
+    cfg = DataConfig(
+        data_dir=root,
+        datasets=[f"bench_{label}"],
+        batch_size=batch_size,
+        window=window,
+        chunk=5,
+        image_size=(224, 224),
+        val_fraction=0.0,
+        augment={"enabled": augment},
+        num_workers=workers,
+        read_threads=threads,
+        prefetch_batches=max(2, threads),
+        verbose=False,
+    )
     it, _ = make_dataset(cfg, _Tokenizer(), seed=0)
     # warm-up: worker start-up and the prefetch buffer fill would inflate short runs
     for _ in range(cfg.prefetch_batches + max(workers, 1) * cfg.worker_buffer_size + 1):
@@ -105,9 +128,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     episodes, steps = (4, 20) if args.quick else (24, 40)
     batch_size = 4 if args.quick else 16
-    results = {"cores": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)),
-               "workers": args.workers, "threads": args.threads, "batch_size": batch_size,
-               "image_size": 224, "rows": []}
+    results = {
+        "cores": os.cpu_count(),
+        "affinity": len(os.sched_getaffinity(0)),
+        "workers": args.workers,
+        "threads": args.threads,
+        "batch_size": batch_size,
+        "image_size": 224,
+        "rows": [],
+    }
     with tempfile.TemporaryDirectory() as root:
         t0 = time.perf_counter()
         sizes = build_store(root, episodes, steps)
@@ -118,24 +147,43 @@ def main(argv=None):
                 for augment in (False, True):
                     if args.quick and (label == "raw256" or (window == 16 and augment)):
                         continue
-                    n_batches = (3 if args.quick else (60 if window == 1 else 8))
-                    sps, per_cpu = measure(root, label, window, augment, batches=n_batches,
-                                           batch_size=batch_size, workers=args.workers,
-                                           threads=args.threads)
-                    results["rows"].append({"store": label, "window": window,
-                                            "augment": augment, "samples_per_s": sps,
-                                            "frames_per_s": sps * window,
-                                            "samples_per_cpu_s": per_cpu})
+                    n_batches = 3 if args.quick else (60 if window == 1 else 8)
+                    sps, per_cpu = measure(
+                        root,
+                        label,
+                        window,
+                        augment,
+                        batches=n_batches,
+                        batch_size=batch_size,
+                        workers=args.workers,
+                        threads=args.threads,
+                    )
+                    results["rows"].append(
+                        {
+                            "store": label,
+                            "window": window,
+                            "augment": augment,
+                            "samples_per_s": sps,
+                            "frames_per_s": sps * window,
+                            "samples_per_cpu_s": per_cpu,
+                        }
+                    )
     results["loadavg_1min"] = os.getloadavg()[0]
-    print(f"data pipeline throughput — {results['affinity']} usable cores, workers="
-          f"{args.workers}, threads={args.threads}, batch {batch_size}, 224², primary view, "
-          f"load average {results['loadavg_1min']:.1f}")
-    print(f"{'store':<9} {'window':>6} {'augment':>8} {'samples/s':>10} {'frames/s':>9} "
-          f"{'samples/CPU-s':>14}")
+    print(
+        f"data pipeline throughput — {results['affinity']} usable cores, workers="
+        f"{args.workers}, threads={args.threads}, batch {batch_size}, 224², primary view, "
+        f"load average {results['loadavg_1min']:.1f}"
+    )
+    print(
+        f"{'store':<9} {'window':>6} {'augment':>8} {'samples/s':>10} {'frames/s':>9} "
+        f"{'samples/CPU-s':>14}"
+    )
     for r in results["rows"]:
-        print(f"{r['store']:<9} {r['window']:>6} {str(r['augment']):>8} "
-              f"{r['samples_per_s']:>10.1f} {r['frames_per_s']:>9.1f} "
-              f"{r['samples_per_cpu_s']:>14.1f}")
+        print(
+            f"{r['store']:<9} {r['window']:>6} {str(r['augment']):>8} "
+            f"{r['samples_per_s']:>10.1f} {r['frames_per_s']:>9.1f} "
+            f"{r['samples_per_cpu_s']:>14.1f}"
+        )
     print("bytes/frame (2 views):", {k: int(v) for k, v in sizes.items()})
     print(json.dumps(results))
     if args.json:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from falcon_jax.convert.esm import convert_esm_state_dict, random_official_esm_state_dict
-from falcon_jax.models.esm import ESMConfig, EmbodiedSpatialModel, esm_param_counts
+from falcon_jax.models.esm import EmbodiedSpatialModel, ESMConfig, esm_param_counts
 from falcon_jax.models.esm_losses import esm_loss
 
 
@@ -28,7 +28,9 @@ def main():
     ap.add_argument("--size", choices=("tiny", "full"), default="tiny")
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--frames", type=int, default=2)
-    ap.add_argument("--image", type=int, default=None, help="square image side (default 224 full, 56 tiny)")
+    ap.add_argument(
+        "--image", type=int, default=None, help="square image side (default 224 full, 56 tiny)"
+    )
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--heads", choices=("none", "camera", "all"), default="none")
     ap.add_argument("--train", action="store_true")
@@ -49,13 +51,27 @@ def main():
     if args.train:
         depth = jnp.asarray(rng.uniform(0.5, 3, (b, s, side, side)), jnp.float32)
         mask = jnp.ones((b, s, side, side), bool)
-        ext = jnp.tile(jnp.eye(3, 4), (b, s, 1, 1)).at[:, :, 0, 3].set(jnp.arange(s, dtype=jnp.float32))
-        intr = jnp.tile(jnp.array([[side, 0, side / 2], [0, side, side / 2], [0, 0, 1.0]]), (b, s, 1, 1))
+        ext = (
+            jnp.tile(jnp.eye(3, 4), (b, s, 1, 1))
+            .at[:, :, 0, 3]
+            .set(jnp.arange(s, dtype=jnp.float32))
+        )
+        intr = jnp.tile(
+            jnp.array([[side, 0, side / 2], [0, side, side / 2], [0, 0, 1.0]]), (b, s, 1, 1)
+        )
         batch = dict(depth=depth, point_mask=mask, extrinsics=ext, intrinsics=intr)
 
         def loss(p):
-            out = model.apply({"params": p}, images, depth=depth, depth_mask=mask, extrinsics=ext, intrinsics=intr,
-                              heads=("camera", "depth", "point"), train=True)
+            out = model.apply(
+                {"params": p},
+                images,
+                depth=depth,
+                depth_mask=mask,
+                extrinsics=ext,
+                intrinsics=intr,
+                heads=("camera", "depth", "point"),
+                train=True,
+            )
             return esm_loss(out, batch)["objective"]
 
         step = jax.jit(jax.value_and_grad(loss))
@@ -73,9 +89,13 @@ def main():
         jax.block_until_ready(run())
         times.append(time.perf_counter() - t0)
     counts = esm_param_counts(cfg)
-    print(f"device={jax.devices()[0].device_kind} size={args.size} params={counts['total']:,} B={b} S={s} "
-          f"image={side} dtype={args.dtype} heads={args.heads} train={args.train}")
-    print(f"first call (compile + run) {compile_s:.2f} s; median step {1e3 * float(np.median(times)):.2f} ms")
+    print(
+        f"device={jax.devices()[0].device_kind} size={args.size} params={counts['total']:,} B={b} S={s} "
+        f"image={side} dtype={args.dtype} heads={args.heads} train={args.train}"
+    )
+    print(
+        f"first call (compile + run) {compile_s:.2f} s; median step {1e3 * float(np.median(times)):.2f} ms"
+    )
 
 
 if __name__ == "__main__":

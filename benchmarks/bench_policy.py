@@ -54,8 +54,14 @@ from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 
 NAME = "policy"
 # Normalisation statistics of a 7-D action space (values only matter for un-normalisation).
-STATS = {"action": {"normalization": "bounds_q99", "q01": [-0.05] * 3 + [-0.25] * 3 + [0.0],
-                    "q99": [0.05] * 3 + [0.25] * 3 + [1.0], "mask": [True] * 6 + [False]}}
+STATS = {
+    "action": {
+        "normalization": "bounds_q99",
+        "q01": [-0.05] * 3 + [-0.25] * 3 + [0.0],
+        "q99": [0.05] * 3 + [0.25] * 3 + [1.0],
+        "mask": [True] * 6 + [False],
+    }
+}
 ESM_UNUSED_HEADS = ("camera_head", "depth_head", "point_head")
 # name -> (model, batch, depth, camera)
 VARIANTS = {
@@ -65,25 +71,37 @@ VARIANTS = {
     "fc_rgb_b8": ("fc", 8, False, False),
     "fc_rgb_b64": ("fc", 64, False, False),
 }
-OBS_KEYS = {"image_primary": "image", "image_wrist": "wrist_image", "depth_primary": "depth",
-            "depth_mask_primary": "depth_mask", "intrinsics_primary": "intrinsics",
-            "extrinsics_primary": "extrinsics"}
+OBS_KEYS = {
+    "image_primary": "image",
+    "image_wrist": "wrist_image",
+    "depth_primary": "depth",
+    "depth_mask_primary": "depth_mask",
+    "intrinsics_primary": "intrinsics",
+    "extrinsics_primary": "extrinsics",
+}
 
 
 def model_configs(size: str) -> dict:
     """{'fc', 'lstm'} FalconConfigs: configs/oxe.py and configs/calvin.py at full size; at tiny
     size configs/tiny.py and its LSTM / wrist counterpart (history 4)."""
     if size == "full":
-        return {"fc": model_config_from(common.load_config("oxe")),
-                "lstm": model_config_from(common.load_config("calvin"))}
+        return {
+            "fc": model_config_from(common.load_config("oxe")),
+            "lstm": model_config_from(common.load_config("calvin")),
+        }
     fc = model_config_from(common.load_config("tiny"))
-    lstm = dataclasses.replace(fc, use_wrist=True,
-                               head=dataclasses.replace(fc.head, predictor="lstm", window=4, chunk=4))
+    lstm = dataclasses.replace(
+        fc, use_wrist=True, head=dataclasses.replace(fc.head, predictor="lstm", window=4, chunk=4)
+    )
     return {"fc": fc, "lstm": lstm}
 
 
 def text_length(size: str) -> int:
-    return int((common.load_config("oxe") if size == "full" else common.load_config("tiny")).data.text_length)
+    return int(
+        (
+            common.load_config("oxe") if size == "full" else common.load_config("tiny")
+        ).data.text_length
+    )
 
 
 def prune_inference_params(params: dict) -> dict:
@@ -102,28 +120,43 @@ def inference_param_shapes(mc, text_len: int, dtype):
 
     def init(rng):
         batch = {k: jnp.zeros(s.shape, s.dtype) for k, s in spec.items()}
-        params = prune_inference_params(model.init({"params": rng, "dropout": rng}, batch)["params"])
-        return jax.tree.map(lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p, params)
+        params = prune_inference_params(
+            model.init({"params": rng, "dropout": rng}, batch)["params"]
+        )
+        return jax.tree.map(
+            lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p, params
+        )
 
     return jax.eval_shape(init, jax.random.key(0))
 
 
 def observations(mc, batch: int, text_len: int, depth: bool, camera: bool, seed: int):
     """(obs dict of numpy arrays with the simulator's keys, text_ids, text_mask)."""
-    ex = example_batch(mc, batch, seed=seed, window=1, text_len=text_len, depth=depth, camera=camera)
+    ex = example_batch(
+        mc, batch, seed=seed, window=1, text_len=text_len, depth=depth, camera=camera
+    )
     obs = {OBS_KEYS[k]: v[:, 0] for k, v in ex.items() if k in OBS_KEYS}
     return obs, ex["text_ids"], ex["text_mask"]
 
 
-def run_variant(name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int) -> dict:
+def run_variant(
+    name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int
+) -> dict:
     kind, batch, depth, camera = VARIANTS[name]
     mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
     auto_on_off = {"auto": None, "on": True, "off": False}  # None: FalconPolicy's default
-    policy = FalconPolicy(mc, params if params is not None else abstract_params, None, STATS,
-                          ExecutionConfig(mode="chunk"), text_length=text_len,
-                          unroll_scans=auto_on_off[args.unroll], fuse_qkv=auto_on_off[args.fuse_qkv],
-                          forward_attention=args.attention == "serve",
-                          cache_esm_tokens=auto_on_off[args.esm_cache])
+    policy = FalconPolicy(
+        mc,
+        params if params is not None else abstract_params,
+        None,
+        STATS,
+        ExecutionConfig(mode="chunk"),
+        text_length=text_len,
+        unroll_scans=auto_on_off[args.unroll],
+        fuse_qkv=auto_on_off[args.fuse_qkv],
+        forward_attention=args.attention == "serve",
+        cache_esm_tokens=auto_on_off[args.esm_cache],
+    )
     # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
     serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
     if params is not None:
@@ -131,18 +164,34 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     obs_np, ids_np, mask_np = observations(mc, batch, text_len, depth, camera, args.seed)
     state0 = policy.init_state(batch)
     result: dict = {
-        "model": kind, "batch": batch, "depth": depth, "camera": camera, "window": mc.window,
-        "chunk": mc.head.chunk, "views": 2 if mc.use_wrist else 1, "image_size": mc.image_size,
-        "text_length": text_len, "dtype": args.dtype,
+        "model": kind,
+        "batch": batch,
+        "depth": depth,
+        "camera": camera,
+        "window": mc.window,
+        "chunk": mc.head.chunk,
+        "views": 2 if mc.use_wrist else 1,
+        "image_size": mc.image_size,
+        "text_length": text_len,
+        "dtype": args.dtype,
         "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
-        "fused_qkv": policy.model_config.vlm.fused_qkv, "attention_impl": policy.model_config.vlm.attention_impl,
+        "fused_qkv": policy.model_config.vlm.fused_qkv,
+        "attention_impl": policy.model_config.vlm.attention_impl,
         "esm_token_cache": policy.cache_esm_tokens,
     }
 
     # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
-    costs = common.falcon_forward_cost(mc, batch=batch, window=mc.window, text_len=text_len, vlm_frames=1,
-                                       dino_frames=1 if policy.cache_esm_tokens else None,
-                                       depth=depth, camera=camera, abstract_params=abstract_params)
+    costs = common.falcon_forward_cost(
+        mc,
+        batch=batch,
+        window=mc.window,
+        text_len=text_len,
+        vlm_frames=1,
+        dino_frames=1 if policy.cache_esm_tokens else None,
+        depth=depth,
+        camera=camera,
+        abstract_params=abstract_params,
+    )
     bpp = jnp.dtype(args.dtype).itemsize
     result["analytic"] = common.roofline(costs, bytes_per_param=bpp)
 
@@ -154,21 +203,35 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     expect = (batch, policy.steps_per_call, 7)
     if tuple(out_shape[1].shape) != expect:
         raise BenchmarkError(f"{name}: actions have shape {out_shape[1].shape}, expected {expect}")
-    heads_traced = sorted({m for m in audit["modules"] if any(f"esm/{h}" in m for h in ESM_UNUSED_HEADS)})
+    heads_traced = sorted(
+        {m for m in audit["modules"] if any(f"esm/{h}" in m for h in ESM_UNUSED_HEADS)}
+    )
     if heads_traced:
-        raise BenchmarkError(f"{name}: the policy path traces ESM heads it never uses: {heads_traced}")
+        raise BenchmarkError(
+            f"{name}: the policy path traces ESM heads it never uses: {heads_traced}"
+        )
     callbacks = common.jaxpr_callbacks(jaxpr)
     if callbacks:
         raise BenchmarkError(f"{name}: host callbacks inside the jitted step: {callbacks}")
-    images_per_call = sum(m["args"][0][0] for m in audit["methods"] if m["method"] == "encode_images")
+    images_per_call = sum(
+        m["args"][0][0] for m in audit["methods"] if m["method"] == "encode_images"
+    )
     if images_per_call != batch * result["views"]:
-        raise BenchmarkError(f"{name}: the VLM encodes {images_per_call} images per call, expected "
-                             f"{batch * result['views']} (newest frame only, history features cached)")
-    result["checks"] = {"esm_heads_traced": heads_traced, "host_callbacks": callbacks,
-                        "vlm_images_per_call": images_per_call}
+        raise BenchmarkError(
+            f"{name}: the VLM encodes {images_per_call} images per call, expected "
+            f"{batch * result['views']} (newest frame only, history features cached)"
+        )
+    result["checks"] = {
+        "esm_heads_traced": heads_traced,
+        "host_callbacks": callbacks,
+        "vlm_images_per_call": images_per_call,
+    }
     result["attention"] = common.summarize_attention(audit, simulated=simulate)
-    result["attention_audit"] = "simulated GPU trace on a CPU host (static cuDNN checks)" if simulate else \
-        f"traced on {jax.default_backend()}"
+    result["attention_audit"] = (
+        "simulated GPU trace on a CPU host (static cuDNN checks)"
+        if simulate
+        else f"traced on {jax.default_backend()}"
+    )
     result["params"] = common.tree_count(abstract_params)
     result["param_bytes"] = common.tree_bytes(abstract_params)
     if params is None:  # dry run
@@ -189,8 +252,13 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
             # jit drops arguments the step never reads (e.g. the depth / pose embeddings of an RGB
             # call) from its plan, but the whole inference tree stays resident on the device.
             inputs = common.tree_bytes((state, obs, ids, mask))
-            result["resident_bytes"] = (result["param_bytes"] + inputs + plan["temp_bytes"]
-                                        + plan["output_bytes"] - plan["alias_bytes"])
+            result["resident_bytes"] = (
+                result["param_bytes"]
+                + inputs
+                + plan["temp_bytes"]
+                + plan["output_bytes"]
+                - plan["alias_bytes"]
+            )
         result["cudnn_fmha_custom_calls"] = common.count_cudnn_attention(compiled)
 
         def call(carry):
@@ -206,11 +274,14 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
             st, act = compiled(params, st, obs_np, ids_np, mask_np)
             return st, np.asarray(act)
 
-        (state, actions_np), times_e2e = common.time_calls(call_e2e, (state, None), iters=iters, warmup=1)
+        (state, actions_np), times_e2e = common.time_calls(
+            call_e2e, (state, None), iters=iters, warmup=1
+        )
         common.check_finite(f"{name} actions (end to end)", actions_np)
         if args.profile:
             (state, _), result["profile"] = profiling.profile_calls(
-                call, (state, None), args.profile, os.path.join(args.profile_dir, name))
+                call, (state, None), args.profile, os.path.join(args.profile_dir, name)
+            )
     result["latency"] = lat
     result["latency_end_to_end"] = common.summarize(times_e2e)
     result["hz"] = 1e3 / lat["median_ms"]
@@ -220,20 +291,38 @@ def run_variant(name: str, mc, params, abstract_params, args, text_len: int, ite
     result["device_memory"] = common.device_memory(device)
     if name in args.breakdown:
         # The parts run uncached (the ESM part computes DINOv2 on every frame of the window).
-        uncached = common.roofline(common.falcon_forward_cost(
-            mc, batch=batch, window=mc.window, text_len=text_len, vlm_frames=1, depth=depth, camera=camera,
-            abstract_params=abstract_params), bytes_per_param=bpp)
-        result["breakdown"] = breakdown(policy, mc, params, obs_np, ids_np, mask_np, uncached, iters, warmup)
+        uncached = common.roofline(
+            common.falcon_forward_cost(
+                mc,
+                batch=batch,
+                window=mc.window,
+                text_len=text_len,
+                vlm_frames=1,
+                depth=depth,
+                camera=camera,
+                abstract_params=abstract_params,
+            ),
+            bytes_per_param=bpp,
+        )
+        result["breakdown"] = breakdown(
+            policy, mc, params, obs_np, ids_np, mask_np, uncached, iters, warmup
+        )
     del state, actions
     return result
 
 
 # Components of the breakdown and the analytic components they cover.
-BREAKDOWN = {"vlm": ("clip_vision", "connector", "text_decoder"), "esm": ("dino", "aggregator"),
-             "dino": ("dino",), "head": ("adapter", "predictor")}
+BREAKDOWN = {
+    "vlm": ("clip_vision", "connector", "text_decoder"),
+    "esm": ("dino", "aggregator"),
+    "dino": ("dino",),
+    "head": ("adapter", "predictor"),
+}
 
 
-def breakdown(policy, mc, params, obs_np, ids_np, mask_np, analytic: dict, iters: int, warmup: int) -> dict:
+def breakdown(
+    policy, mc, params, obs_np, ids_np, mask_np, analytic: dict, iters: int, warmup: int
+) -> dict:
     """Times the policy's parts separately (each its own jitted call, on device inputs):
 
     ``vlm`` (CLIP + connector + text decoder on the newest frame), ``esm`` (spatial tokens of the
@@ -251,34 +340,56 @@ def breakdown(policy, mc, params, obs_np, ids_np, mask_np, analytic: dict, iters
     if mc.use_wrist:
         frame["image_wrist"] = obs_np["wrist_image"][:, None]
     window = {"image_primary": np.repeat(obs_np["image"][:, None], s, axis=1)}
-    if s == 1:  # the FC path conditions the ESM on depth / pose when configured (the LSTM path never)
-        for key, ours in (("depth", "depth_primary"), ("depth_mask", "depth_mask_primary"),
-                          ("intrinsics", "intrinsics_primary"), ("extrinsics", "extrinsics_primary")):
+    if (
+        s == 1
+    ):  # the FC path conditions the ESM on depth / pose when configured (the LSTM path never)
+        for key, ours in (
+            ("depth", "depth_primary"),
+            ("depth_mask", "depth_mask_primary"),
+            ("intrinsics", "intrinsics_primary"),
+            ("extrinsics", "extrinsics_primary"),
+        ):
             if key in obs_np:
                 window[ours] = obs_np[key][:, None]
     fns = {
         "vlm": (lambda p, x: model.apply({"params": p}, x, method=FALCON.action_features), frame),
-        "esm": (lambda p, x: model.apply({"params": p}, x, method=FALCON.spatial_tokens)["spatial_tokens"], window),
+        "esm": (
+            lambda p, x: model.apply({"params": p}, x, method=FALCON.spatial_tokens)[
+                "spatial_tokens"
+            ],
+            window,
+        ),
     }
     out: dict = {}
     if mc.esm is not None:
         dino = DinoPatchEmbed(mc.esm)
         size = mc.image_size
         images = np.random.default_rng(0).normal(size=(b * s, size, size, 3)).astype(np.float32)
-        fns["dino"] = (lambda p, x: dino.apply({"params": p["esm"]["aggregator"]["patch_embed"]}, x), images)
+        fns["dino"] = (
+            lambda p, x: dino.apply({"params": p["esm"]["aggregator"]["patch_embed"]}, x),
+            images,
+        )
     else:
         del fns["esm"]
     results = {}
     for name, (fn, x) in fns.items():
         jitted = jax.jit(fn)
         x = jax.device_put(x, device)
-        _, times = common.time_calls(lambda c: jitted(params, x), None, iters=iters, warmup=max(warmup, 1))
+        _, times = common.time_calls(
+            lambda c: jitted(params, x), None, iters=iters, warmup=max(warmup, 1)
+        )
         results[name] = jitted(params, x)
         out[name] = {"median_ms": common.summarize(times)["median_ms"]}
     feat = jnp.zeros((b, s, mc.vlm.embed_dim), jnp.float32)
     spatial = results.get("esm")
-    head = jax.jit(lambda p, f, sp: model.apply({"params": p}, f, sp, method=lambda m, f_, s_: m.head(f_, s_))["arm"])
-    _, times = common.time_calls(lambda c: head(params, feat, spatial), None, iters=iters, warmup=max(warmup, 1))
+    head = jax.jit(
+        lambda p, f, sp: model.apply({"params": p}, f, sp, method=lambda m, f_, s_: m.head(f_, s_))[
+            "arm"
+        ]
+    )
+    _, times = common.time_calls(
+        lambda c: head(params, feat, spatial), None, iters=iters, warmup=max(warmup, 1)
+    )
     out["head"] = {"median_ms": common.summarize(times)["median_ms"]}
     for name, entry in out.items():
         comps = analytic["components"]
@@ -296,32 +407,66 @@ def print_report(payload: dict) -> None:
         a = r["analytic"]
         lat = r.get("latency", {})
         dev = r.get("device_memory") or {}
-        rows.append({
-            "name": name, "batch": r["batch"], "gflop": a["flops"] / 1e9, "wgb": a["weight_bytes"] / 1e9,
-            "floor": a["floor_ms"], "med": lat.get("median_ms"), "p90": lat.get("p90_ms"),
-            "e2e": (r.get("latency_end_to_end") or {}).get("median_ms"), "hz": r.get("hz"),
-            "sps": r.get("samples_per_s"), "ratio": r.get("ratio_to_floor"),
-            "mem": common.gb(r.get("resident_bytes")), "peak": common.gb(dev.get("peak_bytes_in_use")),
-        })
-    print(f"\nFALCON policy step ({payload['size']}, {payload['env']['device_kind']}, "
-          f"{payload['variants'][next(iter(payload['variants']))]['dtype']})")
-    print(common.format_table(rows, [
-        ("name", "variant", ""), ("batch", "B", "d"), ("gflop", "GFLOP", ".4g"), ("wgb", "weights GB", ".3g"),
-        ("floor", "floor ms", ".3g"), ("med", "median ms", ".3f"), ("p90", "p90 ms", ".3f"),
-        ("e2e", "e2e ms", ".3f"), ("hz", "Hz", ".1f"), ("sps", "samples/s", ".1f"), ("ratio", "x floor", ".2f"),
-        ("mem", "memory GB", ".3g"), ("peak", "peak GB", ".3g"),
-    ]))
+        rows.append(
+            {
+                "name": name,
+                "batch": r["batch"],
+                "gflop": a["flops"] / 1e9,
+                "wgb": a["weight_bytes"] / 1e9,
+                "floor": a["floor_ms"],
+                "med": lat.get("median_ms"),
+                "p90": lat.get("p90_ms"),
+                "e2e": (r.get("latency_end_to_end") or {}).get("median_ms"),
+                "hz": r.get("hz"),
+                "sps": r.get("samples_per_s"),
+                "ratio": r.get("ratio_to_floor"),
+                "mem": common.gb(r.get("resident_bytes")),
+                "peak": common.gb(dev.get("peak_bytes_in_use")),
+            }
+        )
+    print(
+        f"\nFALCON policy step ({payload['size']}, {payload['env']['device_kind']}, "
+        f"{payload['variants'][next(iter(payload['variants']))]['dtype']})"
+    )
+    print(
+        common.format_table(
+            rows,
+            [
+                ("name", "variant", ""),
+                ("batch", "B", "d"),
+                ("gflop", "GFLOP", ".4g"),
+                ("wgb", "weights GB", ".3g"),
+                ("floor", "floor ms", ".3g"),
+                ("med", "median ms", ".3f"),
+                ("p90", "p90 ms", ".3f"),
+                ("e2e", "e2e ms", ".3f"),
+                ("hz", "Hz", ".1f"),
+                ("sps", "samples/s", ".1f"),
+                ("ratio", "x floor", ".2f"),
+                ("mem", "memory GB", ".3g"),
+                ("peak", "peak GB", ".3g"),
+            ],
+        )
+    )
     a = payload["assumptions"]
-    print(f"floor: per component max(FLOPs / {a['flops_per_s'] / 1e12:.0f} TFLOP/s, weight bytes / "
-          f"{a['bytes_per_s'] / 1e12:.1f} TB/s), summed; activations ignored")
+    print(
+        f"floor: per component max(FLOPs / {a['flops_per_s'] / 1e12:.0f} TFLOP/s, weight bytes / "
+        f"{a['bytes_per_s'] / 1e12:.1f} TB/s), summed; activations ignored"
+    )
     for name, r in payload["variants"].items():
         if "breakdown" in r:
             bd = r["breakdown"]
-            parts = ", ".join(f"{k} {v['median_ms']:.3f} ms (floor {v['floor_ms']:.3f})"
-                              for k, v in bd.items() if isinstance(v, dict))
-            print(f"breakdown [{name}]: {parts}; caching DINO tokens saves "
-                  f"~{bd['dino_cache_saving_ms']:.3f} ms per call" if bd.get("dino_cache_saving_ms")
-                  else f"breakdown [{name}]: {parts}")
+            parts = ", ".join(
+                f"{k} {v['median_ms']:.3f} ms (floor {v['floor_ms']:.3f})"
+                for k, v in bd.items()
+                if isinstance(v, dict)
+            )
+            print(
+                f"breakdown [{name}]: {parts}; caching DINO tokens saves "
+                f"~{bd['dino_cache_saving_ms']:.3f} ms per call"
+                if bd.get("dino_cache_saving_ms")
+                else f"breakdown [{name}]: {parts}"
+            )
     for name, r in payload["variants"].items():
         if r.get("profile"):
             print(profiling.format_profile(name, r["profile"]))
@@ -329,7 +474,9 @@ def print_report(payload: dict) -> None:
     print(f"\nattention backends ({first['attention_audit']}):")
     groups: dict = {}
     for name, r in payload["variants"].items():  # variants differing only in shapes share a table
-        key = json.dumps([(a["module"], a["backend"], a.get("why_not_cudnn")) for a in r["attention"]])
+        key = json.dumps(
+            [(a["module"], a["backend"], a.get("why_not_cudnn")) for a in r["attention"]]
+        )
         groups.setdefault(key, []).append(name)
     for names in groups.values():
         print(f"[{', '.join(names)}]")
@@ -341,21 +488,47 @@ def main() -> int:
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
     p.add_argument("--dtype", default="bfloat16", help="storage dtype of the inference weights")
     p.add_argument("--isolate", action="store_true", help="run each variant in its own process")
-    p.add_argument("--breakdown", default="", help="comma list of variants whose parts (VLM, ESM, DINO, head) "
-                   "are also timed separately")
-    p.add_argument("--unroll", choices=("auto", "on", "off"), default="auto",
-                   help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)")
-    p.add_argument("--fuse_qkv", choices=("auto", "on", "off"), default="auto",
-                   help="Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)")
-    p.add_argument("--attention", choices=("serve", "auto"), default="serve",
-                   help="serve: forward-only cuDNN attention, odd lengths unpadded (FalconPolicy's default); "
-                        "auto: the training form (odd lengths padded to even)")
-    p.add_argument("--esm_cache", choices=("auto", "on", "off"), default="auto",
-                   help="cache the ESM's per-frame DINOv2 tokens across calls (auto: when the window > 1, "
-                        "as FalconPolicy does)")
-    p.add_argument("--profile", type=int, default=0, metavar="N",
-                   help="also trace N calls per variant with jax.profiler and summarise the device timeline")
-    p.add_argument("--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces"))
+    p.add_argument(
+        "--breakdown",
+        default="",
+        help="comma list of variants whose parts (VLM, ESM, DINO, head) are also timed separately",
+    )
+    p.add_argument(
+        "--unroll",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)",
+    )
+    p.add_argument(
+        "--fuse_qkv",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)",
+    )
+    p.add_argument(
+        "--attention",
+        choices=("serve", "auto"),
+        default="serve",
+        help="serve: forward-only cuDNN attention, odd lengths unpadded (FalconPolicy's default); "
+        "auto: the training form (odd lengths padded to even)",
+    )
+    p.add_argument(
+        "--esm_cache",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="cache the ESM's per-frame DINOv2 tokens across calls (auto: when the window > 1, "
+        "as FalconPolicy does)",
+    )
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also trace N calls per variant with jax.profiler and summarise the device timeline",
+    )
+    p.add_argument(
+        "--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces")
+    )
     p.add_argument("--only", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     names = [v for v in (args.only or args.variants).split(",") if v]
@@ -364,16 +537,25 @@ def main() -> int:
     if unknown:
         raise SystemExit(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
     if args.isolate and not args.only:
-        return common.isolated_main(os.path.abspath(__file__), names, args.out, "variants", print_report)
+        return common.isolated_main(
+            os.path.abspath(__file__), names, args.out, "variants", print_report
+        )
 
     iters, warmup = common.iteration_counts(args, full=(50, 5), tiny=(20, 2))
     text_len = text_length(args.size)
     configs = model_configs(args.size)
     dtype = jnp.dtype(args.dtype)
-    payload = {"benchmark": NAME, "size": args.size, "quick": args.quick, "dry_run": args.dry_run,
-               "iters": iters, "warmup": warmup, "env": common.environment(),
-               "assumptions": {"flops_per_s": common.FLOOR_FLOPS, "bytes_per_s": common.FLOOR_BANDWIDTH},
-               "variants": {}}
+    payload = {
+        "benchmark": NAME,
+        "size": args.size,
+        "quick": args.quick,
+        "dry_run": args.dry_run,
+        "iters": iters,
+        "warmup": warmup,
+        "env": common.environment(),
+        "assumptions": {"flops_per_s": common.FLOOR_FLOPS, "bytes_per_s": common.FLOOR_BANDWIDTH},
+        "variants": {},
+    }
     # Variants sharing a model share its parameters; models are built one at a time.
     for kind in ("fc", "lstm"):
         todo = [n for n in names if VARIANTS[n][0] == kind]
@@ -385,7 +567,9 @@ def main() -> int:
         if not args.dry_run:
             t0 = time.perf_counter()
             device = jax.local_devices()[0]
-            params = common.random_params_on_device(abstract, jax.sharding.SingleDeviceSharding(device), args.seed)
+            params = common.random_params_on_device(
+                abstract, jax.sharding.SingleDeviceSharding(device), args.seed
+            )
             jax.block_until_ready(params)
             init_s = time.perf_counter() - t0
         for name in todo:

@@ -45,8 +45,14 @@ from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 from falcon_jax.policy.evaluate import BaselineActor, PolicyActor, make_episode_rollout  # noqa: E402
 
 NAME = "rollouts"
-STATS = {"action": {"normalization": "bounds_q99", "q01": [-1.0] * 6 + [0.0], "q99": [1.0] * 6 + [1.0],
-                    "mask": [True] * 6 + [False]}}
+STATS = {
+    "action": {
+        "normalization": "bounds_q99",
+        "q01": [-1.0] * 6 + [0.0],
+        "q99": [1.0] * 6 + [1.0],
+        "mask": [True] * 6 + [False],
+    }
+}
 
 
 def build_policy(size: str, resolution: int, seed: int):
@@ -56,23 +62,35 @@ def build_policy(size: str, resolution: int, seed: int):
     cfg = common.load_config("demo" if size == "tiny" else "oxe")
     mc = model_config_from(cfg)
     if mc.image_size != resolution:
-        raise BenchmarkError(f"--resolution {resolution}: the {size} policy reads {mc.image_size}² images "
-                             f"(pass --resolution {mc.image_size}, or --runs sim for the simulator alone)")
+        raise BenchmarkError(
+            f"--resolution {resolution}: the {size} policy reads {mc.image_size}² images "
+            f"(pass --resolution {mc.image_size}, or --runs sim for the simulator alone)"
+        )
     text_len = int(cfg.data.text_length)
     if size == "tiny":
         batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
-        params = jax.jit(FALCON(mc).init)({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)},
-                                          batch)["params"]
+        params = jax.jit(FALCON(mc).init)(
+            {"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)}, batch
+        )["params"]
     else:  # never materialise float32 weights of 3 B parameters: random bf16 leaves on the device
         from bench_policy import inference_param_shapes
 
         abstract = inference_param_shapes(mc, text_len, jnp.bfloat16)
         device = jax.local_devices()[0]
-        params = common.random_params_on_device(abstract, jax.sharding.SingleDeviceSharding(device), seed)
+        params = common.random_params_on_device(
+            abstract, jax.sharding.SingleDeviceSharding(device), seed
+        )
     # Throughput at B = 1024 is bound by matmul work, not per-layer launches: keep the stacks scanned
     # (unrolling the full model costs minutes of compile time for nothing here).
-    policy = FalconPolicy(mc, params, None, STATS, ExecutionConfig(mode="chunk"), text_length=text_len,
-                          unroll_scans=False)
+    policy = FalconPolicy(
+        mc,
+        params,
+        None,
+        STATS,
+        ExecutionConfig(mode="chunk"),
+        text_length=text_len,
+        unroll_scans=False,
+    )
     return policy, text_len, mc
 
 
@@ -86,8 +104,11 @@ class ViewingRandomActor(BaselineActor):
 
     def step(self, params, state, obs, text_ids, text_mask, rng):
         state, a = super().step(params, state, obs, text_ids, text_mask, rng)
-        probe = sum(jnp.mean(obs[k].astype(jnp.float32), axis=tuple(range(1, obs[k].ndim)))
-                    for k in ("image", "depth", "wrist_image") if k in obs)  # (B,), always >= 0
+        probe = sum(
+            jnp.mean(obs[k].astype(jnp.float32), axis=tuple(range(1, obs[k].ndim)))
+            for k in ("image", "depth", "wrist_image")
+            if k in obs
+        )  # (B,), always >= 0
         return state, a.at[..., 0].add(jnp.where(probe < -1.0, 1e-3, 0.0)[:, None])
 
 
@@ -99,25 +120,48 @@ def run(name: str, env, actor, params, text_table, *, batch: int, calls: int, se
     out = jax.block_until_ready(rollout(params, jax.random.PRNGKey(seed), tasks, variations))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    success, error, _ = jax.block_until_ready(rollout(params, jax.random.PRNGKey(seed + 1), tasks, variations))
+    success, error, _ = jax.block_until_ready(
+        rollout(params, jax.random.PRNGKey(seed + 1), tasks, variations)
+    )
     seconds = time.perf_counter() - t0
     del out
     error = np.asarray(error)
     if error.any():
-        raise BenchmarkError(f"{name}: simulation error in {int((error != 0).sum())} of {batch} episodes: "
-                             f"{env.error_message(int(np.bitwise_or.reduce(error)))}")
+        raise BenchmarkError(
+            f"{name}: simulation error in {int((error != 0).sum())} of {batch} episodes: "
+            f"{env.error_message(int(np.bitwise_or.reduce(error)))}"
+        )
     steps = calls * actor.steps_per_call
-    return {"run": name, "batch": batch, "control_steps": steps, "policy_calls": calls,
-            "first_call_s": first, "seconds": seconds, "env_steps_per_s": batch * steps / seconds,
-            "success_rate": float(np.asarray(success).mean())}
+    return {
+        "run": name,
+        "batch": batch,
+        "control_steps": steps,
+        "policy_calls": calls,
+        "first_call_s": first,
+        "seconds": seconds,
+        "env_steps_per_s": batch * steps / seconds,
+        "success_rate": float(np.asarray(success).mean()),
+    }
 
 
 def main() -> int:
     p = common.base_parser(NAME, __doc__)
-    p.add_argument("--batch", type=int, nargs="+", default=None, help="environments per run (default 1024; quick: 2)")
-    p.add_argument("--calls", type=int, default=None, help="policy calls per rollout (default 10; quick: 1)")
-    p.add_argument("--resolution", type=int, default=None,
-                   help="rendered image side (default: the policy's input, 56 tiny / 224 full)")
+    p.add_argument(
+        "--batch",
+        type=int,
+        nargs="+",
+        default=None,
+        help="environments per run (default 1024; quick: 2)",
+    )
+    p.add_argument(
+        "--calls", type=int, default=None, help="policy calls per rollout (default 10; quick: 1)"
+    )
+    p.add_argument(
+        "--resolution",
+        type=int,
+        default=None,
+        help="rendered image side (default: the policy's input, 56 tiny / 224 full)",
+    )
     p.add_argument("--runs", default="policy,sim", help="comma list of policy, sim")
     args = p.parse_args()
     runs = [r for r in args.runs.split(",") if r]
@@ -144,31 +188,70 @@ def main() -> int:
         steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(chunk)
     n_instr = len(env.instructions)
     # token ids past the embedding table would embed as NaN
-    ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(np.int32)
+    ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(
+        np.int32
+    )
     text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
-    payload = {"benchmark": NAME, "size": args.size, "quick": args.quick, "env": common.environment(),
-               "resolution": resolution, "model": model, "runs": []}
+    payload = {
+        "benchmark": NAME,
+        "size": args.size,
+        "quick": args.quick,
+        "env": common.environment(),
+        "resolution": resolution,
+        "model": model,
+        "runs": [],
+    }
     for b in batches:
         for name in runs:
             print(f"[{name} B={b}] ...", flush=True)
             if name == "policy":
                 # the policy's own (serving-layout) weights: fused q/k/v on GPUs
-                r = run(name, env, PolicyActor(policy), policy.params, text_table, batch=b, calls=calls,
-                        seed=args.seed)
+                r = run(
+                    name,
+                    env,
+                    PolicyActor(policy),
+                    policy.params,
+                    text_table,
+                    batch=b,
+                    calls=calls,
+                    seed=args.seed,
+                )
             else:  # as many control steps as the policy run executes
-                r = run(name, env, ViewingRandomActor(), None, text_table, batch=b,
-                        calls=calls * steps_per_call, seed=args.seed)
+                r = run(
+                    name,
+                    env,
+                    ViewingRandomActor(),
+                    None,
+                    text_table,
+                    batch=b,
+                    calls=calls * steps_per_call,
+                    seed=args.seed,
+                )
             payload["runs"].append(r)
             # each run as it ends: a long GPU job killed later keeps what it measured
-            print(f"[{name} B={b}] {r['env_steps_per_s']:.1f} env-steps/s ({r['seconds']:.3f} s timed, "
-                  f"first call {r['first_call_s']:.1f} s)", flush=True)
+            print(
+                f"[{name} B={b}] {r['env_steps_per_s']:.1f} env-steps/s ({r['seconds']:.3f} s timed, "
+                f"first call {r['first_call_s']:.1f} s)",
+                flush=True,
+            )
             common.write_json(args.out, payload)
-    print(f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.size} policy, "
-          f"{resolution}² RGB-D + wrist RGB)")
-    print(common.format_table(payload["runs"], [
-        ("run", "run", ""), ("batch", "B", "d"), ("control_steps", "steps", "d"),
-        ("env_steps_per_s", "env-steps/s", ".1f"), ("seconds", "timed s", ".3f"), ("first_call_s", "first call s", ".1f"),
-    ]))
+    print(
+        f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.size} policy, "
+        f"{resolution}² RGB-D + wrist RGB)"
+    )
+    print(
+        common.format_table(
+            payload["runs"],
+            [
+                ("run", "run", ""),
+                ("batch", "B", "d"),
+                ("control_steps", "steps", "d"),
+                ("env_steps_per_s", "env-steps/s", ".1f"),
+                ("seconds", "timed s", ".3f"),
+                ("first_call_s", "first call s", ".1f"),
+            ],
+        )
+    )
     print(f"\nwrote {args.out}")
     return 0
 

@@ -22,7 +22,8 @@ import re
 import subprocess
 import sys
 import time
-from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -46,29 +47,48 @@ class BenchmarkError(RuntimeError):
 
 # Re-exported for the scripts.
 from falcon_jax.models.cost import (  # noqa: E402,F401
-    Cost, falcon_forward_cost, param_groups, stage_gradient_paths, total, train_step_flops)
-
+    Cost,
+    falcon_forward_cost,
+    param_groups,
+    stage_gradient_paths,
+    total,
+    train_step_flops,
+)
 
 # ----------------------------------------------------------------------------- CLI / environment
 
 
 def base_parser(name: str, description: str) -> argparse.ArgumentParser:
     """Flags every benchmark shares: --size, --quick, --dry_run, --iters, --warmup, --out, --seed."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--size", choices=("tiny", "full"), default="tiny",
-                   help="model size: configs/tiny.py-style CPU models or the paper's full size")
+    p = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--size",
+        choices=("tiny", "full"),
+        default="tiny",
+        help="model size: configs/tiny.py-style CPU models or the paper's full size",
+    )
     p.add_argument("--quick", action="store_true", help="few iterations (CI smoke run)")
-    p.add_argument("--dry_run", action="store_true",
-                   help="build, jax.eval_shape and print the analytic floors; allocate no model")
+    p.add_argument(
+        "--dry_run",
+        action="store_true",
+        help="build, jax.eval_shape and print the analytic floors; allocate no model",
+    )
     p.add_argument("--iters", type=int, default=None, help="timed calls per measurement")
     p.add_argument("--warmup", type=int, default=None, help="untimed calls after compilation")
-    p.add_argument("--out", default=os.path.join(REPO, "benchmarks", "results", f"{name}.json"),
-                   help="JSON output path (default benchmarks/results/%(default)s)")
+    p.add_argument(
+        "--out",
+        default=os.path.join(REPO, "benchmarks", "results", f"{name}.json"),
+        help="JSON output path (default benchmarks/results/%(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0)
     return p
 
 
-def iteration_counts(args, *, full: tuple[int, int], tiny: tuple[int, int], quick: tuple[int, int] = (3, 1)):
+def iteration_counts(
+    args, *, full: tuple[int, int], tiny: tuple[int, int], quick: tuple[int, int] = (3, 1)
+):
     """(iters, warmup) from the flags: explicit values win, then --quick, then the size default."""
     iters, warmup = quick if args.quick else (full if args.size == "full" else tiny)
     if args.iters is not None:
@@ -83,12 +103,22 @@ def iteration_counts(args, *, full: tuple[int, int], tiny: tuple[int, int], quic
 def git_commit() -> dict:
     """{'commit', 'dirty'} of the checkout (``'unknown'`` where git or .git is unavailable)."""
     try:
-        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=REPO, capture_output=True,
-                              text=True, timeout=10)
+        head = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if head.returncode != 0:
             return {"commit": "unknown", "dirty": None}
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "falcon_jax", "benchmarks", "configs"],
-                               cwd=REPO, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "falcon_jax", "benchmarks", "configs"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return {"commit": "unknown", "dirty": None}
@@ -144,8 +174,14 @@ def summarize(seconds: Sequence[float]) -> dict:
     }
 
 
-def time_calls(call: Callable[[Any], Any], carry: Any, *, iters: int, warmup: int,
-               block: Callable[[Any], Any] = jax.block_until_ready) -> tuple[Any, list[float]]:
+def time_calls(
+    call: Callable[[Any], Any],
+    carry: Any,
+    *,
+    iters: int,
+    warmup: int,
+    block: Callable[[Any], Any] = jax.block_until_ready,
+) -> tuple[Any, list[float]]:
     """Runs ``carry = call(carry)`` ``warmup + iters`` times, blocking after every call.
 
     Blocking per call measures latency (what a control loop sees), not pipelined throughput.
@@ -210,10 +246,16 @@ def random_params_on_device(abstract: Any, shardings: Any, seed: int = 0, dtype:
     """:func:`random_params` jitted with ``out_shardings``, born on the devices; the compiled
     generator is reused for every later tree of the same shapes, dtypes and shardings."""
     leaves, treedef = jax.tree_util.tree_flatten(abstract)
-    key = (str(treedef), tuple((tuple(x.shape), jnp.dtype(x.dtype).name) for x in leaves), str(dtype),
-           str(jax.tree_util.tree_leaves(shardings)))
+    key = (
+        str(treedef),
+        tuple((tuple(x.shape), jnp.dtype(x.dtype).name) for x in leaves),
+        str(dtype),
+        str(jax.tree_util.tree_leaves(shardings)),
+    )
     if key not in _RANDOM_INITS:
-        _RANDOM_INITS[key] = jax.jit(lambda s: random_params(abstract, s, dtype), out_shardings=shardings)
+        _RANDOM_INITS[key] = jax.jit(
+            lambda s: random_params(abstract, s, dtype), out_shardings=shardings
+        )
     return _RANDOM_INITS[key](np.float32(seed))
 
 
@@ -222,14 +264,19 @@ def random_params_on_device(abstract: Any, shardings: Any, seed: int = 0, dtype:
 
 def tree_bytes(tree: Any) -> int:
     """Bytes of every array (or ShapeDtypeStruct) leaf of ``tree``."""
-    return int(sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree)))
+    return int(
+        sum(
+            math.prod(x.shape) * jnp.dtype(x.dtype).itemsize
+            for x in jax.tree_util.tree_leaves(tree)
+        )
+    )
 
 
 def tree_count(tree: Any) -> int:
     return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
 
 
-def compiled_memory(compiled) -> Optional[dict]:
+def compiled_memory(compiled) -> dict | None:
     """XLA's static memory plan of a compiled call: arguments, outputs, temporaries, aliasing.
 
     ``plan_bytes`` = arguments + outputs + temporaries − donated (aliased) bytes: the live device
@@ -247,11 +294,13 @@ def compiled_memory(compiled) -> Optional[dict]:
         "temp_bytes": int(ma.temp_size_in_bytes),
         "alias_bytes": int(ma.alias_size_in_bytes),
     }
-    out["plan_bytes"] = out["argument_bytes"] + out["output_bytes"] + out["temp_bytes"] - out["alias_bytes"]
+    out["plan_bytes"] = (
+        out["argument_bytes"] + out["output_bytes"] + out["temp_bytes"] - out["alias_bytes"]
+    )
     return out
 
 
-def device_memory(device=None) -> Optional[dict]:
+def device_memory(device=None) -> dict | None:
     """``device.memory_stats()`` essentials (GPU / TPU); None where the backend has none (CPU).
 
     ``peak_bytes_in_use`` is the process-wide peak since start-up, not per measurement.
@@ -291,7 +340,9 @@ def check_finite(name: str, tree: Any) -> None:
             x = x.astype(np.float32)
             if not np.all(np.isfinite(x)):
                 bad = int(np.sum(~np.isfinite(x)))
-                raise BenchmarkError(f"{name}{jax.tree_util.keystr(path)}: {bad} non-finite values of {x.size}")
+                raise BenchmarkError(
+                    f"{name}{jax.tree_util.keystr(path)}: {bad} non-finite values of {x.size}"
+                )
 
 
 def _jsonable(x: Any) -> Any:
@@ -332,13 +383,17 @@ def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str,
     widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
     out = []
     for j, r in enumerate(cells):
-        out.append("  ".join(c.rjust(w) if j and i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))))
+        out.append(
+            "  ".join(
+                c.rjust(w) if j and i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))
+            )
+        )
         if j == 0:
             out.append("  ".join("-" * w for w in widths))
     return "\n".join(out)
 
 
-def gb(n: Optional[float]) -> Optional[float]:
+def gb(n: float | None) -> float | None:
     return None if n is None else n / 1e9
 
 
@@ -365,7 +420,9 @@ def drop_flag(argv: Sequence[str], flag: str) -> list:
     return out
 
 
-def run_isolated(script: str, argv: Sequence[str], names: Sequence[str], out: str, key: str) -> dict:
+def run_isolated(
+    script: str, argv: Sequence[str], names: Sequence[str], out: str, key: str
+) -> dict:
     """Runs ``script argv --only <name>`` in a fresh process per name and merges their ``key``
     sections (so each measurement's device-memory peak is its own)."""
     merged: dict = {}
@@ -387,8 +444,9 @@ def run_isolated(script: str, argv: Sequence[str], names: Sequence[str], out: st
     return base
 
 
-def isolated_main(script: str, names: Sequence[str], out: str, key: str,
-                  report: Callable[[dict], None]) -> int:
+def isolated_main(
+    script: str, names: Sequence[str], out: str, key: str, report: Callable[[dict], None]
+) -> int:
     """``--isolate``: :func:`run_isolated` over ``names`` with this process's flags (less
     ``--isolate`` / ``--out``), then the merged JSON at ``out`` and the script's report."""
     argv = drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
@@ -404,8 +462,13 @@ def isolated_main(script: str, names: Sequence[str], out: str, key: str,
 # The model itself (Cost, falcon_forward_cost, train_step_flops) lives in falcon_jax.models.cost.
 
 
-def roofline(costs: Mapping[str, Cost], *, bytes_per_param: float = 2.0, flops_per_s: float = FLOOR_FLOPS,
-             bytes_per_s: float = FLOOR_BANDWIDTH) -> dict:
+def roofline(
+    costs: Mapping[str, Cost],
+    *,
+    bytes_per_param: float = 2.0,
+    flops_per_s: float = FLOOR_FLOPS,
+    bytes_per_s: float = FLOOR_BANDWIDTH,
+) -> dict:
     """Analytic floor of one call: each component takes max(FLOPs / compute, weight bytes / bandwidth).
 
     Returns {'flops', 'weight_bytes', 'compute_ms', 'memory_ms', 'floor_ms' (sum over components of
@@ -418,9 +481,16 @@ def roofline(costs: Mapping[str, Cost], *, bytes_per_param: float = 2.0, flops_p
         wbytes = c.params * bytes_per_param
         tc, tm = c.flops / flops_per_s, wbytes / bytes_per_s
         floor += max(tc, tm)
-        comps[name] = {"flops": c.flops, "linear_flops": c.linear, "attention_flops": c.attention,
-                       "params": c.params, "weight_bytes": wbytes, "compute_ms": 1e3 * tc, "memory_ms": 1e3 * tm,
-                       "bound": "compute" if tc >= tm else "memory"}
+        comps[name] = {
+            "flops": c.flops,
+            "linear_flops": c.linear,
+            "attention_flops": c.attention,
+            "params": c.params,
+            "weight_bytes": wbytes,
+            "compute_ms": 1e3 * tc,
+            "memory_ms": 1e3 * tm,
+            "bound": "compute" if tc >= tm else "memory",
+        }
     tot = total(costs)
     return {
         "flops": tot.flops,
@@ -429,7 +499,11 @@ def roofline(costs: Mapping[str, Cost], *, bytes_per_param: float = 2.0, flops_p
         "memory_ms": 1e3 * tot.params * bytes_per_param / bytes_per_s,
         "floor_ms": 1e3 * floor,
         "floor_hz": 1.0 / floor if floor > 0 else None,
-        "assumptions": {"flops_per_s": flops_per_s, "bytes_per_s": bytes_per_s, "bytes_per_param": bytes_per_param},
+        "assumptions": {
+            "flops_per_s": flops_per_s,
+            "bytes_per_s": bytes_per_s,
+            "bytes_per_param": bytes_per_param,
+        },
         "components": comps,
     }
 
@@ -437,7 +511,9 @@ def roofline(costs: Mapping[str, Cost], *, bytes_per_param: float = 2.0, flops_p
 # ----------------------------------------------------------------------------- attention audit
 
 
-def _cudnn_static_check(q, k, mask, bias, is_causal: bool, training: bool, hopper: bool = True) -> Optional[str]:
+def _cudnn_static_check(
+    q, k, mask, bias, is_causal: bool, training: bool, hopper: bool = True
+) -> str | None:
     """Why jax's cuDNN attention would reject these arguments (its trace-time checks), or None."""
     if jnp.dtype(q.dtype) not in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16)):
         return f"dtype {jnp.dtype(q.dtype).name} (cuDNN needs bf16 / fp16)"
@@ -450,8 +526,10 @@ def _cudnn_static_check(q, k, mask, bias, is_causal: bool, training: bool, hoppe
         if x is not None:
             shape = (1,) * (4 - len(x.shape)) + tuple(x.shape)
             if shape[2] != tq or shape[3] != tk:
-                return (f"{name} of shape {tuple(x.shape)} is not a full (Tq={tq}, Tk={tk}) bias "
-                        "(jax turns a mask into a bias and cuDNN checks its last two dims)")
+                return (
+                    f"{name} of shape {tuple(x.shape)} is not a full (Tq={tq}, Tk={tk}) bias "
+                    "(jax turns a mask into a bias and cuDNN checks its last two dims)"
+                )
     if training and (mask is not None or bias is not None) and (tq % 2 or tk % 2):
         return f"training with a bias needs even sequence lengths, got Tq={tq}, Tk={tk}"
     return None
@@ -488,9 +566,13 @@ def attention_audit(*, simulate_gpu: bool = False, training: bool = False):
             report["modules"].append(path)
         elif context.method_name != "setup":
             shapes = [list(a.shape) for a in args if hasattr(a, "shape")]
-            report["methods"].append({"module": path, "class": cls, "method": context.method_name, "args": shapes})
-        is_attention = cls in ("Attention", "MultiHeadAttention", "CrossAttentionFusion") and \
-            context.method_name == "__call__"
+            report["methods"].append(
+                {"module": path, "class": cls, "method": context.method_name, "args": shapes}
+            )
+        is_attention = (
+            cls in ("Attention", "MultiHeadAttention", "CrossAttentionFusion")
+            and context.method_name == "__call__"
+        )
         stack.append((path, cls))
         before = len(report["calls"])
         try:
@@ -505,14 +587,18 @@ def attention_audit(*, simulate_gpu: bool = False, training: bool = False):
         rec = {
             "module": stack[-1][0] if stack else "",
             "class": stack[-1][1] if stack else "",
-            "query": list(query.shape), "key": list(key.shape), "dtype": jnp.dtype(query.dtype).name,
+            "query": list(query.shape),
+            "key": list(key.shape),
+            "dtype": jnp.dtype(query.dtype).name,
             "mask": None if mask is None else list(mask.shape),
             "bias": None if bias is None else list(bias.shape),
             "is_causal": bool(kwargs.get("is_causal", False)),
             "implementation": impl,
         }
         if impl == "cudnn":
-            rec["cudnn_rejects"] = _cudnn_static_check(query, key, mask, bias, rec["is_causal"], training)
+            rec["cudnn_rejects"] = _cudnn_static_check(
+                query, key, mask, bias, rec["is_causal"], training
+            )
         try:
             out = real_dpa(query, key, value, bias, mask, *args, **kwargs)
             rec["traced"] = True
@@ -547,11 +633,20 @@ def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[d
     i = 0
     while i < len(calls):
         c = calls[i]
-        row = {"module": _collapse(c["module"]), "query": c["query"], "key": c["key"], "dtype": c["dtype"],
-               "mask": c["mask"], "is_causal": c["is_causal"]}
+        row = {
+            "module": _collapse(c["module"]),
+            "query": c["query"],
+            "key": c["key"],
+            "dtype": c["dtype"],
+            "mask": c["mask"],
+            "is_causal": c["is_causal"],
+        }
         if c["implementation"] == "cudnn":
-            fell_back = (i + 1 < len(calls) and calls[i + 1]["module"] == c["module"]
-                         and calls[i + 1]["implementation"] == "xla")
+            fell_back = (
+                i + 1 < len(calls)
+                and calls[i + 1]["module"] == c["module"]
+                and calls[i + 1]["implementation"] == "xla"
+            )
             if simulated:
                 reason = c.get("cudnn_rejects")
             else:
@@ -565,8 +660,11 @@ def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[d
                 why = f"{c['dtype']} compute (auto picks cuDNN for bf16 / fp16 only)"
             elif c["mask"] is not None or c.get("bias") is not None:
                 # falcon_jax.nn.dot_product_attention sends masked / biased calls to XLA.
-                what = f"mask of shape {tuple(c['mask'])}" if c["mask"] is not None else \
-                    f"bias of shape {tuple(c['bias'])}"
+                what = (
+                    f"mask of shape {tuple(c['mask'])}"
+                    if c["mask"] is not None
+                    else f"bias of shape {tuple(c['bias'])}"
+                )
                 why = f"{what}: padding masks go to the XLA math (cuDNN takes no boolean mask)"
             else:
                 why = "implementation='xla' (asked for by the layer, or not a GPU backend)"
@@ -574,8 +672,13 @@ def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[d
             i += 1
         rows.append(row)
     for e in report["explicit"]:
-        rows.append({"module": _collapse(e["module"]), "backend": "explicit",
-                     "why_not_cudnn": "dropout on the attention probabilities (explicit softmax path)"})
+        rows.append(
+            {
+                "module": _collapse(e["module"]),
+                "backend": "explicit",
+                "why_not_cudnn": "dropout on the attention probabilities (explicit softmax path)",
+            }
+        )
     # Deduplicate identical call sites (e.g. the two views' CLIP towers).
     seen, unique = set(), []
     for r in rows:
@@ -594,10 +697,20 @@ def _collapse(path: str) -> str:
 def format_attention(rows: Iterable[Mapping[str, Any]]) -> str:
     rows = list(rows)
     return format_table(
-        [dict(r, q="x".join(map(str, r.get("query") or [])) or None, why=r.get("why_not_cudnn") or "")
-         for r in rows],
-        [("module", "attention layer", ""), ("q", "query (B,T,N,H)", ""), ("backend", "backend", ""),
-         ("why", "why not cuDNN", "")],
+        [
+            dict(
+                r,
+                q="x".join(map(str, r.get("query") or [])) or None,
+                why=r.get("why_not_cudnn") or "",
+            )
+            for r in rows
+        ],
+        [
+            ("module", "attention layer", ""),
+            ("q", "query (B,T,N,H)", ""),
+            ("backend", "backend", ""),
+            ("why", "why not cuDNN", ""),
+        ],
     )
 
 
@@ -610,7 +723,7 @@ def jaxpr_callbacks(closed_jaxpr) -> list[str]:
             if "callback" in eqn.primitive.name:
                 found.append(eqn.primitive.name)
             for v in eqn.params.values():
-                for sub in (v if isinstance(v, (list, tuple)) else [v]):
+                for sub in v if isinstance(v, (list, tuple)) else [v]:
                     if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
                         visit(sub.jaxpr)
                     elif hasattr(sub, "eqns"):

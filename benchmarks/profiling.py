@@ -16,7 +16,8 @@ import json
 import os
 import re
 import time
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import jax
 
@@ -74,14 +75,24 @@ def summarize_trace(path: str, steps: int, wall_s: float, top: int = 15) -> dict
     # Kernel rows are the "Stream #…" threads; the "XLA Ops" / "XLA Modules" rows repeat them.
     kernel_threads = {k for k, n in thread_names.items() if k[0] in device_pids and "Stream" in n}
     if not kernel_threads:
-        kernel_threads = {k for k in thread_names if k[0] in device_pids and
-                          not re.search(r"XLA (Ops|Modules)|Steps|Launch", thread_names[k])}
+        kernel_threads = {
+            k
+            for k in thread_names
+            if k[0] in device_pids
+            and not re.search(r"XLA (Ops|Modules)|Steps|Launch", thread_names[k])
+        }
     if not device_pids:  # CPU backend: XLA's thunks run on its Eigen / PjRt client threads
-        kernel_threads = {k for k, n in thread_names.items() if re.search(r"XLAEigen|PjRtCpuClient", n)}
-    kernels = [e for e in events if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in kernel_threads]
+        kernel_threads = {
+            k for k, n in thread_names.items() if re.search(r"XLAEigen|PjRtCpuClient", n)
+        }
+    kernels = [
+        e for e in events if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in kernel_threads
+    ]
     if not kernels:
-        return {"error": f"no device kernels in {path} (device processes: "
-                         f"{sorted(proc_names[p] for p in device_pids)})"}
+        return {
+            "error": f"no device kernels in {path} (device processes: "
+            f"{sorted(proc_names[p] for p in device_pids)})"
+        }
     by_name: dict = collections.defaultdict(lambda: [0, 0.0])
     by_class: dict = collections.defaultdict(lambda: [0, 0.0])
     intervals = []
@@ -105,15 +116,30 @@ def summarize_trace(path: str, steps: int, wall_s: float, top: int = 15) -> dict
         "busy_ms_per_call": busy_us / 1e3 / steps,
         "busy_fraction": busy_us / 1e3 / steps / per_call_ms if per_call_ms else None,
         "mean_kernel_us": kernel_us / len(kernels),
-        "classes": {c: {"kernels_per_call": n / steps, "ms_per_call": d / 1e3 / steps, "share": d / kernel_us}
-                    for c, (n, d) in sorted(by_class.items(), key=lambda kv: -kv[1][1])},
-        "top_kernels": [{"name": n, "calls_per_step": c / steps, "ms_per_step": d / 1e3 / steps,
-                         "share": d / kernel_us} for n, (c, d) in rows],
+        "classes": {
+            c: {
+                "kernels_per_call": n / steps,
+                "ms_per_call": d / 1e3 / steps,
+                "share": d / kernel_us,
+            }
+            for c, (n, d) in sorted(by_class.items(), key=lambda kv: -kv[1][1])
+        },
+        "top_kernels": [
+            {
+                "name": n,
+                "calls_per_step": c / steps,
+                "ms_per_step": d / 1e3 / steps,
+                "share": d / kernel_us,
+            }
+            for n, (c, d) in rows
+        ],
         "trace": path,
     }
 
 
-def profile_calls(call: Callable[[Any], Any], carry: Any, steps: int, log_dir: str) -> tuple[Any, dict]:
+def profile_calls(
+    call: Callable[[Any], Any], carry: Any, steps: int, log_dir: str
+) -> tuple[Any, dict]:
     """Traces ``steps`` blocking calls of ``carry = call(carry)``; returns (carry, summary)."""
     os.makedirs(log_dir, exist_ok=True)
     before = set(glob.glob(os.path.join(log_dir, "**", "*.json.gz"), recursive=True))
@@ -123,23 +149,31 @@ def profile_calls(call: Callable[[Any], Any], carry: Any, steps: int, log_dir: s
             carry = call(carry)
             jax.block_until_ready(carry)
         wall = time.perf_counter() - t0
-    found = sorted(set(glob.glob(os.path.join(log_dir, "**", "*.json.gz"), recursive=True)) - before,
-                   key=os.path.getmtime)
+    found = sorted(
+        set(glob.glob(os.path.join(log_dir, "**", "*.json.gz"), recursive=True)) - before,
+        key=os.path.getmtime,
+    )
     if not found:
         return carry, {"error": f"jax.profiler wrote no Perfetto trace under {log_dir}"}
     return carry, summarize_trace(found[-1], steps, wall)
 
 
-def format_profile(name: str, summary: Optional[dict]) -> str:
+def format_profile(name: str, summary: dict | None) -> str:
     if not summary:
         return ""
     if "error" in summary:
         return f"profile [{name}]: {summary['error']}"
-    lines = [f"profile [{name}]: {summary['kernels_per_call']:.0f} kernels/call, device busy "
-             f"{summary['busy_ms_per_call']:.3f} of {summary['wall_ms_per_call']:.3f} ms "
-             f"({100 * summary['busy_fraction']:.0f} %), mean kernel {summary['mean_kernel_us']:.1f} µs"]
+    lines = [
+        f"profile [{name}]: {summary['kernels_per_call']:.0f} kernels/call, device busy "
+        f"{summary['busy_ms_per_call']:.3f} of {summary['wall_ms_per_call']:.3f} ms "
+        f"({100 * summary['busy_fraction']:.0f} %), mean kernel {summary['mean_kernel_us']:.1f} µs"
+    ]
     for c, v in summary["classes"].items():
-        lines.append(f"  {v['ms_per_call']:8.3f} ms {v['kernels_per_call']:7.1f} kernels {100 * v['share']:5.1f} %  [{c}]")
+        lines.append(
+            f"  {v['ms_per_call']:8.3f} ms {v['kernels_per_call']:7.1f} kernels {100 * v['share']:5.1f} %  [{c}]"
+        )
     for k in summary["top_kernels"]:
-        lines.append(f"  {k['ms_per_step']:8.3f} ms {k['calls_per_step']:6.1f}x {100 * k['share']:5.1f} %  {k['name']}")
+        lines.append(
+            f"  {k['ms_per_step']:8.3f} ms {k['calls_per_step']:6.1f}x {100 * k['share']:5.1f} %  {k['name']}"
+        )
     return "\n".join(lines)

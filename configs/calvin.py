@@ -34,9 +34,19 @@ def get_config() -> ConfigDict:
     c.esm_checkpoint = ""
     c.kosmos2_checkpoint = ""
     c.vla_init = ""
-    c.data = DataConfig.full(data_dir="", datasets=["calvin_abc_d"], window=16, chunk=10, batch_size=128,
-                             views=("primary", "wrist"), pad_history=False, normalization="fixed",
-                             fixed_bounds=(-0.65, 0.65), text_length=64, num_workers=8).to_dict()
+    c.data = DataConfig.full(
+        data_dir="",
+        datasets=["calvin_abc_d"],
+        window=16,
+        chunk=10,
+        batch_size=128,
+        views=("primary", "wrist"),
+        pad_history=False,
+        normalization="fixed",
+        fixed_bounds=(-0.65, 0.65),
+        text_length=64,
+        num_workers=8,
+    ).to_dict()
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
     c.mesh = dict(fsdp=-1)
     c.sharding = dict()
@@ -44,14 +54,33 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        vla_2d=stage("vla_2d", steps=40_000, batch_size=128, lr=2e-5, warmup_steps=2000,
-                      init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])]),
-        stage1=stage("stage1", steps=40_000, batch_size=128, lr=1e-4, frozen_dtype="bfloat16", init_from=[
-            dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
-            dict(source="$esm_checkpoint", paths=["esm"]),
-        ]),
-        stage2=stage("stage2", steps=40_000, batch_size=128, lr=2e-5, frozen_dtype="bfloat16",
-                     init_from=[dict(source="stage:stage1", paths=[""])]),
+        vla_2d=stage(
+            "vla_2d",
+            steps=40_000,
+            batch_size=128,
+            lr=2e-5,
+            warmup_steps=2000,
+            init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])],
+        ),
+        stage1=stage(
+            "stage1",
+            steps=40_000,
+            batch_size=128,
+            lr=1e-4,
+            frozen_dtype="bfloat16",
+            init_from=[
+                dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
+                dict(source="$esm_checkpoint", paths=["esm"]),
+            ],
+        ),
+        stage2=stage(
+            "stage2",
+            steps=40_000,
+            batch_size=128,
+            lr=2e-5,
+            frozen_dtype="bfloat16",
+            init_from=[dict(source="stage:stage1", paths=[""])],
+        ),
     )
     c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

@@ -32,23 +32,66 @@ def get_config() -> ConfigDict:
     c.name = "demo"
     c.seed = 0
     vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(width=64, layers=2, heads=4, mlp_dim=128, image_size=RESOLUTION, patch_size=14),
-        text=Kosmos2TextConfig(vocab_size=256, width=64, layers=2, heads=4, ffn_dim=128, dropout=0.0,
-                               attention_dropout=0.0, max_position_embeddings=256),
+        vision=Kosmos2VisionConfig(
+            width=64, layers=2, heads=4, mlp_dim=128, image_size=RESOLUTION, patch_size=14
+        ),
+        text=Kosmos2TextConfig(
+            vocab_size=256,
+            width=64,
+            layers=2,
+            heads=4,
+            ffn_dim=128,
+            dropout=0.0,
+            attention_dropout=0.0,
+            max_position_embeddings=256,
+        ),
         latent_query_num=8,
     )
-    esm = ESMConfig.tiny(img_size=RESOLUTION, embed_dim=48, num_heads=4, depth=2, dino_depth=2, dino_num_heads=4,
-                         camera_trunk_depth=1, camera_num_heads=4, dpt_features=16,
-                         dpt_out_channels=(16, 16, 32, 32), dpt_layers=(0, 0, 1, 1))
-    head = HeadConfig.tiny(feature_dim=vlm.embed_dim, spatial_dim=esm.token_dim, chunk=4, hidden_size=64,
-                           adapter_widths=(64, 64), mlp_head_widths=(128, 64, 64))
+    esm = ESMConfig.tiny(
+        img_size=RESOLUTION,
+        embed_dim=48,
+        num_heads=4,
+        depth=2,
+        dino_depth=2,
+        dino_num_heads=4,
+        camera_trunk_depth=1,
+        camera_num_heads=4,
+        dpt_features=16,
+        dpt_out_channels=(16, 16, 32, 32),
+        dpt_layers=(0, 0, 1, 1),
+    )
+    head = HeadConfig.tiny(
+        feature_dim=vlm.embed_dim,
+        spatial_dim=esm.token_dim,
+        chunk=4,
+        hidden_size=64,
+        adapter_widths=(64, 64),
+        mlp_head_widths=(128, 64, 64),
+    )
     c.model = model_section(vlm, esm, head, esm_depth=True, esm_camera=True)
     c.tokenizer = dict(kind="word", corpus=[])
-    c.prepare = dict(name="falcon_sim_demo", tasks=list(TASKS), episodes=40, resolution=RESOLUTION, seed=0,
-                     variations=["default"], rlds_dir="data/sim")
-    c.data = DataConfig.tiny(data_dir="data/store", datasets=["falcon_sim_demo"], window=1, chunk=4,
-                             image_size=(RESOLUTION, RESOLUTION), batch_size=32, text_length=24,
-                             val_fraction=0.0, load_depth=True, load_camera=True, verbose=True).to_dict()
+    c.prepare = dict(
+        name="falcon_sim_demo",
+        tasks=list(TASKS),
+        episodes=40,
+        resolution=RESOLUTION,
+        seed=0,
+        variations=["default"],
+        rlds_dir="data/sim",
+    )
+    c.data = DataConfig.tiny(
+        data_dir="data/store",
+        datasets=["falcon_sim_demo"],
+        window=1,
+        chunk=4,
+        image_size=(RESOLUTION, RESOLUTION),
+        batch_size=32,
+        text_length=24,
+        val_fraction=0.0,
+        load_depth=True,
+        load_camera=True,
+        verbose=True,
+    ).to_dict()
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=False)
     c.mesh = dict()
     c.sharding = dict()
@@ -56,15 +99,39 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        esm_pretrain=stage("esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3, grad_clip=1.0),
+        esm_pretrain=stage(
+            "esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3, grad_clip=1.0
+        ),
         vla_2d=stage("vla_2d", steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
-        stage1=stage("stage1", steps=200, batch_size=32, lr=1e-3, init_from=[
-            dict(source="stage:vla_2d", paths=PREDICTOR), dict(source="stage:esm_pretrain", paths=["esm"])]),
-        stage2=stage("stage2", steps=400, batch_size=32, lr=3e-4,
-                     init_from=[dict(source="stage:stage1", paths=[""])]),
+        stage1=stage(
+            "stage1",
+            steps=200,
+            batch_size=32,
+            lr=1e-3,
+            init_from=[
+                dict(source="stage:vla_2d", paths=PREDICTOR),
+                dict(source="stage:esm_pretrain", paths=["esm"]),
+            ],
+        ),
+        stage2=stage(
+            "stage2",
+            steps=400,
+            batch_size=32,
+            lr=3e-4,
+            init_from=[dict(source="stage:stage1", paths=[""])],
+        ),
     )
     c.run_stages = ("esm_pretrain", "vla_2d", "stage1", "stage2")
-    c.eval = dict(tasks=list(TASKS), variations=["default"], episodes=16, batch_size=16, chains=0,
-                  resolution=RESOLUTION, execution=dict(mode="receding", replan_every=2),
-                  baselines=["noop", "random"], videos=3, seed=1234)
+    c.eval = dict(
+        tasks=list(TASKS),
+        variations=["default"],
+        episodes=16,
+        batch_size=16,
+        chains=0,
+        resolution=RESOLUTION,
+        execution=dict(mode="receding", replan_every=2),
+        baselines=["noop", "random"],
+        videos=3,
+        seed=1234,
+    )
     return c

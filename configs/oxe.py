@@ -40,9 +40,17 @@ def get_config() -> ConfigDict:
     c.esm_checkpoint = ""
     c.kosmos2_checkpoint = ""
     c.vla_init = ""
-    c.data = DataConfig.full(data_dir="", mix="oxe_magic_soup", window=1, chunk=5, batch_size=128,
-                             text_length=64, num_workers=8, read_threads=8,
-                             skip_unlabeled=True).to_dict()
+    c.data = DataConfig.full(
+        data_dir="",
+        mix="oxe_magic_soup",
+        window=1,
+        chunk=5,
+        batch_size=128,
+        text_length=64,
+        num_workers=8,
+        read_threads=8,
+        skip_unlabeled=True,
+    ).to_dict()
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
     c.mesh = dict(fsdp=-1)
     c.sharding = dict()
@@ -50,14 +58,33 @@ def get_config() -> ConfigDict:
     c.log_every = 50
     c.progress_bar = True
     c.stages = dict(
-        vla_2d=stage("vla_2d", steps=150_000, batch_size=128, lr=2e-5, warmup_steps=2500,
-                      init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])]),
-        stage1=stage("stage1", steps=150_000, batch_size=128, lr=1e-4, frozen_dtype="bfloat16", init_from=[
-            dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
-            dict(source="$esm_checkpoint", paths=["esm"]),
-        ]),
-        stage2=stage("stage2", steps=150_000, batch_size=128, lr=2e-5, frozen_dtype="bfloat16",
-                     init_from=[dict(source="stage:stage1", paths=[""])]),
+        vla_2d=stage(
+            "vla_2d",
+            steps=150_000,
+            batch_size=128,
+            lr=2e-5,
+            warmup_steps=2500,
+            init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])],
+        ),
+        stage1=stage(
+            "stage1",
+            steps=150_000,
+            batch_size=128,
+            lr=1e-4,
+            frozen_dtype="bfloat16",
+            init_from=[
+                dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
+                dict(source="$esm_checkpoint", paths=["esm"]),
+            ],
+        ),
+        stage2=stage(
+            "stage2",
+            steps=150_000,
+            batch_size=128,
+            lr=2e-5,
+            frozen_dtype="bfloat16",
+            init_from=[dict(source="stage:stage1", paths=[""])],
+        ),
     )
     c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

@@ -10,7 +10,7 @@ the frozen :class:`FalconConfig` with strict key checking.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+from typing import Any
 
 import ml_collections
 
@@ -35,7 +35,7 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def model_section(vlm: Kosmos2Config, esm: Optional[ESMConfig], head: HeadConfig, **options) -> dict:
+def model_section(vlm: Kosmos2Config, esm: ESMConfig | None, head: HeadConfig, **options) -> dict:
     """The ``config.model`` section as a plain dict (``esm=None`` → Kosmos-VLA-2D)."""
     cfg = FalconConfig(vlm=vlm, esm=esm, head=head, **options)  # validates the combination
     out = _plain(cfg)
@@ -62,9 +62,21 @@ def to_jsonable(value: Any) -> Any:
     return _plain(value)
 
 
-def stage(kind: str, *, steps: int, batch_size: int, lr: float, warmup_steps: int = 0,
-          schedule: str = "constant", weight_decay: float = 0.0, grad_clip: float = 0.0,
-          accumulate: int = 1, ema_decay: float = 0.0, init_from: tuple = (), **extra) -> dict:
+def stage(
+    kind: str,
+    *,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    warmup_steps: int = 0,
+    schedule: str = "constant",
+    weight_decay: float = 0.0,
+    grad_clip: float = 0.0,
+    accumulate: int = 1,
+    ema_decay: float = 0.0,
+    init_from: tuple = (),
+    **extra,
+) -> dict:
     """One training stage.
 
     Args:
@@ -75,8 +87,18 @@ def stage(kind: str, *, steps: int, batch_size: int, lr: float, warmup_steps: in
     """
     if kind not in STAGE_KINDS:
         raise ValueError(f"stage kind must be one of {STAGE_KINDS}, got {kind!r}")
-    d = dict(kind=kind, steps=steps, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
-             schedule=schedule, weight_decay=weight_decay, grad_clip=grad_clip, accumulate=accumulate,
-             ema_decay=ema_decay, init_from=[dict(x) for x in init_from])
+    d = dict(
+        kind=kind,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        schedule=schedule,
+        weight_decay=weight_decay,
+        grad_clip=grad_clip,
+        accumulate=accumulate,
+        ema_decay=ema_decay,
+        init_from=[dict(x) for x in init_from],
+    )
     d.update(extra)
     return d

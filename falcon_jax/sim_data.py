@@ -22,7 +22,9 @@ def dataset_name(prepare: Any) -> str:
 
 def _fingerprint(p: dict) -> str:
     keys = ("tasks", "episodes", "resolution", "seed", "variations", "max_steps")
-    return hashlib.sha256(json.dumps({k: p.get(k) for k in keys}, sort_keys=True).encode()).hexdigest()[:10]
+    return hashlib.sha256(
+        json.dumps({k: p.get(k) for k in keys}, sort_keys=True).encode()
+    ).hexdigest()[:10]
 
 
 def prepare(prepare_cfg: Any, data_cfg: Any) -> dict:
@@ -53,7 +55,8 @@ def prepare(prepare_cfg: Any, data_cfg: Any) -> dict:
                 return {"store": store, "collected": False}
         raise ValueError(
             f"{root}/{name} was prepared with other collection settings; delete it or rename "
-            f"config.prepare.name (fingerprint {fp} differs)")
+            f"config.prepare.name (fingerprint {fp} differs)"
+        )
     from falcon_jax.data.convert import convert_rlds
     from falcon_jax.envs.collect import collect
 
@@ -61,13 +64,24 @@ def prepare(prepare_cfg: Any, data_cfg: Any) -> dict:
     rlds_path = os.path.join(rlds_dir, name)
     summary = None
     if not os.path.isdir(rlds_path):
-        print(f"[data] collecting {p['episodes']} expert episodes x {len(p['tasks'])} tasks at "
-              f"{p['resolution']}² into {rlds_dir}")
-        summary = collect(list(p["tasks"]), int(p["episodes"]), rlds_dir, resolution=int(p["resolution"]),
-                          seed=int(p.get("seed", 0)), variations=tuple(p.get("variations", ("default",))),
-                          name=name, max_steps=p.get("max_steps"))
-        print(f"[data] expert success {100 * summary['expert_success']:.0f} %, {summary['written']} episodes, "
-              f"{summary['frames']} frames in {summary['seconds']:.0f} s")
+        print(
+            f"[data] collecting {p['episodes']} expert episodes x {len(p['tasks'])} tasks at "
+            f"{p['resolution']}² into {rlds_dir}"
+        )
+        summary = collect(
+            list(p["tasks"]),
+            int(p["episodes"]),
+            rlds_dir,
+            resolution=int(p["resolution"]),
+            seed=int(p.get("seed", 0)),
+            variations=tuple(p.get("variations", ("default",))),
+            name=name,
+            max_steps=p.get("max_steps"),
+        )
+        print(
+            f"[data] expert success {100 * summary['expert_success']:.0f} %, {summary['written']} episodes, "
+            f"{summary['frames']} frames in {summary['seconds']:.0f} s"
+        )
     convert_rlds(rlds_dir, name, root, spec=spec_for_sim(name))
     os.makedirs(os.path.dirname(marker), exist_ok=True)
     with open(marker, "w") as f:

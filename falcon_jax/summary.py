@@ -1,7 +1,7 @@
 """Parameter counts per component, computed with ``jax.eval_shape`` (nothing is allocated).
 
-    python -m falcon_jax.summary --config configs/oxe.py          # table
-    python -m falcon_jax.summary --config configs/oxe.py --json   # {"vlm": ..., "esm": ..., ...}
+python -m falcon_jax.summary --config configs/oxe.py          # table
+python -m falcon_jax.summary --config configs/oxe.py --json   # {"vlm": ..., "esm": ..., ...}
 """
 
 from __future__ import annotations
@@ -25,7 +25,11 @@ def abstract_params(model_config, batch_size: int = 1):
 
     model = FALCON(model_config)
     spec = batch_spec(model_config, batch_size)
-    variables = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), {k: np.zeros(v.shape, v.dtype) for k, v in spec.items()}))
+    variables = jax.eval_shape(
+        lambda: model.init(
+            jax.random.PRNGKey(0), {k: np.zeros(v.shape, v.dtype) for k, v in spec.items()}
+        )
+    )
     return variables["params"]
 
 
@@ -65,7 +69,9 @@ def main(argv=None):
     from ml_collections import config_flags
 
     flags_ = flags.FLAGS
-    config_flags.DEFINE_config_file("config", None, "ml_collections config file (e.g. configs/oxe.py)")
+    config_flags.DEFINE_config_file(
+        "config", None, "ml_collections config file (e.g. configs/oxe.py)"
+    )
     flags.DEFINE_bool("json", False, "print one JSON object instead of a table")
 
     def run(_):

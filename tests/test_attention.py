@@ -8,7 +8,9 @@ import pytest
 from falcon_jax.nn.attention import _cudnn_even, dot_product_attention
 
 
-@pytest.mark.parametrize("tq,tk,causal", [(257, 257, False), (261, 261, True), (5, 8, False), (6, 7, False)])
+@pytest.mark.parametrize(
+    "tq,tk,causal", [(257, 257, False), (261, 261, True), (5, 8, False), (6, 7, False)]
+)
 def test_even_padding_is_exact(tq, tk, causal, highest_precision):
     rng = np.random.default_rng(0)
     q = jnp.asarray(rng.normal(size=(2, tq, 3, 8)), jnp.float32)
@@ -46,4 +48,8 @@ def test_serving_form_hands_odd_lengths_to_cudnn_unpadded(monkeypatch):
     dot_product_attention(x, x, x, implementation="auto")
     dot_product_attention(x, x, x, implementation="serve")
     dot_product_attention(x, x, x, mask=jnp.ones((1, 1, 1, 257), bool), implementation="serve")
-    assert calls == [("cudnn", 258, 258, True), ("cudnn", 257, 257, False), ("xla", 257, 257, False)]
+    assert calls == [
+        ("cudnn", 258, 258, True),
+        ("cudnn", 257, 257, False),
+        ("xla", 257, 257, False),
+    ]

@@ -38,13 +38,27 @@ POLICY_VARIANTS = {"fc_rgb", "fc_rgbd_pose", "calvin_lstm", "fc_rgb_b8", "fc_rgb
 TRAIN_RUNS = {"stage2", "stage2_noremat", "stage1", "stage1_noremat"}
 
 
-def run_script(script: str, *args: str, timeout: int = 600, expect_ok: bool = True) -> subprocess.CompletedProcess:
-    env = dict(os.environ, XLA_FLAGS=FAST_COMPILE, JAX_PLATFORMS="cpu",
-               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, str(BENCH / script), *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+def run_script(
+    script: str, *args: str, timeout: int = 600, expect_ok: bool = True
+) -> subprocess.CompletedProcess:
+    env = dict(
+        os.environ,
+        XLA_FLAGS=FAST_COMPILE,
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    )
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / script), *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if expect_ok:
-        assert proc.returncode == 0, f"{script} {args} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+        assert proc.returncode == 0, (
+            f"{script} {args} failed:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+        )
     return proc
 
 
@@ -60,7 +74,9 @@ def assert_positive(d: dict, *keys: str, where: str = "") -> None:
 
 def assert_timing(t: dict, where: str) -> None:
     assert_positive(t, "median_ms", "p90_ms", "mean_ms", "min_ms", "n", where=where)
-    assert t["min_ms"] <= t["median_ms"] <= t["p90_ms"], f"{where}: inconsistent order statistics {t}"
+    assert t["min_ms"] <= t["median_ms"] <= t["p90_ms"], (
+        f"{where}: inconsistent order statistics {t}"
+    )
 
 
 # ----------------------------------------------------------------------------- the scripts
@@ -69,7 +85,16 @@ def assert_timing(t: dict, where: str) -> None:
 @pytest.mark.slow
 def test_bench_policy_tiny_quick(tmp_path):
     out = tmp_path / "policy.json"
-    proc = run_script("bench_policy.py", "--size", "tiny", "--quick", "--breakdown", "calvin_lstm", "--out", str(out))
+    proc = run_script(
+        "bench_policy.py",
+        "--size",
+        "tiny",
+        "--quick",
+        "--breakdown",
+        "calvin_lstm",
+        "--out",
+        str(out),
+    )
     assert "median ms" in proc.stdout and "attention backends" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "policy" and data["size"] == "tiny" and not data["dry_run"]
@@ -78,50 +103,110 @@ def test_bench_policy_tiny_quick(tmp_path):
     for name, r in data["variants"].items():
         assert_timing(r["latency"], f"{name}.latency")
         assert_timing(r["latency_end_to_end"], f"{name}.latency_end_to_end")
-        assert_positive(r, "hz", "samples_per_s", "ratio_to_floor", "compile_s", "init_s", "achieved_tflops",
-                        "param_bytes", where=name)
+        assert_positive(
+            r,
+            "hz",
+            "samples_per_s",
+            "ratio_to_floor",
+            "compile_s",
+            "init_s",
+            "achieved_tflops",
+            "param_bytes",
+            where=name,
+        )
         assert r["hz"] == pytest.approx(1e3 / r["latency"]["median_ms"])
         assert r["samples_per_s"] == pytest.approx(r["batch"] * r["hz"])
-        assert_positive(r["analytic"], "flops", "weight_bytes", "floor_ms", "floor_hz", where=f"{name}.analytic")
-        assert_positive(r["memory_plan"], "plan_bytes", "argument_bytes", where=f"{name}.memory_plan")
+        assert_positive(
+            r["analytic"], "flops", "weight_bytes", "floor_ms", "floor_hz", where=f"{name}.analytic"
+        )
+        assert_positive(
+            r["memory_plan"], "plan_bytes", "argument_bytes", where=f"{name}.memory_plan"
+        )
         # jit's plan drops the weights a call never reads; the resident estimate keeps the whole tree.
         assert r["memory_plan"]["argument_bytes"] <= r["resident_bytes"]
         assert r["resident_bytes"] > r["param_bytes"]
-        assert r["checks"] == {"esm_heads_traced": [], "host_callbacks": [],
-                               "vlm_images_per_call": r["batch"] * r["views"]}, name
+        assert r["checks"] == {
+            "esm_heads_traced": [],
+            "host_callbacks": [],
+            "vlm_images_per_call": r["batch"] * r["views"],
+        }, name
         modules = {a["module"] for a in r["attention"]}
-        for layer in ("esm/aggregator/patch_embed/blocks", "esm/aggregator/aa_layers/frame_blocks",
-                      "esm/aggregator/aa_layers/global_blocks", "vlm/vision_model/layers",
-                      "vlm/image_to_text_projection", "vlm/text_model/layers"):
-            assert layer in modules, f"{name}: no attention recorded for {layer} (got {sorted(modules)})"
+        for layer in (
+            "esm/aggregator/patch_embed/blocks",
+            "esm/aggregator/aa_layers/frame_blocks",
+            "esm/aggregator/aa_layers/global_blocks",
+            "vlm/vision_model/layers",
+            "vlm/image_to_text_projection",
+            "vlm/text_model/layers",
+        ):
+            assert layer in modules, (
+                f"{name}: no attention recorded for {layer} (got {sorted(modules)})"
+            )
     v = data["variants"]
     bd = v["calvin_lstm"]["breakdown"]
     for part in ("vlm", "esm", "dino", "head"):
         assert_positive(bd[part], "median_ms", "floor_ms", "flops", where=f"breakdown.{part}")
     assert bd["dino_cache_saving_ms"] == pytest.approx(bd["dino"]["median_ms"] * 3 / 4)
     assert all("breakdown" not in r for n, r in v.items() if n != "calvin_lstm")
-    assert v["calvin_lstm"]["views"] == 2 and v["calvin_lstm"]["window"] == 4 and v["fc_rgb"]["window"] == 1
+    assert (
+        v["calvin_lstm"]["views"] == 2
+        and v["calvin_lstm"]["window"] == 4
+        and v["fc_rgb"]["window"] == 1
+    )
     # Work grows with the batch; the weights read per call do not (only embedding rows looked up).
-    assert v["fc_rgb_b8"]["analytic"]["flops"] == pytest.approx(8 * v["fc_rgb"]["analytic"]["flops"], rel=1e-9)
-    assert v["fc_rgb_b8"]["analytic"]["weight_bytes"] < 1.2 * v["fc_rgb"]["analytic"]["weight_bytes"]
+    assert v["fc_rgb_b8"]["analytic"]["flops"] == pytest.approx(
+        8 * v["fc_rgb"]["analytic"]["flops"], rel=1e-9
+    )
+    assert (
+        v["fc_rgb_b8"]["analytic"]["weight_bytes"] < 1.2 * v["fc_rgb"]["analytic"]["weight_bytes"]
+    )
     assert v["fc_rgbd_pose"]["analytic"]["flops"] > v["fc_rgb"]["analytic"]["flops"]
 
 
 @pytest.mark.slow
 def test_bench_train_tiny_quick(tmp_path):
     out = tmp_path / "train.json"
-    proc = run_script("bench_train.py", "--size", "tiny", "--quick", "--peak_tflops", "1.0", "--out", str(out),
-                      "--profile", "1", "--profile_dir", str(tmp_path / "traces"))
+    proc = run_script(
+        "bench_train.py",
+        "--size",
+        "tiny",
+        "--quick",
+        "--peak_tflops",
+        "1.0",
+        "--out",
+        str(out),
+        "--profile",
+        "1",
+        "--profile_dir",
+        str(tmp_path / "traces"),
+    )
     assert "MFU against 1 TFLOP/s (--peak_tflops)" in proc.stdout
     assert "profile [stage2]:" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "train" and set(data["runs"]) == TRAIN_RUNS
     for name, r in data["runs"].items():
         assert_timing(r["step"], f"{name}.step")
-        assert_positive(r, "batch", "samples_per_s", "mfu", "hfu", "achieved_tflops", "peak_flops", "compile_s",
-                        "trainable_params", "frozen_params", where=name)
-        assert_positive(r["analytic"], "forward_flops", "backward_flops", "model_flops", "hardware_flops",
-                        where=f"{name}.analytic")
+        assert_positive(
+            r,
+            "batch",
+            "samples_per_s",
+            "mfu",
+            "hfu",
+            "achieved_tflops",
+            "peak_flops",
+            "compile_s",
+            "trainable_params",
+            "frozen_params",
+            where=name,
+        )
+        assert_positive(
+            r["analytic"],
+            "forward_flops",
+            "backward_flops",
+            "model_flops",
+            "hardware_flops",
+            where=f"{name}.analytic",
+        )
         assert_positive(r["memory_plan"], "plan_bytes", where=f"{name}.memory_plan")
         assert math.isfinite(r["loss_first"]) and math.isfinite(r["loss_last"])
         step_s = r["step"]["median_ms"] * 1e-3
@@ -132,7 +217,9 @@ def test_bench_train_tiny_quick(tmp_path):
         # one traced step, summarised from the trace jax.profiler wrote under --profile_dir
         prof = r["profile"]
         assert "error" not in prof, prof
-        assert prof["kernels_per_call"] > 0 and prof["trace"].startswith(str(tmp_path / "traces" / name))
+        assert prof["kernels_per_call"] > 0 and prof["trace"].startswith(
+            str(tmp_path / "traces" / name)
+        )
     runs = data["runs"]
     # Rematerialisation recomputes the VLM forward: more hardware FLOPs, the same model FLOPs.
     for stage in ("stage2", "stage1"):
@@ -141,7 +228,9 @@ def test_bench_train_tiny_quick(tmp_path):
         assert b["hardware_flops"] == b["model_flops"]
     # Stage 1 trains the adapter (+ action token) only; stage 2 the VLM as well.
     assert runs["stage1"]["trainable_params"] < runs["stage2"]["trainable_params"]
-    assert runs["stage1"]["analytic"]["backward_flops"] < runs["stage2"]["analytic"]["backward_flops"]
+    assert (
+        runs["stage1"]["analytic"]["backward_flops"] < runs["stage2"]["analytic"]["backward_flops"]
+    )
     assert runs["stage1"]["analytic"]["gradient_path"] == ["adapter", "predictor", "text_decoder"]
 
 
@@ -157,28 +246,43 @@ def test_full_size_dry_runs_allocate_nothing_and_report_the_floors(tmp_path):
     assert 0.9e12 < fc["analytic"]["flops"] < 1.1e12
     assert 4.5e9 < fc["analytic"]["weight_bytes"] < 5.3e9
     assert 1.2 < fc["analytic"]["floor_ms"] < 2.5
-    assert fc["params"] == pytest.approx(2.585e9, rel=0.01)  # 2.83 B minus the ESM camera / depth heads
+    assert fc["params"] == pytest.approx(
+        2.585e9, rel=0.01
+    )  # 2.83 B minus the ESM camera / depth heads
     assert fc["checks"]["esm_heads_traced"] == []
     # CALVIN: the ESM re-runs on the 16-frame window every call -> an order of magnitude more work.
     assert v["calvin_lstm"]["analytic"]["flops"] > 8 * fc["analytic"]["flops"]
     by_layer = {a["module"]: a for a in fc["attention"]}
-    for layer in ("esm/aggregator/patch_embed/blocks", "esm/aggregator/aa_layers/frame_blocks",
-                  "esm/aggregator/aa_layers/global_blocks", "vlm/vision_model/layers", "vlm/image_to_text_projection"):
+    for layer in (
+        "esm/aggregator/patch_embed/blocks",
+        "esm/aggregator/aa_layers/frame_blocks",
+        "esm/aggregator/aa_layers/global_blocks",
+        "vlm/vision_model/layers",
+        "vlm/image_to_text_projection",
+    ):
         assert by_layer[layer]["backend"] == "cudnn", (layer, by_layer[layer])
     # The one layer jax's cuDNN path rejects (update this when the padding mask reaches cuDNN).
     text = by_layer["vlm/text_model/layers"]
     assert text["backend"] == "xla" and "mask of shape (1, 1, 1, 129)" in text["why_not_cudnn"]
 
     out = tmp_path / "train_full.json"
-    proc = run_script("bench_train.py", "--size", "full", "--dry_run", "--remat", "on", "--out", str(out))
+    proc = run_script(
+        "bench_train.py", "--size", "full", "--dry_run", "--remat", "on", "--out", str(out)
+    )
     runs = json.loads(out.read_text())["runs"]
     assert set(runs) == {"stage2", "stage1"}
     assert runs["stage2"]["trainable_params"] == pytest.approx(1.669e9, rel=0.01)
     assert runs["stage1"]["trainable_params"] == pytest.approx(4.73e6, rel=0.01)
     # Frozen parts are stored in bf16 (frozen_dtype of configs/oxe.py stages 1 and 2).
-    assert runs["stage1"]["frozen_dtype"] == "bfloat16" and runs["stage1"]["state_bytes"]["params_bfloat16"] > 5e9
+    assert (
+        runs["stage1"]["frozen_dtype"] == "bfloat16"
+        and runs["stage1"]["state_bytes"]["params_bfloat16"] > 5e9
+    )
     explicit = {a["module"] for a in runs["stage2"]["attention"] if a["backend"] == "explicit"}
-    assert explicit == {"vlm/text_model/layers", "vlm/image_to_text_projection"}  # dropout on the probabilities
+    assert explicit == {
+        "vlm/text_model/layers",
+        "vlm/image_to_text_projection",
+    }  # dropout on the probabilities
 
 
 @pytest.mark.slow
@@ -208,8 +312,13 @@ def test_bench_data_quick(tmp_path):
     data = json.loads(out.read_text())
     assert data["rows"]
     for row in data["rows"]:
-        assert_positive(row, "samples_per_s", "frames_per_s", "samples_per_cpu_s",
-                        where=f"{row['store']}/{row['window']}")
+        assert_positive(
+            row,
+            "samples_per_s",
+            "frames_per_s",
+            "samples_per_cpu_s",
+            where=f"{row['store']}/{row['window']}",
+        )
 
 
 def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
@@ -219,8 +328,12 @@ def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
     assert proc.returncode != 0 and "--batch must be a positive integer or 'auto'" in proc.stderr
     proc = run_script("bench_rollouts.py", "--runs", "policy,nope", expect_ok=False)
     assert proc.returncode != 0 and "--runs: unknown ['nope']" in proc.stderr
-    proc = run_script("bench_rollouts.py", "--runs", "policy", "--resolution", "70", expect_ok=False)
-    assert proc.returncode != 0 and "--resolution 70: the tiny policy reads 56² images" in proc.stderr
+    proc = run_script(
+        "bench_rollouts.py", "--runs", "policy", "--resolution", "70", expect_ok=False
+    )
+    assert (
+        proc.returncode != 0 and "--resolution 70: the tiny policy reads 56² images" in proc.stderr
+    )
     proc = run_script("bench_rollouts.py", "--size", "full", "--quick", expect_ok=False)
     assert proc.returncode != 0 and "--quick: the smoke run uses the tiny policy" in proc.stderr
 
@@ -245,14 +358,40 @@ def one_layer_config(*, lstm: bool = False, remat: bool = False):
     and widths large enough that matmuls dominate, as at full size."""
     w = 256
     vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(width=w, layers=1, heads=4, mlp_dim=4 * w, image_size=56, patch_size=14),
-        text=Kosmos2TextConfig(vocab_size=500, width=w, layers=1, heads=4, ffn_dim=4 * w, dropout=0.0,
-                               attention_dropout=0.0),
-        latent_query_num=8, remat=remat)
-    esm = ESMConfig.tiny(embed_dim=w // 2, num_heads=4, depth=1, dino_depth=1, dino_num_heads=4, img_size=56,
-                         camera_trunk_depth=1, camera_num_heads=4, dpt_layers=(0, 0, 0, 0))
-    head = HeadConfig.tiny(feature_dim=w, spatial_dim=w, chunk=3, hidden_size=64,
-                           predictor="lstm" if lstm else "mlp", window=3 if lstm else 1)
+        vision=Kosmos2VisionConfig(
+            width=w, layers=1, heads=4, mlp_dim=4 * w, image_size=56, patch_size=14
+        ),
+        text=Kosmos2TextConfig(
+            vocab_size=500,
+            width=w,
+            layers=1,
+            heads=4,
+            ffn_dim=4 * w,
+            dropout=0.0,
+            attention_dropout=0.0,
+        ),
+        latent_query_num=8,
+        remat=remat,
+    )
+    esm = ESMConfig.tiny(
+        embed_dim=w // 2,
+        num_heads=4,
+        depth=1,
+        dino_depth=1,
+        dino_num_heads=4,
+        img_size=56,
+        camera_trunk_depth=1,
+        camera_num_heads=4,
+        dpt_layers=(0, 0, 0, 0),
+    )
+    head = HeadConfig.tiny(
+        feature_dim=w,
+        spatial_dim=w,
+        chunk=3,
+        hidden_size=64,
+        predictor="lstm" if lstm else "mlp",
+        window=3 if lstm else 1,
+    )
     return vlm, esm, head, dict(use_wrist=lstm)
 
 
@@ -268,7 +407,9 @@ def test_forward_cost_model_matches_xla(lstm):
     forward = jax.jit(lambda p, x: model.apply({"params": p}, x)["arm"])
     lowered = forward.lower(params, batch_spec(mc, b, text_len=length))
     xla = lowered.cost_analysis()["flops"]
-    costs = common.falcon_forward_cost(mc, batch=b, window=mc.window, text_len=length, abstract_params=params)
+    costs = common.falcon_forward_cost(
+        mc, batch=b, window=mc.window, text_len=length, abstract_params=params
+    )
     # The model leaves out LayerNorms, activations and softmax: a few percent below XLA, never above.
     assert 0.92 < common.total(costs).flops / xla < 1.0
 
@@ -315,7 +456,11 @@ def test_batch_search_doubles_and_halves_to_the_largest_fitting_batch(monkeypatc
                 raise RuntimeError("RESOURCE_EXHAUSTED: XLA refuses to build this program")
             return type("Compiled", (), {"memory_analysis": lambda _: Plan(self.b)})()
 
-    step = type("Step", (), {"lower": staticmethod(lambda state, batch: Lowered(batch["image_primary"].shape[0]))})
+    step = type(
+        "Step",
+        (),
+        {"lower": staticmethod(lambda state, batch: Lowered(batch["image_primary"].shape[0]))},
+    )
     program = type("Program", (), {"step": step, "abstract_state": None, "batch_sharding": None})
     monkeypatch.setattr(common, "device_memory", lambda device=None: {"bytes_limit": int(10e9)})
     # 90 % of 10 GB = 9 GB: batch 16 (9 GB) fits, 32 does not.
@@ -334,13 +479,31 @@ def test_batch_search_doubles_and_halves_to_the_largest_fitting_batch(monkeypatc
 
 
 def test_isolated_children_get_the_parent_flags_without_its_output():
-    argv = ["--size", "full", "--out", "a.json", "--iters", "3", "--out=b.json", "--breakdown", "fc_rgb"]
-    assert common.drop_flag(argv, "--out") == ["--size", "full", "--iters", "3", "--breakdown", "fc_rgb"]
+    argv = [
+        "--size",
+        "full",
+        "--out",
+        "a.json",
+        "--iters",
+        "3",
+        "--out=b.json",
+        "--breakdown",
+        "fc_rgb",
+    ]
+    assert common.drop_flag(argv, "--out") == [
+        "--size",
+        "full",
+        "--iters",
+        "3",
+        "--breakdown",
+        "fc_rgb",
+    ]
 
 
 def test_trainer_gets_the_analytic_model_flops_of_each_stage():
     """train.py's MFU uses the cost model (XLA counts one layer per scanned stack), per global batch."""
-    from falcon_jax.models.cost import falcon_forward_cost as forward_cost, train_step_flops
+    from falcon_jax.models.cost import falcon_forward_cost as forward_cost
+    from falcon_jax.models.cost import train_step_flops
     from falcon_jax.train.falcon_task import build_task
     from falcon_jax.train.recipe import trainer_config
 
@@ -351,9 +514,13 @@ def test_trainer_gets_the_analytic_model_flops_of_each_stage():
         if stage["kind"] not in ("stage1", "stage2", "vla_2d"):
             assert "model_flops_per_step" not in train, name
             continue
-        costs = forward_cost(mc, batch=stage["batch_size"], window=mc.window, text_len=cfg.data.text_length)
+        costs = forward_cost(
+            mc, batch=stage["batch_size"], window=mc.window, text_len=cfg.data.text_length
+        )
         expected = train_step_flops(costs, stage["kind"], remat=False)["model_flops"]
         assert train["model_flops_per_step"] == pytest.approx(expected), name
         # Twice the batch, twice the FLOPs (nothing per-step is batch independent).
         double = dict(stage, batch_size=2 * stage["batch_size"])
-        assert trainer_config(cfg, name, double, mc)["train"]["model_flops_per_step"] == pytest.approx(2 * expected)
+        assert trainer_config(cfg, name, double, mc)["train"][
+            "model_flops_per_step"
+        ] == pytest.approx(2 * expected)

@@ -14,7 +14,11 @@ from falcon_jax.convert.common import ConversionError, flatten_tree
 from falcon_jax.convert.esm import official_esm_shapes
 from falcon_jax.convert.heads import official_head_shapes
 from falcon_jax.convert.kosmos2 import hf_key_shapes
-from falcon_jax.convert.vla import (convert_vla_state_dict, falcon_config_from_official, official_statistics)
+from falcon_jax.convert.vla import (
+    convert_vla_state_dict,
+    falcon_config_from_official,
+    official_statistics,
+)
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
@@ -26,15 +30,31 @@ torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
 VLM = Kosmos2Config(
-    vision=Kosmos2VisionConfig(width=32, layers=1, heads=4, mlp_dim=64, image_size=56, patch_size=14),
+    vision=Kosmos2VisionConfig(
+        width=32, layers=1, heads=4, mlp_dim=64, image_size=56, patch_size=14
+    ),
     text=Kosmos2TextConfig(vocab_size=100, width=32, layers=1, heads=4, ffn_dim=64),
     latent_query_num=4,
 )
 OFFICIAL_CONFIG = {
-    "window_size": 1, "fwd_pred_next_n": 3, "use_hand_rgb": False, "norm_action": True,
-    "norm_min": -0.65, "norm_max": 0.65, "task_name": "simpler_bridge",
-    "act_head": {"type": "FCDecoder_ESM", "hidden_size": 24, "in_features": 32, "fwd_pred_next_n": 3,
-                 "window_size": 1, "latent": 1, "down_sample": "none", "camera_gt_pt": 0.0, "depth_gt_pt": 1.0},
+    "window_size": 1,
+    "fwd_pred_next_n": 3,
+    "use_hand_rgb": False,
+    "norm_action": True,
+    "norm_min": -0.65,
+    "norm_max": 0.65,
+    "task_name": "simpler_bridge",
+    "act_head": {
+        "type": "FCDecoder_ESM",
+        "hidden_size": 24,
+        "in_features": 32,
+        "fwd_pred_next_n": 3,
+        "window_size": 1,
+        "latent": 1,
+        "down_sample": "none",
+        "camera_gt_pt": 0.0,
+        "depth_gt_pt": 1.0,
+    },
 }
 
 
@@ -42,27 +62,43 @@ OFFICIAL_CONFIG = {
 def official(fixtures_dir, tmp_path_factory):
     """A tiny official-layout VLA state dict: HF Kosmos-2 + action token + fixture ESM + fixture FC head."""
     torch.manual_seed(0)
-    hf = transformers.Kosmos2ForConditionalGeneration(transformers.Kosmos2Config(**VLM.to_hf())).eval()
+    hf = transformers.Kosmos2ForConditionalGeneration(
+        transformers.Kosmos2Config(**VLM.to_hf())
+    ).eval()
     sd = {f"model.backbone.{k}": v for k, v in hf.state_dict().items()}
     sd["model.action_token"] = torch.randn(32)
     esm = load_file(str(fixtures_dir / "esm.safetensors"))
     head = load_file(str(fixtures_dir / "head.safetensors"))
     for k, v in esm.items():
         if k.startswith("params."):
-            sd["model.act_head.vggt_net." + k[len("params."):]] = torch.from_numpy(v)
+            sd["model.act_head.vggt_net." + k[len("params.") :]] = torch.from_numpy(v)
     for k, v in head.items():
         if k.startswith("params.fc."):
-            sd["model.act_head." + k[len("params.fc."):]] = torch.from_numpy(v)
+            sd["model.act_head." + k[len("params.fc.") :]] = torch.from_numpy(v)
     root = tmp_path_factory.mktemp("vla")
     ckpt = root / "last.pt"
     # a DeepSpeed-style dump: module. prefix, Lightning client state beside the weights
-    torch.save({"state_dict": {"module." + k: v for k, v in sd.items()}, "epoch": 3, "global_step": 10}, ckpt)
+    torch.save(
+        {"state_dict": {"module." + k: v for k, v in sd.items()}, "epoch": 3, "global_step": 10},
+        ckpt,
+    )
     (root / "config.json").write_text(json.dumps(OFFICIAL_CONFIG))
-    (root / "hf_config.json").write_text(json.dumps(transformers.Kosmos2Config(**VLM.to_hf()).to_dict()))
+    (root / "hf_config.json").write_text(
+        json.dumps(transformers.Kosmos2Config(**VLM.to_hf()).to_dict())
+    )
     esm_hp = json.load(open(fixtures_dir / "esm.json"))["hyperparameters"]
     (root / "esm_hp.json").write_text(json.dumps(esm_hp))
-    stats = {"action": {"q01": [-0.1] * 6 + [0.0], "q99": [0.1] * 6 + [1.0], "mean": [0.0] * 7, "std": [1.0] * 7,
-                        "min": [-1.0] * 7, "max": [1.0] * 7}, "num_transitions": 10}
+    stats = {
+        "action": {
+            "q01": [-0.1] * 6 + [0.0],
+            "q99": [0.1] * 6 + [1.0],
+            "mean": [0.0] * 7,
+            "std": [1.0] * 7,
+            "min": [-1.0] * 7,
+            "max": [1.0] * 7,
+        },
+        "num_transitions": 10,
+    }
     (root / "stats.json").write_text(json.dumps(stats))
     numpy_sd = {k: v.detach().numpy() for k, v in sd.items()}
     return root, numpy_sd, ESMConfig.from_official_hyperparameters(esm_hp)
@@ -71,15 +107,38 @@ def official(fixtures_dir, tmp_path_factory):
 def test_cli_round_trip_gives_identical_outputs(official, tmp_path, highest_precision):
     root, sd, esm_cfg = official
     out = tmp_path / "converted"
-    assert convert_main(["vla", "--checkpoint", str(root / "last.pt"), "--config", str(root / "config.json"),
-                         "--hf_config", str(root / "hf_config.json"), "--esm_hyperparameters", str(root / "esm_hp.json"),
-                         "--statistics", str(root / "stats.json"), "--dataset", "bridge_orig",
-                         "--out", str(out)]) == 0
+    assert (
+        convert_main(
+            [
+                "vla",
+                "--checkpoint",
+                str(root / "last.pt"),
+                "--config",
+                str(root / "config.json"),
+                "--hf_config",
+                str(root / "hf_config.json"),
+                "--esm_hyperparameters",
+                str(root / "esm_hp.json"),
+                "--statistics",
+                str(root / "stats.json"),
+                "--dataset",
+                "bridge_orig",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     ckpt = Checkpointer(str(out), read_only=True)
     assets = ckpt.restore_assets(0)
     ckpt.close()
     mc = FalconConfig.from_dict(assets["model_config"])
-    assert mc.esm_pixel_range == "unit" and mc.esm_depth and mc.head.chunk == 3 and mc.head.hidden_size == 24
+    assert (
+        mc.esm_pixel_range == "unit"
+        and mc.esm_depth
+        and mc.head.chunk == 3
+        and mc.head.hidden_size == 24
+    )
     assert assets["benchmark"] == "simpler"
     direct, _ = convert_vla_state_dict(sd, mc)
     model = FALCON(mc)
@@ -107,7 +166,9 @@ def test_conversion_is_strict(official):
         convert_vla_state_dict(broken, mc)
     with pytest.raises(ConversionError, match=r"unmapped keys: model\.something_else"):
         convert_vla_state_dict(dict(sd, **{"model.something_else": np.zeros(3, np.float32)}), mc)
-    with pytest.raises(ConversionError, match=r"model\.action_token' has shape \(31,\), expected \(32,\)"):
+    with pytest.raises(
+        ConversionError, match=r"model\.action_token' has shape \(31,\), expected \(32,\)"
+    ):
         convert_vla_state_dict(dict(sd, **{"model.action_token": np.zeros(31, np.float32)}), mc)
     bad_alias = dict(sd, **{"model.lm_head.mlp.0.bias": np.ones(16, np.float32)})
     with pytest.raises(ConversionError, match="is not an alias of"):
@@ -116,7 +177,9 @@ def test_conversion_is_strict(official):
     convert_vla_state_dict(ok_alias, mc)
     with pytest.raises(ValueError, match="needs spatial_injector"):
         no_adapter = {k: v for k, v in sd.items() if "spatial_injector" not in k}
-        falcon_config_from_official(OFFICIAL_CONFIG, no_adapter, benchmark="simpler", vlm=VLM, esm=esm_cfg)
+        falcon_config_from_official(
+            OFFICIAL_CONFIG, no_adapter, benchmark="simpler", vlm=VLM, esm=esm_cfg
+        )
 
 
 @pytest.mark.parametrize("head_type", ["FCDecoder_ESM", "LSTMDecoder_ESM"])
@@ -125,14 +188,33 @@ def test_full_size_vla_key_list_maps_completely(head_type):
     lstm = head_type.startswith("LSTM")
     head = HeadConfig.calvin() if lstm else HeadConfig.full()
     mc = FalconConfig(vlm=Kosmos2Config.full(), esm=ESMConfig.full(), head=head)
-    tensors = {"model.backbone." + k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in hf_key_shapes(mc.vlm).items()}
+    tensors = {
+        "model.backbone." + k: jax.ShapeDtypeStruct(s, jnp.float32)
+        for k, s in hf_key_shapes(mc.vlm).items()
+    }
     # zero-strided views: the right shape for every check, 4 bytes each (the ESM converter's shape-only mode)
-    tensors.update({"model.act_head.vggt_net." + k: np.broadcast_to(np.zeros((), np.float32), s)
-                    for k, s in official_esm_shapes(mc.esm).items()})
-    tensors.update({"model.act_head." + k: np.zeros(s, np.float32) for k, s in official_head_shapes(head).items()})
+    tensors.update(
+        {
+            "model.act_head.vggt_net." + k: np.broadcast_to(np.zeros((), np.float32), s)
+            for k, s in official_esm_shapes(mc.esm).items()
+        }
+    )
+    tensors.update(
+        {
+            "model.act_head." + k: np.zeros(s, np.float32)
+            for k, s in official_head_shapes(head).items()
+        }
+    )
     tensors["model.action_token"] = np.zeros(2048, np.float32)
-    cfg = {"act_head": {"type": head_type, "hidden_size": 1024, "fwd_pred_next_n": head.chunk,
-                        "window_size": head.window}, "use_hand_rgb": lstm}
+    cfg = {
+        "act_head": {
+            "type": head_type,
+            "hidden_size": 1024,
+            "fwd_pred_next_n": head.chunk,
+            "window_size": head.window,
+        },
+        "use_hand_rgb": lstm,
+    }
     mc2 = falcon_config_from_official(cfg, tensors, benchmark="calvin" if lstm else "simpler")
     assert mc2.head == head and mc2.esm_pixel_range == ("byte" if lstm else "unit")
     params, reports = convert_vla_state_dict(tensors, mc2, shapes_only=True)
@@ -145,7 +227,9 @@ def test_full_size_vla_key_list_maps_completely(head_type):
 
 
 def test_official_statistics_without_norm_action():
-    st = official_statistics({"action": {"q01": [0.0] * 7, "q99": [2.0] * 7}}, norm_action=False)["action"]
+    st = official_statistics({"action": {"q01": [0.0] * 7, "q99": [2.0] * 7}}, norm_action=False)[
+        "action"
+    ]
     assert st["min"] == [0.0] * 7 and st["max"] == [2.0] * 7 and st["mask"][-1] is False
     with pytest.raises(ValueError, match="expected 7-d q01/q99"):
         official_statistics({"action": {"q01": [0.0] * 6, "q99": [1.0] * 6}})

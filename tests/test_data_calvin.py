@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from test_data_helpers import WordTokenizer
 
 from falcon_jax.data import DataConfig, DataValidationError, make_dataset, make_eval_dataset
 from falcon_jax.data.store import EpisodeStore, decode_field
 
-SEGMENTS = {"training": [(0, 5, "open the drawer"), (3, 9, "push the blue block left"),
-                         (20, 25, "turn on the led")],
-            "validation": [(100, 107, "lift the red block")]}
+SEGMENTS = {
+    "training": [
+        (0, 5, "open the drawer"),
+        (3, 9, "push the blue block left"),
+        (20, 25, "turn on the led"),
+    ],
+    "validation": [(100, 107, "lift the red block")],
+}
 
 
 def _write_calvin(task_dir, rng):
@@ -26,17 +30,26 @@ def _write_calvin(task_dir, rng):
             rel[6] = rng.choice([-1.0, 1.0])
             depth = rng.uniform(0.5, 4.0, (200, 200)).astype(np.float32)
             depth[0, :5] = np.nan
-            rec = dict(rel_actions=rel, actions=np.zeros(7, np.float32),
-                       robot_obs=rng.normal(size=15).astype(np.float32),
-                       scene_obs=np.zeros(24, np.float32),
-                       rgb_static=rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
-                       rgb_gripper=rng.integers(0, 256, (84, 84, 3), dtype=np.uint8),
-                       depth_static=depth, depth_gripper=np.zeros((84, 84), np.float32))
+            rec = dict(
+                rel_actions=rel,
+                actions=np.zeros(7, np.float32),
+                robot_obs=rng.normal(size=15).astype(np.float32),
+                scene_obs=np.zeros(24, np.float32),
+                rgb_static=rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
+                rgb_gripper=rng.integers(0, 256, (84, 84, 3), dtype=np.uint8),
+                depth_static=depth,
+                depth_gripper=np.zeros((84, 84), np.float32),
+            )
             np.savez(d / f"episode_{i:07d}.npz", **rec)
             raw[split, i] = rec
-        ann = {"language": {"ann": [t for _, _, t in segs], "task": ["t"] * len(segs),
-                            "emb": np.zeros((len(segs), 1, 384), np.float32)},
-               "info": {"episodes": [], "indx": [(s, e) for s, e, _ in segs]}}
+        ann = {
+            "language": {
+                "ann": [t for _, _, t in segs],
+                "task": ["t"] * len(segs),
+                "emb": np.zeros((len(segs), 1, 384), np.float32),
+            },
+            "info": {"episodes": [], "indx": [(s, e) for s, e, _ in segs]},
+        }
         np.save(d / "lang_annotations" / "auto_lang_ann.npy", ann, allow_pickle=True)
     return raw
 
@@ -47,8 +60,19 @@ def calvin(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("calvin")
     raw = _write_calvin(root / "task_ABC_D", np.random.default_rng(0))
-    rc = main(["calvin", "--task_dir", str(root / "task_ABC_D"), "--name", "calvin_abc_d",
-               "--out", str(root / "store"), "--image_encoding", "png"])
+    rc = main(
+        [
+            "calvin",
+            "--task_dir",
+            str(root / "task_ABC_D"),
+            "--name",
+            "calvin_abc_d",
+            "--out",
+            str(root / "store"),
+            "--image_encoding",
+            "png",
+        ]
+    )
     assert rc == 0
     return root, raw
 
@@ -70,8 +94,9 @@ def test_segments_become_episodes_without_duplicating_frames(calvin):
     # the overlap: frame 3 is shared by the first two segments
     assert st.episodes[0, 0] + 3 == st.episodes[1, 0]
     rec = st.read_frames([st.episodes[1, 0] + 1])[0]
-    np.testing.assert_array_equal(decode_field(*rec["image/primary"]),
-                                  raw["training", 4]["rgb_static"])
+    np.testing.assert_array_equal(
+        decode_field(*rec["image/primary"]), raw["training", 4]["rgb_static"]
+    )
     depth = decode_field(*rec["depth/primary"])
     mask = decode_field(*rec["depth_mask/primary"])
     assert not mask[0, :5].any() and mask[1:].all()
@@ -81,10 +106,18 @@ def test_segments_become_episodes_without_duplicating_frames(calvin):
 
 def test_calvin_batches_official_windowing(calvin):
     root, raw = calvin
-    cfg = DataConfig.tiny(data_dir=str(root / "store"), datasets=["calvin_abc_d"],
-                          views=("primary", "wrist"), window=4, chunk=3, pad_history=False,
-                          normalization="fixed", load_depth=True, image_size=(42, 42),
-                          batch_size=2)
+    cfg = DataConfig.tiny(
+        data_dir=str(root / "store"),
+        datasets=["calvin_abc_d"],
+        views=("primary", "wrist"),
+        window=4,
+        chunk=3,
+        pad_history=False,
+        normalization="fixed",
+        load_depth=True,
+        image_size=(42, 42),
+        batch_size=2,
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     r = info.report[0]
     assert r["split"] == "train" and r["samples"] == (6 - 3) + (7 - 3) + (6 - 3)
@@ -104,11 +137,15 @@ def test_calvin_missing_annotations_named(tmp_path):
     from falcon_jax.data.convert import convert_calvin
 
     (tmp_path / "task" / "training").mkdir(parents=True)
-    with pytest.raises(DataValidationError,
-                       match=r"dataset 'calvin' key 'lang_annotations/auto_lang_ann.npy': "
-                             r"missing file"):
-        convert_calvin(str(tmp_path / "task"), str(tmp_path / "out"), splits=["train"],
-                       progress=False)
+    with pytest.raises(
+        DataValidationError,
+        match=r"dataset 'calvin' key 'lang_annotations/auto_lang_ann.npy': "
+        r"missing file",
+    ):
+        convert_calvin(
+            str(tmp_path / "task"), str(tmp_path / "out"), splits=["train"], progress=False
+        )
     with pytest.raises(DataValidationError, match=r"split 'val': directory .* does not exist"):
-        convert_calvin(str(tmp_path / "task"), str(tmp_path / "out"), splits=["val"],
-                       progress=False)
+        convert_calvin(
+            str(tmp_path / "task"), str(tmp_path / "out"), splits=["val"], progress=False
+        )

@@ -11,15 +11,16 @@ import sys
 import numpy as np
 import pytest
 from PIL import Image
-
 from test_data_helpers import WordTokenizer, build_tfds, make_raw_episode
 
 from falcon_jax.data import DataConfig, falcon_prompt, make_dataset
 from falcon_jax.data.store import EpisodeStore, decode_field
 
-INSTR = {"bridge_dataset": ["put the carrot on the plate", "open the drawer", "wipe table"],
-         "fractal20220817_data": ["pick coke can", "move near the apple"],
-         "taco_play": ["turn on the blue light", "open drawer"]}
+INSTR = {
+    "bridge_dataset": ["put the carrot on the plate", "open the drawer", "wipe table"],
+    "fractal20220817_data": ["pick coke can", "move near the apple"],
+    "taco_play": ["turn on the blue light", "open drawer"],
+}
 FRACTAL_GRIPPER = np.array([0, 0, 1, 0, 0, -1, 0, 0], np.float32)  # relative ±1 commands
 
 
@@ -47,8 +48,9 @@ def oxe(tmp_path_factory):
     store = root / "store"
     convert.convert_rlds(str(root / "tfds"), "bridge_dataset", str(store), progress=False)
     convert.convert_rlds(str(root / "tfds"), "fractal20220817_data", str(store), progress=False)
-    rc = convert.main(["rlds", "--data_dir", str(root / "tfds"), "--name", "taco_play",
-                       "--out", str(store)])
+    rc = convert.main(
+        ["rlds", "--data_dir", str(root / "tfds"), "--name", "taco_play", "--out", str(store)]
+    )
     assert rc == 0
     return root, raws
 
@@ -59,7 +61,7 @@ def _by_language(store: EpisodeStore):
 
 def _episode_actions(store: EpisodeStore, e: int) -> np.ndarray:
     s, n = store.episodes[e]
-    return np.asarray(store.actions[s:s + n])
+    return np.asarray(store.actions[s : s + n])
 
 
 def _binarize_reference(g):
@@ -85,7 +87,7 @@ def test_bridge_standardisation(oxe):
         got = _episode_actions(store, rows[text])
         assert got.shape == (n - 2, 7)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
-        prop = np.asarray(store.proprio[store.episodes[rows[text], 0]:][:n - 2])
+        prop = np.asarray(store.proprio[store.episodes[rows[text], 0] :][: n - 2])
         np.testing.assert_array_equal(prop[:, :6], s[1:-1, :6])
         np.testing.assert_array_equal(prop[:, 6], 0.0)
         np.testing.assert_array_equal(prop[:, 7], s[1:-1, 6])
@@ -118,8 +120,9 @@ def test_fractal_standardisation(oxe):
         np.testing.assert_array_equal(got[:, :3], raw["world_vector"])
         np.testing.assert_array_equal(got[:, 3:6], raw["rotation_delta"])
         s = store.episodes[rows[text], 0]
-        np.testing.assert_array_equal(store.proprio[s:s + len(got)],
-                                      np.concatenate([raw["pose"], raw["closed"]], 1))
+        np.testing.assert_array_equal(
+            store.proprio[s : s + len(got)], np.concatenate([raw["pose"], raw["closed"]], 1)
+        )
     # relative close (+1) / open (−1) commands → absolute state, 1 = open, open before the close
     got = _episode_actions(store, rows[INSTR["fractal20220817_data"][0]])[:, 6]
     np.testing.assert_array_equal(got, [1, 1, 0, 0, 0, 1, 1, 1])
@@ -138,7 +141,7 @@ def test_taco_play_standardisation_and_depth(oxe):
         np.testing.assert_array_equal(got[:, :6], raw["rel"][:, :6])
         np.testing.assert_array_equal(got[:, 6], np.clip(raw["rel"][:, 6], 0, 1))
         s = store.episodes[e, 0]
-        prop = np.asarray(store.proprio[s:s + len(got)])
+        prop = np.asarray(store.proprio[s : s + len(got)])
         np.testing.assert_array_equal(prop[:, :6], raw["robot_obs"][:, :6])
         np.testing.assert_array_equal(prop[:, 7], raw["robot_obs"][:, 6])
         depth = decode_field(*store.read_frames([s + 2])[0]["depth/primary"])
@@ -147,17 +150,25 @@ def test_taco_play_standardisation_and_depth(oxe):
 
 def test_mixture_batches_from_three_schemas(oxe):
     root, raws = oxe
-    cfg = DataConfig.tiny(data_dir=str(root / "store"), window=1, chunk=2, val_fraction=0.0,
-                          datasets=[("bridge_dataset", 1.0), ("fractal20220817_data", 1.0),
-                                    ("taco_play", 1.0)], normalization="none",
-                          binarize_gripper=False, image_size=(56, 56))
+    cfg = DataConfig.tiny(
+        data_dir=str(root / "store"),
+        window=1,
+        chunk=2,
+        val_fraction=0.0,
+        datasets=[("bridge_dataset", 1.0), ("fractal20220817_data", 1.0), ("taco_play", 1.0)],
+        normalization="none",
+        binarize_gripper=False,
+        image_size=(56, 56),
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     assert info.names == ["bridge_dataset", "fractal20220817_data", "taco_play"]
     seen = set()
     tok = WordTokenizer()
     for _ in range(6):
         b = next(it)
-        assert b["image_primary"].shape == (2, 1, 56, 56, 3) and b["image_primary"].dtype == np.uint8
+        assert (
+            b["image_primary"].shape == (2, 1, 56, 56, 3) and b["image_primary"].dtype == np.uint8
+        )
         for i in range(2):
             name = info.names[int(b["dataset_id"][i])]
             seen.add(name)
@@ -176,7 +187,7 @@ import sys
 sys.path.insert(0, {str(root.parent)!r})
 from test_data_helpers import WordTokenizer
 from falcon_jax.data import DataConfig, make_dataset
-cfg = DataConfig.tiny(data_dir={str(root / 'store')!r}, datasets=['taco_play'], val_fraction=0.0)
+cfg = DataConfig.tiny(data_dir={str(root / "store")!r}, datasets=['taco_play'], val_fraction=0.0)
 it, info = make_dataset(cfg, WordTokenizer(), seed=0)
 next(it)
 assert 'tensorflow' not in sys.modules, 'tensorflow was imported'
@@ -186,8 +197,7 @@ print('ok')
 
     helpers = pathlib.Path(__file__).parent
     code = code.replace(repr(str(root.parent)), repr(str(helpers)))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("ok")
 
@@ -204,8 +214,13 @@ def sim(tmp_path_factory):
         eps.append(e)
         raws.append(r)
     build_tfds(root / "tfds", "falcon_sim", eps, name="falcon_tabletop_pick")
-    convert.convert_rlds(str(root / "tfds"), "falcon_tabletop_pick", str(root / "store"),
-                         spec="falcon_sim", progress=False)
+    convert.convert_rlds(
+        str(root / "tfds"),
+        "falcon_tabletop_pick",
+        str(root / "store"),
+        spec="falcon_sim",
+        progress=False,
+    )
     return root, raws
 
 
@@ -217,9 +232,15 @@ def test_simulated_dataset_loads_with_depth_and_cameras(sim):
     got = _episode_actions(store, rows["pick up the red cube"])
     np.testing.assert_array_equal(got[:, :6], raw["action"][:, :6])
     np.testing.assert_array_equal(got[:, 6], (raw["action"][:, 6] + 1) / 2)
-    cfg = DataConfig.tiny(data_dir=str(root / "store"), datasets=["falcon_tabletop_pick"],
-                          views=("primary", "wrist"), load_depth=True, load_camera=True,
-                          val_fraction=0.0, image_size=(28, 28))
+    cfg = DataConfig.tiny(
+        data_dir=str(root / "store"),
+        datasets=["falcon_tabletop_pick"],
+        views=("primary", "wrist"),
+        load_depth=True,
+        load_camera=True,
+        val_fraction=0.0,
+        image_size=(28, 28),
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     b = next(it)
     for key, (shape, dtype) in info.element_spec.items():
@@ -248,7 +269,7 @@ import ml_collections
 
 def get_config():
     return ml_collections.ConfigDict({{"data": {{
-        "data_dir": {str(tmp_path / 'store')!r},
+        "data_dir": {str(tmp_path / "store")!r},
         "datasets": [{{"name": "my_franka", "weight": 1.0, "spec": {{
             "images": {{"primary": "rgb_gripper"}},
             "arm": ["action/rel_actions_world[:6]"],
@@ -258,8 +279,18 @@ def get_config():
         "window": 1, "chunk": 2, "batch_size": 2, "val_fraction": 0.0,
         "image_size": [28, 28], "verbose": False}}}})
 """)
-    rc = main(["config", "--config", str(tmp_path / "my_config.py"), "--data_dir",
-               str(tmp_path / "raw"), "--out", str(tmp_path / "store"), "--no_progress"])
+    rc = main(
+        [
+            "config",
+            "--config",
+            str(tmp_path / "my_config.py"),
+            "--data_dir",
+            str(tmp_path / "raw"),
+            "--out",
+            str(tmp_path / "store"),
+            "--no_progress",
+        ]
+    )
     assert rc == 0
     store = EpisodeStore(tmp_path / "store" / "my_franka" / "train")
     assert store.meta["views"] == ["primary"] and store.meta["proprio_dim"] == 7

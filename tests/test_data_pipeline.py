@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-
 from test_data_helpers import WordTokenizer, toy_episode
 
 from falcon_jax.data import DataConfig, make_dataset, make_eval_dataset
@@ -39,8 +38,15 @@ def toy_store(tmp_path_factory):
 
 
 def _cfg(root, **kw):
-    base = dict(data_dir=str(root), datasets=[(n, 1.0) for n in LENGTHS], window=3, chunk=4,
-                normalization="none", binarize_gripper=False, image_size=(28, 28))
+    base = dict(
+        data_dir=str(root),
+        datasets=[(n, 1.0) for n in LENGTHS],
+        window=3,
+        chunk=4,
+        normalization="none",
+        binarize_gripper=False,
+        image_size=(28, 28),
+    )
     base.update(kw)
     return DataConfig.tiny(**base)
 
@@ -81,8 +87,16 @@ def test_no_history_padding_keeps_only_full_windows(toy_store):
 
 def test_normalisation_bounds_q99_with_gripper_and_degenerate_dims(toy_store):
     root, raw = toy_store
-    cfg = _cfg(root, datasets=[("beta", 1.0)], normalization="bounds_q99",
-               binarize_gripper=True, window=1, chunk=1, batch_size=4, val_fraction=0.0)
+    cfg = _cfg(
+        root,
+        datasets=[("beta", 1.0)],
+        normalization="bounds_q99",
+        binarize_gripper=True,
+        window=1,
+        chunk=1,
+        batch_size=4,
+        val_fraction=0.0,
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     acts = np.concatenate([e.action for e in raw["beta", "train"]])
     st = info.statistics["beta"]["action"]
@@ -109,8 +123,15 @@ def test_normalisation_bounds_q99_with_gripper_and_degenerate_dims(toy_store):
 
 def test_fixed_bounds_normalisation(toy_store):
     root, raw = toy_store
-    cfg = _cfg(root, datasets=[("beta", 1.0)], normalization="fixed", fixed_bounds=(-0.65, 0.65),
-               window=1, chunk=1, val_fraction=0.0)
+    cfg = _cfg(
+        root,
+        datasets=[("beta", 1.0)],
+        normalization="fixed",
+        fixed_bounds=(-0.65, 0.65),
+        window=1,
+        chunk=1,
+        val_fraction=0.0,
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     st = info.statistics["beta"]["action"]
     assert st["q01"][:6] == [-0.65] * 6 and st["q99"][:6] == [0.65] * 6
@@ -124,8 +145,16 @@ def test_fixed_bounds_normalisation(toy_store):
 def test_mixture_empirical_weights_match_config(toy_store, balance):
     root, _ = toy_store
     weights = {"alpha": 1.0, "beta": 3.0, "gamma": 0.5}
-    cfg = _cfg(root, datasets=list(weights.items()), balance_weights=balance, batch_size=8,
-               window=1, chunk=1, val_fraction=0.0, image_size=(14, 14))
+    cfg = _cfg(
+        root,
+        datasets=list(weights.items()),
+        balance_weights=balance,
+        batch_size=8,
+        window=1,
+        chunk=1,
+        val_fraction=0.0,
+        image_size=(14, 14),
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     n = {k: sum(v) for k, v in LENGTHS.items()}
     want = np.array([weights[k] * (n[k] if balance else 1) for k in info.names])
@@ -141,18 +170,25 @@ def test_global_shuffle_epochs_and_process_sharding(toy_store):
     n = sum(LENGTHS["alpha"])
     ids = {}
     for p in range(2):
-        cfg = _cfg(root, datasets=[("alpha", 1.0)], window=1, chunk=1, batch_size=1,
-                   val_fraction=0.0, image_size=(14, 14))
+        cfg = _cfg(
+            root,
+            datasets=[("alpha", 1.0)],
+            window=1,
+            chunk=1,
+            batch_size=1,
+            val_fraction=0.0,
+            image_size=(14, 14),
+        )
         it, _ = make_dataset(cfg, WordTokenizer(), seed=5, process_index=p, process_count=2)
         ids[p] = [int(next(it)["action"][0, 0, 0, 1]) for _ in range(2 * ((n + 1 - p) // 2))]
     all_ids = {int(i) for e in raw["alpha", "train"] for i in e.action[:, 1]}
     per_epoch = {p: len(v) // 2 for p, v in ids.items()}
-    first = {p: set(v[:per_epoch[p]]) for p, v in ids.items()}
+    first = {p: set(v[: per_epoch[p]]) for p, v in ids.items()}
     assert first[0].isdisjoint(first[1])  # disjoint shards
     assert first[0] | first[1] == all_ids  # covering every sample once per epoch
     for p in (0, 1):  # each epoch is a permutation of the shard, reshuffled between epochs
-        assert set(ids[p][per_epoch[p]:]) == first[p]
-    assert ids[0][:per_epoch[0]] != ids[0][per_epoch[0]:]
+        assert set(ids[p][per_epoch[p] :]) == first[p]
+    assert ids[0][: per_epoch[0]] != ids[0][per_epoch[0] :]
 
 
 def test_same_seed_same_batches_different_seed_differs(toy_store):
@@ -191,8 +227,9 @@ def test_resume_is_bit_exact(toy_store):
 @pytest.mark.slow
 def test_resume_is_bit_exact_with_worker_processes(toy_store):
     root, _ = toy_store
-    _resume_check(_cfg(root, augment={"enabled": True}, val_fraction=0.0, num_workers=2,
-                       read_threads=1))
+    _resume_check(
+        _cfg(root, augment={"enabled": True}, val_fraction=0.0, num_workers=2, read_threads=1)
+    )
 
 
 def test_augmentation_is_consistent_across_the_window(tmp_path):
@@ -201,11 +238,20 @@ def test_augmentation_is_consistent_across_the_window(tmp_path):
     for v in ("primary", "wrist"):
         ep.images[v][:] = ep.images[v][0]  # a static scene: every frame identical
     write_episodes([ep], str(tmp_path), "static", "train")
-    kw = dict(data_dir=str(tmp_path), datasets=["static"], window=3, chunk=1, val_fraction=0.0,
-              views=("primary", "wrist"), image_size=(28, 28), batch_size=4)
+    kw = dict(
+        data_dir=str(tmp_path),
+        datasets=["static"],
+        window=3,
+        chunk=1,
+        val_fraction=0.0,
+        views=("primary", "wrist"),
+        image_size=(28, 28),
+        batch_size=4,
+    )
     plain = next(make_dataset(DataConfig.tiny(**kw), WordTokenizer(), seed=0)[0])
-    aug = DataConfig.tiny(**kw, augment={"enabled": True, "crop_scale": (0.5, 0.7),
-                                         "wrist_crop": True})
+    aug = DataConfig.tiny(
+        **kw, augment={"enabled": True, "crop_scale": (0.5, 0.7), "wrist_crop": True}
+    )
     b = next(make_dataset(aug, WordTokenizer(), seed=0)[0])
     for key in ("image_primary", "image_wrist"):
         x = b[key]
@@ -239,10 +285,20 @@ def test_config_from_ml_collections_and_unknown_keys(toy_store):
     from falcon_jax.data import DataValidationError
 
     root, _ = toy_store
-    cd = ml_collections.ConfigDict({"data": {"data_dir": str(root), "mix": "",
-                                             "datasets": [{"name": "alpha", "weight": 2.0}],
-                                             "batch_size": 2, "window": 1, "chunk": 2,
-                                             "image_size": [14, 14], "verbose": False}})
+    cd = ml_collections.ConfigDict(
+        {
+            "data": {
+                "data_dir": str(root),
+                "mix": "",
+                "datasets": [{"name": "alpha", "weight": 2.0}],
+                "batch_size": 2,
+                "window": 1,
+                "chunk": 2,
+                "image_size": [14, 14],
+                "verbose": False,
+            }
+        }
+    )
     it, info = make_dataset(cd, WordTokenizer(), seed=0)
     assert next(it)["action"].shape == (2, 1, 2, 7)
     with pytest.raises(DataValidationError, match=r"config.data: unknown keys \['windw'\]"):
@@ -255,20 +311,46 @@ def test_random_shift_moves_image_depth_and_principal_point_together(tmp_path):
     rng = np.random.default_rng(4)
     ep = toy_episode(rng, 3, "slide the puck", hw=(28, 28), depth=True, camera=True)
     write_episodes([ep], str(tmp_path), "cam", "train")
-    aug = {"enabled": True, "crop_scale": (1.0, 1.0), "brightness": 0.0, "contrast": (1, 1),
-           "saturation": (1, 1), "hue": 0.0, "shift_pad": 2}
-    cfg = DataConfig.tiny(data_dir=str(tmp_path), datasets=["cam"], window=1, chunk=1,
-                          val_fraction=0.0, image_size=(28, 28), load_depth=True,
-                          load_camera=True, augment=aug, batch_size=8)
+    aug = {
+        "enabled": True,
+        "crop_scale": (1.0, 1.0),
+        "brightness": 0.0,
+        "contrast": (1, 1),
+        "saturation": (1, 1),
+        "hue": 0.0,
+        "shift_pad": 2,
+    }
+    cfg = DataConfig.tiny(
+        data_dir=str(tmp_path),
+        datasets=["cam"],
+        window=1,
+        chunk=1,
+        val_fraction=0.0,
+        image_size=(28, 28),
+        load_depth=True,
+        load_camera=True,
+        augment=aug,
+        batch_size=8,
+    )
     b = next(make_dataset(cfg, WordTokenizer(), seed=0)[0])
     shifts_seen = set()
     for i in range(8):
         img = b["image_primary"][i, 0]
-        t = next(t for t in range(3)
-                 if any(np.array_equal(img, shift_frames(ep.images["primary"][t], 2, (dy, dx)))
-                        for dy in range(5) for dx in range(5)))
-        dy, dx = next((dy, dx) for dy in range(5) for dx in range(5) if np.array_equal(
-            img, shift_frames(ep.images["primary"][t], 2, (dy, dx))))
+        t = next(
+            t
+            for t in range(3)
+            if any(
+                np.array_equal(img, shift_frames(ep.images["primary"][t], 2, (dy, dx)))
+                for dy in range(5)
+                for dx in range(5)
+            )
+        )
+        dy, dx = next(
+            (dy, dx)
+            for dy in range(5)
+            for dx in range(5)
+            if np.array_equal(img, shift_frames(ep.images["primary"][t], 2, (dy, dx)))
+        )
         shifts_seen.add((dy, dx))
         want_d = shift_frames(ep.depth["primary"][t][..., None], 2, (dy, dx))[..., 0]
         np.testing.assert_array_equal(b["depth_primary"][i, 0], want_d)
@@ -281,8 +363,13 @@ def test_random_shift_moves_image_depth_and_principal_point_together(tmp_path):
 def test_config_round_trips_through_ml_collections():
     import ml_collections
 
-    cfg = DataConfig.full(data_dir="/x", mix="bridge", datasets=[("alpha", 2.0)],
-                          augment={"enabled": True, "shift_pad": 10}, views=("primary", "wrist"))
+    cfg = DataConfig.full(
+        data_dir="/x",
+        mix="bridge",
+        datasets=[("alpha", 2.0)],
+        augment={"enabled": True, "shift_pad": 10},
+        views=("primary", "wrist"),
+    )
     back = DataConfig.from_dict(ml_collections.ConfigDict(cfg.to_dict()))
     assert back == cfg
     assert DataConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
@@ -304,10 +391,18 @@ def test_idle_anchor_filter_matches_reference(tmp_path):
     want = []
     for e, ep in enumerate(eps):
         moving = np.abs(ep.action[:, :6]).max(1) > 1e-5
-        want += [(e, t) for t in range(len(ep)) if moving[t:t + C].any()]
-    cfg = DataConfig.tiny(data_dir=str(tmp_path), datasets=["idle"], skip_idle=("idle",),
-                          window=1, chunk=C, val_fraction=0.0, image_size=(14, 14),
-                          normalization="none", batch_size=8)
+        want += [(e, t) for t in range(len(ep)) if moving[t : t + C].any()]
+    cfg = DataConfig.tiny(
+        data_dir=str(tmp_path),
+        datasets=["idle"],
+        skip_idle=("idle",),
+        window=1,
+        chunk=C,
+        val_fraction=0.0,
+        image_size=(14, 14),
+        normalization="none",
+        batch_size=8,
+    )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     assert info.report[0]["samples"] == len(want)
     assert info.report[0]["skipped_idle_anchors"] == sum(len(e) for e in eps) - len(want)

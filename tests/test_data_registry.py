@@ -10,17 +10,34 @@ from falcon_jax.data import NAMED_MIXES, OXE_DATASETS, resolve_mix
 from falcon_jax.data.registry import Field, required_keys
 from falcon_jax.data.transforms import standardize_episode
 
-REQUIRED = ["bridge_orig", "bridge_dataset", "fractal20220817_data", "taco_play", "jaco_play",
-            "berkeley_cable_routing", "roboturk", "viola", "berkeley_autolab_ur5", "toto",
-            "language_table", "stanford_hydra_dataset_converted_externally_to_rlds",
-            "austin_buds_dataset_converted_externally_to_rlds",
-            "nyu_franka_play_dataset_converted_externally_to_rlds",
-            "furniture_bench_dataset_converted_externally_to_rlds",
-            "austin_sailor_dataset_converted_externally_to_rlds",
-            "austin_sirius_dataset_converted_externally_to_rlds",
-            "dlr_edan_shared_control_converted_externally_to_rlds",
-            "iamlab_cmu_pickup_insert_converted_externally_to_rlds", "utaustin_mutex",
-            "berkeley_fanuc_manipulation", "cmu_stretch", "bc_z", "fmb_dataset", "dobbe", "droid"]
+REQUIRED = [
+    "bridge_orig",
+    "bridge_dataset",
+    "fractal20220817_data",
+    "taco_play",
+    "jaco_play",
+    "berkeley_cable_routing",
+    "roboturk",
+    "viola",
+    "berkeley_autolab_ur5",
+    "toto",
+    "language_table",
+    "stanford_hydra_dataset_converted_externally_to_rlds",
+    "austin_buds_dataset_converted_externally_to_rlds",
+    "nyu_franka_play_dataset_converted_externally_to_rlds",
+    "furniture_bench_dataset_converted_externally_to_rlds",
+    "austin_sailor_dataset_converted_externally_to_rlds",
+    "austin_sirius_dataset_converted_externally_to_rlds",
+    "dlr_edan_shared_control_converted_externally_to_rlds",
+    "iamlab_cmu_pickup_insert_converted_externally_to_rlds",
+    "utaustin_mutex",
+    "berkeley_fanuc_manipulation",
+    "cmu_stretch",
+    "bc_z",
+    "fmb_dataset",
+    "dobbe",
+    "droid",
+]
 N = 5
 
 
@@ -28,9 +45,13 @@ def _widths(spec):
     """Per-step widths of the keys the spec uses without a slice (so the arm sums to 6)."""
     parsed = [Field.parse(e) for e in spec.arm]
     whole = [f for f in parsed if f.kind == "key" and f.index is None]
-    fixed = sum(f.size if f.kind in ("zeros", "ones") else
-                (3 if f.kind == "quat2euler" else len(range(16)[f.index])) for f in parsed
-                if f not in whole)
+    fixed = sum(
+        f.size
+        if f.kind in ("zeros", "ones")
+        else (3 if f.kind == "quat2euler" else len(range(16)[f.index]))
+        for f in parsed
+        if f not in whole
+    )
     out = {f.key: (6 - fixed) // len(whole) for f in whole}
     g = None if spec.gripper.startswith("const:") else Field.parse(spec.gripper)
     if g is not None and g.index is None:
@@ -120,8 +141,9 @@ def test_specific_rewrites():
     steps = _synthetic_steps(spec, rng)
     ep = standardize_episode(steps, spec, episode=0)
     np.testing.assert_allclose(ep.action[:, 6], 1 - steps["action_dict"]["gripper_position"][:, 0])
-    np.testing.assert_array_equal(ep.action[:, :6],
-                                  steps["action_dict"]["cartesian_velocity"][:, :6])
+    np.testing.assert_array_equal(
+        ep.action[:, :6], steps["action_dict"]["cartesian_velocity"][:, :6]
+    )
     # language_table: 2-D pushes, zero rotation, open gripper, code-point instruction
     spec = OXE_DATASETS["language_table"]
     steps = _synthetic_steps(spec, rng)

@@ -77,12 +77,14 @@ def test_normalisation_is_jnp_friendly_and_jittable():
     got = jax.jit(lambda a: normalize_actions(a, stats))(jnp.asarray(x))
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-6)
     back = jax.jit(lambda a: unnormalize_actions(a, stats))(got)
-    np.testing.assert_allclose(np.asarray(back), unnormalize_actions(want, stats), rtol=1e-6,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(back), unnormalize_actions(want, stats), rtol=1e-6, atol=1e-6
+    )
     for mode in ("normal", "bounds"):
         y = normalize_actions(x, stats, mode=mode)
-        np.testing.assert_allclose(unnormalize_actions(y, stats, mode=mode)[:, :6], x[:, :6],
-                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            unnormalize_actions(y, stats, mode=mode)[:, :6], x[:, :6], rtol=1e-5, atol=1e-5
+        )
 
 
 def test_fixed_bounds_match_robovlms_norm_action():
@@ -91,24 +93,38 @@ def test_fixed_bounds_match_robovlms_norm_action():
     y = normalize_actions(a, stats)
     np.testing.assert_allclose(y, [[1.0, -1.0, 0.0, 0.5, 1.0, -1.0, 1.0]], atol=1e-6)
     # RoboVLMs un-normalisation: a = 0.5 (y + 1)(max − min) + min
-    np.testing.assert_allclose(unnormalize_actions(y, stats)[0, :4], [0.65, -0.65, 0, 0.325],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        unnormalize_actions(y, stats)[0, :4], [0.65, -0.65, 0, 0.325], atol=1e-6
+    )
 
 
 def test_gripper_rules_and_quaternions():
     np.testing.assert_array_equal(rel2abs_gripper(np.array([0, 1, 0, -1, 0.0])), [1, 0, 0, 1, 1])
     np.testing.assert_array_equal(rel2abs_gripper(np.array([0, -1, 0, 0.0])), [0, 1, 1, 1])
     np.testing.assert_array_equal(rel2abs_gripper(np.zeros(3)), [1, 1, 1])
-    np.testing.assert_array_equal(binarize_gripper(np.array([1, 0.6, 0.3, 0, 0.5, 1.0])),
-                                  [1, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(
+        binarize_gripper(np.array([1, 0.6, 0.3, 0, 0.5, 1.0])), [1, 0, 0, 0, 1, 1]
+    )
     # trailing in-between chunk keeps the raw last value (as upstream)
     np.testing.assert_allclose(binarize_gripper(np.array([0.0, 0.4, 0.4])), [0, 0.4, 0.4])
     # quaternion (x, y, z, w) of R = Rz(0.3)·Ry(−0.2)·Rx(0.1) → (0.1, −0.2, 0.3)
     r, p, y = 0.1, -0.2, 0.3
-    cr, sr, cp, sp, cy, sy = (np.cos(r / 2), np.sin(r / 2), np.cos(p / 2), np.sin(p / 2),
-                              np.cos(y / 2), np.sin(y / 2))
-    q = np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-                  cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(r / 2),
+        np.sin(r / 2),
+        np.cos(p / 2),
+        np.sin(p / 2),
+        np.cos(y / 2),
+        np.sin(y / 2),
+    )
+    q = np.array(
+        [
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy,
+        ]
+    )
     np.testing.assert_allclose(quat_to_euler(q[None]), [[r, p, y]], atol=1e-6)
 
 

@@ -19,14 +19,18 @@ N_EPISODES = 20
 
 @pytest.mark.slow
 def test_experts_succeed():
-  env = E.make_env(E.EnvConfig(resolution=56, render=False))
-  rollout = C.make_batch_rollout(env, T.MAX_TIME_LIMIT)
-  report = {}
-  for task, name in enumerate(T.TASK_NAMES):
-    seeds = 1000 + N_EPISODES * task + np.arange(N_EPISODES)
-    out = jax.device_get(rollout(jnp.asarray(seeds, jnp.int32),
-                                 jnp.full(N_EPISODES, task, jnp.int32),
-                                 jnp.zeros(N_EPISODES, jnp.int32)))
-    assert not np.any(out["error"]), (name, out["error"])
-    report[name] = float(np.mean(out["final_success"]))
-  assert all(r >= 0.9 for r in report.values()), report
+    env = E.make_env(E.EnvConfig(resolution=56, render=False))
+    rollout = C.make_batch_rollout(env, T.MAX_TIME_LIMIT)
+    report = {}
+    for task, name in enumerate(T.TASK_NAMES):
+        seeds = 1000 + N_EPISODES * task + np.arange(N_EPISODES)
+        out = jax.device_get(
+            rollout(
+                jnp.asarray(seeds, jnp.int32),
+                jnp.full(N_EPISODES, task, jnp.int32),
+                jnp.zeros(N_EPISODES, jnp.int32),
+            )
+        )
+        assert not np.any(out["error"]), (name, out["error"])
+        report[name] = float(np.mean(out["final_success"]))
+    assert all(r >= 0.9 for r in report.values()), report

@@ -1,6 +1,5 @@
 """ESM converter: full-size key list, strictness, layouts, parameter counts."""
 
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -84,7 +83,7 @@ def official_full_key_list(point_head=False):
             conv(f"{head}.scratch.layer{j + 1}_rn", 256, oc, 3, bias=False)
         for r in range(1, 5):
             conv(f"{head}.scratch.refinenet{r}.out_conv", 256, 256, 1)
-            for u in ((2,) if r == 4 else (1, 2)):
+            for u in (2,) if r == 4 else (1, 2):
                 for c in (1, 2):
                     conv(f"{head}.scratch.refinenet{r}.resConfUnit{u}.conv{c}", 256, 256, 3)
         conv(f"{head}.scratch.output_conv1", 128, 256, 3)
@@ -102,15 +101,20 @@ def _fake(shapes):
 @pytest.mark.slow
 def test_full_size_key_list_maps_completely():
     keys = official_full_key_list()
-    counts = {p: sum(x.startswith(p) for x in keys) for p in ("aggregator.", "camera_head.", "depth_head.")}
+    counts = {
+        p: sum(x.startswith(p) for x in keys)
+        for p in ("aggregator.", "camera_head.", "depth_head.")
+    }
     assert counts == {"aggregator.": 1216, "camera_head.": 69, "depth_head.": 62}
     cfg = ESMConfig.full()
     assert official_esm_shapes(cfg) == keys
     vla = {"model.act_head.vggt_net." + name: v for name, v in _fake(keys).items()}
     params, report = convert_esm_state_dict(vla, cfg, shapes_only=True)
     assert report.num_source_keys == len(keys) == 1347
-    assert report.allowed_unused == ["model.act_head.vggt_net.aggregator.camera_placeholder",
-                                     "model.act_head.vggt_net.aggregator.patch_embed.mask_token"]
+    assert report.allowed_unused == [
+        "model.act_head.vggt_net.aggregator.camera_placeholder",
+        "model.act_head.vggt_net.aggregator.patch_embed.mask_token",
+    ]
     qkv = params["aggregator"]["aa_layers"]["global_blocks"]["attn"]["qkv"]["kernel"]
     assert qkv.shape == (24, 1024, 3072)
     assert params["depth_head"]["resize_layers_0"]["kernel"].shape == (4, 4, 256, 256)
@@ -124,44 +128,60 @@ def test_full_size_parameter_counts():
     counts = esm_param_counts(ESMConfig.full())
     assert counts["official_total"] == 1_158_356_212
     assert abs(counts["total"] - 1_158_356_212) <= 1e-3 * 1_158_356_212
-    assert counts["patch_embed"] == 304_372_736 - 1024  # vggt.md §5 count includes the unused mask_token
+    assert (
+        counts["patch_embed"] == 304_372_736 - 1024
+    )  # vggt.md §5 count includes the unused mask_token
     assert counts["camera_head"] == 216_174_610
     assert counts["depth_head"] == 32_654_562
     with_point = esm_param_counts(ESMConfig.full(point_head=True))
     assert with_point["point_head"] == 32_654_628
     assert with_point["total"] == counts["total"]  # reported separately
-    assert official_esm_shapes(ESMConfig.full(point_head=True)) == official_full_key_list(point_head=True)
+    assert official_esm_shapes(ESMConfig.full(point_head=True)) == official_full_key_list(
+        point_head=True
+    )
 
 
 @pytest.fixture(scope="module")
 def tiny_state(fixtures_dir):
     t = load_file(str(fixtures_dir / "esm.safetensors"))
-    return {k[len("params."):]: v for k, v in t.items() if k.startswith("params.")}
+    return {k[len("params.") :]: v for k, v in t.items() if k.startswith("params.")}
 
 
 def test_missing_key_is_named(tiny_state):
     sd = dict(tiny_state)
     del sd["camera_head.trunk.1.mlp.fc2.bias"]
-    with pytest.raises(ConversionError, match=r"missing key 'camera_head\.trunk\.1\.mlp\.fc2\.bias'"):
+    with pytest.raises(
+        ConversionError, match=r"missing key 'camera_head\.trunk\.1\.mlp\.fc2\.bias'"
+    ):
         convert_esm_state_dict(sd, ESMConfig.tiny())
 
 
 def test_extra_key_is_named(tiny_state):
     sd = dict(tiny_state)
-    sd["depth_head.scratch.refinenet4.resConfUnit1.conv1.weight"] = np.zeros((16, 16, 3, 3), np.float32)
-    with pytest.raises(ConversionError, match=r"unmapped keys: depth_head\.scratch\.refinenet4\.resConfUnit1\.conv1\.weight"):
+    sd["depth_head.scratch.refinenet4.resConfUnit1.conv1.weight"] = np.zeros(
+        (16, 16, 3, 3), np.float32
+    )
+    with pytest.raises(
+        ConversionError,
+        match=r"unmapped keys: depth_head\.scratch\.refinenet4\.resConfUnit1\.conv1\.weight",
+    ):
         convert_esm_state_dict(sd, ESMConfig.tiny())
 
 
 def test_misshaped_key_is_named(tiny_state):
     sd = dict(tiny_state)
     sd["aggregator.global_blocks.0.attn.q_norm.weight"] = np.zeros((32,), np.float32)
-    with pytest.raises(ConversionError, match=r"'aggregator\.global_blocks\.0\.attn\.q_norm\.weight' has shape \(32,\), expected \(16,\)"):
+    with pytest.raises(
+        ConversionError,
+        match=r"'aggregator\.global_blocks\.0\.attn\.q_norm\.weight' has shape \(32,\), expected \(16,\)",
+    ):
         convert_esm_state_dict(sd, ESMConfig.tiny())
 
 
 def test_wrong_config_is_rejected(tiny_state):
-    with pytest.raises(ConversionError, match=r"missing key 'aggregator\.frame_blocks\.2\.norm1\.weight'"):
+    with pytest.raises(
+        ConversionError, match=r"missing key 'aggregator\.frame_blocks\.2\.norm1\.weight'"
+    ):
         convert_esm_state_dict(tiny_state, ESMConfig.tiny(depth=3))
 
 
@@ -169,7 +189,9 @@ def test_conv_transpose_matches_formula_and_torch(highest_precision):
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(1)
     for stride in (2, 4):
-        w = rng.standard_normal((4, 6, stride, stride)).astype(np.float32)  # torch [in, out, kh, kw]
+        w = rng.standard_normal((4, 6, stride, stride)).astype(
+            np.float32
+        )  # torch [in, out, kh, kw]
         bias = rng.standard_normal((6,)).astype(np.float32)
         ct = torch.nn.ConvTranspose2d(4, 6, stride, stride=stride)
         ct.weight.data = torch.from_numpy(w)
@@ -183,8 +205,12 @@ def test_conv_transpose_matches_formula_and_torch(highest_precision):
             for j in range(5):
                 for a in range(stride):
                     for b in range(stride):
-                        formula[:, :, stride * i + a, stride * j + b] = bias + xx[:, :, i, j] @ w[:, :, a, b]
+                        formula[:, :, stride * i + a, stride * j + b] = (
+                            bias + xx[:, :, i, j] @ w[:, :, a, b]
+                        )
         np.testing.assert_allclose(ref, formula, atol=1e-5)
         params = {"kernel": jnp.asarray(np.transpose(w, (2, 3, 0, 1))), "bias": jnp.asarray(bias)}
-        out = PatchConvTranspose(6, stride).apply({"params": params}, jnp.asarray(xx.transpose(0, 2, 3, 1)))
+        out = PatchConvTranspose(6, stride).apply(
+            {"params": params}, jnp.asarray(xx.transpose(0, 2, 3, 1))
+        )
         np.testing.assert_allclose(np.asarray(out).transpose(0, 3, 1, 2), formula, atol=1e-5)

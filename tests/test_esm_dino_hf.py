@@ -14,15 +14,30 @@ from falcon_jax.models.esm.dino import DinoPatchEmbed  # noqa: E402
 
 
 def _config():
-    return ESMConfig.tiny(embed_dim=32, num_heads=2, dino_depth=2, dino_num_heads=2, depth=1,
-                          dpt_layers=(0, 0, 0, 0), img_size=70)
+    return ESMConfig.tiny(
+        embed_dim=32,
+        num_heads=2,
+        dino_depth=2,
+        dino_num_heads=2,
+        depth=1,
+        dpt_layers=(0, 0, 0, 0),
+        img_size=70,
+    )
 
 
 def _hf_model(cfg):
     hf_cfg = transformers.Dinov2WithRegistersConfig(
-        hidden_size=cfg.embed_dim, num_hidden_layers=cfg.dino_depth, num_attention_heads=cfg.dino_num_heads,
-        mlp_ratio=4, image_size=cfg.img_size, patch_size=cfg.patch_size, num_register_tokens=4,
-        layer_norm_eps=1e-6, hidden_act="gelu", layerscale_value=1.0, use_swiglu_ffn=False,
+        hidden_size=cfg.embed_dim,
+        num_hidden_layers=cfg.dino_depth,
+        num_attention_heads=cfg.dino_num_heads,
+        mlp_ratio=4,
+        image_size=cfg.img_size,
+        patch_size=cfg.patch_size,
+        num_register_tokens=4,
+        layer_norm_eps=1e-6,
+        hidden_act="gelu",
+        layerscale_value=1.0,
+        use_swiglu_ffn=False,
     )
     torch.manual_seed(0)
     model = transformers.Dinov2WithRegistersModel(hf_cfg).eval()
@@ -41,11 +56,15 @@ def test_patch_embed_matches_hf_non_square(highest_precision):
     cfg = _config()
     model = _hf_model(cfg)
     rng = np.random.default_rng(0)
-    pixels = rng.standard_normal((2, 3, 56, 84)).astype(np.float32)  # 4×6 patch grid: pos-embed interpolated
+    pixels = rng.standard_normal((2, 3, 56, 84)).astype(
+        np.float32
+    )  # 4×6 patch grid: pos-embed interpolated
     with torch.no_grad():
-        ref = model(pixel_values=torch.from_numpy(pixels)).last_hidden_state[:, 1 + 4:].numpy()
+        ref = model(pixel_values=torch.from_numpy(pixels)).last_hidden_state[:, 1 + 4 :].numpy()
     official = dinov2_hf_to_official(model.state_dict())
-    assert "blocks.1.attn.qkv.weight" in official and official["blocks.1.attn.qkv.weight"].shape == (96, 32)
+    assert "blocks.1.attn.qkv.weight" in official and official[
+        "blocks.1.attn.qkv.weight"
+    ].shape == (96, 32)
     params, report = convert_dinov2_state_dict(official, cfg)
     assert report.allowed_unused == ["mask_token"]
     out = DinoPatchEmbed(cfg).apply({"params": params}, jnp.asarray(pixels.transpose(0, 2, 3, 1)))

@@ -30,17 +30,27 @@ def test_fix_inf_nan():
 def test_quantile_filter_hand_values():
     # ≤ 1000 valid values: plain mean (invalid entries ignored, whatever their value).
     v = jnp.array([1.0, 2.0, 3.0, 1e6])
-    assert float(quantile_filtered_mean(v, jnp.array([True, True, True, False]))) == pytest.approx(2.0)
+    assert float(quantile_filtered_mean(v, jnp.array([True, True, True, False]))) == pytest.approx(
+        2.0
+    )
     # 3000 values 0.00 … 29.99: k = round(0.98 · 2999) = 2939 → keep the 2939 values < 29.39.
     v = jnp.arange(3000.0) / 100
-    assert float(quantile_filtered_mean(v, jnp.ones(3000, bool))) == pytest.approx(2938 / 2 / 100, rel=1e-6)
+    assert float(quantile_filtered_mean(v, jnp.ones(3000, bool))) == pytest.approx(
+        2938 / 2 / 100, rel=1e-6
+    )
     # 2000 values 0 … 199.9: clamped at 100, threshold 100, only 1000 survive (not > 1000) → all, clamped.
     v = jnp.arange(2000.0) / 10
-    assert float(quantile_filtered_mean(v, jnp.ones(2000, bool))) == pytest.approx((49.95 * 1000 + 100 * 1000) / 2000)
+    assert float(quantile_filtered_mean(v, jnp.ones(2000, bool))) == pytest.approx(
+        (49.95 * 1000 + 100 * 1000) / 2000
+    )
     # Banker's rounding of the rank: q·(n−1) = 2.5 → 2 (half-up would give 3 and mean 1.0).
     v = jnp.arange(6.0)
-    assert float(quantile_filtered_mean(v, jnp.ones(6, bool), 0.5, min_elements=2)) == pytest.approx(2.5)
-    assert float(quantile_filtered_mean(v, jnp.ones(6, bool), 0.7, min_elements=2)) == pytest.approx(1.5)
+    assert float(
+        quantile_filtered_mean(v, jnp.ones(6, bool), 0.5, min_elements=2)
+    ) == pytest.approx(2.5)
+    assert float(
+        quantile_filtered_mean(v, jnp.ones(6, bool), 0.7, min_elements=2)
+    ) == pytest.approx(1.5)
 
 
 def test_gradient_loss_hand_values():
@@ -59,8 +69,12 @@ def test_normal_loss_tilted_plane():
     flat = np.stack([u, v, np.zeros_like(u)], -1)[None]
     tilted = np.stack([u, v, u], -1)[None]
     mask = jnp.ones((1, 5, 5), bool)
-    assert float(normal_loss(jnp.asarray(flat), jnp.asarray(flat), mask)) == pytest.approx(0.0, abs=1e-6)
-    assert float(normal_loss(jnp.asarray(flat), jnp.asarray(tilted), mask)) == pytest.approx(1 - 1 / math.sqrt(2), rel=1e-5)
+    assert float(normal_loss(jnp.asarray(flat), jnp.asarray(flat), mask)) == pytest.approx(
+        0.0, abs=1e-6
+    )
+    assert float(normal_loss(jnp.asarray(flat), jnp.asarray(tilted), mask)) == pytest.approx(
+        1 - 1 / math.sqrt(2), rel=1e-5
+    )
     few = jnp.zeros((1, 5, 5), bool).at[0, :2, :2].set(True)  # < 10 valid normals → 0
     assert float(normal_loss(jnp.asarray(flat), jnp.asarray(tilted), few)) == 0.0
 
@@ -70,14 +84,16 @@ def test_camera_loss_hand_values():
     stages = jnp.stack([jnp.ones((2, 3, 9)) * 1.0] * 4)
     stages = stages.at[:, 1].set(1e4)  # sequence 1 is invalid: its error must not count
     out = camera_loss(stages, gt, jnp.array([True, False]))
-    w = (0.6 ** 3 + 0.6 ** 2 + 0.6 + 1) / 4  # = 0.544
+    w = (0.6**3 + 0.6**2 + 0.6 + 1) / 4  # = 0.544
     assert float(out["loss_T"]) == pytest.approx(w)
     assert float(out["loss_R"]) == pytest.approx(w)
     assert float(out["loss_FL"]) == pytest.approx(w)
     assert float(out["loss_camera"]) == pytest.approx(2.5 * w)
     # Translation errors are clamped at 100; the last stage has weight 1, the first 0.216.
     big = jnp.zeros((4, 1, 1, 9)).at[0, ..., :3].set(500.0)
-    assert float(camera_loss(big, jnp.zeros((1, 1, 9)), jnp.array([True]))["loss_T"]) == pytest.approx(0.216 * 100 / 4)
+    assert float(
+        camera_loss(big, jnp.zeros((1, 1, 9)), jnp.array([True]))["loss_T"]
+    ) == pytest.approx(0.216 * 100 / 4)
     assert float(camera_loss(stages, gt, jnp.array([False, False]))["loss_camera"]) == 0.0
 
 
@@ -89,7 +105,9 @@ def test_depth_loss_hand_values():
     out = depth_loss(pred, conf, gt, mask)
     assert float(out["loss_reg_depth"]) == pytest.approx(0.5)
     assert float(out["loss_conf_depth"]) == pytest.approx(0.5 * 2 - 0.2 * math.log(2), rel=1e-6)
-    assert float(out["loss_grad_depth"]) == pytest.approx(0.0, abs=1e-7)  # a constant offset has no gradient
+    assert float(out["loss_grad_depth"]) == pytest.approx(
+        0.0, abs=1e-7
+    )  # a constant offset has no gradient
     # NaN ground truth outside the mask does not leak in.
     nan_gt = gt.at[0, 1, 0, 0].set(jnp.nan)
     hole = mask.at[0, 1, 0, 0].set(False)
@@ -115,7 +133,9 @@ def test_normalize_ground_truth_hand_values():
     assert float(gt["scale"][0]) == pytest.approx(scale)
     np.testing.assert_allclose(np.asarray(gt["world_points"])[..., 2], 3 / scale, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(gt["extrinsics"])[0, 0], np.eye(3, 4), atol=1e-7)
-    np.testing.assert_allclose(np.asarray(gt["extrinsics"])[0, 1, :, 3], [1 / scale, 0, 0], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(gt["extrinsics"])[0, 1, :, 3], [1 / scale, 0, 0], rtol=1e-6
+    )
     np.testing.assert_allclose(np.asarray(gt["depth"]), 3 / scale, rtol=1e-6)
 
 
@@ -126,7 +146,9 @@ def test_depth_unprojection():
     ext[0, 0, :, 3] = [0, 0, -1]  # world→camera shifts z by −1, so world z = camera z + 1
     depth = jnp.full((1, 1, 2, 3), 4.0)
     pts = np.asarray(depth_to_world_points(depth, jnp.asarray(k), jnp.asarray(ext)))
-    np.testing.assert_allclose(pts[0, 0, 1, 2], [(2 - 1.0) / 10 * 4, (1 - 0.5) / 20 * 4, 5.0], rtol=1e-6)
+    np.testing.assert_allclose(
+        pts[0, 0, 1, 2], [(2 - 1.0) / 10 * 4, (1 - 0.5) / 20 * 4, 5.0], rtol=1e-6
+    )
 
 
 def test_esm_loss_total_uses_vggt_weights():
@@ -134,12 +156,24 @@ def test_esm_loss_total_uses_vggt_weights():
     ext = np.tile(np.eye(3, 4, dtype=np.float32), (b, s, 1, 1))
     ext[0, 1, :, 3] = [0.5, 0, 0]
     intr = np.tile(np.array([[10.0, 0, 6], [0, 10.0, 6], [0, 0, 1]], np.float32), (b, s, 1, 1))
-    batch = dict(extrinsics=jnp.asarray(ext), intrinsics=jnp.asarray(intr), depth=jnp.full((b, s, h, w), 2.0),
-                 point_mask=jnp.ones((b, s, h, w), bool))
-    preds = dict(pose_enc_iters=jnp.zeros((4, b, s, 9)), depth=jnp.ones((b, s, h, w, 1)),
-                 depth_conf=jnp.full((b, s, h, w), 1.5))
+    batch = dict(
+        extrinsics=jnp.asarray(ext),
+        intrinsics=jnp.asarray(intr),
+        depth=jnp.full((b, s, h, w), 2.0),
+        point_mask=jnp.ones((b, s, h, w), bool),
+    )
+    preds = dict(
+        pose_enc_iters=jnp.zeros((4, b, s, 9)),
+        depth=jnp.ones((b, s, h, w, 1)),
+        depth_conf=jnp.full((b, s, h, w), 1.5),
+    )
     out = jax.jit(esm_loss)(preds, batch)
-    expected = 5.0 * out["loss_camera"] + out["loss_conf_depth"] + out["loss_reg_depth"] + out["loss_grad_depth"]
+    expected = (
+        5.0 * out["loss_camera"]
+        + out["loss_conf_depth"]
+        + out["loss_reg_depth"]
+        + out["loss_grad_depth"]
+    )
     assert float(out["objective"]) == pytest.approx(float(expected))
     assert float(out["loss_camera"]) > 0 and "loss_conf_point" not in out
 
@@ -161,7 +195,7 @@ def test_dense_loss_gradients_stay_finite_at_zero_error_and_overflow():
         return out["loss_conf_depth"] + out["loss_reg_depth"] + out["loss_grad_depth"]
 
     logits = jnp.full((1, 1, 12, 12), jnp.log(2.0))  # prediction == target everywhere
-    logits = logits.at[0, 0, 0, 0].set(500.0)          # and one exploding logit (masked pixel)
+    logits = logits.at[0, 0, 0, 0].set(500.0)  # and one exploding logit (masked pixel)
     g = jax.grad(loss)(logits)
     assert bool(jnp.all(jnp.isfinite(g)))
     assert bool(jnp.isfinite(loss(logits)))

@@ -8,8 +8,8 @@ import pytest
 
 from falcon_jax.convert.esm import convert_esm_state_dict, random_official_esm_state_dict
 from falcon_jax.models.esm import (
-    ESMConfig,
     EmbodiedSpatialModel,
+    ESMConfig,
     esm_param_shapes,
     normalize_extrinsics,
     sample_condition_masks,
@@ -18,9 +18,20 @@ from falcon_jax.models.esm import (
 
 
 def small_config(**kw):
-    base = dict(img_size=28, embed_dim=32, depth=2, num_heads=2, dino_depth=1, dino_num_heads=2,
-                camera_trunk_depth=1, camera_num_heads=2, camera_iterations=2, dpt_features=8,
-                dpt_out_channels=(8, 8, 16, 16), dpt_layers=(0, 0, 1, 1))
+    base = dict(
+        img_size=28,
+        embed_dim=32,
+        depth=2,
+        num_heads=2,
+        dino_depth=1,
+        dino_num_heads=2,
+        camera_trunk_depth=1,
+        camera_num_heads=2,
+        camera_iterations=2,
+        dpt_features=8,
+        dpt_out_channels=(8, 8, 16, 16),
+        dpt_layers=(0, 0, 1, 1),
+    )
     base.update(kw)
     return ESMConfig(**base)
 
@@ -42,7 +53,9 @@ def random_inputs(rng, b, s, h, w):
         for j in range(s):
             ext[i, j, :, :3] = random_rotation(rng)
             ext[i, j, :, 3] = rng.standard_normal(3)
-    intr = np.tile(np.array([[40.0, 0, w / 2], [0, 42.0, h / 2], [0, 0, 1]], np.float32), (b, s, 1, 1))
+    intr = np.tile(
+        np.array([[40.0, 0, w / 2], [0, 42.0, h / 2], [0, 0, 1]], np.float32), (b, s, 1, 1)
+    )
     return images, depth, mask, ext, intr
 
 
@@ -60,8 +73,17 @@ def model():
 
     @jax.jit
     def run(variables, images, depth, mask, ext, intr, dframes, cframes):
-        return m.apply(variables, images, depth=depth, depth_mask=mask, extrinsics=ext, intrinsics=intr,
-                       depth_frames=dframes, camera_frames=cframes, heads=("camera",))
+        return m.apply(
+            variables,
+            images,
+            depth=depth,
+            depth_mask=mask,
+            extrinsics=ext,
+            intrinsics=intr,
+            depth_frames=dframes,
+            camera_frames=cframes,
+            heads=("camera",),
+        )
 
     @jax.jit
     def run_plain(variables, images):
@@ -87,7 +109,9 @@ def test_sampled_masks_reach_all_four_combinations(scheme):
 
 
 def test_official_scheme_structure():
-    depth, cam = map(np.asarray, sample_condition_masks(jax.random.PRNGKey(5), 4000, 4, scheme="official"))
+    depth, cam = map(
+        np.asarray, sample_condition_masks(jax.random.PRNGKey(5), 4000, 4, scheme="official")
+    )
     # Camera frames are a prefix; depth frames always include frame 0 when any.
     assert np.all(cam[:, 1:] <= cam[:, :-1])
     assert np.all(depth.any(1) <= depth[:, 0])
@@ -101,7 +125,10 @@ def test_official_scheme_structure():
 
 
 def test_bernoulli_rate():
-    depth, cam = map(np.asarray, sample_condition_masks(jax.random.PRNGKey(7), 2000, 4, scheme="bernoulli", p=0.66))
+    depth, cam = map(
+        np.asarray,
+        sample_condition_masks(jax.random.PRNGKey(7), 2000, 4, scheme="bernoulli", p=0.66),
+    )
     assert abs(depth.mean() - 0.66) < 0.02 and abs(cam.mean() - 0.66) < 0.02
     with pytest.raises(ValueError, match="scheme must be 'official' or 'bernoulli'"):
         sample_condition_masks(jax.random.PRNGKey(0), 2, 2, scheme="uniform")
@@ -143,11 +170,17 @@ def test_unselected_frames_do_not_matter(model):
     d3 = depth.copy()
     d3[0, 2] = d3[0, 2] ** 2
     changed = run(variables, images, d3, mask, ext, intr, dframes, cframes)
-    assert np.abs(np.asarray(changed["spatial_tokens"]) - np.asarray(base["spatial_tokens"])).max() > 1e-4
+    assert (
+        np.abs(np.asarray(changed["spatial_tokens"]) - np.asarray(base["spatial_tokens"])).max()
+        > 1e-4
+    )
     e3 = ext.copy()
     e3[0, 1, :, 3] += 1.0
     changed = run(variables, images, depth, mask, e3, intr, dframes, cframes)
-    assert np.abs(np.asarray(changed["spatial_tokens"]) - np.asarray(base["spatial_tokens"])).max() > 1e-4
+    assert (
+        np.abs(np.asarray(changed["spatial_tokens"]) - np.asarray(base["spatial_tokens"])).max()
+        > 1e-4
+    )
 
 
 def test_no_conditioning_equals_empty_masks(model):
@@ -157,24 +190,46 @@ def test_no_conditioning_equals_empty_masks(model):
     none = np.zeros((2, 3), bool)
     masked = run(variables, images, depth, mask, ext, intr, none, none)
     plain = run_plain(variables, images)
-    np.testing.assert_allclose(np.asarray(plain["spatial_tokens"]), np.asarray(masked["spatial_tokens"]), atol=2e-5)
+    np.testing.assert_allclose(
+        np.asarray(plain["spatial_tokens"]), np.asarray(masked["spatial_tokens"]), atol=2e-5
+    )
 
 
 def test_frame_order_equivariance_except_first_frame(model):
     """Global attention has no temporal position: permuting frames 1..S−1 permutes the outputs;
     frame 0 is special (its own camera / register tokens)."""
     cfg, _, variables, run, _ = model
-    images, depth, mask, ext, intr = random_inputs(np.random.default_rng(2), 2, 3, 28, 42)  # shapes of the other tests: no recompile
+    images, depth, mask, ext, intr = random_inputs(
+        np.random.default_rng(2), 2, 3, 28, 42
+    )  # shapes of the other tests: no recompile
     sel = np.ones((2, 3), bool)
     base = run(variables, images, depth, mask, ext, intr, sel, sel)
     perm = [0, 2, 1]
-    permuted = run(variables, images[:, perm], depth[:, perm], mask[:, perm], ext[:, perm], intr[:, perm], sel, sel)
+    permuted = run(
+        variables,
+        images[:, perm],
+        depth[:, perm],
+        mask[:, perm],
+        ext[:, perm],
+        intr[:, perm],
+        sel,
+        sel,
+    )
     for k in ("spatial_tokens", "pose_enc"):
         np.testing.assert_allclose(np.asarray(permuted[k]), np.asarray(base[k])[:, perm], atol=3e-5)
     swap = [1, 0, 2]
     none = np.zeros((2, 3), bool)
     a = run(variables, images, depth, mask, ext, intr, none, none)["spatial_tokens"]
-    b = run(variables, images[:, swap], depth[:, swap], mask[:, swap], ext[:, swap], intr[:, swap], none, none)["spatial_tokens"]
+    b = run(
+        variables,
+        images[:, swap],
+        depth[:, swap],
+        mask[:, swap],
+        ext[:, swap],
+        intr[:, swap],
+        none,
+        none,
+    )["spatial_tokens"]
     assert np.abs(np.asarray(b)[:, swap] - np.asarray(a)).max() > 1e-3
 
 
@@ -186,9 +241,16 @@ def test_policy_path_traces_no_head(model):
     images = np.random.default_rng(3).integers(0, 256, (2, 3, 28, 42, 3), dtype=np.uint8)
     out = jax.jit(lambda p, x: m.apply({"params": p}, x, heads=()))(params, images)
     assert set(out) == {"spatial_tokens", "tokens_last"}
-    assert out["spatial_tokens"].shape == (2, 3, 6, 64) and out["tokens_last"].shape == (2, 3, 11, 64)
+    assert out["spatial_tokens"].shape == (2, 3, 6, 64) and out["tokens_last"].shape == (
+        2,
+        3,
+        11,
+        64,
+    )
     ref = run_plain(variables, images.astype(np.float32) / 255.0)  # uint8 is read as 0–255 pixels
-    np.testing.assert_allclose(np.asarray(out["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(out["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), atol=1e-5
+    )
 
 
 def test_cached_dino_tokens_give_the_same_spatial_tokens(model):
@@ -199,14 +261,20 @@ def test_cached_dino_tokens_give_the_same_spatial_tokens(model):
     tokens = jax.jit(lambda v, x: m.apply(v, x, method=m.patch_tokens))(variables, images)
     assert tokens.shape == (2, 3, 6, cfg.embed_dim)
     one = jax.jit(lambda v, x: m.apply(v, x, method=m.patch_tokens))(variables, images[:, 1:2])
-    np.testing.assert_allclose(np.asarray(one[:, 0]), np.asarray(tokens[:, 1]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(one[:, 0]), np.asarray(tokens[:, 1]), rtol=1e-5, atol=1e-6
+    )
     run = jax.jit(lambda v, x, t: m.apply(v, x, heads=(), dino_tokens=t))
     ref = jax.jit(lambda v, x: m.apply(v, x, heads=()))(variables, images)
     got = run(variables, images, tokens)
-    np.testing.assert_allclose(np.asarray(got["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(got["spatial_tokens"]), np.asarray(ref["spatial_tokens"]), rtol=1e-5, atol=1e-5
+    )
     with pytest.raises(ValueError, match=r"dino_tokens: expected \(B, S, P, C\) = \(2, 3, 6, 32\)"):
         run(variables, images, tokens[:, :, :5])
-    with pytest.raises(ValueError, match=r"images: expected \(B, S, H, W, 3\), got shape \(2, 28, 42, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"images: expected \(B, S, H, W, 3\), got shape \(2, 28, 42, 3\)"
+    ):
         m.apply(variables, images[:, 0], method=m.patch_tokens)
 
 
@@ -218,7 +286,9 @@ def test_init_creates_every_parameter():
     assert shapes["point_head"]["scratch"]["output_conv2_2"]["kernel"].shape == (1, 1, 32, 4)
     # Whatever the call: init with images only creates the conditioning and head parameters too.
     m = EmbodiedSpatialModel(cfg)
-    plain = jax.eval_shape(lambda k: m.init(k, jnp.zeros((1, 2, 28, 28, 3)), heads=()), jax.random.PRNGKey(0))
+    plain = jax.eval_shape(
+        lambda k: m.init(k, jnp.zeros((1, 2, 28, 28, 3)), heads=()), jax.random.PRNGKey(0)
+    )
     assert jax.tree_util.tree_structure(plain["params"]) == jax.tree_util.tree_structure(shapes)
 
 
@@ -235,24 +305,48 @@ def test_robust_camera_norm_removes_b8_noise():
     assert np.abs(off[..., 3]).max() > 1e-3  # round-off amplified by 1/1e-6 (behaviour B8)
     # With real motion both agree.
     ext[0, 1, :, 3] += 2.0
-    np.testing.assert_allclose(np.asarray(normalize_extrinsics(jnp.asarray(ext), mode="robust")),
-                               np.asarray(normalize_extrinsics(jnp.asarray(ext), mode="official")), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(normalize_extrinsics(jnp.asarray(ext), mode="robust")),
+        np.asarray(normalize_extrinsics(jnp.asarray(ext), mode="official")),
+        atol=1e-5,
+    )
 
 
 # ----------------------------------------------------------------------------- bad inputs
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(images_hw=(30, 28)), r"images: height and width must be multiples of the patch size 14, got 30×28"),
-    (dict(depth=True), r"depth_mask is required when depth is given"),
-    (dict(depth=True, mask=True, depth_frames_count=3), r"depth: expected shape \(1, 2, 28, 28\) to match images .* got 3 frames, images have 2"),
-    (dict(extrinsics_frames=3), r"intrinsics: expected shape \(1, 2, 3, 3\) .* got 3 frames, images have 2"),
-    (dict(extrinsics_frames=3, intrinsics_frames=2), r"extrinsics: expected shape \(1, 2, 3, 4\) .* got 3 frames, images have 2"),
-    (dict(extrinsics_frames=2, scale=1.1), r"extrinsics\[0, 1\]: rotation is not orthonormal \(max \|RᵀR − I\| = 0\.21 > 0\.001\)"),
-    (dict(extrinsics_frames=2, reflect=True), r"extrinsics\[0, 1\]: rotation has determinant -1, expected \+1"),
-    (dict(extrinsics_only=True), r"extrinsics and intrinsics must be given together"),
-    (dict(heads=("point",)), r"heads: 'point' needs ESMConfig\(point_head=True\)"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            dict(images_hw=(30, 28)),
+            r"images: height and width must be multiples of the patch size 14, got 30×28",
+        ),
+        (dict(depth=True), r"depth_mask is required when depth is given"),
+        (
+            dict(depth=True, mask=True, depth_frames_count=3),
+            r"depth: expected shape \(1, 2, 28, 28\) to match images .* got 3 frames, images have 2",
+        ),
+        (
+            dict(extrinsics_frames=3),
+            r"intrinsics: expected shape \(1, 2, 3, 3\) .* got 3 frames, images have 2",
+        ),
+        (
+            dict(extrinsics_frames=3, intrinsics_frames=2),
+            r"extrinsics: expected shape \(1, 2, 3, 4\) .* got 3 frames, images have 2",
+        ),
+        (
+            dict(extrinsics_frames=2, scale=1.1),
+            r"extrinsics\[0, 1\]: rotation is not orthonormal \(max \|RᵀR − I\| = 0\.21 > 0\.001\)",
+        ),
+        (
+            dict(extrinsics_frames=2, reflect=True),
+            r"extrinsics\[0, 1\]: rotation has determinant -1, expected \+1",
+        ),
+        (dict(extrinsics_only=True), r"extrinsics and intrinsics must be given together"),
+        (dict(heads=("point",)), r"heads: 'point' needs ESMConfig\(point_head=True\)"),
+    ],
+)
 def test_bad_inputs_raise_clear_errors(model, kwargs, message):
     cfg, m, variables, _, _ = model
     h, w = kwargs.get("images_hw", (28, 28))
@@ -270,7 +364,9 @@ def test_bad_inputs_raise_clear_errors(model, kwargs, message):
         if kwargs.get("reflect"):
             ext[0, 1, 0, 0] = -1.0
         call["extrinsics"] = ext
-        call["intrinsics"] = np.tile(np.eye(3, dtype=np.float32), (1, kwargs.get("intrinsics_frames", n), 1, 1))
+        call["intrinsics"] = np.tile(
+            np.eye(3, dtype=np.float32), (1, kwargs.get("intrinsics_frames", n), 1, 1)
+        )
     if kwargs.get("extrinsics_only"):
         call["extrinsics"] = np.tile(np.eye(3, 4, dtype=np.float32), (1, 2, 1, 1))
     if "heads" in kwargs:
@@ -292,18 +388,38 @@ def test_forward_backward_finite_with_all_heads():
     rng = np.random.default_rng(5)
     images, depth, mask, ext, intr = random_inputs(rng, 1, 2, 28, 28)
     dframes, cframes = sample_condition_masks(jax.random.PRNGKey(0), 1, 2)
-    batch = dict(depth=jnp.asarray(depth), point_mask=jnp.asarray(mask > 0), extrinsics=jnp.asarray(ext),
-                 intrinsics=jnp.asarray(intr))
+    batch = dict(
+        depth=jnp.asarray(depth),
+        point_mask=jnp.asarray(mask > 0),
+        extrinsics=jnp.asarray(ext),
+        intrinsics=jnp.asarray(intr),
+    )
 
     def loss_fn(params):
-        out = m.apply({"params": params}, images, depth=depth, depth_mask=mask, extrinsics=ext, intrinsics=intr,
-                      depth_frames=dframes, camera_frames=cframes, heads=("camera", "depth", "point"), train=True)
+        out = m.apply(
+            {"params": params},
+            images,
+            depth=depth,
+            depth_mask=mask,
+            extrinsics=ext,
+            intrinsics=intr,
+            depth_frames=dframes,
+            camera_frames=cframes,
+            heads=("camera", "depth", "point"),
+            train=True,
+        )
         losses = esm_loss(out, batch)
         return losses["objective"], losses
 
     (loss, losses), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(variables["params"])
     assert np.isfinite(float(loss)) and float(loss) > 0
-    assert {"loss_camera", "loss_conf_depth", "loss_reg_depth", "loss_grad_depth", "loss_conf_point"} <= set(losses)
+    assert {
+        "loss_camera",
+        "loss_conf_depth",
+        "loss_reg_depth",
+        "loss_grad_depth",
+        "loss_conf_point",
+    } <= set(losses)
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     assert all(bool(jnp.all(jnp.isfinite(g))) for _, g in leaves)
     norms = {jax.tree_util.keystr(p): float(jnp.abs(g).max()) for p, g in leaves}

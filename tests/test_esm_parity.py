@@ -10,9 +10,25 @@ from safetensors.numpy import load_file
 from falcon_jax.convert.esm import convert_esm_state_dict, load_esm
 from falcon_jax.models.esm import ESMConfig, esm_param_counts
 
-OUTPUTS = ("spatial_tokens", "tokens_last", "tokens_layer0", "pose_enc", "pose_enc_iters", "depth", "depth_conf")
-DEBUG = ("block0_input", "dino_patch_tokens", "dino_pos_embed_interp", "rope_pos", "pose_encoding_gt",
-         "camera_token_gt", "depth_normalized", "depth_tokens")
+OUTPUTS = (
+    "spatial_tokens",
+    "tokens_last",
+    "tokens_layer0",
+    "pose_enc",
+    "pose_enc_iters",
+    "depth",
+    "depth_conf",
+)
+DEBUG = (
+    "block0_input",
+    "dino_patch_tokens",
+    "dino_pos_embed_interp",
+    "rope_pos",
+    "pose_encoding_gt",
+    "camera_token_gt",
+    "depth_normalized",
+    "depth_tokens",
+)
 
 
 @pytest.fixture(scope="module")
@@ -26,14 +42,17 @@ def fixture_set(fixtures_dir):
 def results(fixture_set):
     """Runs every fixture case once through the official-layout wrapper (float32, highest precision)."""
     tensors, meta = fixture_set
-    params = {k[len("params."):]: v for k, v in tensors.items() if k.startswith("params.")}
-    inputs = {k[len("inputs."):]: v for k, v in tensors.items() if k.startswith("inputs.")}
+    params = {k[len("params.") :]: v for k, v in tensors.items() if k.startswith("params.")}
+    inputs = {k[len("inputs.") :]: v for k, v in tensors.items() if k.startswith("inputs.")}
     with jax.default_matmul_precision("highest"):
         esm = load_esm(params, meta["hyperparameters"])
         out = {}
         for case in meta["cases"]:
             used = case["inputs_used"]
-            kwargs = {k: (inputs[k] if k in used else None) for k in ("depth", "depth_mask", "extrinsics", "intrinsics")}
+            kwargs = {
+                k: (inputs[k] if k in used else None)
+                for k in ("depth", "depth_mask", "extrinsics", "intrinsics")
+            }
             # Frame selection forced to the fixture's (fwd_partial: depth [0], camera [0]).
             kwargs["depth_frames"] = case["depth_frames"] if "depth" in used else None
             kwargs["camera_frames"] = case["camera_frames"] if "extrinsics" in used else None
@@ -91,7 +110,10 @@ def test_conversion_report_and_param_count(fixture_set, results):
     esm = results[0]
     n_keys = sum(k.startswith("params.") for k in tensors)
     assert esm.report.num_source_keys == n_keys
-    assert esm.report.allowed_unused == ["aggregator.camera_placeholder", "aggregator.patch_embed.mask_token"]
+    assert esm.report.allowed_unused == [
+        "aggregator.camera_placeholder",
+        "aggregator.patch_embed.mask_token",
+    ]
     assert esm.report.num_mapped_keys == n_keys - 2
     counts = esm_param_counts(esm.config)
     assert counts["official_total"] == meta["parameter_count"]
@@ -112,9 +134,17 @@ def test_config_from_hyperparameters(fixture_set):
 
 def test_vla_checkpoint_prefix_is_found(fixture_set):
     tensors, _ = fixture_set
-    params = {"model.act_head.vggt_net." + k[len("params."):]: v for k, v in tensors.items() if k.startswith("params.")}
-    params["model.backbone.text_model.dummy"] = np.zeros(3)  # other parts of a VLA checkpoint are ignored
+    params = {
+        "model.act_head.vggt_net." + k[len("params.") :]: v
+        for k, v in tensors.items()
+        if k.startswith("params.")
+    }
+    params["model.backbone.text_model.dummy"] = np.zeros(
+        3
+    )  # other parts of a VLA checkpoint are ignored
     converted, report = convert_esm_state_dict(params, ESMConfig.tiny())
     assert report.num_mapped_keys == report.num_source_keys - 2
     ref = tensors["params.aggregator.frame_blocks.1.attn.qkv.weight"]
-    np.testing.assert_array_equal(converted["aggregator"]["aa_layers"]["frame_blocks"]["attn"]["qkv"]["kernel"][1], ref.T)
+    np.testing.assert_array_equal(
+        converted["aggregator"]["aa_layers"]["frame_blocks"]["attn"]["qkv"]["kernel"][1], ref.T
+    )

@@ -17,16 +17,32 @@ from scipy.spatial.transform import Rotation
 from scipy.special import erf
 
 from falcon_jax.convert.esm import convert_esm_state_dict, random_official_esm_state_dict
-from falcon_jax.models.esm import ESMConfig, EmbodiedSpatialModel, extrinsics_to_pose_encoding, matrix_to_quaternion
+from falcon_jax.models.esm import (
+    EmbodiedSpatialModel,
+    ESMConfig,
+    extrinsics_to_pose_encoding,
+    matrix_to_quaternion,
+)
 
 MEAN = np.array([0.485, 0.456, 0.406])
 STD = np.array([0.229, 0.224, 0.225])
 
 
 def config():
-    return ESMConfig(img_size=42, embed_dim=32, depth=2, num_heads=2, dino_depth=1, dino_num_heads=2,
-                     camera_trunk_depth=1, camera_num_heads=2, camera_iterations=3, dpt_features=8,
-                     dpt_out_channels=(8, 8, 16, 16), dpt_layers=(0, 1, 1, 1))
+    return ESMConfig(
+        img_size=42,
+        embed_dim=32,
+        depth=2,
+        num_heads=2,
+        dino_depth=1,
+        dino_num_heads=2,
+        camera_trunk_depth=1,
+        camera_num_heads=2,
+        camera_iterations=3,
+        dpt_features=8,
+        dpt_out_channels=(8, 8, 16, 16),
+        dpt_layers=(0, 1, 1, 1),
+    )
 
 
 # ----------------------------------------------------------------------------- NumPy building blocks
@@ -55,7 +71,7 @@ def rope(x, pos, base):
     for part, coord in ((x[..., :d], pos[:, 0]), (x[..., d:], pos[:, 1])):
         theta = coord[:, None] * base ** (-2.0 * np.arange(d // 2) / d)  # (T, d/2)
         c, s = np.cos(theta)[None, :, None], np.sin(theta)[None, :, None]
-        a, b = part[..., : d // 2], part[..., d // 2:]
+        a, b = part[..., : d // 2], part[..., d // 2 :]
         out += [a * c - b * s, b * c + a * s]
     return np.concatenate(out, axis=-1)
 
@@ -95,7 +111,9 @@ def conv(x, w, b=None, stride=1, pad=None):
     out = np.zeros((x.shape[0], ho, wo, w.shape[0]))
     for a in range(k):
         for c in range(k):
-            out += xp[:, a:a + stride * ho:stride, c:c + stride * wo:stride] @ w[:, :, a, c].T
+            out += (
+                xp[:, a : a + stride * ho : stride, c : c + stride * wo : stride] @ w[:, :, a, c].T
+            )
     return out if b is None else out + b
 
 
@@ -116,9 +134,9 @@ def bicubic_aa_matrix(n_in, n_out, a=-0.5):
     def keys(t):
         t = abs(t)
         if t <= 1:
-            return (a + 2) * t ** 3 - (a + 3) * t ** 2 + 1
+            return (a + 2) * t**3 - (a + 3) * t**2 + 1
         if t < 2:
-            return a * t ** 3 - 5 * a * t ** 2 + 8 * a * t - 4 * a
+            return a * t**3 - 5 * a * t**2 + 8 * a * t - 4 * a
         return 0.0
 
     scale = n_in / n_out
@@ -155,7 +173,10 @@ def uv_embed(h, w, c, ar):
     omega = 100.0 ** (-np.arange(q) / q)
     ex = np.concatenate([np.sin(xs[:, None] * omega), np.cos(xs[:, None] * omega)], -1)  # (w, c/2)
     ey = np.concatenate([np.sin(ys[:, None] * omega), np.cos(ys[:, None] * omega)], -1)  # (h, c/2)
-    return np.concatenate([np.broadcast_to(ex[None], (h, w, c // 2)), np.broadcast_to(ey[:, None], (h, w, c // 2))], -1)
+    return np.concatenate(
+        [np.broadcast_to(ex[None], (h, w, c // 2)), np.broadcast_to(ey[:, None], (h, w, c // 2))],
+        -1,
+    )
 
 
 def quaternion_xyzw(r):
@@ -175,16 +196,26 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
     n = b * s
     x = ((images - MEAN) / STD).reshape(n, h, w, 3)
     pe = "aggregator.patch_embed"
-    tok = conv(x, sd[f"{pe}.patch_embed.proj.weight"], sd[f"{pe}.patch_embed.proj.bias"], stride=p, pad=0)
+    tok = conv(
+        x, sd[f"{pe}.patch_embed.proj.weight"], sd[f"{pe}.patch_embed.proj.bias"], stride=p, pad=0
+    )
     grid = cfg.pos_embed_grid
     pos = sd[f"{pe}.pos_embed"][0]
-    patch_pos = resize(pos[1:].reshape(1, grid, grid, c), bicubic_aa_matrix(grid, gh), bicubic_aa_matrix(grid, gw))
-    seq = np.concatenate([np.broadcast_to(sd[f"{pe}.cls_token"], (n, 1, c)), tok.reshape(n, gh * gw, c)], 1)
+    patch_pos = resize(
+        pos[1:].reshape(1, grid, grid, c), bicubic_aa_matrix(grid, gh), bicubic_aa_matrix(grid, gw)
+    )
+    seq = np.concatenate(
+        [np.broadcast_to(sd[f"{pe}.cls_token"], (n, 1, c)), tok.reshape(n, gh * gw, c)], 1
+    )
     seq = seq + np.concatenate([pos[:1], patch_pos.reshape(gh * gw, c)], 0)
-    seq = np.concatenate([seq[:, :1], np.broadcast_to(sd[f"{pe}.register_tokens"], (n, 4, c)), seq[:, 1:]], 1)
+    seq = np.concatenate(
+        [seq[:, :1], np.broadcast_to(sd[f"{pe}.register_tokens"], (n, 4, c)), seq[:, 1:]], 1
+    )
     for i in range(cfg.dino_depth):
         seq = block(sd, f"{pe}.blocks.{i}", seq, cfg.dino_num_heads, 1e-6)
-    patches = ln(seq, sd[f"{pe}.norm.weight"], sd[f"{pe}.norm.bias"], 1e-6)[:, 5:].reshape(b, s, gh * gw, c)
+    patches = ln(seq, sd[f"{pe}.norm.weight"], sd[f"{pe}.norm.bias"], 1e-6)[:, 5:].reshape(
+        b, s, gh * gw, c
+    )
 
     add = np.broadcast_to(sd["aggregator.depth_placeholder"], (b, s, gh * gw, c)).copy()
     if depth_idx:
@@ -194,14 +225,24 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
             for j, si in enumerate(depth_idx):
                 norm = dsel[j] / (mean + 1e-8) * msel[j]
                 dm = np.stack([norm, msel[j]], -1)[None]
-                dt = conv(dm, sd["aggregator.depth_patch_embed.proj.weight"], sd["aggregator.depth_patch_embed.proj.bias"],
-                          stride=p, pad=0)
+                dt = conv(
+                    dm,
+                    sd["aggregator.depth_patch_embed.proj.weight"],
+                    sd["aggregator.depth_patch_embed.proj.bias"],
+                    stride=p,
+                    pad=0,
+                )
                 add[bi, si] = dt.reshape(gh * gw, c)
     patches = patches + add
 
     def first_other(t):
-        return np.concatenate([np.broadcast_to(t[:, :1], (b, 1) + t.shape[2:]),
-                               np.broadcast_to(t[:, 1:], (b, s - 1) + t.shape[2:])], 1)
+        return np.concatenate(
+            [
+                np.broadcast_to(t[:, :1], (b, 1) + t.shape[2:]),
+                np.broadcast_to(t[:, 1:], (b, s - 1) + t.shape[2:]),
+            ],
+            1,
+        )
 
     cam = first_other(sd["aggregator.camera_token"]).copy()
     if cam_idx:
@@ -213,8 +254,13 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
             scale = max(np.linalg.norm(t - t[0], axis=-1).mean(), 1e-6)
             for j, si in enumerate(cam_idx):
                 k = intr[bi, si]
-                pose = np.concatenate([t[j] / scale, quaternion_xyzw(rel[j, :3, :3]),
-                                       [2 * math.atan(h / 2 / k[1, 1]), 2 * math.atan(w / 2 / k[0, 0])]])
+                pose = np.concatenate(
+                    [
+                        t[j] / scale,
+                        quaternion_xyzw(rel[j, :3, :3]),
+                        [2 * math.atan(h / 2 / k[1, 1]), 2 * math.atan(w / 2 / k[0, 0])],
+                    ]
+                )
                 cam[bi, si, 0] = linear(sd, "aggregator.pose_embedding", pose)
     tokens = np.concatenate([cam, first_other(sd["aggregator.register_token"]), patches], 2)
     t_len = tokens.shape[2]
@@ -222,10 +268,25 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
     rpos = np.concatenate([np.zeros((5, 2)), np.stack([ys.ravel(), xs.ravel()], -1) + 1], 0)
     layers = []
     for i in range(cfg.depth):
-        fr = block(sd, f"aggregator.frame_blocks.{i}", tokens.reshape(n, t_len, c), cfg.num_heads, 1e-5, True, rpos)
+        fr = block(
+            sd,
+            f"aggregator.frame_blocks.{i}",
+            tokens.reshape(n, t_len, c),
+            cfg.num_heads,
+            1e-5,
+            True,
+            rpos,
+        )
         fr = fr.reshape(b, s, t_len, c)
-        gl = block(sd, f"aggregator.global_blocks.{i}", fr.reshape(b, s * t_len, c), cfg.num_heads, 1e-5, True,
-                   np.tile(rpos, (s, 1))).reshape(b, s, t_len, c)
+        gl = block(
+            sd,
+            f"aggregator.global_blocks.{i}",
+            fr.reshape(b, s * t_len, c),
+            cfg.num_heads,
+            1e-5,
+            True,
+            np.tile(rpos, (s, 1)),
+        ).reshape(b, s, t_len, c)
         layers.append(np.concatenate([fr, gl], -1))
         tokens = gl
 
@@ -256,9 +317,13 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
         f = conv(f, sd[f"{dh}.projects.{k}.weight"], sd[f"{dh}.projects.{k}.bias"])
         f = f + 0.1 * uv_embed(gh, gw, f.shape[-1], ar)
         if k in (0, 1):
-            f = conv_transpose(f, sd[f"{dh}.resize_layers.{k}.weight"], sd[f"{dh}.resize_layers.{k}.bias"])
+            f = conv_transpose(
+                f, sd[f"{dh}.resize_layers.{k}.weight"], sd[f"{dh}.resize_layers.{k}.bias"]
+            )
         elif k == 3:
-            f = conv(f, sd[f"{dh}.resize_layers.3.weight"], sd[f"{dh}.resize_layers.3.bias"], stride=2)
+            f = conv(
+                f, sd[f"{dh}.resize_layers.3.weight"], sd[f"{dh}.resize_layers.3.bias"], stride=2
+            )
         feats.append(conv(f, sd[f"{dh}.scratch.layer{k + 1}_rn.weight"]))
 
     def rcu(name, x):
@@ -271,7 +336,9 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
         if skip is not None:
             x = x + rcu(f"{name}.resConfUnit1", skip)
         x = rcu(f"{name}.resConfUnit2", x)
-        x = resize(x, bilinear_ac_matrix(x.shape[1], size[0]), bilinear_ac_matrix(x.shape[2], size[1]))
+        x = resize(
+            x, bilinear_ac_matrix(x.shape[1], size[0]), bilinear_ac_matrix(x.shape[2], size[1])
+        )
         return conv(x, sd[f"{name}.out_conv.weight"], sd[f"{name}.out_conv.bias"])
 
     sc_ = f"{dh}.scratch"
@@ -282,8 +349,13 @@ def reference_esm(sd, cfg, images, depth, mask, ext, intr, depth_idx, cam_idx):
     out = conv(out, sd[f"{sc_}.output_conv1.weight"], sd[f"{sc_}.output_conv1.bias"])
     out = resize(out, bilinear_ac_matrix(out.shape[1], h), bilinear_ac_matrix(out.shape[2], w))
     out = out + 0.1 * uv_embed(h, w, out.shape[-1], ar)
-    out = conv(np.maximum(conv(out, sd[f"{sc_}.output_conv2.0.weight"], sd[f"{sc_}.output_conv2.0.bias"]), 0),
-               sd[f"{sc_}.output_conv2.2.weight"], sd[f"{sc_}.output_conv2.2.bias"]).reshape(b, s, h, w, 2)
+    out = conv(
+        np.maximum(
+            conv(out, sd[f"{sc_}.output_conv2.0.weight"], sd[f"{sc_}.output_conv2.0.bias"]), 0
+        ),
+        sd[f"{sc_}.output_conv2.2.weight"],
+        sd[f"{sc_}.output_conv2.2.bias"],
+    ).reshape(b, s, h, w, 2)
     return {
         "tokens_last": layers[-1],
         "spatial_tokens": layers[-1][:, :, 5:],
@@ -329,9 +401,19 @@ def test_full_model_matches_numpy_reference(highest_precision):
     cmask = np.zeros((b, s), bool)
     cmask[:, cam_idx] = True
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    out = jax.jit(lambda p: EmbodiedSpatialModel(cfg).apply(
-        {"params": p}, f32(images), depth=f32(depth), depth_mask=f32(mask), extrinsics=f32(ext),
-        intrinsics=f32(intr), depth_frames=dmask, camera_frames=cmask, heads=("camera", "depth")))(params)
+    out = jax.jit(
+        lambda p: EmbodiedSpatialModel(cfg).apply(
+            {"params": p},
+            f32(images),
+            depth=f32(depth),
+            depth_mask=f32(mask),
+            extrinsics=f32(ext),
+            intrinsics=f32(intr),
+            depth_frames=dmask,
+            camera_frames=cmask,
+            heads=("camera", "depth"),
+        )
+    )(params)
     for name, want in ref.items():
         got = np.asarray(out[name], np.float64)
         assert got.shape == want.shape, (name, got.shape, want.shape)
@@ -343,8 +425,13 @@ def test_pose_encoding_against_scipy():
     rng = np.random.default_rng(0)
     rots = Rotation.random(64, random_state=1).as_matrix()
     # Include the hard cases: identity, 180° turns about each axis, near-180° rotations.
-    extra = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]),
-             Rotation.from_rotvec([0, math.pi - 1e-4, 0]).as_matrix()]
+    extra = [
+        np.eye(3),
+        np.diag([1.0, -1, -1]),
+        np.diag([-1.0, 1, -1]),
+        np.diag([-1.0, -1, 1]),
+        Rotation.from_rotvec([0, math.pi - 1e-4, 0]).as_matrix(),
+    ]
     rots = np.concatenate([rots, np.stack(extra)], 0)
     q = np.asarray(matrix_to_quaternion(jnp.asarray(rots, jnp.float32)), np.float64)
     want = np.stack([quaternion_xyzw(r) for r in rots])
@@ -354,7 +441,11 @@ def test_pose_encoding_against_scipy():
     assert np.all(q[:, 3] >= 0)
     ext = np.concatenate([rots, rng.standard_normal((len(rots), 3, 1))], -1)
     intr = np.tile(np.array([[50.0, 0, 30], [0, 40, 20], [0, 0, 1]]), (len(rots), 1, 1))
-    enc = np.asarray(extrinsics_to_pose_encoding(jnp.asarray(ext, jnp.float32), jnp.asarray(intr, jnp.float32), (28, 42)))
+    enc = np.asarray(
+        extrinsics_to_pose_encoding(
+            jnp.asarray(ext, jnp.float32), jnp.asarray(intr, jnp.float32), (28, 42)
+        )
+    )
     np.testing.assert_allclose(enc[:, :3], ext[:, :, 3], atol=1e-6)
     np.testing.assert_allclose(enc[:, 7], 2 * np.arctan(14 / 40), atol=1e-6)
     np.testing.assert_allclose(enc[:, 8], 2 * np.arctan(21 / 50), atol=1e-6)
@@ -368,7 +459,9 @@ def test_resizes_against_matrices():
     pos = rng.standard_normal((1, 1 + 25, 6))
     for hw in ((4, 4), (3, 7), (6, 2)):
         got = np.asarray(interpolate_pos_embed(jnp.asarray(pos, jnp.float32), 5, hw))
-        want = resize(pos[:, 1:].reshape(1, 5, 5, 6), bicubic_aa_matrix(5, hw[0]), bicubic_aa_matrix(5, hw[1]))
+        want = resize(
+            pos[:, 1:].reshape(1, 5, 5, 6), bicubic_aa_matrix(5, hw[0]), bicubic_aa_matrix(5, hw[1])
+        )
         np.testing.assert_allclose(got[:, 1:], want.reshape(1, -1, 6), atol=2e-6)
         np.testing.assert_array_equal(got[:, :1], pos[:, :1].astype(np.float32))
     x = rng.standard_normal((2, 3, 5, 4))

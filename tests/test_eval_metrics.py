@@ -29,10 +29,14 @@ def test_chain_metrics_from_counts_and_from_per_subtask_success():
 
 
 def test_tables_and_plot(tmp_path):
-    rows = [dict(task="lift", variation="default", success=0.75, episodes=8, baseline_noop=0.0),
-            dict(task="lift", variation="scale", success=0.5, episodes=8, baseline_noop=0.0),
-            dict(task="press_button", variation="default", success=1.0, episodes=8, baseline_noop=0.125)]
+    rows = [
+        dict(task="lift", variation="default", success=0.75, episodes=8, baseline_noop=0.0),
+        dict(task="lift", variation="scale", success=0.5, episodes=8, baseline_noop=0.0),
+        dict(
+            task="press_button", variation="default", success=1.0, episodes=8, baseline_noop=0.125
+        ),
+    ]
     md = success_table(rows, "demo")
     assert "| lift | default | 75.0 % | 8 | 0.0 % |" in md
-    png = plot_success(rows, str(tmp_path / "s.png"))
+    plot_success(rows, str(tmp_path / "s.png"))
     assert (tmp_path / "s.png").stat().st_size > 1000

@@ -1,7 +1,6 @@
 """FALCON composition: every variant forward + backward, zero-init equivalence to Kosmos-VLA-2D,
 input validation, and the full-size parameter counts (eval_shape only)."""
 
-import itertools
 import json
 import os
 import subprocess
@@ -11,11 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_helpers import init_params, micro_config
 
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
 from falcon_jax.models.losses import action_loss
-from model_helpers import init_params, micro_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -23,7 +22,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def _loss(model, params, batch):
     out = model.apply({"params": params}, batch)
     mask = batch["action_mask"] & batch["frame_mask"][..., None]
-    return action_loss(out["arm"], out["gripper"], batch["action"][..., :6], batch["action"][..., 6], mask)["loss"], out
+    return action_loss(
+        out["arm"], out["gripper"], batch["action"][..., :6], batch["action"][..., 6], mask
+    )["loss"], out
 
 
 FUSIONS = ("add", "film", "cross_attention", "vlm_tokens")
@@ -34,7 +35,8 @@ CONDITIONING = ((False, False), (True, False), (True, True))  # RGB, RGB-D, RGB-
 # fusion × predictor exhaustively and cheaply).
 VARIANTS = [
     dict(predictor=("mlp", "lstm")[(i + j) % 2], fusion=f, depth=d, camera=c)
-    for i, f in enumerate(FUSIONS) for j, (d, c) in enumerate(CONDITIONING)
+    for i, f in enumerate(FUSIONS)
+    for j, (d, c) in enumerate(CONDITIONING)
 ]
 
 
@@ -42,21 +44,29 @@ def test_variant_design_covers_every_pair():
     pairs = lambda a, b: {(v[a], v[b]) for v in VARIANTS}  # noqa: E731
     cond = [dict(zip(("depth", "camera"), dc)) for dc in CONDITIONING]
     assert pairs("fusion", "predictor") == {(f, p) for f in FUSIONS for p in ("mlp", "lstm")}
-    assert {(v["fusion"], (v["depth"], v["camera"])) for v in VARIANTS} == {(f, dc) for f in FUSIONS for dc in CONDITIONING}
-    assert {(v["predictor"], (v["depth"], v["camera"])) for v in VARIANTS} == \
-        {(p, (c["depth"], c["camera"])) for p in ("mlp", "lstm") for c in cond}
+    assert {(v["fusion"], (v["depth"], v["camera"])) for v in VARIANTS} == {
+        (f, dc) for f in FUSIONS for dc in CONDITIONING
+    }
+    assert {(v["predictor"], (v["depth"], v["camera"])) for v in VARIANTS} == {
+        (p, (c["depth"], c["camera"])) for p in ("mlp", "lstm") for c in cond
+    }
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", VARIANTS + [dict(esm=False, predictor="mlp"), dict(esm=False, predictor="lstm")],
-                         ids=lambda v: "-".join(f"{k}={v[k]}" for k in v))
+@pytest.mark.parametrize(
+    "variant",
+    VARIANTS + [dict(esm=False, predictor="mlp"), dict(esm=False, predictor="lstm")],
+    ids=lambda v: "-".join(f"{k}={v[k]}" for k in v),
+)
 def test_every_variant_forward_backward(variant):
     mc = micro_config(**variant)
     model = FALCON(mc)
     batch = example_batch(mc, 2, text_len=8, seed=1)
     batch = {k: jnp.asarray(v) for k, v in batch.items()}
     params = init_params(model, batch)
-    (loss, out), grads = jax.jit(jax.value_and_grad(lambda p: _loss(model, p, batch), has_aux=True))(params)
+    (loss, out), grads = jax.jit(
+        jax.value_and_grad(lambda p: _loss(model, p, batch), has_aux=True)
+    )(params)
     t = mc.window
     assert out["arm"].shape == (2, t, 2, 6) and out["gripper"].shape == (2, t, 2, 1)
     assert out["action_feature"].shape == (2, t, 16)
@@ -69,7 +79,9 @@ def test_every_variant_forward_backward(variant):
     if mc.esm is not None:
         assert out["spatial_tokens"].shape == (2, t, 4, 32)
         # The ESM is frozen inside FALCON (stop_gradient): exactly zero gradient.
-        assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree_util.tree_leaves(grads["esm"]))
+        assert all(
+            float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree_util.tree_leaves(grads["esm"])
+        )
 
 
 def test_zero_init_adapter_gives_the_2d_actions_and_learns():
@@ -78,7 +90,9 @@ def test_zero_init_adapter_gives_the_2d_actions_and_learns():
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc3, 3, text_len=8, seed=2).items()}
     p3 = init_params(FALCON(mc3), batch, 0)
     p2 = init_params(FALCON(mc2), batch, 1)
-    shared = dict(p3, vlm=p2["vlm"], action_token=p2["action_token"], head={**p3["head"], **p2["head"]})
+    shared = dict(
+        p3, vlm=p2["vlm"], action_token=p2["action_token"], head={**p3["head"], **p2["head"]}
+    )
     out3 = jax.jit(FALCON(mc3).apply)({"params": shared}, batch)
     out2 = jax.jit(FALCON(mc2).apply)({"params": p2}, batch)
     np.testing.assert_array_equal(np.asarray(out3["arm"]), np.asarray(out2["arm"]))
@@ -102,14 +116,20 @@ def test_bad_batches_are_rejected():
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=8).items()}
     params = init_params(model, batch)
     bad = dict(batch, image_primary=jnp.zeros((1, 1, 30, 28, 3), jnp.uint8))
-    with pytest.raises(ValueError, match=r"image_primary: expected \(B, T, 28, 28, 3\), got \(1, 1, 30, 28, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"image_primary: expected \(B, T, 28, 28, 3\), got \(1, 1, 30, 28, 3\)"
+    ):
         jax.jit(model.apply)({"params": params}, bad)
     no_wrist = {k: v for k, v in batch.items() if k != "image_wrist"}
     with pytest.raises(ValueError, match="use_wrist is on but the batch has no 'image_wrist'"):
         jax.jit(model.apply)({"params": params}, no_wrist)
     with pytest.raises(ValueError, match="batch is missing 'text_ids'"):
-        jax.jit(model.apply)({"params": params}, {k: v for k, v in batch.items() if k != "text_ids"})
-    with pytest.raises(ValueError, match="head.use_spatial must be True exactly when an ESM is configured"):
+        jax.jit(model.apply)(
+            {"params": params}, {k: v for k, v in batch.items() if k != "text_ids"}
+        )
+    with pytest.raises(
+        ValueError, match="head.use_spatial must be True exactly when an ESM is configured"
+    ):
         FalconConfig(vlm=mc.vlm, esm=None, head=mc.head)
     with pytest.raises(ValueError, match="unknown model config keys"):
         FalconConfig.from_dict({"vlm": {}, "head": {}, "use_wirst": True})
@@ -119,18 +139,27 @@ def test_bad_batches_are_rejected():
 def test_full_size_parameter_counts_match_the_official_model():
     """python -m falcon_jax.summary --config configs/oxe.py --json (jax.eval_shape, nothing allocated)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-m", "falcon_jax.summary", "--config", "configs/oxe.py", "--json"],
-                          cwd=REPO, capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-m", "falcon_jax.summary", "--config", "configs/oxe.py", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     counts = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(counts) >= {"vlm", "esm", "adapter", "action_head", "total"}
     assert counts["vlm"] == 1_664_485_376
     assert abs(counts["esm"] - 1_158_356_212) / 1_158_356_212 < 1e-3
     # adapter 2048→512→1024→1024→2048 with two LayerNorms
-    assert counts["adapter"] == (2048 * 512 + 512) + 2 * 512 + (512 * 1024 + 1024) + 2 * 1024 \
-        + (1024 * 1024 + 1024) + (1024 * 2048 + 2048)
+    assert counts["adapter"] == (2048 * 512 + 512) + 2 * 512 + (512 * 1024 + 1024) + 2 * 1024 + (
+        1024 * 1024 + 1024
+    ) + (1024 * 2048 + 2048)
     assert 2.8e9 < counts["total"] < 2.95e9  # the paper rounds to "2.9 B"
-    assert counts["total"] == sum(v for k, v in counts.items() if k not in ("total", "esm_point_head"))
+    assert counts["total"] == sum(
+        v for k, v in counts.items() if k not in ("total", "esm_point_head")
+    )
 
 
 @pytest.mark.slow
@@ -141,16 +170,25 @@ def test_unrolled_layer_stacks_compute_the_same_model(highest_precision):
     mc = micro_config(esm=True)
     import dataclasses
 
-    mc = dataclasses.replace(mc, vlm=dataclasses.replace(mc.vlm, text=dataclasses.replace(mc.vlm.text, layers=3)),
-                             esm=dataclasses.replace(mc.esm, depth=3, dino_depth=2))
+    mc = dataclasses.replace(
+        mc,
+        vlm=dataclasses.replace(mc.vlm, text=dataclasses.replace(mc.vlm.text, layers=3)),
+        esm=dataclasses.replace(mc.esm, depth=3, dino_depth=2),
+    )
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 2, text_len=8, seed=4).items()}
     params = init_params(FALCON(mc), batch)
     unrolled = serving_config(mc, fuse_qkv=False)
-    assert unrolled.vlm.scan_unroll == 3 and unrolled.esm.scan_unroll == 3 and not unrolled.vlm.fused_qkv
+    assert (
+        unrolled.vlm.scan_unroll == 3
+        and unrolled.esm.scan_unroll == 3
+        and not unrolled.vlm.fused_qkv
+    )
     a = jax.jit(FALCON(mc).apply)({"params": params}, batch)
     b = jax.jit(FALCON(unrolled).apply)({"params": params}, batch)
     np.testing.assert_allclose(np.asarray(a["arm"]), np.asarray(b["arm"]), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(a["spatial_tokens"]), np.asarray(b["spatial_tokens"]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(a["spatial_tokens"]), np.asarray(b["spatial_tokens"]), rtol=1e-5, atol=1e-5
+    )
     # The full serving layout (unrolled + fused q/k/v) on the fused tree: the same function again.
     from falcon_jax.models.vlm import fuse_qkv_params
 
@@ -158,5 +196,7 @@ def test_unrolled_layer_stacks_compute_the_same_model(highest_precision):
     assert serving.vlm.fused_qkv
     c = jax.jit(FALCON(serving).apply)({"params": fuse_qkv_params(params)}, batch)
     np.testing.assert_allclose(np.asarray(a["arm"]), np.asarray(c["arm"]), rtol=1e-5, atol=1e-6)
-    with pytest.raises(Exception, match="qkv_proj"):  # the serving model does not read the HF layout
+    with pytest.raises(
+        Exception, match="qkv_proj"
+    ):  # the serving model does not read the HF layout
         FALCON(serving).apply({"params": params}, batch)

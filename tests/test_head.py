@@ -24,7 +24,7 @@ def fx(fixtures_dir):
 
 def _load(head, meta, which):
     prefix = f"params.{which}."
-    tensors = {k[len(prefix):]: v for k, v in head.items() if k.startswith(prefix)}
+    tensors = {k[len(prefix) :]: v for k, v in head.items() if k.startswith(prefix)}
     hp = meta["hyperparameters"]["FCDecoder_ESM" if which == "fc" else "LSTMDecoder_ESM"]
     cfg = head_config_from_official(hp, {k: v.shape for k, v in tensors.items()})
     sd = StateDict(tensors, source=f"head.safetensors:{which}")
@@ -49,14 +49,30 @@ def test_fc_head_matches_official(fx, case, highest_precision):
         ref = head[f"outputs.fc.{case}.{name}"]
         got = np.asarray(out[name])
         assert got.shape == ref.shape, name
-        np.testing.assert_allclose(got, ref, rtol=0, atol=_atol(meta, f"outputs.fc.{case}.{name}"), err_msg=name)
-    losses = action_loss(out["arm"], out["gripper"], head["inputs.labels_arm"], head["inputs.labels_gripper"],
-                         head["inputs.labels_mask"].astype(bool))
-    for ours, theirs in [("loss_arm", "loss_arm"), ("loss_gripper", "loss_gripper"),
-                         ("acc_gripper", "acc_gripper"), ("loss", "loss_total")]:
+        np.testing.assert_allclose(
+            got, ref, rtol=0, atol=_atol(meta, f"outputs.fc.{case}.{name}"), err_msg=name
+        )
+    losses = action_loss(
+        out["arm"],
+        out["gripper"],
+        head["inputs.labels_arm"],
+        head["inputs.labels_gripper"],
+        head["inputs.labels_mask"].astype(bool),
+    )
+    for ours, theirs in [
+        ("loss_arm", "loss_arm"),
+        ("loss_gripper", "loss_gripper"),
+        ("acc_gripper", "acc_gripper"),
+        ("loss", "loss_total"),
+    ]:
         ref = head[f"outputs.fc.{case}.{theirs}"]
-        np.testing.assert_allclose(np.asarray(losses[ours]), ref, rtol=0,
-                                   atol=_atol(meta, f"outputs.fc.{case}.{theirs}"), err_msg=ours)
+        np.testing.assert_allclose(
+            np.asarray(losses[ours]),
+            ref,
+            rtol=0,
+            atol=_atol(meta, f"outputs.fc.{case}.{theirs}"),
+            err_msg=ours,
+        )
 
 
 def test_lstm_head_training_path_matches_official(fx, highest_precision):
@@ -67,23 +83,41 @@ def test_lstm_head_training_path_matches_official(fx, highest_precision):
     out = jax.jit(SpatialActionHead(cfg).apply)(params, tok, esm["outputs.rgb.spatial_tokens"])
     h_n, c_n = out["state"]
     got = dict(out, h_n=h_n, c_n=c_n)
-    for name in ["spatial_feat", "spatial_feat_adapted", "fused", "rnn_out", "h_n", "c_n", "arm", "gripper"]:
+    for name in [
+        "spatial_feat",
+        "spatial_feat_adapted",
+        "fused",
+        "rnn_out",
+        "h_n",
+        "c_n",
+        "arm",
+        "gripper",
+    ]:
         ref = head[f"outputs.lstm.train.{name}"]
-        np.testing.assert_allclose(np.asarray(got[name]), ref, rtol=0,
-                                   atol=_atol(meta, f"outputs.lstm.train.{name}"), err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(got[name]),
+            ref,
+            rtol=0,
+            atol=_atol(meta, f"outputs.lstm.train.{name}"),
+            err_msg=name,
+        )
 
 
 def test_converter_rejects_missing_and_misshaped_keys(fx):
     head, _, meta = fx
     prefix = "params.fc."
-    tensors = {k[len(prefix):]: v for k, v in head.items() if k.startswith(prefix)}
-    cfg = head_config_from_official(meta["hyperparameters"]["FCDecoder_ESM"], {k: v.shape for k, v in tensors.items()})
+    tensors = {k[len(prefix) :]: v for k, v in head.items() if k.startswith(prefix)}
+    cfg = head_config_from_official(
+        meta["hyperparameters"]["FCDecoder_ESM"], {k: v.shape for k, v in tensors.items()}
+    )
     broken = dict(tensors)
     del broken["gripper.mlp.4.bias"]
     with pytest.raises(ValueError, match=r"missing key 'gripper\.mlp\.4\.bias'"):
         convert_head(StateDict(broken, source="fc"), cfg)
     broken = dict(tensors, **{"actions.mlp.6.bias": np.zeros(5, np.float32)})
-    with pytest.raises(ValueError, match=r"actions\.mlp\.6\.bias' has shape \(5,\), expected \(18,\)"):
+    with pytest.raises(
+        ValueError, match=r"actions\.mlp\.6\.bias' has shape \(5,\), expected \(18,\)"
+    ):
         convert_head(StateDict(broken, source="fc"), cfg)
     extra = dict(tensors, **{"spatial_injector.extra.weight": np.zeros(3, np.float32)})
     sd = StateDict(extra, source="fc")
@@ -92,12 +126,16 @@ def test_converter_rejects_missing_and_misshaped_keys(fx):
         sd.finish()
 
 
-VARIANTS = [(p, f) for p in ("mlp", "lstm") for f in ("add", "film", "cross_attention", "vlm_tokens")]
+VARIANTS = [
+    (p, f) for p in ("mlp", "lstm") for f in ("add", "film", "cross_attention", "vlm_tokens")
+]
 
 
 @pytest.mark.parametrize("predictor,fusion", VARIANTS)
 def test_every_variant_runs_forward_and_backward(predictor, fusion):
-    cfg = HeadConfig.tiny(predictor=predictor, fusion=fusion, window=2 if predictor == "lstm" else 1)
+    cfg = HeadConfig.tiny(
+        predictor=predictor, fusion=fusion, window=2 if predictor == "lstm" else 1
+    )
     model = SpatialActionHead(cfg)
     rng = np.random.default_rng(0)
     feat = jnp.asarray(rng.normal(size=(2, 2, 32)), jnp.float32)
@@ -147,7 +185,9 @@ def test_zero_init_adapter_reproduces_the_2d_head_and_moves_after_one_step(fusio
     out_layer = "cross_attn" if fusion == "cross_attention" else "spatial_injector"
     name = "out_proj" if fusion == "cross_attention" else "proj1_0"
     g = grads[out_layer][name]["kernel"]
-    assert float(jnp.max(jnp.abs(g))) > 0.0, "the zero-initialised output layer must receive gradient"
+    assert float(jnp.max(jnp.abs(g))) > 0.0, (
+        "the zero-initialised output layer must receive gradient"
+    )
 
 
 def test_action_loss_hand_computed():
@@ -169,7 +209,9 @@ def test_action_loss_hand_computed():
     assert float(empty["loss"]) == 0.0
     with pytest.raises(ValueError, match="arm_loss must be one of"):
         action_loss(arm, logits, labels, grip, mask, arm_loss="l1")
-    with pytest.raises(ValueError, match=r"mask \(1, 2\) does not match the chunk shape \(1, 1, 2\)"):
+    with pytest.raises(
+        ValueError, match=r"mask \(1, 2\) does not match the chunk shape \(1, 1, 2\)"
+    ):
         action_loss(arm, logits, labels, grip, jnp.ones((1, 2), bool))
 
 
@@ -178,9 +220,13 @@ def test_head_rejects_bad_inputs():
     model = SpatialActionHead(cfg)
     feat = jnp.zeros((2, 1, 32))
     params = model.init(jax.random.PRNGKey(0), feat, jnp.zeros((2, 1, 16, 128)))
-    with pytest.raises(ValueError, match=r"action_feature: expected \(B, T, 32\), got \(2, 1, 31\)"):
+    with pytest.raises(
+        ValueError, match=r"action_feature: expected \(B, T, 32\), got \(2, 1, 31\)"
+    ):
         model.apply(params, jnp.zeros((2, 1, 31)), jnp.zeros((2, 1, 16, 128)))
-    with pytest.raises(ValueError, match=r"spatial_tokens: expected \(B, T, P, 128\), got \(2, 1, 16, 64\)"):
+    with pytest.raises(
+        ValueError, match=r"spatial_tokens: expected \(B, T, P, 128\), got \(2, 1, 16, 64\)"
+    ):
         model.apply(params, feat, jnp.zeros((2, 1, 16, 64)))
     with pytest.raises(ValueError, match="none were given"):
         model.apply(params, feat)

@@ -16,14 +16,14 @@ def fx(fixtures_dir):
     head_t = load_file(str(fixtures_dir / "head.safetensors"))
     esm_meta = json.load(open(fixtures_dir / "esm.json"))
     head_meta = json.load(open(fixtures_dir / "head.json"))
-    esm_params = {k[len("params."):]: v for k, v in esm_t.items() if k.startswith("params.")}
+    esm_params = {k[len("params.") :]: v for k, v in esm_t.items() if k.startswith("params.")}
     esm = official.load_esm(esm_params, esm_meta["hyperparameters"])
     return esm, head_t, head_meta
 
 
 def _head_params(head_t, which):
     prefix = f"params.{which}."
-    return {k[len(prefix):]: v for k, v in head_t.items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: v for k, v in head_t.items() if k.startswith(prefix)}
 
 
 def _check(got, ref_t, meta, prefix, names):
@@ -32,7 +32,9 @@ def _check(got, ref_t, meta, prefix, names):
         ref = ref_t[key]
         atol = meta["tensors"][key]["deviation"]["recommended"]["atol"]
         g = np.asarray(got[name]).reshape(ref.shape)
-        assert np.max(np.abs(g - ref)) <= atol, f"{key}: max |diff| {np.max(np.abs(g - ref)):.3g} > {atol}"
+        assert np.max(np.abs(g - ref)) <= atol, (
+            f"{key}: max |diff| {np.max(np.abs(g - ref)):.3g} > {atol}"
+        )
 
 
 FC_CASES = {"rgb": (0.0, 0.0), "depth": (0.0, 1.0), "depth_cam": (1.0, 1.0)}
@@ -44,13 +46,35 @@ def test_fc_head_end_to_end(fx, case, highest_precision):
     cam, dep = FC_CASES[case]
     hp = dict(meta["hyperparameters"]["FCDecoder_ESM"], camera_gt_pt=cam, depth_gt_pt=dep)
     fc = official.load_fc_head(_head_params(t, "fc"), hp, esm)
-    out = fc(t["inputs.tok_seq"], t["inputs.images"], depth=t["inputs.depth"], depth_mask=t["inputs.depth_mask"],
-             extrinsics=t["inputs.extrinsics"], intrinsics=t["inputs.intrinsics"])
-    _check(out, t, meta, f"outputs.fc.{case}",
-           ["arm", "gripper", "spatial_feat", "spatial_feat_adapted", "fused", "mlp_out"])
-    losses = official.action_loss(out["arm"], out["gripper"], t["inputs.labels_arm"], t["inputs.labels_gripper"],
-                                  t["inputs.labels_mask"])
-    _check(losses, t, meta, f"outputs.fc.{case}", ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"])
+    out = fc(
+        t["inputs.tok_seq"],
+        t["inputs.images"],
+        depth=t["inputs.depth"],
+        depth_mask=t["inputs.depth_mask"],
+        extrinsics=t["inputs.extrinsics"],
+        intrinsics=t["inputs.intrinsics"],
+    )
+    _check(
+        out,
+        t,
+        meta,
+        f"outputs.fc.{case}",
+        ["arm", "gripper", "spatial_feat", "spatial_feat_adapted", "fused", "mlp_out"],
+    )
+    losses = official.action_loss(
+        out["arm"],
+        out["gripper"],
+        t["inputs.labels_arm"],
+        t["inputs.labels_gripper"],
+        t["inputs.labels_mask"],
+    )
+    _check(
+        losses,
+        t,
+        meta,
+        f"outputs.fc.{case}",
+        ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"],
+    )
 
 
 def test_lstm_head_training_and_incremental_paths(fx, highest_precision):
@@ -58,29 +82,66 @@ def test_lstm_head_training_and_incremental_paths(fx, highest_precision):
     hp = meta["hyperparameters"]["LSTMDecoder_ESM"]
     lstm = official.load_lstm_head(_head_params(t, "lstm"), hp, esm)
     out = lstm(t["inputs.tok_seq"], t["inputs.images"])
-    _check(out, t, meta, "outputs.lstm.train",
-           ["arm", "gripper", "spatial_feat", "spatial_feat_adapted", "fused", "rnn_out", "h_n", "c_n"])
-    losses = official.action_loss(out["arm"], out["gripper"], t["inputs.labels_arm"], t["inputs.labels_gripper"],
-                                  t["inputs.labels_mask"])
-    _check(losses, t, meta, "outputs.lstm.train", ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"])
+    _check(
+        out,
+        t,
+        meta,
+        "outputs.lstm.train",
+        [
+            "arm",
+            "gripper",
+            "spatial_feat",
+            "spatial_feat_adapted",
+            "fused",
+            "rnn_out",
+            "h_n",
+            "c_n",
+        ],
+    )
+    losses = official.action_loss(
+        out["arm"],
+        out["gripper"],
+        t["inputs.labels_arm"],
+        t["inputs.labels_gripper"],
+        t["inputs.labels_mask"],
+    )
+    _check(
+        losses,
+        t,
+        meta,
+        "outputs.lstm.train",
+        ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"],
+    )
 
     lstm.reset()
     toks, imgs = t["inputs.lstm_steps.tok_seq"], t["inputs.lstm_steps.images"]
     arms, grips = [], []
     for i in range(toks.shape[1]):
-        step = lstm.step(toks[:, i:i + 1], imgs[:, i:i + 1])
-        _check(step, t, meta, f"outputs.lstm.incremental.step{i}",
-               ["rnn_input", "rnn_out", "h_n", "c_n", "spatial_feat", "spatial_feat_adapted"])
+        step = lstm.step(toks[:, i : i + 1], imgs[:, i : i + 1])
+        _check(
+            step,
+            t,
+            meta,
+            f"outputs.lstm.incremental.step{i}",
+            ["rnn_input", "rnn_out", "h_n", "c_n", "spatial_feat", "spatial_feat_adapted"],
+        )
         arms.append(step["arm"])
         grips.append(step["gripper"])
-    _check({"arm": np.concatenate(arms, 1), "gripper": np.concatenate(grips, 1)}, t, meta,
-           "outputs.lstm.incremental", ["arm", "gripper"])
+    _check(
+        {"arm": np.concatenate(arms, 1), "gripper": np.concatenate(grips, 1)},
+        t,
+        meta,
+        "outputs.lstm.incremental",
+        ["arm", "gripper"],
+    )
 
 
 def test_wrong_head_kind_and_bad_inputs_are_rejected(fx):
     esm, t, meta = fx
     with pytest.raises(ValueError, match="load_fc_head got LSTM parameters"):
-        official.load_fc_head(_head_params(t, "lstm"), meta["hyperparameters"]["LSTMDecoder_ESM"], esm)
+        official.load_fc_head(
+            _head_params(t, "lstm"), meta["hyperparameters"]["LSTMDecoder_ESM"], esm
+        )
     fc = official.load_fc_head(_head_params(t, "fc"), meta["hyperparameters"]["FCDecoder_ESM"], esm)
     with pytest.raises(ValueError, match=r"images: expected official \(B, T, 3, H, W\)"):
         fc(t["inputs.tok_seq"], np.transpose(t["inputs.images"], (0, 1, 3, 4, 2)))

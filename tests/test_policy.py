@@ -5,15 +5,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_helpers import init_params, micro_config
 
 from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
 from falcon_jax.policy.executor import ensemble_push, gripper_command, init_ensemble, reset_where
-from model_helpers import init_params, micro_config
 
-STATS = {"action": {"normalization": "bounds_q99", "q01": [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6, 0.0],
-                    "q99": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0], "mask": [True] * 6 + [False]}}
+STATS = {
+    "action": {
+        "normalization": "bounds_q99",
+        "q01": [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6, 0.0],
+        "q99": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0],
+        "mask": [True] * 6 + [False],
+    }
+}
 
 
 def test_temporal_ensembling_matches_hand_computation():
@@ -30,7 +36,9 @@ def test_temporal_ensembling_matches_hand_computation():
     cleared = reset_where(state, jnp.array([True]))
     _, a = ensemble_push(cleared, chunks[0])
     assert float(a[0, 0]) == 0.0  # a fresh episode only has its own first chunk
-    np.testing.assert_array_equal(gripper_command(jnp.array([0.2, 0.5, 0.8]), 0.5), [-1.0, -1.0, 1.0])
+    np.testing.assert_array_equal(
+        gripper_command(jnp.array([0.2, 0.5, 0.8]), 0.5), [-1.0, -1.0, 1.0]
+    )
     with pytest.raises(ValueError, match="receding horizon needs replan_every < chunk"):
         ExecutionConfig(mode="receding", replan_every=5).steps_per_call(5)
 
@@ -57,11 +65,15 @@ def test_chunk_mode_unnormalises_with_the_training_statistics():
     actions = policy(obs, ["pick up the red block", "open the drawer"])
     assert actions.shape == (2, mc.head.chunk, 7)
     ids, mask = policy.tokenize(["pick up the red block", "open the drawer"])
-    out = jax.jit(FALCON(mc).apply)({"params": policy.params}, {
-        "image_primary": jnp.asarray(obs["image"])[:, None], "text_ids": ids, "text_mask": mask})
+    out = jax.jit(FALCON(mc).apply)(
+        {"params": policy.params},
+        {"image_primary": jnp.asarray(obs["image"])[:, None], "text_ids": ids, "text_mask": mask},
+    )
     arm = np.asarray(out["arm"][:, 0])
     q01, q99 = np.array(STATS["action"]["q01"][:6]), np.array(STATS["action"]["q99"][:6])
-    np.testing.assert_allclose(actions[..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        actions[..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-5, atol=1e-6
+    )
     opens = 1.0 / (1.0 + np.exp(-np.asarray(out["gripper"][:, 0, :, 0]))) > 0.5
     np.testing.assert_array_equal(actions[..., 6], np.where(opens, 1.0, -1.0))
 
@@ -79,26 +91,37 @@ def test_lstm_history_equals_the_model_on_the_padded_window():
     windows = [[0, 0], [0, 1], [1, 2]]
     for t, (i, j) in enumerate(windows):
         images = np.stack([frames[i]["image"][0], frames[j]["image"][0]])[None]
-        out = run({"params": policy.params}, {"image_primary": jnp.asarray(images), "text_ids": ids, "text_mask": mask})
+        out = run(
+            {"params": policy.params},
+            {"image_primary": jnp.asarray(images), "text_ids": ids, "text_mask": mask},
+        )
         arm = np.asarray(out["arm"][:, -1])
         q01, q99 = np.array(STATS["action"]["q01"][:6]), np.array(STATS["action"]["q99"][:6])
-        np.testing.assert_allclose(got[t][..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            got[t][..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-4, atol=1e-5
+        )
     # The ESM's per-frame DINOv2 tokens come from the policy's cache (the newest frame computed per
     # call): the comparison above is against the model computing every frame of the window.
     assert policy.cache_esm_tokens
     cached = np.asarray(policy._state.esm_tokens)
     recent = np.stack([frames[1]["image"][0], frames[2]["image"][0]])[None]
     fresh = jax.jit(FALCON(mc).apply, static_argnames="method")(
-        {"params": policy.params}, jnp.asarray(recent), method=FALCON.esm_patch_tokens)
+        {"params": policy.params}, jnp.asarray(recent), method=FALCON.esm_patch_tokens
+    )
     assert cached.shape == fresh.shape == (1, 2, (28 // mc.esm.patch_size) ** 2, mc.esm.embed_dim)
     np.testing.assert_allclose(cached, np.asarray(fresh), rtol=1e-5, atol=1e-6)
     # a new instruction starts a new episode: the history is the new frame only
     again = policy(frames[2], ["pick up the red block"])
     ids2, mask2 = policy.tokenize(["pick up the red block"])
     images = np.stack([frames[2]["image"][0]] * 2)[None]
-    out = run({"params": policy.params}, {"image_primary": jnp.asarray(images), "text_ids": ids2, "text_mask": mask2})
+    out = run(
+        {"params": policy.params},
+        {"image_primary": jnp.asarray(images), "text_ids": ids2, "text_mask": mask2},
+    )
     arm = np.asarray(out["arm"][:, -1])
-    np.testing.assert_allclose(again[..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        again[..., :6], (arm + 1) / 2 * (q99 - q01) + q01, rtol=1e-4, atol=1e-5
+    )
 
 
 def test_bad_observations_are_rejected():
@@ -108,13 +131,19 @@ def test_bad_observations_are_rejected():
     good = {
         "image": rng.integers(0, 256, (1, 28, 28, 3), dtype=np.uint8),
         "wrist_image": rng.integers(0, 256, (1, 28, 28, 3), dtype=np.uint8),
-        "depth": np.ones((1, 28, 28), np.float32), "depth_mask": np.ones((1, 28, 28), bool),
-        "intrinsics": np.eye(3, dtype=np.float32)[None], "extrinsics": np.eye(3, 4, dtype=np.float32)[None],
+        "depth": np.ones((1, 28, 28), np.float32),
+        "depth_mask": np.ones((1, 28, 28), bool),
+        "intrinsics": np.eye(3, dtype=np.float32)[None],
+        "extrinsics": np.eye(3, 4, dtype=np.float32)[None],
     }
     assert policy(good, ["open the drawer"]).shape == (1, 1, 7)
-    with pytest.raises(ValueError, match=r"observations\['image'\]: expected uint8 pixels, got float32"):
+    with pytest.raises(
+        ValueError, match=r"observations\['image'\]: expected uint8 pixels, got float32"
+    ):
         policy(dict(good, image=good["image"].astype(np.float32)), ["open the drawer"])
-    with pytest.raises(ValueError, match=r"observations\['image'\]: expected \(B, H, W, 3\), got \(28, 28, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"observations\['image'\]: expected \(B, H, W, 3\), got \(28, 28, 3\)"
+    ):
         policy(dict(good, image=good["image"][0]), ["open the drawer"])
     with pytest.raises(ValueError, match=r"needs observations\['extrinsics'\]"):
         policy({k: v for k, v in good.items() if k != "extrinsics"}, ["open the drawer"])

@@ -23,8 +23,12 @@ def _marked_inputs(lengths, max_len, m_wrist=3, m_static=2, num_action=1):
         rows, idx = np.meshgrid(np.arange(n), np.arange(count), indexing="ij")
         return np.stack([np.full_like(rows, kind), rows, idx], axis=-1).astype(np.float32)
 
-    return (block(TOKEN, max_len), mask, [block(WRIST, m_wrist), block(STATIC, m_static)],
-            block(ACT, num_action))
+    return (
+        block(TOKEN, max_len),
+        mask,
+        [block(WRIST, m_wrist), block(STATIC, m_static)],
+        block(ACT, num_action),
+    )
 
 
 def _expected_row(row, n_valid, max_len, m_wrist, m_static, num_action, act_before):
@@ -54,7 +58,9 @@ def test_layout_of_a_padded_batch(placement, num_action):
         assert [(int(k), int(i)) for k, _, i in got] == [(k, i) for k, i, _ in expected]
         assert (got[:, 1] == row).all()
         assert np.asarray(attn[row]).tolist() == [m for _, _, m in expected]
-        assert np.asarray(positions[row]).tolist() == [1 + mw + ms + act_before - 1 + a for a in range(num_action)]
+        assert np.asarray(positions[row]).tolist() == [
+            1 + mw + ms + act_before - 1 + a for a in range(num_action)
+        ]
         assert (got[np.asarray(positions[row]), 0] == ACT).all()
 
 
@@ -70,10 +76,15 @@ def test_unpadded_rows_agree_between_placements():
 def test_without_images_and_errors():
     tokens, mask, _, actions = _marked_inputs([3, 2], 3)
     embeds, attn, pos = build_falcon_sequence(tokens, mask, [], actions)
-    assert np.asarray(embeds[:, :, 0]).tolist() == [[TOKEN, TOKEN, ACT, TOKEN], [TOKEN, ACT, TOKEN, TOKEN]]
+    assert np.asarray(embeds[:, :, 0]).tolist() == [
+        [TOKEN, TOKEN, ACT, TOKEN],
+        [TOKEN, ACT, TOKEN, TOKEN],
+    ]
     assert np.asarray(pos).ravel().tolist() == [2, 1]
     left_padded = mask[:, ::-1]
-    with pytest.raises(ValueError, match=r"text_mask: every row must be right-padded .* rows \[1\]"):
+    with pytest.raises(
+        ValueError, match=r"text_mask: every row must be right-padded .* rows \[1\]"
+    ):
         build_falcon_sequence(tokens, left_padded, [], actions)
     with pytest.raises(ValueError, match="placement must be one of"):
         build_falcon_sequence(tokens, mask, [], actions, "after_eos")
@@ -88,7 +99,9 @@ def tiny_vlm():
     config = Kosmos2Config.tiny()
     params = init_kosmos2_params(config, jax.random.key(0))
     model = Kosmos2(config)
-    encode_images = jax.jit(lambda pixels: model.apply(params, pixels, method=Kosmos2.encode_images))
+    encode_images = jax.jit(
+        lambda pixels: model.apply(params, pixels, method=Kosmos2.encode_images)
+    )
 
     @functools.partial(jax.jit, static_argnames="placement")
     def action_feature(ids, mask, images, action, placement):
@@ -118,8 +131,15 @@ def test_before_eos_padded_batch_equals_unpadded_samples(tiny_vlm, highest_preci
     batched = np.asarray(action_feature(ids, mask, images, action, "before_eos"))
     official = np.asarray(action_feature(ids, mask, images, action, "official"))
     for row, n in enumerate(lengths):
-        single = np.asarray(action_feature(ids[row:row + 1, :n], mask[row:row + 1, :n],
-                                           [b[row:row + 1] for b in images], action, "before_eos"))[0]
+        single = np.asarray(
+            action_feature(
+                ids[row : row + 1, :n],
+                mask[row : row + 1, :n],
+                [b[row : row + 1] for b in images],
+                action,
+                "before_eos",
+            )
+        )[0]
         np.testing.assert_allclose(batched[row], single, rtol=1e-5, atol=1e-5)
         if n < max_len:
             # B9: the official placement of a padded row differs from what inference sees.

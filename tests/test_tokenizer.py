@@ -25,8 +25,13 @@ WORDS = (
     "image grasp release handle door knob pink purple orange bowl cup mug fork knife"
 ).split()
 INSTRUCTIONS = [
-    "pick up the red block", "Put the spoon on the towel.", "open the top drawer", "close the middle drawer",
-    "move the coke can near the orange", "stack the green cube on the yellow cube", "turn on the light",
+    "pick up the red block",
+    "Put the spoon on the towel.",
+    "open the top drawer",
+    "close the middle drawer",
+    "move the coke can near the orange",
+    "stack the green cube on the yellow cube",
+    "turn on the light",
 ]
 
 
@@ -50,8 +55,12 @@ def sp_model(tmp_path_factory):
     d = tmp_path_factory.mktemp("sp")
     (d / "corpus.txt").write_text("\n".join(_sentences(random.Random(0), 400)))
     spm.SentencePieceTrainer.train(
-        input=str(d / "corpus.txt"), model_prefix=str(d / "sp"), vocab_size=150, model_type="unigram",
-        character_coverage=1.0, minloglevel=2,
+        input=str(d / "corpus.txt"),
+        model_prefix=str(d / "sp"),
+        vocab_size=150,
+        model_type="unigram",
+        character_coverage=1.0,
+        minloglevel=2,
     )
     return d / "sp.model"
 
@@ -70,14 +79,29 @@ def hf_tokenizer(sp_model, tmp_path_factory):
 
 def _parity_strings() -> list:
     rng = random.Random(1)
-    tags = list(kosmos2_added_tokens(1024)[:11]) + ["<patch_index_0000>", "<patch_index_0044>", "<patch_index_1023>"]
+    tags = list(kosmos2_added_tokens(1024)[:11]) + [
+        "<patch_index_0000>",
+        "<patch_index_0044>",
+        "<patch_index_1023>",
+    ]
     fixed = [
         falcon_prompt("pick up the red block"),
         "<grounding> An image of a robot open the drawer",
         "<grounding>An image of<phrase> a snowman</phrase><object><patch_index_0044><patch_index_0863></object>",
-        "hello  world", "  leading and trailing  ", "tab\tnew\nline", "Pick up<grounding> x", "a<grounding>b",
-        "<s>inside</s>", "<mask> <pad><unk>", "unknown zzqx chars ÉÀ ﬁ 日本", "``quotes''", "x</delimiter_of_multi_objects/>y",
-        "<grounding><grounding>", "<groundin", "numbers 123 4.5 -7", "Punctuation!? yes; no: (maybe)",
+        "hello  world",
+        "  leading and trailing  ",
+        "tab\tnew\nline",
+        "Pick up<grounding> x",
+        "a<grounding>b",
+        "<s>inside</s>",
+        "<mask> <pad><unk>",
+        "unknown zzqx chars ÉÀ ﬁ 日本",
+        "``quotes''",
+        "x</delimiter_of_multi_objects/>y",
+        "<grounding><grounding>",
+        "<groundin",
+        "numbers 123 4.5 -7",
+        "Punctuation!? yes; no: (maybe)",
     ]
     generated = []
     for _ in range(250):
@@ -98,13 +122,27 @@ def _parity_strings() -> list:
 def test_kosmos2_tokenizer_matches_hf(sp_model, hf_tokenizer):
     ours = Kosmos2Tokenizer.from_file(sp_model)
     assert ours.vocab_size == len(hf_tokenizer)
-    for tok in ("<grounding>", "<image>", "</image>", "</doc>", "<patch_index_0000>", "<patch_index_1023>",
-                "<mask>", "<pad>", "<s>", "</s>", "<unk>"):
+    for tok in (
+        "<grounding>",
+        "<image>",
+        "</image>",
+        "</doc>",
+        "<patch_index_0000>",
+        "<patch_index_1023>",
+        "<mask>",
+        "<pad>",
+        "<s>",
+        "</s>",
+        "<unk>",
+    ):
         assert ours.token_to_id(tok) == hf_tokenizer.convert_tokens_to_ids(tok), tok
     strings = _parity_strings()
     assert len(strings) > 200
-    mismatches = [(s, hf_tokenizer(s).input_ids, ours.encode(s)) for s in strings
-                  if hf_tokenizer(s).input_ids != ours.encode(s)]
+    mismatches = [
+        (s, hf_tokenizer(s).input_ids, ours.encode(s))
+        for s in strings
+        if hf_tokenizer(s).input_ids != ours.encode(s)
+    ]
     assert not mismatches, mismatches[:3]
     # Batches: HF right-padding with the same pad id.
     texts = strings[:6]
@@ -120,7 +158,9 @@ def test_kosmos2_tokenizer_layout_and_description(sp_model):
     (bos, pad, eos, unk) = (ours.bos_id, ours.pad_id, ours.eos_id, ours.unk_id)
     assert (bos, pad, eos, unk) == (0, 1, 2, 3)
     pieces = ours.vocab_size - 2 - 1035
-    assert ours.token_to_id("</doc>") == pieces + 2 and ours.token_to_id("<grounding>") == pieces + 12
+    assert (
+        ours.token_to_id("</doc>") == pieces + 2 and ours.token_to_id("<grounding>") == pieces + 12
+    )
     text = falcon_prompt("Put the spoon on the towel.")
     assert ours.decode(ours.encode(text)) == text
     # The description is JSON and self-contained (the model bytes travel with it).
@@ -145,7 +185,11 @@ def test_kosmos2_tokenizer_full_size_vocabulary(sp_model):
     tok = Kosmos2Tokenizer(proto.SerializeToString())
     assert tok.vocab_size == Kosmos2Config.full().text.vocab_size == 65037
     # Kosmos-2 processor outputs start <s> <image>=64003 ... </image>=64004 <grounding>=64012.
-    assert [tok.token_to_id(t) for t in ("<image>", "</image>", "<grounding>")] == [64003, 64004, 64012]
+    assert [tok.token_to_id(t) for t in ("<image>", "</image>", "<grounding>")] == [
+        64003,
+        64004,
+        64012,
+    ]
     assert tok.token_to_id("<patch_index_1023>") == 65036 and tok.mask_id == 64001
 
 
@@ -161,11 +205,15 @@ def test_word_tokenizer_roundtrip_and_determinism():
         ids = tok.encode(prompt)
         assert ids[0] == tok.bos_id and ids[-1] == tok.eos_id and ids[1] == tok.grounding_id
         assert tok.unk_id not in ids
-        assert tok.decode(ids) == "<grounding>" + prompt[len("<grounding>"):].lower()
-    assert tok.encode("pick up the flamingo") == [0] + [tok.encode(w)[1] for w in ("pick", "up", "the")] + [3, 2]
+        assert tok.decode(ids) == "<grounding>" + prompt[len("<grounding>") :].lower()
+    assert tok.encode("pick up the flamingo") == [0] + [
+        tok.encode(w)[1] for w in ("pick", "up", "the")
+    ] + [3, 2]
     assert tok.encode("<grounding>pick") == tok.encode("<grounding> pick")
     restored = tokenizer_from_dict(json.loads(json.dumps(tok.to_dict())))
-    assert restored.encode(falcon_prompt(INSTRUCTIONS[1])) == tok.encode(falcon_prompt(INSTRUCTIONS[1]))
+    assert restored.encode(falcon_prompt(INSTRUCTIONS[1])) == tok.encode(
+        falcon_prompt(INSTRUCTIONS[1])
+    )
     assert tok.vocab_size <= Kosmos2Config.tiny().text.vocab_size
 
 
@@ -174,11 +222,16 @@ def test_tokenizers_reject_empty_and_overlong_inputs(sp_model):
     for tok in (word, Kosmos2Tokenizer.from_file(sp_model)):
         with pytest.raises(ValueError, match=r"text: is empty"):
             tok.encode("   ")
-        with pytest.raises(ValueError, match=r"texts\[1\] 'pick up the red block and the blue block' has \d+ tokens"):
+        with pytest.raises(
+            ValueError,
+            match=r"texts\[1\] 'pick up the red block and the blue block' has \d+ tokens",
+        ):
             tok.batch(["pick", "pick up the red block and the blue block"], max_length=6)
         ids, mask = tok.batch(["pick up", "open the top drawer"], max_length=8)
-        assert ids.shape == (2, 8) and mask.sum(axis=1).tolist() == [len(tok.encode("pick up")),
-                                                                     len(tok.encode("open the top drawer"))]
+        assert ids.shape == (2, 8) and mask.sum(axis=1).tolist() == [
+            len(tok.encode("pick up")),
+            len(tok.encode("open the top drawer")),
+        ]
         assert np.all(ids[~mask] == tok.pad_id)
     with pytest.raises(ValueError, match=r"instructions\[1\]: is empty"):
         tokenize_instructions(word, ["open the drawer", " \n "], max_length=16)

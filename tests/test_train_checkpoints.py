@@ -99,7 +99,9 @@ def test_kill_and_resume_equals_an_uninterrupted_run_bit_for_bit(tmp_path):
         restored = ckpt.restore(resumed.program.abstract_state)
         assert restored.data_state == {"index": 2 * N, "seed": 0}
         assert restored.assets["config"]["train"]["num_steps"] == 2 * N
-        toy.assert_trees_bitwise_equal(restored.state.params, reference.state.params, f"{workdir} checkpoint")
+        toy.assert_trees_bitwise_equal(
+            restored.state.params, reference.state.params, f"{workdir} checkpoint"
+        )
 
 
 INTERRUPTED_SAVE = """
@@ -138,7 +140,13 @@ def test_a_save_interrupted_by_a_crash_leaves_the_last_good_checkpoint(tmp_path)
     assert len(leftovers) == 1 and any(pathlib.Path(leftovers[0]).rglob("*")), os.listdir(directory)
     assert not (directory / "2").exists()
 
-    prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), T.make_mesh({"fsdp": 4}), toy.toy_sharding())
+    prog = T.build_program(
+        toy.toy_init_params,
+        toy.toy_loss_fn,
+        toy.toy_stage_all(),
+        T.make_mesh({"fsdp": 4}),
+        toy.toy_sharding(),
+    )
     expected = prog.init(jax.random.PRNGKey(0))
     ckpt = T.Checkpointer(directory, T.CheckpointConfig(save_every=1))
     assert ckpt.latest_step() == 1 and ckpt.all_steps() == [1]
@@ -157,7 +165,12 @@ def test_a_save_interrupted_by_a_crash_leaves_the_last_good_checkpoint(tmp_path)
 
 
 def test_keep_last_k_and_keep_period(tmp_path):
-    prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), T.make_mesh({}, jax.devices()[:1]))
+    prog = T.build_program(
+        toy.toy_init_params,
+        toy.toy_loss_fn,
+        toy.toy_stage_all(),
+        T.make_mesh({}, jax.devices()[:1]),
+    )
     state = prog.init(jax.random.PRNGKey(0))
     with T.Checkpointer(tmp_path / "a", T.CheckpointConfig(max_to_keep=2)) as ckpt:
         for step in range(1, 6):
@@ -174,8 +187,18 @@ def test_keep_last_k_and_keep_period(tmp_path):
 
 
 def test_config_mismatch_is_reported_as_a_readable_diff():
-    stored = {"stage": {"groups": {"all": {"lr": 0.01}}}, "train": {"num_steps": 3}, "seed": 0, "old": 1}
-    current = {"stage": {"groups": {"all": {"lr": 0.02}}}, "train": {"num_steps": 6}, "seed": 0, "new": [1, 2]}
+    stored = {
+        "stage": {"groups": {"all": {"lr": 0.01}}},
+        "train": {"num_steps": 3},
+        "seed": 0,
+        "old": 1,
+    }
+    current = {
+        "stage": {"groups": {"all": {"lr": 0.02}}},
+        "train": {"num_steps": 6},
+        "seed": 0,
+        "new": [1, 2],
+    }
     with pytest.raises(T.ConfigMismatchError) as err:
         T.check_resume_config(stored, current, ignore=[r"train/num_steps"], where="ckpt/3")
     assert str(err.value).splitlines()[:4] == [
@@ -193,13 +216,21 @@ def test_config_mismatch_is_reported_as_a_readable_diff():
 def test_run_training_resume_checks_the_stored_config(tmp_path):
     first = _run(_config(2, save_every=1), tmp_path)
     assert int(first.state.step) == 2
-    with pytest.raises(T.ConfigMismatchError, match="stage/groups/all/lr: checkpoint 0.01 != --config 0.02"):
+    with pytest.raises(
+        T.ConfigMismatchError, match="stage/groups/all/lr: checkpoint 0.01 != --config 0.02"
+    ):
         _run(_config(3, lr=2e-2, save_every=1), tmp_path)
     # A longer run is allowed by the config's resume_ignore; a changed lr only when forced.
     forced = _run(_config(3, lr=2e-2, save_every=1), tmp_path, allow_config_mismatch=True)
     assert forced.resumed_from == 2 and int(forced.state.step) == 3
     # Restoring into another stage's state is refused with the differing trees listed.
-    other = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), forced.program.mesh, toy.toy_sharding())
+    other = T.build_program(
+        toy.toy_init_params,
+        toy.toy_loss_fn,
+        toy.toy_stage_head_only(),
+        forced.program.mesh,
+        toy.toy_sharding(),
+    )
     with pytest.raises(T.CheckpointMismatchError) as err:
         T.Checkpointer(tmp_path / "checkpoints", read_only=True).restore(other.abstract_state)
     msg = str(err.value)
@@ -211,13 +242,22 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
     source_run = _run(_config(2, save_every=2), tmp_path / "stage1")
     source = jax.device_get(source_run.state.params)
     mesh = T.make_mesh({"fsdp": 4})
-    prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), mesh, toy.toy_sharding())
+    prog = T.build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), mesh, toy.toy_sharding()
+    )
     fresh = prog.init(jax.random.PRNGKey(7))
     fresh_head = jax.device_get(fresh.params["head"])
     ckpt_dir = str(tmp_path / "stage1" / "checkpoints")
     with caplog.at_level(logging.WARNING):
         params, report = T.load_params(
-            fresh.params, [T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"}, name="stage1")]
+            fresh.params,
+            [
+                T.ParamSource(
+                    checkpoint=ckpt_dir,
+                    subtrees={"encoder": "encoder", "blocks": "blocks"},
+                    name="stage1",
+                )
+            ],
         )
     # a clean read warns about nothing (orbax by default warns on a read-only manager and on an
     # item directory read without its step's metadata file)
@@ -228,7 +268,10 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
     assert report.fresh == ["head/bias", "head/kernel"]
     assert report.loaded["blocks/dense/kernel"] == "stage1:blocks/dense/kernel"
     assert report.summary() == "params: 4 from stage1; 2 freshly initialised"
-    assert params["blocks"]["dense"]["kernel"].sharding == fresh.params["blocks"]["dense"]["kernel"].sharding
+    assert (
+        params["blocks"]["dense"]["kernel"].sharding
+        == fresh.params["blocks"]["dense"]["kernel"].sharding
+    )
     assert params["blocks"]["dense"]["kernel"].sharding.spec == P(None, "fsdp", None)
     state = prog.init_from_params(params, jax.random.PRNGKey(7))
     assert int(state.step) == 0
@@ -237,7 +280,13 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
     # The same through a config: stage 2 starts from stage 1, trains its head, keeps the rest.
     config = _config(2, save_every=2)
     config["stage"] = toy.toy_stage_head_only().to_dict()
-    config["init"] = [{"checkpoint": ckpt_dir, "subtrees": {"encoder": "encoder", "blocks": "blocks"}, "name": "stage1"}]
+    config["init"] = [
+        {
+            "checkpoint": ckpt_dir,
+            "subtrees": {"encoder": "encoder", "blocks": "blocks"},
+            "name": "stage1",
+        }
+    ]
     stage2 = _run(config, tmp_path / "stage2")
     assert stage2.resumed_from is None and stage2.load_report.summary() == report.summary()
     toy.assert_trees_bitwise_equal(stage2.state.params["encoder"], source["encoder"])
@@ -250,7 +299,9 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
         prog.init(jax.random.PRNGKey(8)).params,
         [
             T.ParamSource(params=converted, subtrees={"encoder": "backbone/enc"}, name="official"),
-            T.ParamSource(checkpoint=ckpt_dir + "/2", subtrees={"head": "head", "blocks": "blocks"}, name="s1"),
+            T.ParamSource(
+                checkpoint=ckpt_dir + "/2", subtrees={"head": "head", "blocks": "blocks"}, name="s1"
+            ),
         ],
     )
     toy.assert_trees_bitwise_equal(params["encoder"], source["encoder"])
@@ -263,28 +314,55 @@ def test_params_only_loading_is_strict(tmp_path):
     ckpt_dir = str(tmp_path / "s1" / "checkpoints")
     wide = jax.eval_shape(lambda k: toy.toy_init_params(k, width=32), jax.random.PRNGKey(0))
     mesh = T.make_mesh({}, jax.devices()[:1])
-    target = jax.tree.map(lambda a: jax.numpy.zeros(a.shape, a.dtype, device=jax.sharding.SingleDeviceSharding(mesh.devices.flat[0])), wide)
+    target = jax.tree.map(
+        lambda a: jax.numpy.zeros(
+            a.shape, a.dtype, device=jax.sharding.SingleDeviceSharding(mesh.devices.flat[0])
+        ),
+        wide,
+    )
     with pytest.raises(T.ParamLoadError) as err:
         T.load_params(
             target,
             [
-                T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "vlm": "vlm", "head": "blocks"}, name="s1"),
-                T.ParamSource(params={"e": {"kernel": np.zeros((6, 32)), "bias": np.zeros((32,))}}, subtrees={"encoder": "e"}, name="mem"),
+                T.ParamSource(
+                    checkpoint=ckpt_dir,
+                    subtrees={"encoder": "encoder", "vlm": "vlm", "head": "blocks"},
+                    name="s1",
+                ),
+                T.ParamSource(
+                    params={"e": {"kernel": np.zeros((6, 32)), "bias": np.zeros((32,))}},
+                    subtrees={"encoder": "e"},
+                    name="mem",
+                ),
             ],
         )
     lines = str(err.value).splitlines()
     assert lines[0] == "params-only load failed:"
-    assert "  s1: 'encoder' -> target 'encoder': shape of encoder/kernel (6, 16) != target encoder/kernel (6, 32)" in lines
+    assert (
+        "  s1: 'encoder' -> target 'encoder': shape of encoder/kernel (6, 16) != target encoder/kernel (6, 32)"
+        in lines
+    )
     assert "  s1: 'vlm' -> target 'vlm': target prefix matches no parameter" in lines
-    assert "  s1: 'blocks' -> target 'head': target head/kernel has no source blocks/kernel" in lines
-    assert "  s1: 'blocks' -> target 'head': source blocks/dense/kernel has no target head/dense/kernel" in lines
-    assert any("shape of encoder/bias (16,) != target encoder/bias (32,)" in l for l in lines)
+    assert (
+        "  s1: 'blocks' -> target 'head': target head/kernel has no source blocks/kernel" in lines
+    )
+    assert (
+        "  s1: 'blocks' -> target 'head': source blocks/dense/kernel has no target head/dense/kernel"
+        in lines
+    )
+    assert any("shape of encoder/bias (16,) != target encoder/bias (32,)" in line for line in lines)
     with pytest.raises(T.ParamLoadError, match="already loaded from mem:e/kernel"):
         T.load_params(
             target,
             [
-                T.ParamSource(params={"e": {"kernel": np.zeros((6, 32))}}, subtrees={"encoder/kernel": "e/kernel"}, name="mem"),
-                T.ParamSource(params={"k": np.ones((6, 32))}, subtrees={"encoder/kernel": "k"}, name="mem2"),
+                T.ParamSource(
+                    params={"e": {"kernel": np.zeros((6, 32))}},
+                    subtrees={"encoder/kernel": "e/kernel"},
+                    name="mem",
+                ),
+                T.ParamSource(
+                    params={"k": np.ones((6, 32))}, subtrees={"encoder/kernel": "k"}, name="mem2"
+                ),
             ],
         )
     with pytest.raises(ValueError, match="exactly one of checkpoint= or params="):
@@ -292,9 +370,19 @@ def test_params_only_loading_is_strict(tmp_path):
 
 
 def test_checkpoint_written_on_four_devices_restores_on_one_and_back(tmp_path):
-    stage = T.StageConfig(name="ema", rules=((".*", "all"),), groups={"all": {"lr": 1e-2}}, ema_decay=0.9)
-    four = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, T.make_mesh({"fsdp": 4}), toy.toy_sharding())
-    one = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, T.make_mesh({}, jax.devices()[:1]), toy.toy_sharding())
+    stage = T.StageConfig(
+        name="ema", rules=((".*", "all"),), groups={"all": {"lr": 1e-2}}, ema_decay=0.9
+    )
+    four = T.build_program(
+        toy.toy_init_params, toy.toy_loss_fn, stage, T.make_mesh({"fsdp": 4}), toy.toy_sharding()
+    )
+    one = T.build_program(
+        toy.toy_init_params,
+        toy.toy_loss_fn,
+        stage,
+        T.make_mesh({}, jax.devices()[:1]),
+        toy.toy_sharding(),
+    )
     data = toy.ToyIterator(8)
     state4 = four.init(jax.random.PRNGKey(0))
     for _ in range(2):
@@ -313,7 +401,9 @@ def test_checkpoint_written_on_four_devices_restores_on_one_and_back(tmp_path):
     with T.Checkpointer(tmp_path / "one") as ckpt:
         ckpt.save(3, on_one)
     back = T.Checkpointer(tmp_path / "one", read_only=True).restore(four.abstract_state).state
-    assert back.opt_state[0].inner_states["all"].inner_state[0].mu["head"]["kernel"].sharding.spec == P("fsdp", None)
+    assert back.opt_state[0].inner_states["all"].inner_state[0].mu["head"][
+        "kernel"
+    ].sharding.spec == P("fsdp", None)
     assert back.ema["head"]["kernel"].sharding.spec == P("fsdp", None)
     assert len(back.params["head"]["kernel"].sharding.device_set) == 4
     toy.assert_trees_bitwise_equal(back, on_one, "1 -> 4")

@@ -12,7 +12,7 @@ import pytest
 from falcon_jax.convert.common import flatten_tree
 from falcon_jax.data.convert import write_episodes
 from falcon_jax.data.transforms import StandardEpisode
-from falcon_jax.train import StageRulesError, frozen_state_paths, make_optimizer, StageConfig
+from falcon_jax.train import StageConfig, StageRulesError, frozen_state_paths, make_optimizer
 from falcon_jax.train.falcon_task import build_task, stage_config
 from falcon_jax.train.recipe import run_recipe
 
@@ -36,12 +36,15 @@ def make_store(root, n_episodes=4, n=6, hw=(28, 28)):
         ext = np.repeat(np.eye(3, 4, dtype=np.float32)[None], n, 0)
         ext[:, 2, 3] = 0.5 + 0.01 * np.arange(n)  # the camera moves along z
         ep = StandardEpisode(
-            images={"primary": rng.integers(0, 256, (n, *hw, 3), dtype=np.uint8)}, image_formats={"primary": "raw"},
-            action=action, proprio=rng.normal(size=(n, 8)).astype(np.float32),
+            images={"primary": rng.integers(0, 256, (n, *hw, 3), dtype=np.uint8)},
+            image_formats={"primary": "raw"},
+            action=action,
+            proprio=rng.normal(size=(n, 8)).astype(np.float32),
             language=["pick up the red block", "open the drawer"][e % 2],
             depth={"primary": rng.uniform(0.5, 2.0, (n, *hw)).astype(np.float32)},
             depth_mask={"primary": np.ones((n, *hw), bool)},
-            intrinsics={"primary": np.repeat(k[None], n, 0)}, extrinsics={"primary": ext},
+            intrinsics={"primary": np.repeat(k[None], n, 0)},
+            extrinsics={"primary": ext},
         )
         eps.append(ep)
     write_episodes(eps, str(root), "sim_tiny", "train")
@@ -53,7 +56,9 @@ def trained(tmp_path_factory):
     make_store(root / "store")
     cfg = load_config()
     cfg.data.data_dir = str(root / "store")
-    cfg.stages.stage1.init_from = list(cfg.stages.stage1.init_from) + [dict(source="stage:esm_pretrain", paths=["esm"])]
+    cfg.stages.stage1.init_from = list(cfg.stages.stage1.init_from) + [
+        dict(source="stage:esm_pretrain", paths=["esm"])
+    ]
     cfg.run_stages = ("esm_pretrain", "vla_2d", "stage1", "stage2")
     results = run_recipe(cfg, str(root / "run"))
     return cfg, root, results
@@ -123,8 +128,14 @@ def test_stage_rules_cover_the_falcon_tree_exactly_once():
     for name in ("stage1", "stage2"):
         opt = make_optimizer(StageConfig.from_dict(stage_config(name, cfg.stages[name])), params)
         trainable = [k for k, m in flatten_tree(opt.mask).items() if m]
-        assert trainable and all(k.startswith(("vlm/", "head/spatial_injector", "action_token")) for k in trainable)
+        assert trainable and all(
+            k.startswith(("vlm/", "head/spatial_injector", "action_token")) for k in trainable
+        )
     rules = stage_config("stage1", cfg.stages.stage1)
-    missing = dict(rules, rules=[r for r in rules["rules"] if not r[0].startswith("vlm")], allow_unused_rules=False)
+    missing = dict(
+        rules,
+        rules=[r for r in rules["rules"] if not r[0].startswith("vlm")],
+        allow_unused_rules=False,
+    )
     with pytest.raises(StageRulesError, match="vlm/"):
         make_optimizer(StageConfig.from_dict(missing), params)

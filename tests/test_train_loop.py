@@ -15,7 +15,13 @@ from falcon_jax.train import testing as toy
 
 @pytest.fixture(scope="module")
 def program():
-    return T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), T.make_mesh({"fsdp": 4}), toy.toy_sharding())
+    return T.build_program(
+        toy.toy_init_params,
+        toy.toy_loss_fn,
+        toy.toy_stage_all(),
+        T.make_mesh({"fsdp": 4}),
+        toy.toy_sharding(),
+    )
 
 
 def _reference_params(program, steps):
@@ -26,21 +32,29 @@ def _reference_params(program, steps):
     return jax.device_get(state)
 
 
-def test_nan_in_a_batch_halts_without_applying_the_update_or_touching_the_checkpoint(program, tmp_path):
+def test_nan_in_a_batch_halts_without_applying_the_update_or_touching_the_checkpoint(
+    program, tmp_path
+):
     ckpt = T.Checkpointer(tmp_path, T.CheckpointConfig(save_every=2))
     state = program.init(jax.random.PRNGKey(0))
     config = T.LoopConfig(num_steps=10, log_every=1, progress_bar=False)
     with pytest.raises(T.NonFiniteError) as err:
         T.train_loop(program, state, toy.ToyIterator(8, nan_at=3), config, checkpointer=ckpt)
     e = err.value
-    assert str(e).startswith("non-finite loss or gradients at step 3 (loss=nan, grad_norm=nan): the update was not applied")
-    assert str(e).endswith("the state stays at step 3 and the last checkpoint (step 2) is untouched")
+    assert str(e).startswith(
+        "non-finite loss or gradients at step 3 (loss=nan, grad_norm=nan): the update was not applied"
+    )
+    assert str(e).endswith(
+        "the state stays at step 3 and the last checkpoint (step 2) is untouched"
+    )
     assert e.step == 3 and e.last_checkpoint == 2 and math.isnan(e.metrics["loss"])
     assert int(e.state.step) == 3
     toy.assert_trees_bitwise_equal(e.state, _reference_params(program, 3), "state after the NaN")
     assert ckpt.all_steps() == [2]
     restored = ckpt.restore(program.abstract_state)
-    toy.assert_trees_bitwise_equal(restored.state, _reference_params(program, 2), "last good checkpoint")
+    toy.assert_trees_bitwise_equal(
+        restored.state, _reference_params(program, 2), "last good checkpoint"
+    )
     assert restored.data_state == {"index": 2, "seed": 0}
 
 
@@ -57,7 +71,12 @@ def test_a_nonfinite_step_returns_the_state_unchanged(program):
         loss, m = toy.toy_loss_fn(params, b, rng)
         return loss + jnp.inf, m
 
-    prog = T.build_program(toy.toy_init_params, loss_inf_but_finite_grads, toy.toy_stage_all(), T.make_mesh({}, jax.devices()[:1]))
+    prog = T.build_program(
+        toy.toy_init_params,
+        loss_inf_but_finite_grads,
+        toy.toy_stage_all(),
+        T.make_mesh({}, jax.devices()[:1]),
+    )
     state = prog.init(jax.random.PRNGKey(0))
     before = jax.device_get(state)
     state, metrics = prog.step(state, prog.global_batch(next(toy.ToyIterator(8))))
@@ -83,7 +102,14 @@ def test_loop_logs_loss_metrics_throughput_and_mfu_to_tensorboard(program, tmp_p
     state = program.init(jax.random.PRNGKey(0))
     peak = 1e9
     config = T.LoopConfig(num_steps=4, log_every=2, progress_bar=False, peak_flops_per_device=peak)
-    state = T.train_loop(program, state, toy.ToyIterator(8), config, writer=writer, on_log=lambda s, m: logs.append((s, m)))
+    state = T.train_loop(
+        program,
+        state,
+        toy.ToyIterator(8),
+        config,
+        writer=writer,
+        on_log=lambda s, m: logs.append((s, m)),
+    )
     writer.close()
     assert [s for s, _ in logs] == [2, 4] and int(state.step) == 4
     step, m = logs[-1]
@@ -97,7 +123,14 @@ def test_loop_logs_loss_metrics_throughput_and_mfu_to_tensorboard(program, tmp_p
     events = glob.glob(str(tmp_path / "tb" / "events.out.tfevents.*"))
     assert len(events) == 1
     content = open(events[0], "rb").read()
-    for tag in ("train/loss", "train/grad_norm", "train/lr/all", "train/mae", "train/samples_per_s", "train/mfu"):
+    for tag in (
+        "train/loss",
+        "train/grad_norm",
+        "train/lr/all",
+        "train/mae",
+        "train/samples_per_s",
+        "train/mfu",
+    ):
         assert tag.encode() in content, tag
 
     # Analytic FLOPs override the compiled count; without a known peak (CPU) no MFU is logged.
@@ -106,7 +139,13 @@ def test_loop_logs_loss_metrics_throughput_and_mfu_to_tensorboard(program, tmp_p
         program,
         state,
         toy.ToyIterator(8),
-        T.LoopConfig(num_steps=5, log_every=1, progress_bar=False, peak_flops_per_device=peak, model_flops_per_step=4e6),
+        T.LoopConfig(
+            num_steps=5,
+            log_every=1,
+            progress_bar=False,
+            peak_flops_per_device=peak,
+            model_flops_per_step=4e6,
+        ),
         on_log=lambda s, m: logs.append(m),
     )
     assert logs[0]["mfu"] == pytest.approx(1e6 / logs[0]["step_time_s"] / peak)

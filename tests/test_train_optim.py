@@ -32,7 +32,9 @@ def test_rules_missing_a_parameter_are_rejected_naming_it_and_the_rules():
         T.label_params(_abstract_toy(), stage)
     msg = str(err.value)
     assert "stage 'partial'" in msg
-    assert "2 of 6 parameters matched by no rule:\n  blocks/dense/bias\n  blocks/dense/kernel" in msg
+    assert (
+        "2 of 6 parameters matched by no rule:\n  blocks/dense/bias\n  blocks/dense/kernel" in msg
+    )
     assert "rules:\n  #0 'encoder/.*' -> backbone\n  #1 'head/.*' -> head" in msg
 
 
@@ -46,7 +48,10 @@ def test_rules_covering_a_parameter_twice_are_rejected_naming_both_rules():
         T.label_params(_abstract_toy(), stage)
     msg = str(err.value)
     assert "3 of 6 parameters matched by more than one rule:" in msg
-    assert "  blocks/dense/kernel: #0 '(encoder|blocks)/.*' -> backbone, #2 '.*/kernel' -> decay" in msg
+    assert (
+        "  blocks/dense/kernel: #0 '(encoder|blocks)/.*' -> backbone, #2 '.*/kernel' -> decay"
+        in msg
+    )
     assert "  head/kernel: #1 'head/.*' -> head, #2 '.*/kernel' -> decay" in msg
     assert "matched by no rule" not in msg
 
@@ -54,23 +59,33 @@ def test_rules_covering_a_parameter_twice_are_rejected_naming_both_rules():
 def test_rule_matching_nothing_is_an_error_unless_allowed():
     rules = ((r".*", "all"), (r"esm/.*", "all"))
     with pytest.raises(T.StageRulesError, match=re.escape("rules matching no parameter")) as err:
-        T.label_params(_abstract_toy(), T.StageConfig(name="s", rules=rules[1:] + rules[:1], groups={"all": {"lr": 1.0}}))
+        T.label_params(
+            _abstract_toy(),
+            T.StageConfig(name="s", rules=rules[1:] + rules[:1], groups={"all": {"lr": 1.0}}),
+        )
     assert "#0 'esm/.*' -> all" in str(err.value)
     labels = T.label_params(
-        _abstract_toy(), T.StageConfig(name="s", rules=rules, groups={"all": {"lr": 1.0}}, allow_unused_rules=True)
+        _abstract_toy(),
+        T.StageConfig(name="s", rules=rules, groups={"all": {"lr": 1.0}}, allow_unused_rules=True),
     )
     assert set(jax.tree.leaves(labels)) == {"all"}
 
 
 def test_stage_config_validation_messages():
-    with pytest.raises(ValueError, match="rule #0 'x' -> 'nope' names an unknown group; groups are \\['a'\\]"):
+    with pytest.raises(
+        ValueError, match="rule #0 'x' -> 'nope' names an unknown group; groups are \\['a'\\]"
+    ):
         T.StageConfig(name="s", rules=(("x", "nope"),), groups={"a": None})
     with pytest.raises(ValueError, match="unknown key\\(s\\) \\['learning_rate'\\]"):
-        T.StageConfig.from_dict({"name": "s", "rules": [[".*", "a"]], "groups": {"a": {"learning_rate": 1.0}}})
+        T.StageConfig.from_dict(
+            {"name": "s", "rules": [[".*", "a"]], "groups": {"a": {"learning_rate": 1.0}}}
+        )
     with pytest.raises(ValueError, match="cosine schedule needs decay_steps > warmup_steps"):
         T.GroupConfig(lr=1.0, schedule="cosine", warmup_steps=10)
     with pytest.raises(T.StageRulesError, match="every parameter is frozen"):
-        T.make_optimizer(T.StageConfig(name="s", rules=((".*", "f"),), groups={"f": "frozen"}), _abstract_toy())
+        T.make_optimizer(
+            T.StageConfig(name="s", rules=((".*", "f"),), groups={"f": "frozen"}), _abstract_toy()
+        )
     # from_dict accepts the JSON form of to_dict
     stage = toy.toy_stage_head_only()
     assert T.StageConfig.from_dict(stage.to_dict()) == stage
@@ -82,7 +97,9 @@ def test_stage_config_validation_messages():
 
 def test_two_stages_train_and_frozen_parameters_stay_bit_identical_without_state():
     mesh = T.make_mesh({"data": 2, "fsdp": 2})
-    prog_a = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), mesh, toy.toy_sharding())
+    prog_a = T.build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), mesh, toy.toy_sharding()
+    )
     state = prog_a.init(jax.random.PRNGKey(0))
     init_a = jax.device_get(state.params)
     data = toy.ToyIterator(8)
@@ -91,10 +108,14 @@ def test_two_stages_train_and_frozen_parameters_stay_bit_identical_without_state
         assert bool(m["finite"])
     after_a = jax.device_get(state.params)
     # Stage A trains everything.
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(init_a)[0], jax.tree.leaves(after_a)):
+    for (path, a), b in zip(
+        jax.tree_util.tree_flatten_with_path(init_a)[0], jax.tree.leaves(after_a)
+    ):
         assert not np.array_equal(a, b), f"stage 'all' did not update {jax.tree_util.keystr(path)}"
 
-    prog_b = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), mesh, toy.toy_sharding())
+    prog_b = T.build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), mesh, toy.toy_sharding()
+    )
     state_b = prog_b.init_from_params(state.params, jax.random.PRNGKey(1))
     # No optimizer state at all for the frozen backbone, from the start.
     T.assert_frozen_have_no_state(state_b.opt_state, state_b.params, prog_b.optimizer.mask)
@@ -125,14 +146,20 @@ def test_frozen_state_check_detects_state_of_a_frozen_parameter():
 def test_partition_merge_roundtrip_and_frozen_bf16_storage():
     params = toy.toy_init_params(jax.random.PRNGKey(0))
     stage = T.StageConfig(
-        name="bf16", rules=toy.toy_stage_head_only().rules, groups=toy.toy_stage_head_only().groups, frozen_dtype="bfloat16"
+        name="bf16",
+        rules=toy.toy_stage_head_only().rules,
+        groups=toy.toy_stage_head_only().groups,
+        frozen_dtype="bfloat16",
     )
     opt = T.make_optimizer(stage, params)
     trainable, frozen = opt.partition(params)
     assert trainable["encoder"]["kernel"] is None and frozen["head"]["kernel"] is None
     toy.assert_trees_bitwise_equal(opt.merge(trainable, frozen), params)
     cast = opt.cast_frozen(params)
-    assert cast["encoder"]["kernel"].dtype == jnp.bfloat16 and cast["blocks"]["dense"]["kernel"].dtype == jnp.bfloat16
+    assert (
+        cast["encoder"]["kernel"].dtype == jnp.bfloat16
+        and cast["blocks"]["dense"]["kernel"].dtype == jnp.bfloat16
+    )
     assert cast["head"]["kernel"].dtype == jnp.float32
 
     mesh = T.make_mesh({"data": -1}, jax.devices()[:1])
@@ -152,7 +179,10 @@ def test_partition_merge_roundtrip_and_frozen_bf16_storage():
 def test_adamw_with_warmup_decay_and_clipping_matches_torch():
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(0)
-    params = {"a": {"kernel": rng.normal(size=(3, 4)).astype(np.float32)}, "b": {"bias": rng.normal(size=(5,)).astype(np.float32)}}
+    params = {
+        "a": {"kernel": rng.normal(size=(3, 4)).astype(np.float32)},
+        "b": {"bias": rng.normal(size=(5,)).astype(np.float32)},
+    }
     lr, wd, eps, warmup, clip = 1e-2, 0.1, 1e-3, 2, 0.5
     stage = T.StageConfig(
         name="t",
@@ -163,12 +193,22 @@ def test_adamw_with_warmup_decay_and_clipping_matches_torch():
     opt = T.make_optimizer(stage, params)
     jparams = jax.tree.map(jnp.asarray, params)
     opt_state = opt.init(jparams)
-    tparams = [torch.tensor(params["a"]["kernel"], requires_grad=True), torch.tensor(params["b"]["bias"], requires_grad=True)]
-    topt = torch.optim.AdamW(tparams, lr=lr, weight_decay=wd, eps=eps)  # betas (0.9, 0.999): the defaults
+    tparams = [
+        torch.tensor(params["a"]["kernel"], requires_grad=True),
+        torch.tensor(params["b"]["bias"], requires_grad=True),
+    ]
+    topt = torch.optim.AdamW(
+        tparams, lr=lr, weight_decay=wd, eps=eps
+    )  # betas (0.9, 0.999): the defaults
     # transformers.get_constant_schedule_with_warmup's lambda, stepped once per update.
-    sched = torch.optim.lr_scheduler.LambdaLR(topt, lambda s: s / max(1, warmup) if s < warmup else 1.0)
-    for i in range(5):
-        grads = {"a": {"kernel": 3 * rng.normal(size=(3, 4)).astype(np.float32)}, "b": {"bias": 3 * rng.normal(size=(5,)).astype(np.float32)}}
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        topt, lambda s: s / max(1, warmup) if s < warmup else 1.0
+    )
+    for _ in range(5):
+        grads = {
+            "a": {"kernel": 3 * rng.normal(size=(3, 4)).astype(np.float32)},
+            "b": {"bias": 3 * rng.normal(size=(5,)).astype(np.float32)},
+        }
         updates, opt_state = opt.tx.update(jax.tree.map(jnp.asarray, grads), opt_state, jparams)
         jparams = optax.apply_updates(jparams, updates)
         tparams[0].grad = torch.tensor(grads["a"]["kernel"])
@@ -176,24 +216,38 @@ def test_adamw_with_warmup_decay_and_clipping_matches_torch():
         torch.nn.utils.clip_grad_norm_(tparams, clip)
         topt.step()
         sched.step()
-        np.testing.assert_allclose(np.asarray(jparams["a"]["kernel"]), tparams[0].detach().numpy(), rtol=2e-6, atol=1e-7)
-        np.testing.assert_allclose(np.asarray(jparams["b"]["bias"]), tparams[1].detach().numpy(), rtol=2e-6, atol=1e-7)
+        np.testing.assert_allclose(
+            np.asarray(jparams["a"]["kernel"]), tparams[0].detach().numpy(), rtol=2e-6, atol=1e-7
+        )
+        np.testing.assert_allclose(
+            np.asarray(jparams["b"]["bias"]), tparams[1].detach().numpy(), rtol=2e-6, atol=1e-7
+        )
     # The first update had lr 0 (warm-up from 0), like the reference.
     assert float(opt.schedules["g"](0)) == 0.0
 
 
 def test_schedules_constant_warmup_and_cosine_values():
     const = T.GroupConfig(lr=2e-5, warmup_steps=4).learning_rate_schedule()
-    np.testing.assert_allclose([float(const(s)) for s in range(7)], [0, 0.5e-5, 1e-5, 1.5e-5, 2e-5, 2e-5, 2e-5], rtol=1e-6)
-    cos = T.GroupConfig(lr=1.0, schedule="cosine", warmup_steps=2, decay_steps=6, min_lr_ratio=0.1).learning_rate_schedule()
-    expected = [0.0, 0.5] + [0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * (s - 2) / 4)) for s in range(2, 7)] + [0.1]
+    np.testing.assert_allclose(
+        [float(const(s)) for s in range(7)], [0, 0.5e-5, 1e-5, 1.5e-5, 2e-5, 2e-5, 2e-5], rtol=1e-6
+    )
+    cos = T.GroupConfig(
+        lr=1.0, schedule="cosine", warmup_steps=2, decay_steps=6, min_lr_ratio=0.1
+    ).learning_rate_schedule()
+    expected = (
+        [0.0, 0.5]
+        + [0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * (s - 2) / 4)) for s in range(2, 7)]
+        + [0.1]
+    )
     np.testing.assert_allclose([float(cos(s)) for s in range(8)], expected, rtol=1e-6, atol=1e-7)
 
 
 def test_weight_decay_exclude_regex():
     params = {"w": {"kernel": jnp.ones((2,)), "bias": jnp.ones((2,))}}
     stage = T.StageConfig(
-        name="wd", rules=((".*", "g"),), groups={"g": {"lr": 0.1, "weight_decay": 0.5, "weight_decay_exclude": r".*/bias"}}
+        name="wd",
+        rules=((".*", "g"),),
+        groups={"g": {"lr": 0.1, "weight_decay": 0.5, "weight_decay_exclude": r".*/bias"}},
     )
     opt = T.make_optimizer(stage, params)
     zero_grads = jax.tree.map(jnp.zeros_like, params)
@@ -212,8 +266,16 @@ def test_gradient_accumulation_equals_the_big_batch_step():
     finals = {}
     for k in (1, 4):
         stage = toy.toy_stage_all(lr=1e-2, weight_decay=0.01)
-        stage = T.StageConfig(name=stage.name, rules=stage.rules, groups=stage.groups, grad_accum_steps=k, clip_grad_norm=1.0)
-        prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, mesh, toy.toy_sharding())
+        stage = T.StageConfig(
+            name=stage.name,
+            rules=stage.rules,
+            groups=stage.groups,
+            grad_accum_steps=k,
+            clip_grad_norm=1.0,
+        )
+        prog = T.build_program(
+            toy.toy_init_params, toy.toy_loss_fn, stage, mesh, toy.toy_sharding()
+        )
         state = prog.init(jax.random.PRNGKey(0))
         losses = []
         for batch in data:
@@ -242,11 +304,22 @@ def test_gradient_accumulation_of_a_masked_mean_is_exact_with_loss_weights():
         batch["mask"][[i + 4 * j for j in range(n)]] = 1.0
     results = {}
     for k, weighted in ((1, True), (4, True), (4, False)):
-        stage = T.StageConfig(name="m", rules=((".*", "g"),), groups={"g": {"lr": 1e-2}}, grad_accum_steps=k)
-        prog = T.build_program(toy.toy_init_params, lambda p, b, r: _masked_loss(p, b, r, weighted=weighted), stage, mesh)
+        stage = T.StageConfig(
+            name="m", rules=((".*", "g"),), groups={"g": {"lr": 1e-2}}, grad_accum_steps=k
+        )
+        prog = T.build_program(
+            toy.toy_init_params,
+            lambda p, b, r: _masked_loss(p, b, r, weighted=weighted),
+            stage,
+            mesh,
+        )
         state, m = prog.step(prog.init(jax.random.PRNGKey(0)), prog.global_batch(batch))
         assert "loss_weight" not in m
-        results[k, weighted] = (float(m["loss"]), float(m["grad_norm"]), jax.device_get(state.params))
+        results[k, weighted] = (
+            float(m["loss"]),
+            float(m["grad_norm"]),
+            jax.device_get(state.params),
+        )
     exact, accumulated, unweighted = results[1, True], results[4, True], results[4, False]
     np.testing.assert_allclose(accumulated[:2], exact[:2], rtol=1e-5)
     for a, b in zip(jax.tree.leaves(accumulated[2]), jax.tree.leaves(exact[2])):
@@ -256,16 +329,27 @@ def test_gradient_accumulation_of_a_masked_mean_is_exact_with_loss_weights():
 
 
 def test_grad_accum_rejects_indivisible_batch():
-    stage = T.StageConfig(name="acc", rules=((".*", "g"),), groups={"g": {"lr": 1e-3}}, grad_accum_steps=3)
+    stage = T.StageConfig(
+        name="acc", rules=((".*", "g"),), groups={"g": {"lr": 1e-3}}, grad_accum_steps=3
+    )
     step = T.make_train_step(toy.toy_loss_fn, T.make_optimizer(stage, _abstract_toy()))
-    state = T.init_state(toy.toy_init_params(jax.random.PRNGKey(0)), T.make_optimizer(stage, _abstract_toy()), jax.random.PRNGKey(1))
+    state = T.init_state(
+        toy.toy_init_params(jax.random.PRNGKey(0)),
+        T.make_optimizer(stage, _abstract_toy()),
+        jax.random.PRNGKey(1),
+    )
     with pytest.raises(ValueError, match="batch size 4 is not divisible by grad_accum_steps=3"):
         jax.eval_shape(step, state, next(toy.ToyIterator(4)))
 
 
 def test_ema_follows_the_trainable_parameters():
     decay = 0.9
-    stage = T.StageConfig(name="ema", rules=toy.toy_stage_head_only().rules, groups=toy.toy_stage_head_only().groups, ema_decay=decay)
+    stage = T.StageConfig(
+        name="ema",
+        rules=toy.toy_stage_head_only().rules,
+        groups=toy.toy_stage_head_only().groups,
+        ema_decay=decay,
+    )
     mesh = T.make_mesh({"data": -1}, jax.devices()[:1])
     prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, stage, mesh)
     state = prog.init(jax.random.PRNGKey(0))

@@ -16,12 +16,22 @@ from falcon_jax.train import testing as toy
 
 def test_mesh_axes_and_minus_one():
     mesh = T.make_mesh({"data": -1, "fsdp": 2})
-    assert mesh.axis_names == ("data", "fsdp", "tensor") and dict(mesh.shape) == {"data": 2, "fsdp": 2, "tensor": 1}
+    assert mesh.axis_names == ("data", "fsdp", "tensor") and dict(mesh.shape) == {
+        "data": 2,
+        "fsdp": 2,
+        "tensor": 1,
+    }
     assert all(t == jax.sharding.AxisType.Auto for t in mesh.axis_types)
-    assert dict(T.make_mesh({"fsdp": -1}, jax.devices()[:1]).shape) == {"data": 1, "fsdp": 1, "tensor": 1}
+    assert dict(T.make_mesh({"fsdp": -1}, jax.devices()[:1]).shape) == {
+        "data": 1,
+        "fsdp": 1,
+        "tensor": 1,
+    }
     with pytest.raises(ValueError, match="at most one axis may be -1"):
         T.make_mesh({"data": -1, "fsdp": -1})
-    with pytest.raises(ValueError, match="4 devices are not divisible by the fixed axes' product 3"):
+    with pytest.raises(
+        ValueError, match="4 devices are not divisible by the fixed axes' product 3"
+    ):
         T.make_mesh({"data": -1, "fsdp": 3})
     with pytest.raises(ValueError, match="multiply to 2 but 4 devices are available"):
         T.make_mesh({"data": 1, "fsdp": 2})
@@ -38,7 +48,9 @@ def test_auto_fsdp_largest_divisible_dimension_above_threshold():
     cfg = T.ShardingConfig(fsdp_min_bytes=1024)
     assert _spec("a/kernel", (6, 64), cfg) == P(None, "fsdp")
     assert _spec("a/kernel", (64, 6), cfg) == P("fsdp", None)
-    assert _spec("a/kernel", (66, 36), cfg) == P(None, "fsdp")  # 66 is larger but not divisible by 4
+    assert _spec("a/kernel", (66, 36), cfg) == P(
+        None, "fsdp"
+    )  # 66 is larger but not divisible by 4
     assert _spec("a/kernel", (7, 5, 9), cfg) == P(None, None, None)  # nothing divisible: replicated
     assert _spec("a/bias", (64,), cfg) == P(None)  # 256 bytes < threshold
     assert _spec("a/bias", (64,), cfg, dtype=jnp.float64) == P(None)
@@ -67,12 +79,20 @@ def test_rules_first_match_logical_axes_and_scan_layer_axis():
     assert _spec("enc/other/w", (8, 4), scanned) == P("fsdp", None)
     assert _spec("enc/layers/w", (8, 3), scanned) == P(None, None)
     # Unmatched default and the error cases.
-    with pytest.raises(ValueError, match="dimension 2 \\('mlp', size 5\\) is not divisible by mesh axes \\('tensor',\\) of size 2"):
+    with pytest.raises(
+        ValueError,
+        match="dimension 2 \\('mlp', size 5\\) is not divisible by mesh axes \\('tensor',\\) of size 2",
+    ):
         _spec("blocks/dense/kernel", (8, 4, 5), cfg, mesh)
-    with pytest.raises(ValueError, match="spec \\('layers', 'embed', 'mlp'\\) has 3 entries but the parameter has shape \\(8, 4\\)"):
+    with pytest.raises(
+        ValueError,
+        match="spec \\('layers', 'embed', 'mlp'\\) has 3 entries but the parameter has shape \\(8, 4\\)",
+    ):
         _spec("blocks/dense/kernel", (8, 4), cfg, mesh)
     bad = T.ShardingConfig(rules=((r".*", ("heads_typo", None)),))
-    with pytest.raises(ValueError, match="logical axis 'heads_typo' has no entry in logical_axis_rules"):
+    with pytest.raises(
+        ValueError, match="logical axis 'heads_typo' has no entry in logical_axis_rules"
+    ):
         _spec("x", (4, 4), bad, mesh)
     with pytest.raises(ValueError, match="spec must be 'fsdp', 'replicate' or a tuple"):
         T.ShardingConfig(rules=((r".*", "shard"),))
@@ -87,12 +107,18 @@ def test_optimizer_state_and_ema_mirror_the_parameter_shardings():
     head_kernel = sh.params["head"]["kernel"]
     assert head_kernel.spec == P("fsdp", None)
     adam = sh.opt_state[0].inner_states["head"].inner_state[0]
-    assert adam.mu["head"]["kernel"] == head_kernel and adam.nu["head"]["bias"] == sh.params["head"]["bias"]
+    assert (
+        adam.mu["head"]["kernel"] == head_kernel
+        and adam.nu["head"]["bias"] == sh.params["head"]["bias"]
+    )
     assert adam.count.spec == P()
     assert sh.ema["head"]["kernel"] == head_kernel and sh.ema["encoder"]["kernel"] is None
     state = prog.init(jax.random.PRNGKey(0))  # born sharded
     assert state.params["blocks"]["dense"]["kernel"].sharding.spec == P(None, "fsdp", None)
-    assert state.opt_state[0].inner_states["head"].inner_state[0].mu["head"]["kernel"].sharding == head_kernel
+    assert (
+        state.opt_state[0].inner_states["head"].inner_state[0].mu["head"]["kernel"].sharding
+        == head_kernel
+    )
 
 
 def test_describe_shardings_on_an_eval_shape_tree_allocates_nothing():
@@ -105,13 +131,28 @@ def test_describe_shardings_on_an_eval_shape_tree_allocates_nothing():
     text = T.describe_shardings(abstract, shardings, title="toy", print_fn=lines.append)
     assert lines == [text]
     rows = {line.split()[0]: line for line in text.splitlines()[3:-1]}
-    assert rows["blocks/dense/kernel"].split()[1:] == ["(2,", "65536,", "65536)", "float32", "(None,", "'fsdp',", "None)", "8.00", "GiB"]
+    assert rows["blocks/dense/kernel"].split()[1:] == [
+        "(2,",
+        "65536,",
+        "65536)",
+        "float32",
+        "(None,",
+        "'fsdp',",
+        "None)",
+        "8.00",
+        "GiB",
+    ]
     assert "(6, 65536)" in rows["encoder/kernel"] and "384.00 KiB" in rows["encoder/kernel"]
     assert text.splitlines()[0] == "toy"
     assert text.splitlines()[-1] == "total: 6 arrays, 32.00 GiB global, 8.00 GiB per device"
     # The full dry run of a run (train state, optimizer included) through run_training.
     result = T.run_training(
-        {"mesh": {"fsdp": 4}, "sharding": {"scanned": [r"blocks/.*"]}, "stage": toy.toy_stage_all().to_dict(), "train": {"num_steps": 1}},
+        {
+            "mesh": {"fsdp": 4},
+            "sharding": {"scanned": [r"blocks/.*"]},
+            "stage": toy.toy_stage_all().to_dict(),
+            "train": {"num_steps": 1},
+        },
         init_params=lambda k: toy.toy_init_params(k, width=width),
         loss_fn=toy.toy_loss_fn,
         make_train_iterator=None,
@@ -119,7 +160,10 @@ def test_describe_shardings_on_an_eval_shape_tree_allocates_nothing():
         dry_run=True,
     )
     assert result.state is None and not os.path.exists("/nonexistent")
-    assert result.dry_run_report.splitlines()[-1] == "total: 22 arrays, 96.01 GiB global, 24.01 GiB per device"
+    assert (
+        result.dry_run_report.splitlines()[-1]
+        == "total: 22 arrays, 96.01 GiB global, 24.01 GiB per device"
+    )
 
 
 def test_global_batch_sharding_and_errors():
@@ -129,7 +173,9 @@ def test_global_batch_sharding_and_errors():
     assert g["x"].shape == (8, 6) and g["x"].sharding.spec == P(("data", "fsdp"))
     assert [s.data.shape for s in g["x"].addressable_shards] == [(2, 6)] * 4
     np.testing.assert_array_equal(np.asarray(g["y"]), batch["y"])
-    with pytest.raises(ValueError, match="per-process batch size 6 is not divisible by the 4 batch shards"):
+    with pytest.raises(
+        ValueError, match="per-process batch size 6 is not divisible by the 4 batch shards"
+    ):
         T.make_global_batch(next(toy.ToyIterator(6)), mesh)
     with pytest.raises(ValueError, match="leaves disagree on the batch size"):
         T.make_global_batch({"x": np.zeros((4, 2)), "y": np.zeros((2,))}, mesh)
@@ -140,7 +186,12 @@ def test_global_batch_sharding_and_errors():
 
 
 def test_maybe_initialize_distributed_only_when_asked(monkeypatch):
-    for var in ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES"):
+    for var in (
+        "JAX_COORDINATOR_ADDRESS",
+        "SLURM_NTASKS",
+        "OMPI_COMM_WORLD_SIZE",
+        "TPU_WORKER_HOSTNAMES",
+    ):
         monkeypatch.delenv(var, raising=False)
     calls = []
     monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))
@@ -150,14 +201,18 @@ def test_maybe_initialize_distributed_only_when_asked(monkeypatch):
     assert T.maybe_initialize_distributed({}) is False
     monkeypatch.setenv("SLURM_NTASKS", "8")
     assert T.maybe_initialize_distributed({}) is True and calls == [{}]
-    assert T.maybe_initialize_distributed({"coordinator_address": "h:1", "num_processes": 2, "process_id": 1})
+    assert T.maybe_initialize_distributed(
+        {"coordinator_address": "h:1", "num_processes": 2, "process_id": 1}
+    )
     assert calls[-1] == {"coordinator_address": "h:1", "num_processes": 2, "process_id": 1}
     with pytest.raises(ValueError, match="unknown key\\(s\\) \\['coordinator'\\]"):
         T.maybe_initialize_distributed({"coordinator": "h:1"})
 
 
 def _three_steps(mesh):
-    prog = T.build_program(toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), mesh, toy.toy_sharding())
+    prog = T.build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), mesh, toy.toy_sharding()
+    )
     state = prog.init(jax.random.PRNGKey(0))
     data, losses = toy.ToyIterator(8), []
     for _ in range(3):
@@ -166,13 +221,15 @@ def _three_steps(mesh):
     return losses, jax.device_get(state.params)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _one_device_run():
     with jax.default_matmul_precision("highest"):
         return _three_steps(T.make_mesh({}, jax.devices()[:1]))
 
 
-@pytest.mark.parametrize("mesh_config", [{"data": 4, "fsdp": 1}, {"data": 1, "fsdp": 4}], ids=["data4", "fsdp4"])
+@pytest.mark.parametrize(
+    "mesh_config", [{"data": 4, "fsdp": 1}, {"data": 1, "fsdp": 4}], ids=["data4", "fsdp4"]
+)
 def test_loss_on_one_device_equals_four_devices(mesh_config, highest_precision):
     one, one_params = _one_device_run()
     four, four_params = _three_steps(T.make_mesh(mesh_config))
@@ -216,11 +273,25 @@ def test_two_processes_train_like_one(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=str(repo))
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=str(repo)
+    )
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", textwrap.dedent(MULTIHOST_WORKER), str(i), str(port), str(tmp_path / "multi"), json.dumps(config)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=str(repo),
+            [
+                sys.executable,
+                "-c",
+                textwrap.dedent(MULTIHOST_WORKER),
+                str(i),
+                str(port),
+                str(tmp_path / "multi"),
+                json.dumps(config),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            cwd=str(repo),
         )
         for i in range(2)
     ]
@@ -234,8 +305,11 @@ def test_two_processes_train_like_one(tmp_path):
         assert doc == {"format": "json", "state": {"index": 3, "seed": 0}}
 
     single = T.run_training(
-        config, init_params=toy.toy_init_params, loss_fn=toy.toy_loss_fn,
-        make_train_iterator=lambda **it: toy.ToyIterator(8, **it), workdir=str(tmp_path / "single"),
+        config,
+        init_params=toy.toy_init_params,
+        loss_fn=toy.toy_loss_fn,
+        make_train_iterator=lambda **it: toy.ToyIterator(8, **it),
+        workdir=str(tmp_path / "single"),
     )
     restored = T.Checkpointer(tmp_path / "multi" / "checkpoints", read_only=True).restore(
         single.program.abstract_state, with_data_state=False

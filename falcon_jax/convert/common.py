@@ -12,7 +12,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class StateDict:
         self.source = source
         self.prefix = prefix
 
-    def scoped(self, prefix: str) -> "StateDict":
+    def scoped(self, prefix: str) -> StateDict:
         """A view that prepends ``prefix`` to every key and shares the consumption record."""
         view = StateDict.__new__(StateDict)
         view._tensors = self._tensors
@@ -71,11 +72,15 @@ class StateDict:
         n = len(self.prefix)
         return [k[n:] for k in self._tensors if k.startswith(self.prefix)]
 
-    def take(self, key: str, shape: Optional[Sequence[int]] = None) -> np.ndarray:
+    def take(self, key: str, shape: Sequence[int] | None = None) -> np.ndarray:
         """Returns the tensor ``prefix + key`` as float32 numpy, checking its shape if given."""
         full = self.prefix + key
         if full not in self._tensors:
-            near = [k for k in self._tensors if k.endswith(key.split(".")[-1]) and k.startswith(self.prefix)]
+            near = [
+                k
+                for k in self._tensors
+                if k.endswith(key.split(".")[-1]) and k.startswith(self.prefix)
+            ]
             hint = f" (keys with the same suffix under {self.prefix!r}: {near[:4]})" if near else ""
             raise ConversionError(f"{self.source}: missing key {full!r}{hint}")
         value = to_numpy(self._tensors[full])
@@ -145,7 +150,7 @@ def jax_array_types() -> tuple:
 # ----------------------------------------------------------------------------- layout helpers
 
 
-def linear(sd: StateDict, name: str, bias: bool = True, shape: Optional[Sequence[int]] = None) -> dict:
+def linear(sd: StateDict, name: str, bias: bool = True, shape: Sequence[int] | None = None) -> dict:
     """PyTorch ``nn.Linear`` (weight [out, in]) → Flax ``Dense`` ({'kernel': [in, out], 'bias'})."""
     w = sd.take(f"{name}.weight", shape)
     out = {"kernel": w.T.copy()}
@@ -154,7 +159,7 @@ def linear(sd: StateDict, name: str, bias: bool = True, shape: Optional[Sequence
     return out
 
 
-def layer_norm(sd: StateDict, name: str, dim: Optional[int] = None) -> dict:
+def layer_norm(sd: StateDict, name: str, dim: int | None = None) -> dict:
     """PyTorch ``nn.LayerNorm`` (weight, bias) → Flax ``LayerNorm`` ({'scale', 'bias'})."""
     shape = None if dim is None else (dim,)
     return {"scale": sd.take(f"{name}.weight", shape), "bias": sd.take(f"{name}.bias", shape)}
@@ -222,16 +227,23 @@ def check_tree_shapes(params: Any, reference: Any, what: str = "converted parame
     ``reference`` may hold arrays or ``jax.ShapeDtypeStruct`` (from ``jax.eval_shape``), so full-size
     trees can be checked without allocating them.
     """
-    got = {k: tuple(np.shape(v)) if not hasattr(v, "shape") else tuple(v.shape) for k, v in flatten_tree(params).items()}
+    got = {
+        k: tuple(np.shape(v)) if not hasattr(v, "shape") else tuple(v.shape)
+        for k, v in flatten_tree(params).items()
+    }
     want = {k: tuple(v.shape) for k, v in flatten_tree(reference).items()}
     missing = sorted(set(want) - set(got))
     extra = sorted(set(got) - set(want))
     wrong = sorted(k for k in set(want) & set(got) if want[k] != got[k])
     problems = []
     if missing:
-        problems.append("missing: " + ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else ""))
+        problems.append(
+            "missing: " + ", ".join(missing[:10]) + (" ..." if len(missing) > 10 else "")
+        )
     if extra:
-        problems.append("unexpected: " + ", ".join(extra[:10]) + (" ..." if len(extra) > 10 else ""))
+        problems.append(
+            "unexpected: " + ", ".join(extra[:10]) + (" ..." if len(extra) > 10 else "")
+        )
     if wrong:
         problems.append(
             "wrong shape: " + ", ".join(f"{k} {got[k]} (expected {want[k]})" for k in wrong[:10])
@@ -267,10 +279,12 @@ def load_tensors(path: str, allow_pickle: bool = True) -> dict[str, np.ndarray]:
             return dict(load_file(path))
         except Exception as e:  # bf16 tensors cannot be read by the numpy backend
             try:
-                from safetensors import safe_open
                 import torch  # noqa: F401
+                from safetensors import safe_open
             except ImportError:
-                raise ConversionError(f"{path}: cannot read with numpy ({e}); install torch for bf16 files") from e
+                raise ConversionError(
+                    f"{path}: cannot read with numpy ({e}); install torch for bf16 files"
+                ) from e
             out = {}
             with safe_open(path, framework="pt") as f:
                 for k in f.keys():
@@ -290,13 +304,15 @@ def load_tensors(path: str, allow_pickle: bool = True) -> dict[str, np.ndarray]:
             obj = obj[key]
             break
     if not isinstance(obj, Mapping):
-        raise ConversionError(f"{path}: expected a state dict (or a dict holding 'state_dict'), got {type(obj).__name__}")
+        raise ConversionError(
+            f"{path}: expected a state dict (or a dict holding 'state_dict'), got {type(obj).__name__}"
+        )
     out = {}
     for k, v in obj.items():
         if not hasattr(v, "shape"):
             continue
         for p in _STRIP_PREFIXES:
             while k.startswith(p):
-                k = k[len(p):]
+                k = k[len(p) :]
         out[k] = to_numpy(v)
     return out

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from typing import Any, Mapping, Optional, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +53,7 @@ class PlanEntry:
     key: str  # official name, relative to the state-dict prefix
     path: tuple[str, ...]  # falcon_jax parameter path
     layout: str  # "linear" | "conv" | "conv_transpose" | "same"
-    layer: Optional[int] = None  # index on the stacked (nn.scan) axis, if any
+    layer: int | None = None  # index on the stacked (nn.scan) axis, if any
 
 
 def _official_shape(layout: str, shape: Sequence[int]) -> tuple[int, ...]:
@@ -96,8 +97,10 @@ def _conv(key, path, layer=None, bias=True, layout="conv"):
 
 
 def _ln(key, path, layer=None):
-    return [PlanEntry(f"{key}.weight", path + ("scale",), "same", layer),
-            PlanEntry(f"{key}.bias", path + ("bias",), "same", layer)]
+    return [
+        PlanEntry(f"{key}.weight", path + ("scale",), "same", layer),
+        PlanEntry(f"{key}.bias", path + ("bias",), "same", layer),
+    ]
 
 
 def _block(key, path, layer, qk_norm):
@@ -118,9 +121,11 @@ def _block(key, path, layer, qk_norm):
 def dino_key_plan(config: ESMConfig, key: str = "", path: tuple[str, ...] = ()) -> list[PlanEntry]:
     """Rows of the DINOv2 patch embed (official names relative to ``key``)."""
     k = key
-    out = [PlanEntry(f"{k}cls_token", path + ("cls_token",), "same"),
-           PlanEntry(f"{k}pos_embed", path + ("pos_embed",), "same"),
-           PlanEntry(f"{k}register_tokens", path + ("register_tokens",), "same")]
+    out = [
+        PlanEntry(f"{k}cls_token", path + ("cls_token",), "same"),
+        PlanEntry(f"{k}pos_embed", path + ("pos_embed",), "same"),
+        PlanEntry(f"{k}register_tokens", path + ("register_tokens",), "same"),
+    ]
     out += _conv(f"{k}patch_embed.proj", path + ("patch_embed", "proj"))
     for i in range(config.dino_depth):
         out += _block(f"{k}blocks.{i}", path + ("blocks",), i, qk_norm=False)
@@ -157,15 +162,21 @@ def esm_key_plan(config: ESMConfig) -> list[PlanEntry]:
     """Every official ESM tensor (keys ``aggregator.*``, ``camera_head.*``, ``depth_head.*``, and
     ``point_head.*`` when ``config.point_head``) with its falcon_jax destination."""
     a = ("aggregator",)
-    out = [PlanEntry("aggregator.camera_token", a + ("camera_token",), "same"),
-           PlanEntry("aggregator.register_token", a + ("register_token",), "same"),
-           PlanEntry("aggregator.depth_placeholder", a + ("depth_placeholder",), "same")]
+    out = [
+        PlanEntry("aggregator.camera_token", a + ("camera_token",), "same"),
+        PlanEntry("aggregator.register_token", a + ("register_token",), "same"),
+        PlanEntry("aggregator.depth_placeholder", a + ("depth_placeholder",), "same"),
+    ]
     out += _linear("aggregator.pose_embedding", a + ("pose_embedding",))
     out += _conv("aggregator.depth_patch_embed.proj", a + ("depth_patch_embed", "proj"))
     out += dino_key_plan(config, "aggregator.patch_embed.", a + ("patch_embed",))
     for i in range(config.depth):
-        out += _block(f"aggregator.frame_blocks.{i}", a + ("aa_layers", "frame_blocks"), i, qk_norm=True)
-        out += _block(f"aggregator.global_blocks.{i}", a + ("aa_layers", "global_blocks"), i, qk_norm=True)
+        out += _block(
+            f"aggregator.frame_blocks.{i}", a + ("aa_layers", "frame_blocks"), i, qk_norm=True
+        )
+        out += _block(
+            f"aggregator.global_blocks.{i}", a + ("aa_layers", "global_blocks"), i, qk_norm=True
+        )
     c = ("camera_head",)
     out.append(PlanEntry("camera_head.empty_pose_tokens", c + ("empty_pose_tokens",), "same"))
     out += _ln("camera_head.token_norm", c + ("token_norm",))
@@ -210,7 +221,9 @@ def random_official_esm_state_dict(config: ESMConfig, seed: int = 0) -> dict[str
     for key, shape in official_esm_shapes(config).items():
         if key.endswith(".weight") and len(shape) >= 2:
             fan_in = int(np.prod(shape[1:]))
-            if "resize_layers.0" in key or "resize_layers.1" in key:  # ConvTranspose [in, out, k, k]
+            if (
+                "resize_layers.0" in key or "resize_layers.1" in key
+            ):  # ConvTranspose [in, out, k, k]
                 fan_in = shape[0]
             v = rng.standard_normal(shape) / np.sqrt(fan_in)
         elif key.endswith(".gamma"):
@@ -228,13 +241,17 @@ def random_official_esm_state_dict(config: ESMConfig, seed: int = 0) -> dict[str
 # ----------------------------------------------------------------------------- conversion
 
 
-def _apply_plan(sd: StateDict, plan: Sequence[PlanEntry], ref: Mapping[str, Any], dtype, shapes_only: bool) -> dict:
+def _apply_plan(
+    sd: StateDict, plan: Sequence[PlanEntry], ref: Mapping[str, Any], dtype, shapes_only: bool
+) -> dict:
     single: dict[str, Any] = {}
     stacked: dict[str, dict[int, Any]] = {}
     for e in plan:
         path = "/".join(e.path)
         if path not in ref:
-            raise ConversionError(f"converter bug: {e.key} maps to {path}, which the model does not have")
+            raise ConversionError(
+                f"converter bug: {e.key} maps to {path}, which the model does not have"
+            )
         want = ref[path].shape
         layer_shape = want[1:] if e.layer is not None else want
         w = sd.take(e.key, _official_shape(e.layout, layer_shape))
@@ -267,8 +284,14 @@ def _detect_prefix(tensors: Mapping[str, Any], marker: str) -> str:
     return ""
 
 
-def convert_esm_state_dict(tensors: Mapping[str, np.ndarray], config: ESMConfig, prefix: str = "", *,
-                           source: str = "ESM state dict", shapes_only: bool = False) -> tuple[dict, ConversionReport]:
+def convert_esm_state_dict(
+    tensors: Mapping[str, np.ndarray],
+    config: ESMConfig,
+    prefix: str = "",
+    *,
+    source: str = "ESM state dict",
+    shapes_only: bool = False,
+) -> tuple[dict, ConversionReport]:
     """Official ESM tensors → falcon_jax ``params`` (the tree under ``"params"``) and a report.
 
     Args:
@@ -295,16 +318,27 @@ def convert_esm_state_dict(tensors: Mapping[str, np.ndarray], config: ESMConfig,
     return params, report
 
 
-def convert_dinov2_state_dict(tensors: Mapping[str, np.ndarray], config: ESMConfig, prefix: str = "", *,
-                              source: str = "DINOv2 state dict") -> tuple[dict, ConversionReport]:
+def convert_dinov2_state_dict(
+    tensors: Mapping[str, np.ndarray],
+    config: ESMConfig,
+    prefix: str = "",
+    *,
+    source: str = "DINOv2 state dict",
+) -> tuple[dict, ConversionReport]:
     """Official DINOv2-reg tensors (``cls_token``, ``blocks.N.*``, ...; relative to ``prefix``) →
     params of :class:`~falcon_jax.models.esm.dino.DinoPatchEmbed` (``mask_token`` may be unused)."""
     sd = StateDict(tensors, source=source, prefix=prefix)
     full = flatten_tree(esm_param_shapes(config))
-    ref = {k[len("aggregator/patch_embed/"):]: v for k, v in full.items() if k.startswith("aggregator/patch_embed/")}
+    ref = {
+        k[len("aggregator/patch_embed/") :]: v
+        for k, v in full.items()
+        if k.startswith("aggregator/patch_embed/")
+    }
     params = _apply_plan(sd, dino_key_plan(config), ref, canonical_dtype(config.param_dtype), False)
     report = sd.finish(allow_unused=(r"mask_token",), num_params=count_params(params))
-    check_tree_shapes(params, unflatten_tree(dict(ref)), what=f"{source}: converted DINOv2 parameters")
+    check_tree_shapes(
+        params, unflatten_tree(dict(ref)), what=f"{source}: converted DINOv2 parameters"
+    )
     return params, report
 
 
@@ -312,7 +346,7 @@ def dinov2_hf_to_official(hf: Mapping[str, Any], prefix: str = "") -> dict[str, 
     """Hugging Face ``Dinov2WithRegistersModel`` tensors (transformers 5 names; 4.x ``attention.attention``
     names too) → the official DINOv2 names used by the ESM (fused ``qkv``), e.g. to start ESM
     pre-training from public DINOv2-reg weights. Unknown keys are an error."""
-    src = {k[len(prefix):]: to_numpy(v) for k, v in hf.items() if k.startswith(prefix)}
+    src = {k[len(prefix) :]: to_numpy(v) for k, v in hf.items() if k.startswith(prefix)}
     out: dict[str, np.ndarray] = {}
     used = set()
 
@@ -320,15 +354,22 @@ def dinov2_hf_to_official(hf: Mapping[str, Any], prefix: str = "") -> dict[str, 
         out[dst] = src[key]
         used.add(key)
 
-    simple = {"embeddings.cls_token": "cls_token", "embeddings.mask_token": "mask_token",
-              "embeddings.position_embeddings": "pos_embed", "embeddings.register_tokens": "register_tokens",
-              "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
-              "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
-              "layernorm.weight": "norm.weight", "layernorm.bias": "norm.bias"}
+    simple = {
+        "embeddings.cls_token": "cls_token",
+        "embeddings.mask_token": "mask_token",
+        "embeddings.position_embeddings": "pos_embed",
+        "embeddings.register_tokens": "register_tokens",
+        "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
+        "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
+        "layernorm.weight": "norm.weight",
+        "layernorm.bias": "norm.bias",
+    }
     for k, v in simple.items():
         if k in src:
             put(v, k)
-    layers = sorted({int(m.group(1)) for k in src if (m := re.match(r"encoder\.layer\.(\d+)\.", k))})
+    layers = sorted(
+        {int(m.group(1)) for k in src if (m := re.match(r"encoder\.layer\.(\d+)\.", k))}
+    )
     for i in layers:
         p = f"encoder.layer.{i}."
         o = f"blocks.{i}."
@@ -359,8 +400,15 @@ def dinov2_hf_to_official(hf: Mapping[str, Any], prefix: str = "") -> dict[str, 
 # ----------------------------------------------------------------------------- parity API
 
 
-_DEBUG_NAMES = ("block0_input", "dino_patch_tokens", "dino_pos_embed_interp", "pose_encoding_gt",
-                "camera_token_gt", "depth_normalized", "depth_tokens")
+_DEBUG_NAMES = (
+    "block0_input",
+    "dino_patch_tokens",
+    "dino_pos_embed_interp",
+    "pose_encoding_gt",
+    "camera_token_gt",
+    "depth_normalized",
+    "depth_tokens",
+)
 
 
 class OfficialESM:
@@ -376,25 +424,54 @@ class OfficialESM:
     ``rope_pos``.
     """
 
-    def __init__(self, params: dict, config: ESMConfig, report: Optional[ConversionReport] = None):
+    def __init__(self, params: dict, config: ESMConfig, report: ConversionReport | None = None):
         self.config = config
         self.params = jax.tree_util.tree_map(jnp.asarray, params)
         self.report = report
         self.model = EmbodiedSpatialModel(config)
         self._run = jax.jit(self._forward, static_argnames=("debug",))
 
-    def _forward(self, params, images, depth, depth_mask, extrinsics, intrinsics, depth_frames, camera_frames,
-                 debug=False):
-        kwargs = dict(depth=depth, depth_mask=depth_mask, extrinsics=extrinsics, intrinsics=intrinsics,
-                      depth_frames=depth_frames, camera_frames=camera_frames, heads=("camera", "depth"),
-                      return_layers=True)
+    def _forward(
+        self,
+        params,
+        images,
+        depth,
+        depth_mask,
+        extrinsics,
+        intrinsics,
+        depth_frames,
+        camera_frames,
+        debug=False,
+    ):
+        kwargs = dict(
+            depth=depth,
+            depth_mask=depth_mask,
+            extrinsics=extrinsics,
+            intrinsics=intrinsics,
+            depth_frames=depth_frames,
+            camera_frames=camera_frames,
+            heads=("camera", "depth"),
+            return_layers=True,
+        )
         if not debug:
             return self.model.apply({"params": params}, images, **kwargs), {}
-        out, state = self.model.apply({"params": params}, images, mutable=["intermediates"], **kwargs)
+        out, state = self.model.apply(
+            {"params": params}, images, mutable=["intermediates"], **kwargs
+        )
         return out, state["intermediates"]
 
-    def __call__(self, images, depth=None, depth_mask=None, extrinsics=None, intrinsics=None,
-                 depth_frames=None, camera_frames=None, *, debug: bool = False) -> dict[str, np.ndarray]:
+    def __call__(
+        self,
+        images,
+        depth=None,
+        depth_mask=None,
+        extrinsics=None,
+        intrinsics=None,
+        depth_frames=None,
+        camera_frames=None,
+        *,
+        debug: bool = False,
+    ) -> dict[str, np.ndarray]:
         images = np.asarray(images, np.float32)
         if images.ndim == 4:
             images = images[None]
@@ -439,8 +516,10 @@ class OfficialESM:
         }
         res = {key: np.asarray(v) for key, v in res.items()}
         if debug:
-            flat = {path.split("/")[-2] if path.endswith("/0") else path.split("/")[-1]: np.asarray(v)
-                    for path, v in flatten_tree(_tuples_to_dicts(inter)).items()}
+            flat = {
+                path.split("/")[-2] if path.endswith("/0") else path.split("/")[-1]: np.asarray(v)
+                for path, v in flatten_tree(_tuples_to_dicts(inter)).items()
+            }
             cam_idx = np.flatnonzero(cmask[0]) if cmask is not None else None
             dep_idx = np.flatnonzero(dmask[0]) if dmask is not None else None
             for name in _DEBUG_NAMES:
@@ -453,7 +532,9 @@ class OfficialESM:
                     v = v[:, dep_idx]
                 res[name] = v
             p = self.config.patch_size
-            res["rope_pos"] = rope_positions(imgs.shape[2] // p, imgs.shape[3] // p, self.config.num_special_tokens)
+            res["rope_pos"] = rope_positions(
+                imgs.shape[2] // p, imgs.shape[3] // p, self.config.num_special_tokens
+            )
         return res
 
 

@@ -7,14 +7,18 @@ Handles ``FCDecoder_ESM`` / ``LSTMDecoder_ESM`` and their 2D counterparts (``FCD
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional
-
-import numpy as np
+from collections.abc import Mapping
+from typing import Any
 
 from falcon_jax.convert.common import StateDict, layer_norm, linear
 from falcon_jax.models.head.config import HeadConfig
 
-_ADAPTER = [("proj0_0", "proj0.0"), ("adapter_0", "adapter.0"), ("adapter_3", "adapter.3"), ("proj1_0", "proj1.0")]
+_ADAPTER = [
+    ("proj0_0", "proj0.0"),
+    ("adapter_0", "adapter.0"),
+    ("adapter_3", "adapter.3"),
+    ("proj1_0", "proj1.0"),
+]
 _ADAPTER_LN = [("proj0_1", "proj0.1"), ("adapter_2", "adapter.2")]
 
 
@@ -80,8 +84,12 @@ def convert_head(sd: StateDict, config: HeadConfig) -> dict:
             w_ih = sd.take(f"rnn.weight_ih_l{k}")
             w_hh = sd.take(f"rnn.weight_hh_l{k}", (4 * c.hidden_size, c.hidden_size))
             if w_ih.shape[0] != 4 * c.hidden_size:
-                raise ValueError(f"rnn.weight_ih_l{k}: expected {4 * c.hidden_size} rows, got {w_ih.shape}")
-            bias = sd.take(f"rnn.bias_ih_l{k}", (4 * c.hidden_size,)) + sd.take(f"rnn.bias_hh_l{k}", (4 * c.hidden_size,))
+                raise ValueError(
+                    f"rnn.weight_ih_l{k}: expected {4 * c.hidden_size} rows, got {w_ih.shape}"
+                )
+            bias = sd.take(f"rnn.bias_ih_l{k}", (4 * c.hidden_size,)) + sd.take(
+                f"rnn.bias_hh_l{k}", (4 * c.hidden_size,)
+            )
             rnn[f"layer_{k}"] = {"w_ih": w_ih.T.copy(), "w_hh": w_hh.T.copy(), "bias": bias}
         out["rnn"] = rnn
     for name in ("actions", "gripper"):
@@ -103,7 +111,9 @@ def official_head_shapes(config: HeadConfig) -> dict[str, tuple]:
         linear("spatial_injector.proj0.0", c.spatial_dim, w0)
         shapes["spatial_injector.proj0.1.weight"] = shapes["spatial_injector.proj0.1.bias"] = (w0,)
         linear("spatial_injector.adapter.0", w0, w1)
-        shapes["spatial_injector.adapter.2.weight"] = shapes["spatial_injector.adapter.2.bias"] = (w1,)
+        shapes["spatial_injector.adapter.2.weight"] = shapes["spatial_injector.adapter.2.bias"] = (
+            w1,
+        )
         linear("spatial_injector.adapter.3", w1, w1)
         linear("spatial_injector.proj1.0", w1, c.feature_dim)
     if c.predictor == "mlp":
@@ -111,7 +121,10 @@ def official_head_shapes(config: HeadConfig) -> dict[str, tuple]:
         linear("mlp.2", c.fc_width, c.hidden_size)
     else:
         for k in range(c.lstm_layers):
-            shapes[f"rnn.weight_ih_l{k}"] = (4 * c.hidden_size, c.feature_dim if k == 0 else c.hidden_size)
+            shapes[f"rnn.weight_ih_l{k}"] = (
+                4 * c.hidden_size,
+                c.feature_dim if k == 0 else c.hidden_size,
+            )
             shapes[f"rnn.weight_hh_l{k}"] = (4 * c.hidden_size, c.hidden_size)
             shapes[f"rnn.bias_ih_l{k}"] = shapes[f"rnn.bias_hh_l{k}"] = (4 * c.hidden_size,)
     widths = (c.hidden_size,) + tuple(c.mlp_head_widths)

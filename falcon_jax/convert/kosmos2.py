@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import glob
 import os
-from typing import Any, Mapping, Optional, Union
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -95,7 +96,9 @@ def _plan(config: Kosmos2Config) -> list:
         plan.append(_Leaf(path, (key,), tuple(shape), layout))
 
     def layered(path, key_fmt, n, shape, layout="same"):
-        plan.append(_Leaf(path, tuple(key_fmt.format(i=i) for i in range(n)), tuple(shape), layout, True))
+        plan.append(
+            _Leaf(path, tuple(key_fmt.format(i=i) for i in range(n)), tuple(shape), layout, True)
+        )
 
     def dense(path, key, d_in, d_out, n=None):
         if n is None:
@@ -120,10 +123,17 @@ def _plan(config: Kosmos2Config) -> list:
     # Vision tower.
     vm = "vision_model.model"
     single("vision_model/class_embedding", f"{vm}.embeddings.class_embedding", (v.width,))
-    single("vision_model/patch_embedding/kernel", f"{vm}.embeddings.patch_embedding.weight",
-           (v.width, v.num_channels, v.patch_size, v.patch_size), "conv")
-    single("vision_model/position_embedding", f"{vm}.embeddings.position_embedding.weight",
-           (v.num_positions, v.width))
+    single(
+        "vision_model/patch_embedding/kernel",
+        f"{vm}.embeddings.patch_embedding.weight",
+        (v.width, v.num_channels, v.patch_size, v.patch_size),
+        "conv",
+    )
+    single(
+        "vision_model/position_embedding",
+        f"{vm}.embeddings.position_embedding.weight",
+        (v.num_positions, v.width),
+    )
     norm("vision_model/pre_layernorm", f"{vm}.pre_layrnorm", v.width)
     vl = f"{vm}.encoder.layers.{{i}}"
     attention("vision_model/layers/self_attn", f"{vl}.self_attn", v.width, v.layers)
@@ -135,8 +145,11 @@ def _plan(config: Kosmos2Config) -> list:
 
     # Connector.
     dense("image_to_text_projection/dense", "image_to_text_projection.dense", v.width, t.width)
-    single("image_to_text_projection/latent_query", "image_to_text_projection.latent_query",
-           (config.latent_query_num, t.width))
+    single(
+        "image_to_text_projection/latent_query",
+        "image_to_text_projection.latent_query",
+        (config.latent_query_num, t.width),
+    )
     attention("image_to_text_projection/x_attn", "image_to_text_projection.x_attn", t.width)
 
     # Text decoder.
@@ -144,7 +157,12 @@ def _plan(config: Kosmos2Config) -> list:
     single("text_model/embed_tokens/embedding", EMBED_KEY, (t.vocab_size, t.width))
     tl = f"{tm}.layers.{{i}}"
     attention("text_model/layers/self_attn", f"{tl}.self_attn", t.width, t.layers)
-    norm("text_model/layers/self_attn/inner_attn_ln", f"{tl}.self_attn.inner_attn_ln", t.width, t.layers)
+    norm(
+        "text_model/layers/self_attn/inner_attn_ln",
+        f"{tl}.self_attn.inner_attn_ln",
+        t.width,
+        t.layers,
+    )
     norm("text_model/layers/self_attn_layer_norm", f"{tl}.self_attn_layer_norm", t.width, t.layers)
     dense("text_model/layers/ffn/fc1", f"{tl}.ffn.fc1", t.width, t.ffn_dim, t.layers)
     norm("text_model/layers/ffn/ffn_layernorm", f"{tl}.ffn.ffn_layernorm", t.ffn_dim, t.layers)
@@ -171,7 +189,7 @@ def _shape_only_view(value: Any) -> np.ndarray:
     return np.broadcast_to(np.zeros((), np.float32), tuple(int(s) for s in value.shape))
 
 
-def read_hf_tensors(path: Union[str, os.PathLike]) -> dict:
+def read_hf_tensors(path: str | os.PathLike) -> dict:
     """Tensors of an HF checkpoint: one ``.safetensors`` / ``.bin`` / ``.pt`` file or a directory of
     (possibly sharded) ``*.safetensors`` files."""
     path = os.fspath(path)
@@ -190,11 +208,11 @@ def read_hf_tensors(path: Union[str, os.PathLike]) -> dict:
 
 
 def convert_hf_state_dict(
-    tensors: Union[Mapping[str, Any], str, os.PathLike],
+    tensors: Mapping[str, Any] | str | os.PathLike,
     config: Kosmos2Config,
     *,
     prefix: str = "",
-    source: Optional[str] = None,
+    source: str | None = None,
 ) -> tuple:
     """Converts HF Kosmos-2 tensors into the ``params`` tree of ``Kosmos2(config)``.
 
@@ -219,14 +237,21 @@ def convert_hf_state_dict(
         source = source or os.fspath(tensors)
         tensors = read_hf_tensors(tensors)
     if not isinstance(tensors, Mapping):
-        raise ConversionError(f"tensors: expected a mapping or a path, got {type(tensors).__name__}")
+        raise ConversionError(
+            f"tensors: expected a mapping or a path, got {type(tensors).__name__}"
+        )
     source = source or "state dict"
     flags = {_is_shape_only(val) for k, val in tensors.items() if k.startswith(prefix)}
     if len(flags) > 1:
-        raise ConversionError(f"{source}: mixes shape-only and real tensors under prefix {prefix!r}")
+        raise ConversionError(
+            f"{source}: mixes shape-only and real tensors under prefix {prefix!r}"
+        )
     shape_only = flags == {True}
     if shape_only:
-        tensors = {k: (_shape_only_view(val) if k.startswith(prefix) else val) for k, val in tensors.items()}
+        tensors = {
+            k: (_shape_only_view(val) if k.startswith(prefix) else val)
+            for k, val in tensors.items()
+        }
 
     sd = StateDict(tensors, source=source, prefix=prefix)
     flat: dict = {}
@@ -251,7 +276,11 @@ def convert_hf_state_dict(
                 )
 
     params = unflatten_tree(flat)
-    check_tree_shapes(params, kosmos2_param_shapes(config)["params"], what=f"{source}: converted Kosmos-2 parameters")
+    check_tree_shapes(
+        params,
+        kosmos2_param_shapes(config)["params"],
+        what=f"{source}: converted Kosmos-2 parameters",
+    )
     report = sd.finish(allow_unused=ALLOWED_UNUSED, num_params=count_params(params))
     return params, report
 
@@ -268,14 +297,18 @@ class OfficialKosmos2:
       report: the conversion report.
     """
 
-    def __init__(self, params: Mapping, config: Kosmos2Config, report: Optional[ConversionReport] = None):
+    def __init__(
+        self, params: Mapping, config: Kosmos2Config, report: ConversionReport | None = None
+    ):
         self.config = config
         self.params = jax.tree.map(jnp.asarray, params)
         self.report = report
         self.module = Kosmos2(config)
         self._forward = jax.jit(lambda p, *args: self.module.apply({"params": p}, *args))
 
-    def __call__(self, pixel_values, input_ids, attention_mask, image_embeds_position_mask) -> np.ndarray:
+    def __call__(
+        self, pixel_values, input_ids, attention_mask, image_embeds_position_mask
+    ) -> np.ndarray:
         """HF ``hidden_states[-1]`` of ``Kosmos2ForConditionalGeneration``.
 
         Args:
@@ -298,9 +331,15 @@ class OfficialKosmos2:
         mask = to_numpy(attention_mask).astype(bool)
         image_mask = to_numpy(image_embeds_position_mask).astype(bool)
         b = pixels.shape[0]
-        for name, arr in (("input_ids", ids), ("attention_mask", mask), ("image_embeds_position_mask", image_mask)):
+        for name, arr in (
+            ("input_ids", ids),
+            ("attention_mask", mask),
+            ("image_embeds_position_mask", image_mask),
+        ):
             if arr.ndim != 2 or arr.shape[0] != b or arr.shape != ids.shape:
-                raise ValueError(f"{name}: expected ({b}, L) matching input_ids {ids.shape}, got {arr.shape}")
+                raise ValueError(
+                    f"{name}: expected ({b}, L) matching input_ids {ids.shape}, got {arr.shape}"
+                )
         counts = image_mask.sum(axis=1)
         if np.any(counts != self.config.num_image_tokens):
             raise ValueError(
@@ -308,8 +347,10 @@ class OfficialKosmos2:
                 f"got {counts.tolist()}"
             )
         if ids.min() < 0 or ids.max() >= self.config.text.vocab_size:
-            raise ValueError(f"input_ids: values must lie in [0, {self.config.text.vocab_size}), "
-                             f"got range [{ids.min()}, {ids.max()}]")
+            raise ValueError(
+                f"input_ids: values must lie in [0, {self.config.text.vocab_size}), "
+                f"got range [{ids.min()}, {ids.max()}]"
+            )
         out = self._forward(self.params, np.transpose(pixels, (0, 2, 3, 1)), ids, mask, image_mask)
         return np.asarray(out)
 
@@ -320,6 +361,10 @@ def load_kosmos2(state_dict: Mapping[str, Any], hf_config: dict) -> OfficialKosm
     Keys may carry the FALCON prefix ``model.backbone.`` (detected when no plain HF key is present).
     """
     config = Kosmos2Config.from_hf(hf_config)
-    prefix = FALCON_PREFIX if (EMBED_KEY not in state_dict and FALCON_PREFIX + EMBED_KEY in state_dict) else ""
+    prefix = (
+        FALCON_PREFIX
+        if (EMBED_KEY not in state_dict and FALCON_PREFIX + EMBED_KEY in state_dict)
+        else ""
+    )
     params, report = convert_hf_state_dict(state_dict, config, prefix=prefix)
     return OfficialKosmos2(params, config, report)

@@ -15,7 +15,8 @@ and ``shared/fixtures/README.md``.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional, Sequence
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -28,8 +29,16 @@ from falcon_jax.convert.kosmos2 import load_kosmos2  # noqa: F401  (re-exported)
 from falcon_jax.models.head import HeadConfig, SpatialActionHead
 from falcon_jax.models.losses import action_loss as _action_loss
 
-__all__ = ["load_esm", "load_fc_head", "load_lstm_head", "load_kosmos2", "action_loss",
-           "select_frames_vla", "OfficialFCHead", "OfficialLSTMHead"]
+__all__ = [
+    "load_esm",
+    "load_fc_head",
+    "load_lstm_head",
+    "load_kosmos2",
+    "action_loss",
+    "select_frames_vla",
+    "OfficialFCHead",
+    "OfficialLSTMHead",
+]
 
 
 def select_frames_vla(num_frames: int, fraction: float, batch: int) -> np.ndarray:
@@ -54,21 +63,33 @@ def _tokens(tok_seq) -> jax.Array:
     return tok[:, :, 0]
 
 
-def _head_from_official(head_params: Mapping[str, Any], hyperparameters: Mapping[str, Any],
-                        esm: OfficialESM, source: str) -> tuple[HeadConfig, dict]:
+def _head_from_official(
+    head_params: Mapping[str, Any],
+    hyperparameters: Mapping[str, Any],
+    esm: OfficialESM,
+    source: str,
+) -> tuple[HeadConfig, dict]:
     params = {k: np.asarray(v) for k, v in head_params.items()}
     esm_keys = [k for k in params if k.startswith("vggt_net.")]
     if esm_keys:
-        raise ValueError(f"{source}: pass the ESM separately (load_esm); found {len(esm_keys)} 'vggt_net.*' keys")
+        raise ValueError(
+            f"{source}: pass the ESM separately (load_esm); found {len(esm_keys)} 'vggt_net.*' keys"
+        )
     cfg = head_config_from_official(hyperparameters, {k: v.shape for k, v in params.items()})
     if cfg.use_spatial and cfg.spatial_dim != esm.config.token_dim:
-        raise ValueError(f"{source}: adapter input {cfg.spatial_dim} != ESM token width {esm.config.token_dim}")
+        raise ValueError(
+            f"{source}: adapter input {cfg.spatial_dim} != ESM token width {esm.config.token_dim}"
+        )
     sd = StateDict(params, source=source)
     tree = convert_head(sd, cfg)
     sd.finish()
     model = SpatialActionHead(cfg)
-    ref = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, 1, cfg.feature_dim)),
-                         jnp.zeros((1, 1, 1, cfg.spatial_dim)))["params"]
+    ref = jax.eval_shape(
+        model.init,
+        jax.random.PRNGKey(0),
+        jnp.zeros((1, 1, cfg.feature_dim)),
+        jnp.zeros((1, 1, 1, cfg.spatial_dim)),
+    )["params"]
     check_tree_shapes(tree, ref, what=f"{source} head parameters")
     return cfg, jax.tree_util.tree_map(jnp.asarray, tree)
 
@@ -80,7 +101,9 @@ def _to_numpy(tree) -> dict:
 class OfficialFCHead:
     """``FCDecoder_ESM`` semantics on falcon_jax modules (see :func:`load_fc_head`)."""
 
-    def __init__(self, config: HeadConfig, params: dict, esm: OfficialESM, hyperparameters: Mapping[str, Any]):
+    def __init__(
+        self, config: HeadConfig, params: dict, esm: OfficialESM, hyperparameters: Mapping[str, Any]
+    ):
         self.config = config
         self.params = params
         self.esm = esm
@@ -90,13 +113,24 @@ class OfficialFCHead:
 
         @jax.jit
         def run(head_params, esm_params, tok, images, esm_kwargs):
-            spatial = esm.model.apply({"params": esm_params}, images, heads=(), **esm_kwargs)["spatial_tokens"]
+            spatial = esm.model.apply({"params": esm_params}, images, heads=(), **esm_kwargs)[
+                "spatial_tokens"
+            ]
             return head.apply({"params": head_params}, tok, spatial)
 
         self._run = run
 
-    def __call__(self, tok_seq, images, depth=None, depth_mask=None, extrinsics=None, intrinsics=None,
-                 camera_gt_pt: Optional[float] = None, depth_gt_pt: Optional[float] = None) -> dict:
+    def __call__(
+        self,
+        tok_seq,
+        images,
+        depth=None,
+        depth_mask=None,
+        extrinsics=None,
+        intrinsics=None,
+        camera_gt_pt: float | None = None,
+        depth_gt_pt: float | None = None,
+    ) -> dict:
         """tok_seq (B, T, 1, D), images (B, T, 3, H, W) in [0, 1] (+ official depth / camera layouts)."""
         tok = _tokens(tok_seq)
         imgs = _official_images(images)
@@ -143,12 +177,16 @@ class OfficialLSTMHead:
         def spatial_fused(head_params, esm_params, images):
             spatial = esm.model.apply({"params": esm_params}, images, heads=())["spatial_tokens"]
             dummy = jnp.zeros(images.shape[:2] + (config.feature_dim,), jnp.float32)
-            fused = head.apply({"params": head_params}, dummy, spatial, method=SpatialActionHead.fuse)
+            fused = head.apply(
+                {"params": head_params}, dummy, spatial, method=SpatialActionHead.fuse
+            )
             return fused
 
         @jax.jit
         def predict(head_params, fused, state):
-            return head.apply({"params": head_params}, fused, state, method=SpatialActionHead.predict)
+            return head.apply(
+                {"params": head_params}, fused, state, method=SpatialActionHead.predict
+            )
 
         @jax.jit
         def full(head_params, esm_params, tok, images):
@@ -177,11 +215,15 @@ class OfficialLSTMHead:
         tok = _tokens(tok_seq)
         imgs = _official_images(images)
         if tok.shape[1] != 1 or imgs.shape[1] != 1:
-            raise ValueError(f"step() takes one frame per call, got tok {tok.shape} / images {imgs.shape}")
+            raise ValueError(
+                f"step() takes one frame per call, got tok {tok.shape} / images {imgs.shape}"
+            )
         w = self.config.window
         self._tokens.append(tok)
         self._images.append(imgs)
-        if len(self._tokens) > w:  # history full: drop the oldest, re-run the window from zero state
+        if (
+            len(self._tokens) > w
+        ):  # history full: drop the oldest, re-run the window from zero state
             self._tokens = self._tokens[-w:]
             self._images = self._images[-w:]
             rerun = True
@@ -212,7 +254,9 @@ class OfficialLSTMHead:
         return _to_numpy(out)
 
 
-def load_fc_head(head_params: Mapping[str, Any], hyperparameters: Mapping[str, Any], esm: OfficialESM) -> OfficialFCHead:
+def load_fc_head(
+    head_params: Mapping[str, Any], hyperparameters: Mapping[str, Any], esm: OfficialESM
+) -> OfficialFCHead:
     """``FCDecoder_ESM`` from its official parameters (``spatial_injector.*``, ``mlp.*``,
     ``actions.*``, ``gripper.*``; the ESM is ``esm`` from :func:`load_esm`) and its constructor
     arguments (``in_features``, ``hidden_size``, ``fwd_pred_next_n``, ``camera_gt_pt``,
@@ -224,7 +268,9 @@ def load_fc_head(head_params: Mapping[str, Any], hyperparameters: Mapping[str, A
     return OfficialFCHead(cfg, params, esm, hyperparameters)
 
 
-def load_lstm_head(head_params: Mapping[str, Any], hyperparameters: Mapping[str, Any], esm: OfficialESM) -> OfficialLSTMHead:
+def load_lstm_head(
+    head_params: Mapping[str, Any], hyperparameters: Mapping[str, Any], esm: OfficialESM
+) -> OfficialLSTMHead:
     """``LSTMDecoder_ESM`` from its official parameters and constructor arguments (see
     :class:`OfficialLSTMHead` for the training and incremental paths)."""
     cfg, params = _head_from_official(head_params, hyperparameters, esm, "LSTMDecoder_ESM")
@@ -236,8 +282,13 @@ def load_lstm_head(head_params: Mapping[str, Any], hyperparameters: Mapping[str,
 def action_loss(arm, gripper, labels_arm, labels_gripper, labels_mask=None) -> dict:
     """Official ``BasePolicyHead.loss`` + the trainer's weighting (λ = 0.01, Huber δ = 1)."""
     mask = None if labels_mask is None else jnp.asarray(labels_mask).astype(bool)
-    out = _action_loss(jnp.asarray(arm), jnp.asarray(gripper), jnp.asarray(labels_arm),
-                       jnp.asarray(labels_gripper), mask)
+    out = _action_loss(
+        jnp.asarray(arm),
+        jnp.asarray(gripper),
+        jnp.asarray(labels_arm),
+        jnp.asarray(labels_gripper),
+        mask,
+    )
     return {
         "loss_arm": np.asarray(out["loss_arm"]),
         "loss_gripper": np.asarray(out["loss_gripper"]),

@@ -21,7 +21,8 @@ chunk sizes, the head type, ``camera_gt_pt`` / ``depth_gt_pt`` → ESM condition
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +40,12 @@ ESM = "model.act_head.vggt_net."
 TOKEN = "model.action_token"
 LM_HEAD_ALIAS = "model.lm_head."
 BENCHMARKS = ("calvin", "simpler", "real")
-_HEAD_TYPES = {"FCDecoder_ESM": True, "LSTMDecoder_ESM": True, "FCDecoder": False, "LSTMDecoder": False}
+_HEAD_TYPES = {
+    "FCDecoder_ESM": True,
+    "LSTMDecoder_ESM": True,
+    "FCDecoder": False,
+    "LSTMDecoder": False,
+}
 
 
 def normalize_keys(tensors: Mapping[str, Any]) -> dict:
@@ -48,12 +54,14 @@ def normalize_keys(tensors: Mapping[str, Any]) -> dict:
     for k, v in tensors.items():
         key = k if k.startswith("model.") else "model." + k
         if key in out:
-            raise ConversionError(f"key {k!r} collides with another after adding the 'model.' prefix")
+            raise ConversionError(
+                f"key {k!r} collides with another after adding the 'model.' prefix"
+            )
         out[key] = v
     return out
 
 
-def guess_benchmark(official_config: Optional[Mapping[str, Any]], path: str = "") -> Optional[str]:
+def guess_benchmark(official_config: Mapping[str, Any] | None, path: str = "") -> str | None:
     """'calvin' / 'simpler' from the config's names and paths (the JSON has no explicit field)."""
     text = (repr(official_config or {}) + " " + path).lower()
     if "calvin" in text:
@@ -63,26 +71,37 @@ def guess_benchmark(official_config: Optional[Mapping[str, Any]], path: str = ""
     return None
 
 
-def falcon_config_from_official(official_config: Optional[Mapping[str, Any]], tensors: Mapping[str, Any], *,
-                                benchmark: str, vlm: Optional[Kosmos2Config] = None,
-                                esm: Optional[ESMConfig] = None) -> FalconConfig:
+def falcon_config_from_official(
+    official_config: Mapping[str, Any] | None,
+    tensors: Mapping[str, Any],
+    *,
+    benchmark: str,
+    vlm: Kosmos2Config | None = None,
+    esm: ESMConfig | None = None,
+) -> FalconConfig:
     """The falcon_jax model config of an official VLA checkpoint (JSON config + tensor shapes)."""
     if benchmark not in BENCHMARKS:
         raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {benchmark!r}")
     cfg = dict(official_config or {})
     act = dict(cfg.get("act_head", {}))
     head_type = act.get("type")
-    head_shapes = {k[len(HEAD):]: tuple(np.shape(v)) for k, v in tensors.items()
-                   if k.startswith(HEAD) and not k.startswith(ESM)}
+    head_shapes = {
+        k[len(HEAD) :]: tuple(np.shape(v))
+        for k, v in tensors.items()
+        if k.startswith(HEAD) and not k.startswith(ESM)
+    }
     has_spatial = any(k.startswith("spatial_injector.") for k in head_shapes)
     if head_type is not None:
         if head_type not in _HEAD_TYPES:
-            raise ValueError(f"act_head.type {head_type!r} is not supported (known: {sorted(_HEAD_TYPES)}; "
-                             "the point-cloud baseline FCDecoder_3D is not ported)")
+            raise ValueError(
+                f"act_head.type {head_type!r} is not supported (known: {sorted(_HEAD_TYPES)}; "
+                "the point-cloud baseline FCDecoder_3D is not ported)"
+            )
         if _HEAD_TYPES[head_type] != has_spatial:
             raise ConversionError(
                 f"act_head.type {head_type!r} {'needs' if _HEAD_TYPES[head_type] else 'has no'} spatial_injector, "
-                f"but the checkpoint {'lacks' if _HEAD_TYPES[head_type] else 'has'} 'model.act_head.spatial_injector.*'")
+                f"but the checkpoint {'lacks' if _HEAD_TYPES[head_type] else 'has'} 'model.act_head.spatial_injector.*'"
+            )
     hp = {
         "in_features": act.get("in_features", 2048),
         "hidden_size": act.get("hidden_size", 1024),
@@ -101,18 +120,27 @@ def falcon_config_from_official(official_config: Optional[Mapping[str, Any]], te
     if head.predictor == "lstm":
         cam = dep = 0.0  # the official LSTM head never conditions its ESM (B4)
     return FalconConfig(
-        vlm=vlm, esm=esm, head=head,
+        vlm=vlm,
+        esm=esm,
+        head=head,
         use_wrist=bool(cfg.get("use_hand_rgb", False)),
         action_token_placement="before_eos",
         esm_pixel_range="byte" if benchmark == "calvin" else "unit",
-        esm_depth=dep > 0, esm_depth_fraction=dep if dep > 0 else 1.0,
-        esm_camera=cam > 0, esm_camera_fraction=cam if cam > 0 else 1.0,
+        esm_depth=dep > 0,
+        esm_depth_fraction=dep if dep > 0 else 1.0,
+        esm_camera=cam > 0,
+        esm_camera_fraction=cam if cam > 0 else 1.0,
     )
 
 
-def convert_vla_state_dict(tensors: Mapping[str, Any], config: FalconConfig, *,
-                           esm_tensors: Optional[Mapping[str, Any]] = None, source: str = "VLA checkpoint",
-                           shapes_only: bool = False) -> tuple[dict, list]:
+def convert_vla_state_dict(
+    tensors: Mapping[str, Any],
+    config: FalconConfig,
+    *,
+    esm_tensors: Mapping[str, Any] | None = None,
+    source: str = "VLA checkpoint",
+    shapes_only: bool = False,
+) -> tuple[dict, list]:
     """Official VLA tensors (+ optional esm-1b tensors) → (params, reports), strict.
 
     ``shapes_only``: backbone and ESM tensors are shape-only (``jax.ShapeDtypeStruct``), so a
@@ -126,9 +154,11 @@ def convert_vla_state_dict(tensors: Mapping[str, Any], config: FalconConfig, *,
     # The official eval wrapper aliases lm_head = act_head; such dumps repeat every head tensor.
     alias = {k: v for k, v in tensors.items() if k.startswith(LM_HEAD_ALIAS)}
     for k, v in alias.items():
-        twin = HEAD + k[len(LM_HEAD_ALIAS):]
+        twin = HEAD + k[len(LM_HEAD_ALIAS) :]
         if twin not in tensors or not np.array_equal(np.asarray(v), np.asarray(tensors[twin])):
-            raise ConversionError(f"{source}: {k!r} is not an alias of {twin!r} (the official lm_head = act_head)")
+            raise ConversionError(
+                f"{source}: {k!r} is not an alias of {twin!r} (the official lm_head = act_head)"
+            )
     tensors = {k: v for k, v in tensors.items() if not k.startswith(LM_HEAD_ALIAS)}
 
     params: dict = {}
@@ -137,18 +167,30 @@ def convert_vla_state_dict(tensors: Mapping[str, Any], config: FalconConfig, *,
     reports.append(rep)
     if TOKEN not in tensors:
         raise ConversionError(f"{source}: missing key {TOKEN!r}")
-    params["action_token"] = np.asarray(StateDict(tensors, source=source).take(TOKEN, (config.vlm.embed_dim,)), np.float32)
+    params["action_token"] = np.asarray(
+        StateDict(tensors, source=source).take(TOKEN, (config.vlm.embed_dim,)), np.float32
+    )
     if config.esm is not None:
         in_ckpt = any(k.startswith(ESM) for k in tensors)
         if in_ckpt:
-            esm, rep = convert_esm_state_dict(tensors, config.esm, prefix=ESM, source=source, shapes_only=shapes_only)
+            esm, rep = convert_esm_state_dict(
+                tensors, config.esm, prefix=ESM, source=source, shapes_only=shapes_only
+            )
         elif esm_tensors is not None:
-            esm, rep = convert_esm_state_dict(esm_tensors, config.esm, source="ESM checkpoint", shapes_only=shapes_only)
+            esm, rep = convert_esm_state_dict(
+                esm_tensors, config.esm, source="ESM checkpoint", shapes_only=shapes_only
+            )
         else:
-            raise ConversionError(f"{source} has no 'model.act_head.vggt_net.*' tensors: pass the esm-1b file too")
+            raise ConversionError(
+                f"{source} has no 'model.act_head.vggt_net.*' tensors: pass the esm-1b file too"
+            )
         params["esm"] = esm
         reports.append(rep)
-    head_tensors = {k[len(HEAD):]: v for k, v in tensors.items() if k.startswith(HEAD) and not k.startswith(ESM)}
+    head_tensors = {
+        k[len(HEAD) :]: v
+        for k, v in tensors.items()
+        if k.startswith(HEAD) and not k.startswith(ESM)
+    }
     sd = StateDict(head_tensors, source=f"{source} (model.act_head)")
     params["head"] = convert_head(sd, config.head)
     reports.append(sd.finish(num_params=count_params(params["head"])))
@@ -159,8 +201,13 @@ def convert_vla_state_dict(tensors: Mapping[str, Any], config: FalconConfig, *,
     return params, reports
 
 
-def official_statistics(stats_json: Mapping[str, Any], *, norm_action: bool = False,
-                        norm_min: float = -0.65, norm_max: float = 0.65) -> dict:
+def official_statistics(
+    stats_json: Mapping[str, Any],
+    *,
+    norm_action: bool = False,
+    norm_min: float = -0.65,
+    norm_max: float = 0.65,
+) -> dict:
     """Official OXE dataset statistics (``action.{q01,q99,...}``) → falcon_jax statistics whose
     single un-normalisation equals the official two-step one (±0.65 ``unnoramalize_action`` when
     ``norm_action``, then q01/q99 BOUNDS_Q99): both are affine, so they compose into bounds
@@ -170,17 +217,35 @@ def official_statistics(stats_json: Mapping[str, Any], *, norm_action: bool = Fa
     q01 = np.asarray(act["q01"], np.float64)
     q99 = np.asarray(act["q99"], np.float64)
     if q01.shape != (7,) or q99.shape != (7,):
-        raise ValueError(f"official statistics: expected 7-d q01/q99, got {q01.shape} / {q99.shape}")
+        raise ValueError(
+            f"official statistics: expected 7-d q01/q99, got {q01.shape} / {q99.shape}"
+        )
     a, b = ((norm_min + 1) / 2, (norm_max + 1) / 2) if norm_action else (0.0, 1.0)
     lo = q01 + a * (q99 - q01)
     hi = q01 + b * (q99 - q01)
-    block = {k: [float(x) for x in np.asarray(act[k], np.float64)] for k in ("mean", "std", "q01", "q99", "min", "max")
-             if k in act}
-    block.update(normalization="bounds", min=lo.tolist(), max=hi.tolist(), mask=[True] * 6 + [False])
-    return {"action": block, "source": "official dataset_statistics", "num_transitions": stats_json.get("num_transitions")}
+    block = {
+        k: [float(x) for x in np.asarray(act[k], np.float64)]
+        for k in ("mean", "std", "q01", "q99", "min", "max")
+        if k in act
+    }
+    block.update(
+        normalization="bounds", min=lo.tolist(), max=hi.tolist(), mask=[True] * 6 + [False]
+    )
+    return {
+        "action": block,
+        "source": "official dataset_statistics",
+        "num_transitions": stats_json.get("num_transitions"),
+    }
 
 
 def calvin_statistics(norm_min: float = -0.65, norm_max: float = 0.65) -> dict:
     """The official CALVIN ``norm_action`` bounds (clip to ±0.65, rescale) as falcon_jax statistics."""
-    return {"action": {"normalization": "bounds", "min": [norm_min] * 7, "max": [norm_max] * 7,
-                       "mask": [True] * 6 + [False]}, "source": "official CALVIN norm_action"}
+    return {
+        "action": {
+            "normalization": "bounds",
+            "min": [norm_min] * 7,
+            "max": [norm_max] * 7,
+            "mask": [True] * 6 + [False],
+        },
+        "source": "official CALVIN norm_action",
+    }

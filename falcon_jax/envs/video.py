@@ -15,93 +15,103 @@ import numpy as np
 
 
 def _depth_to_rgb(depth: np.ndarray, mask: np.ndarray, lo: float, hi: float) -> np.ndarray:
-  import matplotlib
+    import matplotlib
 
-  cmap = matplotlib.colormaps["turbo"]
-  x = np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
-  rgb = (cmap(x)[..., :3] * 255).astype(np.uint8)
-  rgb[~mask.astype(bool)] = 0
-  return rgb
+    cmap = matplotlib.colormaps["turbo"]
+    x = np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    rgb = (cmap(x)[..., :3] * 255).astype(np.uint8)
+    rgb[~mask.astype(bool)] = 0
+    return rgb
 
 
 def side_by_side(obs: Mapping[str, np.ndarray], upscale: int = 1) -> np.ndarray:
-  """(T, H, W·k, 3) frames: side RGB | depth | wrist RGB for every step of a trajectory's obs
-  (arrays with a leading time axis)."""
-  image = np.asarray(obs["image"])
-  parts = [image]
-  if "depth" in obs:
-    depth = np.asarray(obs["depth"])
-    mask = np.asarray(obs["depth_mask"]).astype(bool)
-    valid = depth[mask]
-    lo, hi = (np.percentile(valid, 1), np.percentile(valid, 99)) if valid.size else (0.0, 1.0)
-    parts.append(np.stack([_depth_to_rgb(d, m, lo, hi) for d, m in zip(depth, mask)]))
-  if "wrist_image" in obs:
-    parts.append(np.asarray(obs["wrist_image"]))
-  frames = np.concatenate(parts, axis=2)
-  if upscale > 1:
-    frames = frames.repeat(upscale, axis=1).repeat(upscale, axis=2)
-  return frames
+    """(T, H, W·k, 3) frames: side RGB | depth | wrist RGB for every step of a trajectory's obs
+    (arrays with a leading time axis)."""
+    image = np.asarray(obs["image"])
+    parts = [image]
+    if "depth" in obs:
+        depth = np.asarray(obs["depth"])
+        mask = np.asarray(obs["depth_mask"]).astype(bool)
+        valid = depth[mask]
+        lo, hi = (np.percentile(valid, 1), np.percentile(valid, 99)) if valid.size else (0.0, 1.0)
+        parts.append(np.stack([_depth_to_rgb(d, m, lo, hi) for d, m in zip(depth, mask)]))
+    if "wrist_image" in obs:
+        parts.append(np.asarray(obs["wrist_image"]))
+    frames = np.concatenate(parts, axis=2)
+    if upscale > 1:
+        frames = frames.repeat(upscale, axis=1).repeat(upscale, axis=2)
+    return frames
 
 
 def save_video(frames: np.ndarray, path: str, fps: int = 10) -> str:
-  """Writes (T, H, W, 3) uint8 frames to ``path`` (.gif, or .mp4 when ffmpeg is available;
-  falls back to a .gif next to it otherwise). Returns the path written."""
-  import imageio.v2 as imageio
+    """Writes (T, H, W, 3) uint8 frames to ``path`` (.gif, or .mp4 when ffmpeg is available;
+    falls back to a .gif next to it otherwise). Returns the path written."""
+    import imageio.v2 as imageio
 
-  frames = np.asarray(frames)
-  if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-    raise ValueError(f"frames must be (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  if path.endswith(".mp4"):
-    try:
-      imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
-      return path
-    except Exception:  # noqa: BLE001 - no ffmpeg backend: fall back to GIF
-      path = path[:-4] + ".gif"
-  imageio.mimwrite(path, list(frames), duration=1.0 / fps, loop=0)
-  return path
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    if path.endswith(".mp4"):
+        try:
+            imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
+            return path
+        except Exception:  # noqa: BLE001 - no ffmpeg backend: fall back to GIF
+            path = path[:-4] + ".gif"
+    imageio.mimwrite(path, list(frames), duration=1.0 / fps, loop=0)
+    return path
 
 
-def contact_sheet(obs: Mapping[str, np.ndarray], path: str, n_cols: int = 6,
-                  title: str | None = None, steps: Sequence[int] | None = None) -> str:
-  """PNG grid of observations: rows RGB / depth (+ validity) / wrist, ``n_cols`` time steps."""
-  import matplotlib
+def contact_sheet(
+    obs: Mapping[str, np.ndarray],
+    path: str,
+    n_cols: int = 6,
+    title: str | None = None,
+    steps: Sequence[int] | None = None,
+) -> str:
+    """PNG grid of observations: rows RGB / depth (+ validity) / wrist, ``n_cols`` time steps."""
+    import matplotlib
 
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
-  image = np.asarray(obs["image"])
-  t_len = image.shape[0]
-  if steps is None:
-    steps = np.unique(np.linspace(0, t_len - 1, min(n_cols, t_len)).round().astype(int))
-  rows = [("side RGB", lambda t: image[t], None)]
-  if "depth" in obs:
-    depth = np.asarray(obs["depth"])
-    mask = np.asarray(obs["depth_mask"]).astype(bool)
-    valid = depth[mask]
-    lo, hi = (float(np.percentile(valid, 1)), float(np.percentile(valid, 99))) if valid.size \
-        else (0.0, 1.0)
-    rows.append((f"depth {lo:.2f}–{hi:.2f} m", lambda t: _depth_to_rgb(depth[t], mask[t], lo, hi),
-                 None))
-  if "wrist_image" in obs:
-    wrist = np.asarray(obs["wrist_image"])
-    rows.append(("wrist RGB", lambda t: wrist[t], None))
-  fig, axes = plt.subplots(len(rows), len(steps), figsize=(2.1 * len(steps), 2.2 * len(rows)),
-                           squeeze=False)
-  for r, (label, get, _) in enumerate(rows):
-    for c, t in enumerate(steps):
-      ax = axes[r, c]
-      ax.imshow(get(int(t)), interpolation="nearest")
-      ax.set_xticks([])
-      ax.set_yticks([])
-      if r == 0:
-        ax.set_title(f"t = {int(t)}", fontsize=9)
-      if c == 0:
-        ax.set_ylabel(label, fontsize=9)
-  if title:
-    fig.suptitle(title, fontsize=11)
-  fig.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
-  return path
+    image = np.asarray(obs["image"])
+    t_len = image.shape[0]
+    if steps is None:
+        steps = np.unique(np.linspace(0, t_len - 1, min(n_cols, t_len)).round().astype(int))
+    rows = [("side RGB", lambda t: image[t], None)]
+    if "depth" in obs:
+        depth = np.asarray(obs["depth"])
+        mask = np.asarray(obs["depth_mask"]).astype(bool)
+        valid = depth[mask]
+        lo, hi = (
+            (float(np.percentile(valid, 1)), float(np.percentile(valid, 99)))
+            if valid.size
+            else (0.0, 1.0)
+        )
+        rows.append(
+            (f"depth {lo:.2f}–{hi:.2f} m", lambda t: _depth_to_rgb(depth[t], mask[t], lo, hi), None)
+        )
+    if "wrist_image" in obs:
+        wrist = np.asarray(obs["wrist_image"])
+        rows.append(("wrist RGB", lambda t: wrist[t], None))
+    fig, axes = plt.subplots(
+        len(rows), len(steps), figsize=(2.1 * len(steps), 2.2 * len(rows)), squeeze=False
+    )
+    for r, (label, get, _) in enumerate(rows):
+        for c, t in enumerate(steps):
+            ax = axes[r, c]
+            ax.imshow(get(int(t)), interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"t = {int(t)}", fontsize=9)
+            if c == 0:
+                ax.set_ylabel(label, fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

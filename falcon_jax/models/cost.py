@@ -20,7 +20,8 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,13 +46,18 @@ class Cost:
     def flops(self) -> float:
         return self.linear + self.attention
 
-    def __add__(self, other: "Cost") -> "Cost":
-        return Cost(self.linear + other.linear, self.attention + other.attention, self.params + other.params,
-                    self.recompute + other.recompute)
+    def __add__(self, other: Cost) -> Cost:
+        return Cost(
+            self.linear + other.linear,
+            self.attention + other.attention,
+            self.params + other.params,
+            self.recompute + other.recompute,
+        )
 
 
-def _transformer(seqs: float, seq_len: int, width: int, mlp: int, layers: int,
-                 *, kv_len: Optional[int] = None) -> tuple[float, float]:
+def _transformer(
+    seqs: float, seq_len: int, width: int, mlp: int, layers: int, *, kv_len: int | None = None
+) -> tuple[float, float]:
     """(linear, attention) FLOPs of ``layers`` pre-norm blocks (qkv + out projections, 2-layer MLP)."""
     tokens = seqs * seq_len
     kv = seq_len if kv_len is None else kv_len
@@ -101,9 +107,19 @@ def param_groups(abstract_params: Any) -> dict[str, int]:
     return groups
 
 
-def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frames: Optional[int] = None,
-                        depth: bool = False, camera: bool = False, abstract_params: Any = None,
-                        with_params: bool = True, dino_frames: Optional[int] = None) -> dict[str, Cost]:
+def falcon_forward_cost(
+    mc,
+    *,
+    batch: int,
+    window: int,
+    text_len: int,
+    vlm_frames: int | None = None,
+    depth: bool = False,
+    camera: bool = False,
+    abstract_params: Any = None,
+    with_params: bool = True,
+    dino_frames: int | None = None,
+) -> dict[str, Cost]:
     """Per-component :class:`Cost` of one FALCON forward pass.
 
     Args:
@@ -139,7 +155,7 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
 
     lin, att = _transformer(n_img, tv, v.width, v.mlp_dim, v.layers)
     recompute = lin * _remat_share(v.width, v.mlp_dim) + att
-    lin += 2.0 * n_img * v.num_patches * (v.patch_size ** 2 * v.num_channels) * v.width
+    lin += 2.0 * n_img * v.num_patches * (v.patch_size**2 * v.num_channels) * v.width
     out["clip_vision"] = Cost(lin, att, params["clip_vision"], recompute)
 
     lin = n_img * (2.0 * tv * v.width * d + 2.0 * q * d * d * 2 + 2.0 * (tv + q) * d * d * 2)
@@ -153,7 +169,9 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
     lin, att = _transformer(n_seq, seq, d, t.ffn_dim, t.layers)
     # Only the looked-up rows of the embedding table are read.
     rows = min(t.vocab_size, n_seq * text_len)
-    out["text_decoder"] = Cost(lin, att, params["text_decoder"] + rows * d, lin * _remat_share(d, t.ffn_dim) + att)
+    out["text_decoder"] = Cost(
+        lin, att, params["text_decoder"] + rows * d, lin * _remat_share(d, t.ffn_dim) + att
+    )
 
     head = mc.head
     steps = batch * window
@@ -164,7 +182,9 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
         frames = batch * window
         dino_n = batch * (window if dino_frames is None else dino_frames)
         td = 1 + e.dino_num_register_tokens + grid
-        lin, att = _transformer(dino_n, td, e.embed_dim, int(e.embed_dim * e.dino_mlp_ratio), e.dino_depth)
+        lin, att = _transformer(
+            dino_n, td, e.embed_dim, int(e.embed_dim * e.dino_mlp_ratio), e.dino_depth
+        )
         lin += 2.0 * dino_n * grid * (p * p * 3) * e.embed_dim
         out["dino"] = Cost(lin, att, params["dino"])
 
@@ -174,9 +194,13 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
         lin_g, att_g = _transformer(batch, window * ta, e.embed_dim, mlp, e.depth)
         agg = Cost(lin_f + lin_g, att_f + att_g, params["aggregator"])
         if depth:
-            agg = agg + Cost(2.0 * frames * grid * (p * p * 2) * e.embed_dim, 0.0, params.get("depth_embed", 0))
+            agg = agg + Cost(
+                2.0 * frames * grid * (p * p * 2) * e.embed_dim, 0.0, params.get("depth_embed", 0)
+            )
         if camera:
-            agg = agg + Cost(2.0 * frames * e.pose_dim * e.embed_dim, 0.0, params.get("pose_embed", 0))
+            agg = agg + Cost(
+                2.0 * frames * e.pose_dim * e.embed_dim, 0.0, params.get("pose_embed", 0)
+            )
         out["aggregator"] = agg
 
         w0, w1 = head.adapter_widths
@@ -193,7 +217,7 @@ def falcon_forward_cost(mc, *, batch: int, window: int, text_len: int, vlm_frame
         lin = 2.0 * ntok * (ds * w0 + w0 * w1 + w1 * w1 + w1 * adapter_out)
         att = 0.0
         if head.fusion == "cross_attention":
-            lin += 2.0 * steps * head.feature_dim ** 2 * 2 + 2.0 * ntok * head.feature_dim ** 2 * 2
+            lin += 2.0 * steps * head.feature_dim**2 * 2 + 2.0 * ntok * head.feature_dim**2 * 2
             att = 4.0 * steps * grid * head.feature_dim
         out["adapter"] = Cost(lin, att, params.get("adapter", 0))
 
@@ -220,7 +244,9 @@ def total(costs: Mapping[str, Cost]) -> Cost:
 
 
 # Which components a stage trains ("trainable") and which only pass gradients back ("grad").
-def stage_gradient_paths(kind: str, *, train_vision: bool = True, train_action_token: bool = True) -> dict:
+def stage_gradient_paths(
+    kind: str, *, train_vision: bool = True, train_action_token: bool = True
+) -> dict:
     """{'trainable': set, 'grad': set} of components for a FALCON stage kind.
 
     stage2 trains the VLM and the adapter; the loss reaches them through the frozen predictor.
@@ -228,7 +254,9 @@ def stage_gradient_paths(kind: str, *, train_vision: bool = True, train_action_t
     the whole (frozen) text decoder. The ESM is frozen (and stop-gradient) in both.
     """
     if kind == "stage2":
-        trainable = {"connector", "text_decoder", "adapter"} | ({"clip_vision"} if train_vision else set())
+        trainable = {"connector", "text_decoder", "adapter"} | (
+            {"clip_vision"} if train_vision else set()
+        )
         return {"trainable": trainable, "grad": trainable | {"predictor"}}
     if kind == "stage1":
         grad = {"adapter", "predictor"} | ({"text_decoder"} if train_action_token else set())
@@ -239,8 +267,14 @@ def stage_gradient_paths(kind: str, *, train_vision: bool = True, train_action_t
     raise ValueError(f"stage kind must be 'stage1', 'stage2' or 'vla_2d', got {kind!r}")
 
 
-def train_step_flops(costs: Mapping[str, Cost], kind: str, *, remat: bool, train_vision: bool = True,
-                     train_action_token: bool = True) -> dict:
+def train_step_flops(
+    costs: Mapping[str, Cost],
+    kind: str,
+    *,
+    remat: bool,
+    train_vision: bool = True,
+    train_action_token: bool = True,
+) -> dict:
     """FLOPs of one training step from the forward costs.
 
     ``model_flops``: forward of every component + backward where the gradient flows: input
@@ -249,7 +283,9 @@ def train_step_flops(costs: Mapping[str, Cost], kind: str, *, remat: bool, train
     ``hardware_flops`` adds what rematerialisation recomputes (:attr:`Cost.recompute` of the
     scanned VLM blocks on the gradient path). MFU uses ``model_flops``.
     """
-    paths = stage_gradient_paths(kind, train_vision=train_vision, train_action_token=train_action_token)
+    paths = stage_gradient_paths(
+        kind, train_vision=train_vision, train_action_token=train_action_token
+    )
     fwd = sum(c.flops for c in costs.values())
     bwd = 0.0
     recompute = 0.0
@@ -259,14 +295,19 @@ def train_step_flops(costs: Mapping[str, Cost], kind: str, *, remat: bool, train
         bwd += c.linear * (2.0 if name in paths["trainable"] else 1.0) + 2.0 * c.attention
         if remat:
             recompute += c.recompute
-    return {"forward_flops": fwd, "backward_flops": bwd, "model_flops": fwd + bwd,
-            "hardware_flops": fwd + bwd + recompute, "trainable": sorted(paths["trainable"]),
-            "gradient_path": sorted(paths["grad"])}
+    return {
+        "forward_flops": fwd,
+        "backward_flops": bwd,
+        "model_flops": fwd + bwd,
+        "hardware_flops": fwd + bwd + recompute,
+        "trainable": sorted(paths["trainable"]),
+        "gradient_path": sorted(paths["grad"]),
+    }
 
 
-
-
-def stage_model_flops(model_config, stage: Mapping[str, Any], *, batch: int, text_len: int) -> Optional[float]:
+def stage_model_flops(
+    model_config, stage: Mapping[str, Any], *, batch: int, text_len: int
+) -> float | None:
     """Model FLOPs of one optimiser step of a FALCON stage (``config.stages.<name>``) on a global
     batch of ``batch`` samples; None for stages the model does not cover (ESM pre-training)."""
     kind = stage["kind"]
@@ -275,7 +316,19 @@ def stage_model_flops(model_config, stage: Mapping[str, Any], *, batch: int, tex
     mc = model_config
     if kind == "vla_2d":  # the 2D VLA has no ESM
         mc = dataclasses.replace(mc, esm=None)
-    costs = falcon_forward_cost(mc, batch=batch, window=mc.window, text_len=text_len,
-                                depth=mc.esm_depth, camera=mc.esm_camera, with_params=False)
-    return train_step_flops(costs, kind, remat=False, train_vision=stage.get("train_vision", True),
-                            train_action_token=stage.get("train_action_token", True))["model_flops"]
+    costs = falcon_forward_cost(
+        mc,
+        batch=batch,
+        window=mc.window,
+        text_len=text_len,
+        depth=mc.esm_depth,
+        camera=mc.esm_camera,
+        with_params=False,
+    )
+    return train_step_flops(
+        costs,
+        kind,
+        remat=False,
+        train_vision=stage.get("train_vision", True),
+        train_action_token=stage.get("train_action_token", True),
+    )["model_flops"]

@@ -11,7 +11,7 @@ then estimates it on a random 10⁶ subsample); masks of padding frames can be p
 
 from __future__ import annotations
 
-from typing import Mapping, Optional
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +27,7 @@ _HI = jax.lax.Precision.HIGHEST
 HARD_MAX = 100.0
 
 
-def fix_inf_nan(x: jax.Array, hard_max: Optional[float] = HARD_MAX) -> jax.Array:
+def fix_inf_nan(x: jax.Array, hard_max: float | None = HARD_MAX) -> jax.Array:
     """NaN / ±Inf → 0, then clamp to [−hard_max, hard_max] (reference ``check_and_fix_inf_nan``)."""
     x = jnp.where(jnp.isfinite(x), x, 0.0)
     return x if hard_max is None else jnp.clip(x, -hard_max, hard_max)
@@ -49,9 +49,14 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- ground truth
 
 
-def normalize_ground_truth(extrinsics: jax.Array, depth: jax.Array, point_mask: jax.Array, *,
-                           intrinsics: Optional[jax.Array] = None,
-                           world_points: Optional[jax.Array] = None) -> dict:
+def normalize_ground_truth(
+    extrinsics: jax.Array,
+    depth: jax.Array,
+    point_mask: jax.Array,
+    *,
+    intrinsics: jax.Array | None = None,
+    world_points: jax.Array | None = None,
+) -> dict:
     """Re-expresses the ground truth in the first camera's frame and unit scale (VGGT §6.1).
 
     Args:
@@ -68,12 +73,18 @@ def normalize_ground_truth(extrinsics: jax.Array, depth: jax.Array, point_mask: 
     """
     if world_points is None:
         if intrinsics is None:
-            raise ValueError("normalize_ground_truth: pass intrinsics (to unproject depth) or world_points")
+            raise ValueError(
+                "normalize_ground_truth: pass intrinsics (to unproject depth) or world_points"
+            )
         world_points = depth_to_world_points(depth, intrinsics, extrinsics)
-    rel = jnp.matmul(homogeneous(extrinsics), closed_form_inverse_se3(extrinsics[:, :1]), precision=_HI)[:, :, :3]
+    rel = jnp.matmul(
+        homogeneous(extrinsics), closed_form_inverse_se3(extrinsics[:, :1]), precision=_HI
+    )[:, :, :3]
     r0 = extrinsics[:, 0, :, :3]
     t0 = extrinsics[:, 0, :, 3]
-    pts = jnp.einsum("bshwj,bij->bshwi", world_points, r0, precision=_HI) + t0[:, None, None, None, :]
+    pts = (
+        jnp.einsum("bshwj,bij->bshwi", world_points, r0, precision=_HI) + t0[:, None, None, None, :]
+    )
     m = point_mask.astype(pts.dtype)
     dist = jnp.linalg.norm(pts, axis=-1)
     scale = jnp.clip((dist * m).sum(axis=(1, 2, 3)) / (m.sum(axis=(1, 2, 3)) + 1e-3), 1e-6, 1e6)
@@ -89,9 +100,17 @@ def normalize_ground_truth(extrinsics: jax.Array, depth: jax.Array, point_mask: 
 # ----------------------------------------------------------------------------- camera
 
 
-def camera_loss(pose_enc_iters: jax.Array, gt_pose_encoding: jax.Array, sequence_mask: jax.Array, *,
-                frame_mask: Optional[jax.Array] = None, gamma: float = 0.6, weight_trans: float = 1.0,
-                weight_rot: float = 1.0, weight_focal: float = 0.5) -> dict:
+def camera_loss(
+    pose_enc_iters: jax.Array,
+    gt_pose_encoding: jax.Array,
+    sequence_mask: jax.Array,
+    *,
+    frame_mask: jax.Array | None = None,
+    gamma: float = 0.6,
+    weight_trans: float = 1.0,
+    weight_rot: float = 1.0,
+    weight_focal: float = 0.5,
+) -> dict:
     """L1 camera loss over the refinement stages (VGGT ``compute_camera_loss``).
 
     Args:
@@ -114,19 +133,29 @@ def camera_loss(pose_enc_iters: jax.Array, gt_pose_encoding: jax.Array, sequence
     for i in range(n):
         w = gamma ** (n - 1 - i)
         diff = fix_inf_nan(jnp.abs(pose_enc_iters[i] - gt_pose_encoding))
-        totals["loss_T"] = totals["loss_T"] + w * _masked_mean(jnp.minimum(diff[..., :3], HARD_MAX), valid)
+        totals["loss_T"] = totals["loss_T"] + w * _masked_mean(
+            jnp.minimum(diff[..., :3], HARD_MAX), valid
+        )
         totals["loss_R"] = totals["loss_R"] + w * _masked_mean(diff[..., 3:7], valid)
         totals["loss_FL"] = totals["loss_FL"] + w * _masked_mean(diff[..., 7:], valid)
     out = {k: v / n for k, v in totals.items()}
-    out["loss_camera"] = out["loss_T"] * weight_trans + out["loss_R"] * weight_rot + out["loss_FL"] * weight_focal
+    out["loss_camera"] = (
+        out["loss_T"] * weight_trans + out["loss_R"] * weight_rot + out["loss_FL"] * weight_focal
+    )
     return out
 
 
 # ----------------------------------------------------------------------------- dense terms
 
 
-def quantile_filtered_mean(values: jax.Array, valid: jax.Array, q: float = 0.98, *,
-                           min_elements: int = 1000, hard_max: float = HARD_MAX) -> jax.Array:
+def quantile_filtered_mean(
+    values: jax.Array,
+    valid: jax.Array,
+    q: float = 0.98,
+    *,
+    min_elements: int = 1000,
+    hard_max: float = HARD_MAX,
+) -> jax.Array:
     """Mean of the valid ``values`` after the reference's outlier filter (``filter_by_quantile``).
 
     With more than ``min_elements`` valid values: clamp at ``hard_max``, take the nearest-rank
@@ -155,7 +184,9 @@ def gradient_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array) -> jax.Array:
     """
     m = jnp.broadcast_to(mask[..., None].astype(pred.dtype), pred.shape)
     diff = m * (pred - gt)
-    gx = jnp.minimum(jnp.abs(diff[:, :, 1:] - diff[:, :, :-1]) * m[:, :, 1:] * m[:, :, :-1], HARD_MAX)
+    gx = jnp.minimum(
+        jnp.abs(diff[:, :, 1:] - diff[:, :, :-1]) * m[:, :, 1:] * m[:, :, :-1], HARD_MAX
+    )
     gy = jnp.minimum(jnp.abs(diff[:, 1:] - diff[:, :-1]) * m[:, 1:] * m[:, :-1], HARD_MAX)
     total = jnp.sum(m)
     return jnp.where(total > 0, (jnp.sum(gx) + jnp.sum(gy)) / jnp.maximum(total, 1.0), 0.0)
@@ -168,7 +199,9 @@ def _normals(points: jax.Array, mask: jax.Array, eps: float):
     center = p[:, 1:-1, 1:-1]
     up, left = p[:, :-2, 1:-1] - center, p[:, 1:-1, :-2] - center
     down, right = p[:, 2:, 1:-1] - center, p[:, 1:-1, 2:] - center
-    normals = jnp.stack([jnp.cross(up, left), jnp.cross(left, down), jnp.cross(down, right), jnp.cross(right, up)])
+    normals = jnp.stack(
+        [jnp.cross(up, left), jnp.cross(left, down), jnp.cross(down, right), jnp.cross(right, up)]
+    )
     mc = m[:, 1:-1, 1:-1]
     mu, ml, md, mr = m[:, :-2, 1:-1], m[:, 1:-1, :-2], m[:, 2:, 1:-1], m[:, 1:-1, 2:]
     valids = jnp.stack([mu & mc & ml, ml & mc & md, md & mc & mr, mr & mc & mu])
@@ -176,7 +209,9 @@ def _normals(points: jax.Array, mask: jax.Array, eps: float):
     return normals / jnp.maximum(norm, eps), valids
 
 
-def normal_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array, cos_eps: float = 1e-8) -> jax.Array:
+def normal_loss(
+    pred: jax.Array, gt: jax.Array, mask: jax.Array, cos_eps: float = 1e-8
+) -> jax.Array:
     """1 − cos between surface normals of predicted and GT point maps (reference ``normal_loss``).
 
     pred, gt: (N, H, W, 3); mask: (N, H, W) bool. Zero when fewer than 10 normals are valid.
@@ -192,14 +227,22 @@ def normal_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array, cos_eps: float 
 def _multi_scale(fn, pred, gt, mask, scales):
     total = 0.0
     for i in range(scales):
-        step = 2 ** i
+        step = 2**i
         total = total + fn(pred[:, ::step, ::step], gt[:, ::step, ::step], mask[:, ::step, ::step])
     return total / scales
 
 
-def regression_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array, conf: jax.Array, *,
-                    gradient: Optional[str] = "grad", gamma: float = 1.0, alpha: float = 0.2,
-                    valid_range: float = 0.98) -> tuple[jax.Array, jax.Array, jax.Array]:
+def regression_loss(
+    pred: jax.Array,
+    gt: jax.Array,
+    mask: jax.Array,
+    conf: jax.Array,
+    *,
+    gradient: str | None = "grad",
+    gamma: float = 1.0,
+    alpha: float = 0.2,
+    valid_range: float = 0.98,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Confidence-weighted regression (reference ``regression_loss``).
 
     Args:
@@ -227,7 +270,9 @@ def regression_loss(pred: jax.Array, gt: jax.Array, mask: jax.Array, conf: jax.A
     elif gradient is None:
         loss_grad = jnp.zeros((), pred.dtype)
     else:
-        raise ValueError(f"regression_loss: gradient must be 'grad', 'normal' or None, got {gradient!r}")
+        raise ValueError(
+            f"regression_loss: gradient must be 'grad', 'normal' or None, got {gradient!r}"
+        )
     return loss_conf, loss_grad, loss_reg
 
 
@@ -237,33 +282,75 @@ def _dense_loss(pred, conf, gt, mask, name, gradient, **kw) -> dict:
     loss_conf, loss_grad, loss_reg = regression_loss(pred, gt, mask, conf, gradient=gradient, **kw)
     enough = jnp.sum(mask) >= 100  # the reference skips batches with fewer valid pixels
     zero = jnp.zeros((), pred.dtype)
-    return {f"loss_conf_{name}": jnp.where(enough, loss_conf, zero),
-            f"loss_reg_{name}": jnp.where(enough, loss_reg, zero),
-            f"loss_grad_{name}": jnp.where(enough, loss_grad, zero)}
+    return {
+        f"loss_conf_{name}": jnp.where(enough, loss_conf, zero),
+        f"loss_reg_{name}": jnp.where(enough, loss_reg, zero),
+        f"loss_grad_{name}": jnp.where(enough, loss_grad, zero),
+    }
 
 
-def depth_loss(pred_depth: jax.Array, depth_conf: jax.Array, gt_depth: jax.Array, mask: jax.Array, *,
-               gradient: Optional[str] = "grad", gamma: float = 1.0, alpha: float = 0.2,
-               valid_range: float = 0.98) -> dict:
+def depth_loss(
+    pred_depth: jax.Array,
+    depth_conf: jax.Array,
+    gt_depth: jax.Array,
+    mask: jax.Array,
+    *,
+    gradient: str | None = "grad",
+    gamma: float = 1.0,
+    alpha: float = 0.2,
+    valid_range: float = 0.98,
+) -> dict:
     """Depth terms: pred_depth (B, S, H, W, 1), depth_conf (B, S, H, W), gt_depth (B, S, H, W), mask (B, S, H, W)."""
-    return _dense_loss(pred_depth, depth_conf, gt_depth[..., None], mask, "depth", gradient,
-                       gamma=gamma, alpha=alpha, valid_range=valid_range)
+    return _dense_loss(
+        pred_depth,
+        depth_conf,
+        gt_depth[..., None],
+        mask,
+        "depth",
+        gradient,
+        gamma=gamma,
+        alpha=alpha,
+        valid_range=valid_range,
+    )
 
 
-def point_loss(pred_points: jax.Array, points_conf: jax.Array, gt_points: jax.Array, mask: jax.Array, *,
-               gradient: Optional[str] = "normal", gamma: float = 1.0, alpha: float = 0.2,
-               valid_range: float = 0.98) -> dict:
+def point_loss(
+    pred_points: jax.Array,
+    points_conf: jax.Array,
+    gt_points: jax.Array,
+    mask: jax.Array,
+    *,
+    gradient: str | None = "normal",
+    gamma: float = 1.0,
+    alpha: float = 0.2,
+    valid_range: float = 0.98,
+) -> dict:
     """World-point terms: pred_points / gt_points (B, S, H, W, 3), points_conf and mask (B, S, H, W)."""
-    return _dense_loss(pred_points, points_conf, gt_points, mask, "point", gradient,
-                       gamma=gamma, alpha=alpha, valid_range=valid_range)
+    return _dense_loss(
+        pred_points,
+        points_conf,
+        gt_points,
+        mask,
+        "point",
+        gradient,
+        gamma=gamma,
+        alpha=alpha,
+        valid_range=valid_range,
+    )
 
 
 # ----------------------------------------------------------------------------- total
 
 
-def esm_loss(predictions: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], *,
-             camera_weight: float = 5.0, depth_weight: float = 1.0, point_weight: float = 1.0,
-             frame_mask: Optional[jax.Array] = None) -> dict:
+def esm_loss(
+    predictions: Mapping[str, jax.Array],
+    batch: Mapping[str, jax.Array],
+    *,
+    camera_weight: float = 5.0,
+    depth_weight: float = 1.0,
+    point_weight: float = 1.0,
+    frame_mask: jax.Array | None = None,
+) -> dict:
     """VGGT multitask objective on ESM outputs.
 
     Args:
@@ -280,8 +367,13 @@ def esm_loss(predictions: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     mask = batch["point_mask"].astype(bool)
     if frame_mask is not None:
         mask = mask & frame_mask[:, :, None, None]
-    gt = normalize_ground_truth(batch["extrinsics"], batch["depth"], mask, intrinsics=batch["intrinsics"],
-                                world_points=batch.get("world_points"))
+    gt = normalize_ground_truth(
+        batch["extrinsics"],
+        batch["depth"],
+        mask,
+        intrinsics=batch["intrinsics"],
+        world_points=batch.get("world_points"),
+    )
     out: dict = {}
     objective = 0.0
     if "pose_enc_iters" in predictions:
@@ -294,10 +386,16 @@ def esm_loss(predictions: Mapping[str, jax.Array], batch: Mapping[str, jax.Array
     if "depth" in predictions:
         d = depth_loss(predictions["depth"], predictions["depth_conf"], gt["depth"], mask)
         out.update(d)
-        objective = objective + depth_weight * (d["loss_conf_depth"] + d["loss_reg_depth"] + d["loss_grad_depth"])
+        objective = objective + depth_weight * (
+            d["loss_conf_depth"] + d["loss_reg_depth"] + d["loss_grad_depth"]
+        )
     if "world_points" in predictions:
-        p = point_loss(predictions["world_points"], predictions["world_points_conf"], gt["world_points"], mask)
+        p = point_loss(
+            predictions["world_points"], predictions["world_points_conf"], gt["world_points"], mask
+        )
         out.update(p)
-        objective = objective + point_weight * (p["loss_conf_point"] + p["loss_reg_point"] + p["loss_grad_point"])
+        objective = objective + point_weight * (
+            p["loss_conf_point"] + p["loss_reg_point"] + p["loss_grad_point"]
+        )
     out["objective"] = jnp.asarray(objective)
     return out

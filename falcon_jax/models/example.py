@@ -6,8 +6,6 @@ by benchmarks and tests.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,8 +13,15 @@ import numpy as np
 from falcon_jax.models.falcon import FalconConfig
 
 
-def batch_spec(config: FalconConfig, batch_size: int, *, window: Optional[int] = None, text_len: int = 32,
-               depth: Optional[bool] = None, camera: Optional[bool] = None) -> dict:
+def batch_spec(
+    config: FalconConfig,
+    batch_size: int,
+    *,
+    window: int | None = None,
+    text_len: int = 32,
+    depth: bool | None = None,
+    camera: bool | None = None,
+) -> dict:
     """{key: jax.ShapeDtypeStruct} of a training batch for ``config``."""
     t = window or config.window
     s = config.image_size

@@ -18,7 +18,8 @@ the ESM sees the T frames of a sample jointly (S = T). Parameters: ``vlm``, ``ac
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -59,7 +60,7 @@ class FalconConfig:
     """
 
     vlm: Kosmos2Config
-    esm: Optional[ESMConfig]
+    esm: ESMConfig | None
     head: HeadConfig
     use_wrist: bool = False
     action_token_placement: str = "before_eos"
@@ -72,18 +73,26 @@ class FalconConfig:
 
     def __post_init__(self):
         if self.action_token_placement not in PLACEMENTS:
-            raise ValueError(f"action_token_placement must be one of {PLACEMENTS}, got {self.action_token_placement!r}")
+            raise ValueError(
+                f"action_token_placement must be one of {PLACEMENTS}, got {self.action_token_placement!r}"
+            )
         if self.esm_pixel_range not in ESM_PIXEL_RANGES:
-            raise ValueError(f"esm_pixel_range must be one of {ESM_PIXEL_RANGES}, got {self.esm_pixel_range!r}")
+            raise ValueError(
+                f"esm_pixel_range must be one of {ESM_PIXEL_RANGES}, got {self.esm_pixel_range!r}"
+            )
         if (self.esm is None) == self.head.use_spatial:
             raise ValueError(
                 "head.use_spatial must be True exactly when an ESM is configured "
                 f"(esm={'set' if self.esm is not None else 'None'}, head.use_spatial={self.head.use_spatial})"
             )
         if self.head.feature_dim != self.vlm.embed_dim:
-            raise ValueError(f"head.feature_dim {self.head.feature_dim} != VLM width {self.vlm.embed_dim}")
+            raise ValueError(
+                f"head.feature_dim {self.head.feature_dim} != VLM width {self.vlm.embed_dim}"
+            )
         if self.esm is not None and self.head.spatial_dim != self.esm.token_dim:
-            raise ValueError(f"head.spatial_dim {self.head.spatial_dim} != ESM token width {self.esm.token_dim}")
+            raise ValueError(
+                f"head.spatial_dim {self.head.spatial_dim} != ESM token width {self.esm.token_dim}"
+            )
         for name in ("esm_depth_fraction", "esm_camera_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
@@ -101,7 +110,7 @@ class FalconConfig:
         return self.head.window
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "FalconConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> FalconConfig:
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
@@ -112,7 +121,9 @@ class FalconConfig:
         head = d.pop("head")
         return cls(
             vlm=vlm if isinstance(vlm, Kosmos2Config) else Kosmos2Config.from_dict(vlm),
-            esm=None if esm is None else (esm if isinstance(esm, ESMConfig) else ESMConfig.from_dict(esm)),
+            esm=None
+            if esm is None
+            else (esm if isinstance(esm, ESMConfig) else ESMConfig.from_dict(esm)),
             head=head if isinstance(head, HeadConfig) else HeadConfig.from_dict(head),
             **d,
         )
@@ -132,7 +143,9 @@ class FALCON(nn.Module):
     def setup(self):
         c = self.config
         self.vlm = Kosmos2(c.vlm)
-        self.action_token = self.param("action_token", nn.initializers.zeros, (c.vlm.embed_dim,), jnp.float32)
+        self.action_token = self.param(
+            "action_token", nn.initializers.zeros, (c.vlm.embed_dim,), jnp.float32
+        )
         if c.esm is not None:
             self.esm = EmbodiedSpatialModel(c.esm)
         self.head = SpatialActionHead(c.head)
@@ -153,11 +166,15 @@ class FALCON(nn.Module):
             if "image_wrist" not in batch:
                 raise ValueError("config.use_wrist is on but the batch has no 'image_wrist'")
             if batch["image_wrist"].shape != img.shape:
-                raise ValueError(f"image_wrist: expected {img.shape}, got {batch['image_wrist'].shape}")
+                raise ValueError(
+                    f"image_wrist: expected {img.shape}, got {batch['image_wrist'].shape}"
+                )
         if batch["text_ids"].ndim != 2 or batch["text_ids"].shape[0] != b:
             raise ValueError(f"text_ids: expected (B={b}, L), got {batch['text_ids'].shape}")
         if batch["text_mask"].shape != batch["text_ids"].shape:
-            raise ValueError(f"text_mask {batch['text_mask'].shape} != text_ids {batch['text_ids'].shape}")
+            raise ValueError(
+                f"text_mask {batch['text_mask'].shape} != text_ids {batch['text_ids'].shape}"
+            )
         return b, t
 
     @staticmethod
@@ -178,8 +195,14 @@ class FALCON(nn.Module):
         (per frame; what :meth:`spatial_tokens` takes as ``dino_tokens``)."""
         return self.esm.patch_tokens(self.esm_pixels(images))
 
-    def spatial_tokens(self, batch: Mapping[str, jax.Array], *, heads=(), train: bool = False,
-                       dino_tokens: Optional[jax.Array] = None) -> dict:
+    def spatial_tokens(
+        self,
+        batch: Mapping[str, jax.Array],
+        *,
+        heads=(),
+        train: bool = False,
+        dino_tokens: jax.Array | None = None,
+    ) -> dict:
         """ESM on the T frames of each sample → dict with 'spatial_tokens' (B, T, P, Ds) (+ heads).
 
         ``dino_tokens`` (B, T, P, C): the frames' :meth:`esm_patch_tokens`, computed earlier."""
@@ -192,20 +215,31 @@ class FALCON(nn.Module):
                 raise ValueError("batch has 'depth_primary' but no 'depth_mask_primary'")
             kwargs["depth"] = batch["depth_primary"]
             kwargs["depth_mask"] = batch["depth_mask_primary"]
-            kwargs["depth_frames"] = batch.get("depth_frames", official_prefix_mask(t, c.esm_depth_fraction, b))
+            kwargs["depth_frames"] = batch.get(
+                "depth_frames", official_prefix_mask(t, c.esm_depth_fraction, b)
+            )
         if c.esm_camera and "extrinsics_primary" in batch:
             if "intrinsics_primary" not in batch:
                 raise ValueError("batch has 'extrinsics_primary' but no 'intrinsics_primary'")
             kwargs["extrinsics"] = batch["extrinsics_primary"]
             kwargs["intrinsics"] = batch["intrinsics_primary"]
-            kwargs["camera_frames"] = batch.get("camera_frames", official_prefix_mask(t, c.esm_camera_fraction, b))
-        out = self.esm(self.esm_pixels(img), heads=heads, train=train, dino_tokens=dino_tokens, **kwargs)
+            kwargs["camera_frames"] = batch.get(
+                "camera_frames", official_prefix_mask(t, c.esm_camera_fraction, b)
+            )
+        out = self.esm(
+            self.esm_pixels(img), heads=heads, train=train, dino_tokens=dino_tokens, **kwargs
+        )
         if c.esm_frozen:
             out = jax.tree_util.tree_map(jax.lax.stop_gradient, out)
         return out
 
-    def action_features(self, batch: Mapping[str, jax.Array], extra_tokens: Optional[jax.Array] = None,
-                        *, deterministic: bool = True) -> jax.Array:
+    def action_features(
+        self,
+        batch: Mapping[str, jax.Array],
+        extra_tokens: jax.Array | None = None,
+        *,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """VLM → the action token's final hidden state (B, T, D).
 
         Args:
@@ -220,13 +254,17 @@ class FALCON(nn.Module):
         if c.use_wrist:
             frames = [batch["image_wrist"], img]  # official order: wrist block before static block
         image_blocks = [
-            self.vlm.encode_images(self.clip_pixels(f.reshape(n, *f.shape[2:])), deterministic=deterministic)
+            self.vlm.encode_images(
+                self.clip_pixels(f.reshape(n, *f.shape[2:])), deterministic=deterministic
+            )
             for f in frames
         ]
         if extra_tokens is not None:
             image_blocks.append(extra_tokens.reshape(n, *extra_tokens.shape[2:]))
         ids, mask = batch["text_ids"], batch["text_mask"].astype(bool)
-        tok = self.vlm.embed_tokens(ids)  # (B, L, D), embedded once per sample, shared by its T frames
+        tok = self.vlm.embed_tokens(
+            ids
+        )  # (B, L, D), embedded once per sample, shared by its T frames
         tok = jnp.broadcast_to(tok[:, None], (b, t) + tok.shape[1:]).reshape(n, *tok.shape[1:])
         mask = jnp.broadcast_to(mask[:, None], (b, t) + mask.shape[1:]).reshape(n, mask.shape[-1])
         act = jnp.broadcast_to(self.action_token.astype(tok.dtype), (n, 1, tok.shape[-1]))
@@ -237,8 +275,14 @@ class FALCON(nn.Module):
         feat = jnp.take_along_axis(hidden, act_pos[:, :, None], axis=1)[:, 0]  # (N, D)
         return feat.reshape(b, t, -1)
 
-    def __call__(self, batch: Mapping[str, jax.Array], *, deterministic: bool = True,
-                 lstm_state: Optional[tuple] = None, esm_heads: tuple = ()) -> dict:
+    def __call__(
+        self,
+        batch: Mapping[str, jax.Array],
+        *,
+        deterministic: bool = True,
+        lstm_state: tuple | None = None,
+        esm_heads: tuple = (),
+    ) -> dict:
         """Full policy forward.
 
         Args:
@@ -260,7 +304,9 @@ class FALCON(nn.Module):
         if c.esm is not None:
             esm_out = self.spatial_tokens(batch, heads=tuple(esm_heads))
             spatial = esm_out["spatial_tokens"]
-            out.update({k: v for k, v in esm_out.items() if k != "spatial_tokens" and k != "tokens_last"})
+            out.update(
+                {k: v for k, v in esm_out.items() if k != "spatial_tokens" and k != "tokens_last"}
+            )
             out["spatial_tokens"] = spatial
         extra = None
         if c.esm is not None and c.head.fusion == "vlm_tokens":

@@ -7,8 +7,6 @@ averaged over the valid (b, t, c) rows of the chunk-validity mask.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import jax
 import jax.numpy as jnp
 
@@ -26,7 +24,7 @@ def action_loss(
     gripper_logits: jax.Array,
     labels_arm: jax.Array,
     labels_gripper: jax.Array,
-    mask: Optional[jax.Array] = None,
+    mask: jax.Array | None = None,
     *,
     arm_loss: str = "huber",
     huber_delta: float = 1.0,
@@ -50,10 +48,14 @@ def action_loss(
     if arm_loss not in ARM_LOSSES:
         raise ValueError(f"arm_loss must be one of {ARM_LOSSES}, got {arm_loss!r}")
     if arm.shape != labels_arm.shape:
-        raise ValueError(f"arm prediction {arm.shape} and labels {labels_arm.shape} differ in shape")
+        raise ValueError(
+            f"arm prediction {arm.shape} and labels {labels_arm.shape} differ in shape"
+        )
     logits = gripper_logits[..., 0] if gripper_logits.ndim == arm.ndim else gripper_logits
     if logits.shape != labels_gripper.shape:
-        raise ValueError(f"gripper logits {logits.shape} and labels {labels_gripper.shape} differ in shape")
+        raise ValueError(
+            f"gripper logits {logits.shape} and labels {labels_gripper.shape} differ in shape"
+        )
     if mask is None:
         mask = jnp.ones(logits.shape, bool)
     if mask.shape != logits.shape:
@@ -72,7 +74,9 @@ def action_loss(
     # BCE with logits, numerically stable form: max(x, 0) - x·y + log(1 + exp(-|x|)).
     bce = jnp.maximum(logits, 0.0) - logits * labels_gripper + jnp.log1p(jnp.exp(-jnp.abs(logits)))
     loss_gripper = jnp.sum(bce * w) / rows
-    correct = ((jax.nn.sigmoid(logits) > 0.5).astype(jnp.float32) == labels_gripper).astype(jnp.float32)
+    correct = ((jax.nn.sigmoid(logits) > 0.5).astype(jnp.float32) == labels_gripper).astype(
+        jnp.float32
+    )
     acc_gripper = jnp.sum(correct * w) / rows
     return {
         "loss": loss_arm + gripper_weight * loss_gripper,

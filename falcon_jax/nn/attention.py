@@ -7,7 +7,7 @@ single switch in the model config rather than a property of each layer.
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +16,7 @@ AttentionImpl = Literal["auto", "serve", "xla", "cudnn"]
 _VALID_IMPLS = ("auto", "serve", "xla", "cudnn")
 
 
-def _resolve_impl(impl: str, dtype) -> Optional[str]:
+def _resolve_impl(impl: str, dtype) -> str | None:
     if impl not in _VALID_IMPLS:
         raise ValueError(f"attention implementation must be one of {_VALID_IMPLS}, got {impl!r}")
     if impl == "xla":
@@ -35,9 +35,9 @@ def dot_product_attention(
     key: jax.Array,
     value: jax.Array,
     *,
-    mask: Optional[jax.Array] = None,
-    bias: Optional[jax.Array] = None,
-    scale: Optional[float] = None,
+    mask: jax.Array | None = None,
+    bias: jax.Array | None = None,
+    scale: float | None = None,
     is_causal: bool = False,
     implementation: str = "auto",
 ) -> jax.Array:
@@ -69,14 +69,22 @@ def dot_product_attention(
         # program runs takes any length, and each pad / slice is a kernel of its own at batch 1.
         fused = jax.nn.dot_product_attention if implementation == "serve" else _cudnn_even
         try:
-            return fused(query, key, value, scale=scale, is_causal=is_causal, implementation="cudnn")
+            return fused(
+                query, key, value, scale=scale, is_causal=is_causal, implementation="cudnn"
+            )
         except Exception:  # unsupported shape/dtype for cuDNN: fall back to the XLA math
             impl = "xla"
     elif impl is None:
         # cuDNN only takes full (Tq, Tk) biases; a padding mask goes to the XLA math.
         impl = "xla"
     return jax.nn.dot_product_attention(
-        query, key, value, bias=bias, mask=mask, scale=scale, is_causal=is_causal,
+        query,
+        key,
+        value,
+        bias=bias,
+        mask=mask,
+        scale=scale,
+        is_causal=is_causal,
         implementation=impl,
     )
 
@@ -92,13 +100,19 @@ def _cudnn_even(query, key, value, *, scale, is_causal, implementation):
     tq, tk = query.shape[1], key.shape[1]
     pq, pk = tq % 2, tk % 2
     if not (pq or pk):
-        return jax.nn.dot_product_attention(query, key, value, scale=scale, is_causal=is_causal,
-                                            implementation=implementation)
+        return jax.nn.dot_product_attention(
+            query, key, value, scale=scale, is_causal=is_causal, implementation=implementation
+        )
     pad = lambda x, n: jnp.pad(x, ((0, 0), (0, n), (0, 0), (0, 0)))  # noqa: E731
     b = query.shape[0]
     out = jax.nn.dot_product_attention(
-        pad(query, pq), pad(key, pk), pad(value, pk), scale=scale, is_causal=is_causal,
-        query_seq_lengths=jnp.full((b,), tq, jnp.int32), key_value_seq_lengths=jnp.full((b,), tk, jnp.int32),
+        pad(query, pq),
+        pad(key, pk),
+        pad(value, pk),
+        scale=scale,
+        is_causal=is_causal,
+        query_seq_lengths=jnp.full((b,), tq, jnp.int32),
+        key_value_seq_lengths=jnp.full((b,), tk, jnp.int32),
         implementation=implementation,
     )
     return out[:, :tq]

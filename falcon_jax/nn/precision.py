@@ -31,7 +31,9 @@ def canonical_dtype(dtype: Any) -> Any:
         try:
             return _DTYPES[dtype.lower()]
         except KeyError:
-            raise ValueError(f"unknown dtype {dtype!r}; expected one of {sorted(_DTYPES)}") from None
+            raise ValueError(
+                f"unknown dtype {dtype!r}; expected one of {sorted(_DTYPES)}"
+            ) from None
     return jnp.dtype(dtype).type
 
 

@@ -17,14 +17,21 @@ import dataclasses
 import math
 import os
 import time
-from typing import Any, Callable, Mapping, Optional, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from falcon_jax.policy.executor import ExecutionConfig
-from falcon_jax.policy.metrics import chain_metrics, chain_table, plot_success, success_table, write_json
+from falcon_jax.policy.metrics import (
+    chain_metrics,
+    chain_table,
+    plot_success,
+    success_table,
+    write_json,
+)
 
 BASELINES = ("noop", "random")
 
@@ -69,10 +76,12 @@ class EvalConfig:
         if bad:
             raise ValueError(f"unknown baselines {bad}; expected a subset of {BASELINES}")
         if self.episodes < 1 or self.batch_size < 1:
-            raise ValueError(f"episodes and batch_size must be >= 1, got {self.episodes}, {self.batch_size}")
+            raise ValueError(
+                f"episodes and batch_size must be >= 1, got {self.episodes}, {self.batch_size}"
+            )
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "EvalConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:
         d = dict(d)
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
@@ -85,8 +94,10 @@ class EvalConfig:
 
 def _where_done(done: jax.Array, old, new):
     """Keeps ``old`` for the worlds that were already done (B,) — leaf by leaf."""
+
     def sel(o, n):
         return jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), o, n)
+
     return jax.tree_util.tree_map(sel, old, new)
 
 
@@ -143,12 +154,13 @@ def _num_calls(steps: int, k: int) -> int:
 def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int):
     """A jittable ``(params, rng, task, variation) -> (success, error, frames)`` over a batch."""
     ids_table, mask_table = text_table
-    k = actor.steps_per_call
 
     def rollout(params, rng, task, variation):
         b = task.shape[0]
         k_reset, k_act = jax.random.split(rng)
-        es = jax.vmap(env.reset)(jax.random.split(k_reset, b), task, variation, jnp.full((b,), -1, jnp.int32))
+        es = jax.vmap(env.reset)(
+            jax.random.split(k_reset, b), task, variation, jnp.full((b,), -1, jnp.int32)
+        )
         ps = actor.init_state(b)
 
         def call(carry, key):
@@ -179,7 +191,9 @@ def make_chain_rollout(env, actor, text_table, *, calls_per_subtask: int, chain_
     def rollout(params, rng, variation):
         b = variation.shape[0]
         k_reset, k_act = jax.random.split(rng)
-        es = jax.vmap(env.reset_chain)(jax.random.split(k_reset, b), variation, jnp.full((b,), -1, jnp.int32))
+        es = jax.vmap(env.reset_chain)(
+            jax.random.split(k_reset, b), variation, jnp.full((b,), -1, jnp.int32)
+        )
 
         def subtask(carry, key):
             es, completed, alive = carry
@@ -229,8 +243,17 @@ def _text_table(env, tokenize: Callable[[Sequence[str]], tuple]):
     return jnp.asarray(ids), jnp.asarray(mask)
 
 
-def evaluate(actor, params, config: EvalConfig, out_dir: Optional[str], *, tokenize: Callable,
-             progress: bool = True, name: str = "policy", env=None) -> dict:
+def evaluate(
+    actor,
+    params,
+    config: EvalConfig,
+    out_dir: str | None,
+    *,
+    tokenize: Callable,
+    progress: bool = True,
+    name: str = "policy",
+    env=None,
+) -> dict:
     """Runs the (task × variation) grid (+ chains) for one actor; returns the result dict."""
     from falcon_jax.envs.env import EnvConfig, make_env
 
@@ -247,7 +270,15 @@ def evaluate(actor, params, config: EvalConfig, out_dir: Optional[str], *, token
     max_limit = max(limits[t] for t in tasks)
     k = actor.steps_per_call
     record = config.videos if out_dir else 0
-    rollout = jax.jit(make_episode_rollout(env, actor, text, num_calls=_num_calls(max_limit, k), record=min(record, config.batch_size)))
+    rollout = jax.jit(
+        make_episode_rollout(
+            env,
+            actor,
+            text,
+            num_calls=_num_calls(max_limit, k),
+            record=min(record, config.batch_size),
+        )
+    )
 
     grid = [(t, v) for t in tasks for v in config.variations]
     flat_t = np.repeat([env.task_id(t) for t, _ in grid], config.episodes).astype(np.int32)
@@ -278,27 +309,49 @@ def evaluate(actor, params, config: EvalConfig, out_dir: Optional[str], *, token
     seconds = time.time() - t0
     if errors[:n].any():
         bad = int(np.bitwise_or.reduce(errors[:n]))
-        raise RuntimeError(f"evaluation of {name}: simulation error in {int((errors[:n] != 0).sum())} "
-                           f"episodes: {env.error_message(bad)}")
+        raise RuntimeError(
+            f"evaluation of {name}: simulation error in {int((errors[:n] != 0).sum())} "
+            f"episodes: {env.error_message(bad)}"
+        )
     rows = []
     for j, (t, v) in enumerate(grid):
-        s = success[j * config.episodes:(j + 1) * config.episodes]
+        s = success[j * config.episodes : (j + 1) * config.episodes]
         rows.append(dict(task=t, variation=v, success=float(s.mean()), episodes=int(s.size)))
-    result = {"name": name, "rows": rows, "success": float(success[:n].mean()), "episodes": n,
-              "seconds": seconds, "env_steps_per_s": n * max_limit / max(seconds, 1e-9)}
+    result = {
+        "name": name,
+        "rows": rows,
+        "success": float(success[:n].mean()),
+        "episodes": n,
+        "seconds": seconds,
+        "env_steps_per_s": n * max_limit / max(seconds, 1e-9),
+    }
     if config.chains:
         chain_limit = max(t.time_limit for t in task_defs.TASKS if t.chainable)
-        chain = jax.jit(make_chain_rollout(env, actor, text, calls_per_subtask=_num_calls(chain_limit, k),
-                                           chain_len=5))
+        chain = jax.jit(
+            make_chain_rollout(
+                env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=5
+            )
+        )
         var = env.variation_id(config.chain_variation)
         done = []
         for i in range(int(math.ceil(config.chains / bs))):
-            c = chain(params, jax.random.PRNGKey(config.seed + 10_000 + i), jnp.full((bs,), var, jnp.int32))
+            c = chain(
+                params,
+                jax.random.PRNGKey(config.seed + 10_000 + i),
+                jnp.full((bs,), var, jnp.int32),
+            )
             done.append(np.asarray(c))
         result["chains"] = chain_metrics(np.concatenate(done)[: config.chains])
     if out_dir and videos:
-        result["videos"] = _save_videos(videos, flat_t, grid_names=env.task_names, out_dir=out_dir, name=name,
-                                        batch_size=bs, limit=record)
+        result["videos"] = _save_videos(
+            videos,
+            flat_t,
+            grid_names=env.task_names,
+            out_dir=out_dir,
+            name=name,
+            batch_size=bs,
+            limit=record,
+        )
     return result
 
 
@@ -317,7 +370,9 @@ def _save_videos(videos, flat_t, *, grid_names, out_dir, name, batch_size, limit
             obs = {k: v[:, w] for k, v in flat.items()}
             rgb = side_by_side(obs, upscale=2)
             task = grid_names[int(flat_t[i * batch_size + w])]
-            paths.append(save_video(rgb, os.path.join(out_dir, "videos", f"{name}_{task}_{i}_{w}.gif")))
+            paths.append(
+                save_video(rgb, os.path.join(out_dir, "videos", f"{name}_{task}_{i}_{w}.gif"))
+            )
     return paths
 
 
@@ -329,21 +384,36 @@ def report(results: Sequence[dict], out_dir: str) -> str:
     for r in main["rows"]:
         row = dict(r)
         for base in results[1:]:
-            match = next(x for x in base["rows"] if x["task"] == r["task"] and x["variation"] == r["variation"])
+            match = next(
+                x
+                for x in base["rows"]
+                if x["task"] == r["task"] and x["variation"] == r["variation"]
+            )
             row[f"baseline_{base['name']}"] = match["success"]
         rows.append(row)
-    md = [f"## Closed-loop evaluation: {main['name']}", "",
-          success_table(rows, f"success per task and variation ({main['episodes']} episodes, "
-                              f"{main['seconds']:.0f} s)"), ""]
-    md.append(f"Overall success: **{100 * main['success']:.1f} %**" + "".join(
-        f", {b['name']}: {100 * b['success']:.1f} %" for b in results[1:]))
+    md = [
+        f"## Closed-loop evaluation: {main['name']}",
+        "",
+        success_table(
+            rows,
+            f"success per task and variation ({main['episodes']} episodes, "
+            f"{main['seconds']:.0f} s)",
+        ),
+        "",
+    ]
+    md.append(
+        f"Overall success: **{100 * main['success']:.1f} %**"
+        + "".join(f", {b['name']}: {100 * b['success']:.1f} %" for b in results[1:])
+    )
     if "chains" in main:
         md += ["", chain_table(main["chains"])]
     os.makedirs(out_dir, exist_ok=True)
     plot_rows = [dict(r, variation=r["variation"]) for r in main["rows"]]
     for b in results[1:]:
         plot_rows += [dict(r, variation=f"{r['variation']} ({b['name']})") for r in b["rows"]]
-    png = plot_success(plot_rows, os.path.join(out_dir, "success.png"), title=f"{main['name']} vs baselines")
+    png = plot_success(
+        plot_rows, os.path.join(out_dir, "success.png"), title=f"{main['name']} vs baselines"
+    )
     md += ["", f"Plot: {png}"]
     if main.get("videos"):
         md += ["Videos: " + ", ".join(main["videos"])]
@@ -354,17 +424,41 @@ def report(results: Sequence[dict], out_dir: str) -> str:
     return text
 
 
-def evaluate_checkpoint(checkpoint: str, config: EvalConfig, out_dir: str, *, dataset: Optional[str] = None,
-                        progress: bool = True) -> str:
+def evaluate_checkpoint(
+    checkpoint: str,
+    config: EvalConfig,
+    out_dir: str,
+    *,
+    dataset: str | None = None,
+    progress: bool = True,
+) -> str:
     """Evaluates a trained (or converted) checkpoint and its baselines; writes and returns the report."""
     from falcon_jax.policy.policy import FalconPolicy
 
     policy = FalconPolicy.from_checkpoint(checkpoint, dataset=dataset, execution=config.execution)
-    results = [evaluate(PolicyActor(policy), policy.params, config, out_dir, tokenize=policy.tokenize,
-                        progress=progress, name="falcon")]
+    results = [
+        evaluate(
+            PolicyActor(policy),
+            policy.params,
+            config,
+            out_dir,
+            tokenize=policy.tokenize,
+            progress=progress,
+            name="falcon",
+        )
+    ]
     for b in config.baselines:
-        results.append(evaluate(BaselineActor(b), None, dataclasses.replace(config, chains=config.chains), None,
-                                tokenize=policy.tokenize, progress=progress, name=b))
+        results.append(
+            evaluate(
+                BaselineActor(b),
+                None,
+                dataclasses.replace(config, chains=config.chains),
+                None,
+                tokenize=policy.tokenize,
+                progress=progress,
+                name=b,
+            )
+        )
     return report(results, out_dir)
 
 
@@ -375,5 +469,7 @@ def evaluate_from_config(config: Any, checkpoint: str, out_dir: str) -> str:
     ec = EvalConfig.from_dict(to_jsonable(config.eval))
     text = evaluate_checkpoint(checkpoint, ec, out_dir)
     print(text)
-    print(f"\nresults: {os.path.join(out_dir, 'results.md')} (json: results.json, plot: success.png, videos: videos/)")
+    print(
+        f"\nresults: {os.path.join(out_dir, 'results.md')} (json: results.json, plot: success.png, videos: videos/)"
+    )
     return text

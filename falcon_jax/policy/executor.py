@@ -43,7 +43,9 @@ class ExecutionConfig:
         if self.mode not in MODES:
             raise ValueError(f"execution mode must be one of {MODES}, got {self.mode!r}")
         if self.ensemble_size < 1 or self.replan_every < 1:
-            raise ValueError(f"ensemble_size and replan_every must be >= 1, got {self.ensemble_size}, {self.replan_every}")
+            raise ValueError(
+                f"ensemble_size and replan_every must be >= 1, got {self.ensemble_size}, {self.replan_every}"
+            )
 
     def steps_per_call(self, chunk: int) -> int:
         """Environment steps executed per policy call."""
@@ -51,7 +53,9 @@ class ExecutionConfig:
             return chunk
         if self.mode == "receding":
             if self.replan_every >= chunk:
-                raise ValueError(f"receding horizon needs replan_every < chunk ({chunk}), got {self.replan_every}")
+                raise ValueError(
+                    f"receding horizon needs replan_every < chunk ({chunk}), got {self.replan_every}"
+                )
             return self.replan_every
         return 1
 
@@ -70,7 +74,9 @@ class EnsembleState:
 
 
 def init_ensemble(batch: int, size: int, chunk: int, action_dim: int = 7) -> EnsembleState:
-    return EnsembleState(jnp.zeros((batch, size, chunk, action_dim), jnp.float32), jnp.zeros((batch,), jnp.int32))
+    return EnsembleState(
+        jnp.zeros((batch, size, chunk, action_dim), jnp.float32), jnp.zeros((batch,), jnp.int32)
+    )
 
 
 def ensemble_push(state: EnsembleState, chunk: jax.Array) -> tuple[EnsembleState, jax.Array]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -27,11 +27,15 @@ def chain_metrics(completed: np.ndarray, chain_length: int = 5) -> dict:
             raise ValueError(f"completed: expected (N, {chain_length}), got {c.shape}")
         c = np.argmin(np.concatenate([c.astype(bool), np.zeros((c.shape[0], 1), bool)], 1), axis=1)
     if c.ndim != 1:
-        raise ValueError(f"completed: expected (N,) or (N, {chain_length}), got {np.asarray(completed).shape}")
+        raise ValueError(
+            f"completed: expected (N,) or (N, {chain_length}), got {np.asarray(completed).shape}"
+        )
     if c.size == 0:
         raise ValueError("completed: no sequences")
     if c.min() < 0 or c.max() > chain_length:
-        raise ValueError(f"completed: values must lie in [0, {chain_length}], got [{c.min()}, {c.max()}]")
+        raise ValueError(
+            f"completed: values must lie in [0, {chain_length}], got [{c.min()}, {c.max()}]"
+        )
     out = {f"success_{k}": float(np.mean(c >= k)) for k in range(1, chain_length + 1)}
     out["avg_len"] = float(np.mean(c))
     out["num_sequences"] = int(c.size)
@@ -50,7 +54,9 @@ def success_table(rows: Sequence[Mapping], title: str = "") -> str:
         cells = []
         for c in cols:
             v = r.get(c, "")
-            cells.append(f"{100 * v:.1f} %" if c == "success" or c.startswith("baseline") else str(v))
+            cells.append(
+                f"{100 * v:.1f} %" if c == "success" or c.startswith("baseline") else str(v)
+            )
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -59,8 +65,11 @@ def chain_table(metrics: Mapping[str, float], title: str = "CALVIN-style chains"
     ks = sorted(int(k.split("_")[1]) for k in metrics if k.startswith("success_"))
     head = "| " + " | ".join(f"{k} in a row" for k in ks) + " | avg. len | sequences |"
     sep = "|" + "|".join("---" for _ in ks) + "|---|---|"
-    body = "| " + " | ".join(f"{100 * metrics[f'success_{k}']:.1f} %" for k in ks) + \
-        f" | {metrics['avg_len']:.2f} | {metrics['num_sequences']} |"
+    body = (
+        "| "
+        + " | ".join(f"{100 * metrics[f'success_{k}']:.1f} %" for k in ks)
+        + f" | {metrics['avg_len']:.2f} | {metrics['num_sequences']} |"
+    )
     return "\n".join([f"### {title}", "", head, sep, body])
 
 
@@ -76,7 +85,10 @@ def plot_success(rows: Sequence[Mapping], path: str, title: str = "success rate"
     width = 0.8 / max(len(variations), 1)
     fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(tasks) * max(1, len(variations) / 2)), 4))
     for j, v in enumerate(variations):
-        ys = [next((r["success"] for r in rows if r["task"] == t and r["variation"] == v), np.nan) for t in tasks]
+        ys = [
+            next((r["success"] for r in rows if r["task"] == t and r["variation"] == v), np.nan)
+            for t in tasks
+        ]
         ax.bar(np.arange(len(tasks)) + j * width, 100 * np.asarray(ys), width, label=v)
     ax.set_xticks(np.arange(len(tasks)) + width * (len(variations) - 1) / 2)
     ax.set_xticklabels(tasks, rotation=20, ha="right")

@@ -23,9 +23,8 @@ parity in ``falcon_jax.convert.official``.)
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-from typing import Any, Mapping, Optional, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import flax.struct
 import jax
@@ -65,16 +64,22 @@ class PolicyState:
     esm_tokens: jax.Array
 
 
-def serving_config(mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True,
-                   forward_attention: bool = True) -> FalconConfig:
+def serving_config(
+    mc: FalconConfig, *, unroll: bool = True, fuse_qkv: bool = True, forward_attention: bool = True
+) -> FalconConfig:
     """``mc`` laid out for serving: every scanned layer stack fully unrolled (same parameters),
     Kosmos-2's q/k/v projections fused (parameters through :func:`fuse_qkv_params`) and "auto"
     attention switched to its forward-only form ("serve": no padding of odd lengths)."""
     vlm, esm = mc.vlm, mc.esm
     if unroll:
         vlm = dataclasses.replace(vlm, scan_unroll=max(vlm.vision.layers, vlm.text.layers))
-        esm = None if esm is None else dataclasses.replace(
-            esm, scan_unroll=max(esm.depth, esm.dino_depth, esm.camera_trunk_depth))
+        esm = (
+            None
+            if esm is None
+            else dataclasses.replace(
+                esm, scan_unroll=max(esm.depth, esm.dino_depth, esm.camera_trunk_depth)
+            )
+        )
     if fuse_qkv:
         vlm = dataclasses.replace(vlm, fused_qkv=True)
     # Forward-only program: cuDNN's inference kernel takes odd token counts (257, 261) unpadded.
@@ -107,17 +112,30 @@ class FalconPolicy:
         environment for the full-size CALVIN window).
     """
 
-    def __init__(self, model_config: FalconConfig, params: Any, tokenizer, statistics: Mapping[str, Any],
-                 execution: ExecutionConfig = ExecutionConfig(), text_length: int = 64,
-                 unroll_scans: Optional[bool] = None, fuse_qkv: Optional[bool] = None,
-                 forward_attention: bool = True, cache_esm_tokens: Optional[bool] = None):
+    def __init__(
+        self,
+        model_config: FalconConfig,
+        params: Any,
+        tokenizer,
+        statistics: Mapping[str, Any],
+        execution: ExecutionConfig = ExecutionConfig(),
+        text_length: int = 64,
+        unroll_scans: bool | None = None,
+        fuse_qkv: bool | None = None,
+        forward_attention: bool = True,
+        cache_esm_tokens: bool | None = None,
+    ):
         on_gpu = jax.default_backend() == "gpu"
         if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
             unroll_scans = on_gpu
         if fuse_qkv is None:  # at batch 1 each GEMM costs a launch and a partly idle GPU
             fuse_qkv = on_gpu
-        model_config = serving_config(model_config, unroll=unroll_scans, fuse_qkv=fuse_qkv,
-                                      forward_attention=forward_attention)
+        model_config = serving_config(
+            model_config,
+            unroll=unroll_scans,
+            fuse_qkv=fuse_qkv,
+            forward_attention=forward_attention,
+        )
         if model_config.vlm.fused_qkv:  # idempotent: an already fused tree passes through
             params = fuse_qkv_params(params)
         self.model_config = model_config
@@ -129,7 +147,9 @@ class FalconPolicy:
         self.model = FALCON(model_config)
         block = statistics.get("action", statistics)
         if block.get("normalization") == "normal":
-            raise ValueError("z-score ('normal') action statistics cannot invert bounded tanh outputs")
+            raise ValueError(
+                "z-score ('normal') action statistics cannot invert bounded tanh outputs"
+            )
         self.chunk = model_config.head.chunk
         self.window = model_config.window
         if cache_esm_tokens is None:  # a single-frame ESM has no history to reuse
@@ -137,14 +157,20 @@ class FalconPolicy:
         self.cache_esm_tokens = bool(cache_esm_tokens) and model_config.esm is not None
         self.steps_per_call = execution.steps_per_call(self.chunk)
         self._jit_step = jax.jit(self.step)
-        self._state: Optional[PolicyState] = None
-        self._text: Optional[tuple] = None
+        self._state: PolicyState | None = None
+        self._text: tuple | None = None
 
     # ------------------------------------------------------------------ loading
 
     @classmethod
-    def from_checkpoint(cls, checkpoint_dir: str, *, step: Optional[int] = None, dataset: Optional[str] = None,
-                        execution: ExecutionConfig = ExecutionConfig()) -> "FalconPolicy":
+    def from_checkpoint(
+        cls,
+        checkpoint_dir: str,
+        *,
+        step: int | None = None,
+        dataset: str | None = None,
+        execution: ExecutionConfig = ExecutionConfig(),
+    ) -> FalconPolicy:
         """Loads params + model config + tokenizer + statistics from a stage's ``checkpoints/`` dir.
 
         Args:
@@ -162,17 +188,30 @@ class FalconPolicy:
         ckpt.close()
         for key in ("model_config", "tokenizer", "statistics"):
             if key not in assets:
-                raise ValueError(f"checkpoint {checkpoint_dir!r} step {latest} has no {key!r} asset")
+                raise ValueError(
+                    f"checkpoint {checkpoint_dir!r} step {latest} has no {key!r} asset"
+                )
         mc = FalconConfig.from_dict(assets["model_config"])
         abstract = abstract_params(mc)
         target = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), abstract)
-        params, _ = load_params(target, [ParamSource(subtrees={"": ""}, checkpoint=checkpoint_dir, step=latest)])
+        params, _ = load_params(
+            target, [ParamSource(subtrees={"": ""}, checkpoint=checkpoint_dir, step=latest)]
+        )
         stats_all = assets["statistics"]
         name = dataset or next(iter(stats_all))
         if name not in stats_all:
-            raise ValueError(f"no statistics for dataset {name!r}; the checkpoint has {sorted(stats_all)}")
+            raise ValueError(
+                f"no statistics for dataset {name!r}; the checkpoint has {sorted(stats_all)}"
+            )
         text_length = int(assets.get("config", {}).get("data", {}).get("text_length", 64))
-        return cls(mc, params, tokenizer_from_dict(assets["tokenizer"]), stats_all[name], execution, text_length)
+        return cls(
+            mc,
+            params,
+            tokenizer_from_dict(assets["tokenizer"]),
+            stats_all[name],
+            execution,
+            text_length,
+        )
 
     # ------------------------------------------------------------------ text
 
@@ -196,7 +235,9 @@ class FalconPolicy:
         e = self.execution.ensemble_size if self.execution.mode == "ensemble" else 1
         if self.cache_esm_tokens:
             esm = self.model_config.esm
-            tokens = jnp.zeros((batch, self.window, (s // esm.patch_size) ** 2, esm.embed_dim), jnp.float32)
+            tokens = jnp.zeros(
+                (batch, self.window, (s // esm.patch_size) ** 2, esm.embed_dim), jnp.float32
+            )
         else:
             tokens = jnp.zeros((batch, 0), jnp.float32)
         return PolicyState(
@@ -211,7 +252,9 @@ class FalconPolicy:
         """Forgets the history of environments where ``done`` (B,) is True (episode or sub-task change)."""
         keep = ~done
         # t = 0 makes the next call overwrite every history buffer with its frame.
-        return state.replace(t=jnp.where(keep, state.t, 0), ensemble=reset_where(state.ensemble, done))
+        return state.replace(
+            t=jnp.where(keep, state.t, 0), ensemble=reset_where(state.ensemble, done)
+        )
 
     def _resize(self, images: jax.Array) -> jax.Array:
         s = self.model_config.image_size
@@ -228,15 +271,21 @@ class FalconPolicy:
         sel = (t == 0).reshape((-1,) + (1,) * (buf.ndim - 1))
         return jnp.where(sel, first, rolled)
 
-    def predict_chunk(self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask):
+    def predict_chunk(
+        self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask
+    ):
         """One model call → (new state, chunk (B, C, 7) in environment units with gripper open votes)."""
         mc = self.model_config
         image = self._resize(obs["image"])
         batch = {"image_primary": image[:, None], "text_ids": text_ids, "text_mask": text_mask}
         if mc.use_wrist:
             batch["image_wrist"] = self._resize(obs["wrist_image"])[:, None]
-        for key, ours in (("depth", "depth_primary"), ("depth_mask", "depth_mask_primary"),
-                          ("intrinsics", "intrinsics_primary"), ("extrinsics", "extrinsics_primary")):
+        for key, ours in (
+            ("depth", "depth_primary"),
+            ("depth_mask", "depth_mask_primary"),
+            ("intrinsics", "intrinsics_primary"),
+            ("extrinsics", "extrinsics_primary"),
+        ):
             if key in obs:
                 batch[ours] = obs[key][:, None]
         variables = {"params": params}
@@ -245,22 +294,38 @@ class FalconPolicy:
             images = self._push_history(state.images, image, state.t)
             esm_batch = dict(batch, image_primary=images)
             if self.window > 1:  # the LSTM head conditions its ESM on RGB only (B4)
-                esm_batch = {k: v for k, v in esm_batch.items() if not k.startswith(("depth", "intrinsics", "extrinsics"))}
+                esm_batch = {
+                    k: v
+                    for k, v in esm_batch.items()
+                    if not k.startswith(("depth", "intrinsics", "extrinsics"))
+                }
             tokens = state.esm_tokens
-            if self.cache_esm_tokens:  # per-frame DINOv2 on the newest frame only, the rest from the cache
-                newest = self.model.apply(variables, image[:, None], method=FALCON.esm_patch_tokens)[:, 0]
+            if (
+                self.cache_esm_tokens
+            ):  # per-frame DINOv2 on the newest frame only, the rest from the cache
+                newest = self.model.apply(
+                    variables, image[:, None], method=FALCON.esm_patch_tokens
+                )[:, 0]
                 tokens = self._push_history(tokens, newest, state.t)
-            spatial = self.model.apply(variables, esm_batch, method=FALCON.spatial_tokens,
-                                       dino_tokens=tokens if self.cache_esm_tokens else None)["spatial_tokens"]
+            spatial = self.model.apply(
+                variables,
+                esm_batch,
+                method=FALCON.spatial_tokens,
+                dino_tokens=tokens if self.cache_esm_tokens else None,
+            )["spatial_tokens"]
         else:
             images, tokens = state.images, state.esm_tokens
         extra = None
         if mc.esm is not None and mc.head.fusion == "vlm_tokens":
-            extra = self.model.apply(variables, spatial[:, -1:], method=lambda m, s: m.head.vlm_tokens(s))
+            extra = self.model.apply(
+                variables, spatial[:, -1:], method=lambda m, s: m.head.vlm_tokens(s)
+            )
         feat = self.model.apply(variables, batch, extra, method=FALCON.action_features)  # (B, 1, D)
         features = self._push_history(state.features, feat[:, 0].astype(jnp.float32), state.t)
         out = self.model.apply(variables, features, spatial, method=lambda m, f, s: m.head(f, s))
-        arm = out["arm"][:, -1].astype(jnp.float32)  # (B, C, 6) normalised, newest step of the window
+        arm = out["arm"][:, -1].astype(
+            jnp.float32
+        )  # (B, C, 6) normalised, newest step of the window
         open_prob = jax.nn.sigmoid(out["gripper"][:, -1].astype(jnp.float32))  # (B, C, 1)
         vote = (open_prob > 0.5).astype(jnp.float32)
         # Un-normalise with the training statistics; the gripper dim is masked out there.
@@ -281,16 +346,20 @@ class FalconPolicy:
             actions = action[:, None]
         else:
             actions = chunk[:, : self.steps_per_call]
-        actions = jnp.concatenate([actions[..., :6], gripper_command(actions[..., 6:], thr)], axis=-1)
+        actions = jnp.concatenate(
+            [actions[..., :6], gripper_command(actions[..., 6:], thr)], axis=-1
+        )
         return state.replace(t=state.t + 1), actions
 
     # ------------------------------------------------------------------ eager API
 
-    def validate_observations(self, obs: Mapping[str, Any], batch: Optional[int] = None) -> int:
+    def validate_observations(self, obs: Mapping[str, Any], batch: int | None = None) -> int:
         """Checks raw observations; returns the batch size. Raises ValueError naming the problem."""
         mc = self.model_config
         if "image" not in obs:
-            raise ValueError(f"observations need 'image' (B, H, W, 3) uint8; got keys {sorted(obs)}")
+            raise ValueError(
+                f"observations need 'image' (B, H, W, 3) uint8; got keys {sorted(obs)}"
+            )
         img = np.asarray(obs["image"])
         if img.ndim != 4 or img.shape[-1] != 3:
             raise ValueError(f"observations['image']: expected (B, H, W, 3), got {img.shape}")
@@ -308,17 +377,29 @@ class FalconPolicy:
             needs += [("intrinsics", 3, np.float32), ("extrinsics", 3, np.float32)]
         for key, ndim, dtype in needs:
             if key not in obs:
-                raise ValueError(f"this policy needs observations[{key!r}] (model config), but it is missing")
+                raise ValueError(
+                    f"this policy needs observations[{key!r}] (model config), but it is missing"
+                )
             x = np.asarray(obs[key])
             if x.ndim != ndim or x.shape[0] != b:
-                raise ValueError(f"observations[{key!r}]: expected {ndim} dims with batch {b}, got {x.shape}")
+                raise ValueError(
+                    f"observations[{key!r}]: expected {ndim} dims with batch {b}, got {x.shape}"
+                )
             if dtype is not None and x.dtype != dtype:
-                raise ValueError(f"observations[{key!r}]: expected {np.dtype(dtype).name}, got {x.dtype}")
+                raise ValueError(
+                    f"observations[{key!r}]: expected {np.dtype(dtype).name}, got {x.dtype}"
+                )
         if "intrinsics" in obs and np.asarray(obs["intrinsics"]).shape[1:] != (3, 3):
-            raise ValueError(f"observations['intrinsics']: expected (B, 3, 3), got {np.asarray(obs['intrinsics']).shape}")
+            raise ValueError(
+                f"observations['intrinsics']: expected (B, 3, 3), got {np.asarray(obs['intrinsics']).shape}"
+            )
         if "extrinsics" in obs and np.asarray(obs["extrinsics"]).shape[1:] != (3, 4):
-            raise ValueError(f"observations['extrinsics']: expected (B, 3, 4), got {np.asarray(obs['extrinsics']).shape}")
-        if "depth" in obs and not np.all(np.isfinite(np.asarray(obs["depth"])[np.asarray(obs.get("depth_mask", True), bool)])):
+            raise ValueError(
+                f"observations['extrinsics']: expected (B, 3, 4), got {np.asarray(obs['extrinsics']).shape}"
+            )
+        if "depth" in obs and not np.all(
+            np.isfinite(np.asarray(obs["depth"])[np.asarray(obs.get("depth_mask", True), bool)])
+        ):
             raise ValueError("observations['depth'] has non-finite values inside depth_mask")
         return b
 
@@ -341,7 +422,12 @@ class FalconPolicy:
             ids, mask = self.tokenize(instructions)
             self._text = (key, ids, mask)
             self._state = self.init_state(b)
-        obs = {k: jnp.asarray(v) for k, v in observations.items() if k in
-               ("image", "wrist_image", "depth", "depth_mask", "intrinsics", "extrinsics")}
-        self._state, actions = self._jit_step(self.params, self._state, obs, self._text[1], self._text[2])
+        obs = {
+            k: jnp.asarray(v)
+            for k, v in observations.items()
+            if k in ("image", "wrist_image", "depth", "depth_mask", "intrinsics", "extrinsics")
+        }
+        self._state, actions = self._jit_step(
+            self.params, self._state, obs, self._text[1], self._text[2]
+        )
         return np.asarray(actions)

@@ -7,8 +7,8 @@ A model plugs in with two functions, ``init_params(rng) -> params`` and
 
 from falcon_jax.train.checkpoints import (
     CheckpointConfig,
-    CheckpointMismatchError,
     Checkpointer,
+    CheckpointMismatchError,
     ConfigMismatchError,
     LoadReport,
     ParamLoadError,
@@ -19,7 +19,7 @@ from falcon_jax.train.checkpoints import (
     load_params,
 )
 from falcon_jax.train.loop import LoopConfig, NonFiniteError, train_loop
-from falcon_jax.train.metrics import MetricWriter, PEAK_BF16_FLOPS, peak_flops_per_device
+from falcon_jax.train.metrics import PEAK_BF16_FLOPS, MetricWriter, peak_flops_per_device
 from falcon_jax.train.optim import (
     FROZEN,
     GroupConfig,

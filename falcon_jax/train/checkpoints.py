@@ -23,7 +23,8 @@ import json
 import logging
 import os
 import re
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -88,9 +89,11 @@ class DataStateHandler(ocp.CheckpointHandler):
 
     @staticmethod
     def _file(directory: epath.Path) -> epath.Path:
-        return epath.Path(directory) / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+        return (
+            epath.Path(directory) / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+        )
 
-    def save(self, directory: epath.Path, args: "DataStateSave"):
+    def save(self, directory: epath.Path, args: DataStateSave):
         state = args.state
         if isinstance(state, (bytes, bytearray)):
             doc = {"format": "bytes", "state": bytes(state).decode("utf-8")}
@@ -98,7 +101,7 @@ class DataStateHandler(ocp.CheckpointHandler):
             doc = {"format": "json", "state": state}
         self._file(directory).write_text(json.dumps(doc))
 
-    def restore(self, directory: epath.Path, args: Optional["DataStateRestore"] = None):
+    def restore(self, directory: epath.Path, args: DataStateRestore | None = None):
         del args
         path = self._file(directory)
         if not path.exists():
@@ -139,18 +142,20 @@ class CheckpointConfig:
     """
 
     save_every: int = 1000
-    max_to_keep: Optional[int] = 3
-    keep_period: Optional[int] = None
+    max_to_keep: int | None = 3
+    keep_period: int | None = None
     async_save: bool = True
 
     def __post_init__(self):
         if self.save_every < 1:
             raise ValueError(f"CheckpointConfig.save_every: expected >= 1, got {self.save_every}")
         if self.max_to_keep is not None and self.max_to_keep < 1:
-            raise ValueError(f"CheckpointConfig.max_to_keep: expected None or >= 1, got {self.max_to_keep}")
+            raise ValueError(
+                f"CheckpointConfig.max_to_keep: expected None or >= 1, got {self.max_to_keep}"
+            )
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "CheckpointConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> CheckpointConfig:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"CheckpointConfig.from_dict: unknown key(s) {unknown}")
@@ -195,7 +200,9 @@ def _array_leaves(tree: Any) -> dict[str, tuple]:
     return {paths_lib.path_string(k): tuple(v.shape) for k, v in flat if hasattr(v, "shape")}
 
 
-def tree_differences(stored: Mapping[str, tuple], wanted: Mapping[str, tuple], limit: int = 20) -> list[str]:
+def tree_differences(
+    stored: Mapping[str, tuple], wanted: Mapping[str, tuple], limit: int = 20
+) -> list[str]:
     """Human-readable differences between two ``path -> shape`` maps."""
     lines = []
     missing = sorted(set(wanted) - set(stored))
@@ -204,7 +211,11 @@ def tree_differences(stored: Mapping[str, tuple], wanted: Mapping[str, tuple], l
     for title, items, fmt in (
         ("missing from the checkpoint", missing, lambda p: f"{p} {wanted[p]}"),
         ("in the checkpoint but not expected", unexpected, lambda p: f"{p} {stored[p]}"),
-        ("shape differs (checkpoint vs expected)", shapes, lambda p: f"{p}: {stored[p]} vs {wanted[p]}"),
+        (
+            "shape differs (checkpoint vs expected)",
+            shapes,
+            lambda p: f"{p}: {stored[p]} vs {wanted[p]}",
+        ),
     ):
         if items:
             lines.append(f"{len(items)} {title}:")
@@ -230,7 +241,13 @@ class Checkpointer:
       read_only: open an existing directory for reading (e.g. another run's, to load params).
     """
 
-    def __init__(self, directory: Union[str, epath.Path], config: Optional[CheckpointConfig] = None, *, read_only: bool = False):
+    def __init__(
+        self,
+        directory: str | epath.Path,
+        config: CheckpointConfig | None = None,
+        *,
+        read_only: bool = False,
+    ):
         self.config = config or CheckpointConfig()
         path = str(directory)
         # orbax wants absolute paths; remote ones (gs://...) already are.
@@ -259,7 +276,7 @@ class Checkpointer:
             )
 
     # -- queries ---------------------------------------------------------------------------
-    def latest_step(self) -> Optional[int]:
+    def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
     def all_steps(self) -> list[int]:
@@ -278,7 +295,7 @@ class Checkpointer:
         state: TrainState,
         *,
         data_state: Any = None,
-        assets: Optional[Mapping[str, Any]] = None,
+        assets: Mapping[str, Any] | None = None,
     ) -> None:
         """Starts an (async) save of ``state`` as ``step``; returns once device arrays are copied.
 
@@ -286,7 +303,10 @@ class Checkpointer:
           data_state: the data iterator's ``get_state()`` *for the next batch to train on*.
           assets: name -> JSON-serialisable document (config, normalisation stats, tokenizer).
         """
-        items = {PARAMS: ocp.args.StandardSave(state.params), TRAIN_STATE: ocp.args.StandardSave(_train_state_item(state))}
+        items = {
+            PARAMS: ocp.args.StandardSave(state.params),
+            TRAIN_STATE: ocp.args.StandardSave(_train_state_item(state)),
+        }
         if data_state is not None:
             items[DATA_STATE] = DataStateSave(data_state)
         if assets:
@@ -307,14 +327,16 @@ class Checkpointer:
         self.close()
 
     # -- restore ---------------------------------------------------------------------------
-    def _resolve_step(self, step: Optional[int]) -> int:
+    def _resolve_step(self, step: int | None) -> int:
         steps = self.all_steps()
         if not steps:
             raise FileNotFoundError(f"no finalised checkpoint in {self.directory}")
         if step is None:
             return steps[-1]
         if step not in steps:
-            raise FileNotFoundError(f"checkpoint step {step} not in {self.directory}; steps present: {steps}")
+            raise FileNotFoundError(
+                f"checkpoint step {step} not in {self.directory}; steps present: {steps}"
+            )
         return step
 
     def _check_tree(self, step: int, item: str, abstract: Any) -> None:
@@ -327,7 +349,9 @@ class Checkpointer:
                 + "\n".join(diffs)
             )
 
-    def restore(self, abstract_state: TrainState, step: Optional[int] = None, *, with_data_state: bool = True) -> Restored:
+    def restore(
+        self, abstract_state: TrainState, step: int | None = None, *, with_data_state: bool = True
+    ) -> Restored:
         """Restores ``step`` (default: latest) directly into the shardings of ``abstract_state``.
 
         ``abstract_state`` is :attr:`TrainProgram.abstract_state`: ``ShapeDtypeStruct`` leaves with
@@ -342,7 +366,10 @@ class Checkpointer:
         ts_abstract = _train_state_item(abstract_state)
         self._check_tree(step, PARAMS, abstract_state.params)
         self._check_tree(step, TRAIN_STATE, ts_abstract)
-        items = {PARAMS: ocp.args.StandardRestore(abstract_state.params), TRAIN_STATE: ocp.args.StandardRestore(ts_abstract)}
+        items = {
+            PARAMS: ocp.args.StandardRestore(abstract_state.params),
+            TRAIN_STATE: ocp.args.StandardRestore(ts_abstract),
+        }
         has = lambda name: (self.step_directory(step) / name).exists()
         if with_data_state and has(DATA_STATE):
             items[DATA_STATE] = DataStateRestore()
@@ -351,7 +378,11 @@ class Checkpointer:
         out = self._manager.restore(step, args=ocp.args.Composite(**items))
         ts = out[TRAIN_STATE]
         state = TrainState(
-            step=ts["step"], params=out[PARAMS], opt_state=ts["opt_state"], ema=ts.get("ema"), rng=ts["rng"]
+            step=ts["step"],
+            params=out[PARAMS],
+            opt_state=ts["opt_state"],
+            ema=ts.get("ema"),
+            rng=ts["rng"],
         )
         return Restored(
             step=step,
@@ -360,11 +391,15 @@ class Checkpointer:
             assets=dict(out[ASSETS]) if ASSETS in items else {},
         )
 
-    def restore_assets(self, step: Optional[int] = None) -> dict:
+    def restore_assets(self, step: int | None = None) -> dict:
         step = self._resolve_step(step)
         if not (self.step_directory(step) / ASSETS).exists():
             return {}
-        return dict(self._manager.restore(step, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()}))[ASSETS])
+        return dict(
+            self._manager.restore(
+                step, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()})
+            )[ASSETS]
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -397,7 +432,7 @@ def config_diff(stored: Mapping[str, Any], current: Mapping[str, Any]) -> list[s
 
 
 def check_resume_config(
-    stored: Optional[Mapping[str, Any]],
+    stored: Mapping[str, Any] | None,
     current: Mapping[str, Any],
     *,
     allow_mismatch: bool = False,
@@ -416,10 +451,15 @@ def check_resume_config(
     """
     if stored is None:
         return []
-    lines = [l for l in config_diff(stored, current) if not any(re.fullmatch(rx, l.split(":")[0].strip()) for rx in ignore)]
+    lines = [
+        line
+        for line in config_diff(stored, current)
+        if not any(re.fullmatch(rx, line.split(":")[0].strip()) for rx in ignore)
+    ]
     if lines and not allow_mismatch:
         raise ConfigMismatchError(
-            f"--config differs from the config stored in {where}:\n" + "\n".join(lines)
+            f"--config differs from the config stored in {where}:\n"
+            + "\n".join(lines)
             + "\nresume with the original config, start a new workdir, or pass allow_config_mismatch=True "
             "(--allow_config_mismatch) to resume anyway"
         )
@@ -448,10 +488,10 @@ class ParamSource:
     """
 
     subtrees: Mapping[str, str]
-    checkpoint: Optional[str] = None
-    step: Optional[int] = None
+    checkpoint: str | None = None
+    step: int | None = None
     params: Any = None
-    name: Optional[str] = None
+    name: str | None = None
 
     def __post_init__(self):
         if (self.checkpoint is None) == (self.params is None):
@@ -459,14 +499,16 @@ class ParamSource:
         subtrees = self.subtrees
         if not isinstance(subtrees, Mapping):
             subtrees = dict(subtrees)
-        object.__setattr__(self, "subtrees", {str(k).strip("/"): str(v).strip("/") for k, v in subtrees.items()})
+        object.__setattr__(
+            self, "subtrees", {str(k).strip("/"): str(v).strip("/") for k, v in subtrees.items()}
+        )
 
     @property
     def label(self) -> str:
         return self.name or (str(self.checkpoint) if self.checkpoint is not None else "params")
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ParamSource":
+    def from_dict(cls, d: Mapping[str, Any]) -> ParamSource:
         unknown = sorted(set(d) - {"subtrees", "checkpoint", "step", "name"})
         if unknown:
             raise ValueError(f"ParamSource.from_dict: unknown key(s) {unknown}")
@@ -500,7 +542,7 @@ def _params_directory(source: ParamSource) -> epath.Path:
     return ckpt.step_directory(step) / PARAMS
 
 
-def _under(path: str, prefix: str) -> Optional[str]:
+def _under(path: str, prefix: str) -> str | None:
     if prefix == "":
         return path
     if path == prefix:
@@ -542,17 +584,23 @@ def load_params(target_params: Any, sources: Sequence[ParamSource]) -> tuple[Any
             src_shapes = _array_leaves(md)
         else:
             params_dir = None
-            src_shapes = {p: tuple(np.shape(x)) for p, x in paths_lib.leaves_with_paths(source.params)}
+            src_shapes = {
+                p: tuple(np.shape(x)) for p, x in paths_lib.leaves_with_paths(source.params)
+            }
         mapping = {}
         for tgt_prefix, src_prefix in source.subtrees.items():
             tgt = {rel: p for p in target_paths if (rel := _under(p, tgt_prefix)) is not None}
             src = {rel: p for p in src_shapes if (rel := _under(p, src_prefix)) is not None}
-            where = f"{source.label}: {src_prefix or '<root>'!r} -> target {tgt_prefix or '<root>'!r}"
+            where = (
+                f"{source.label}: {src_prefix or '<root>'!r} -> target {tgt_prefix or '<root>'!r}"
+            )
             if not tgt:
                 errors.append(f"{where}: target prefix matches no parameter")
                 continue
             if not src:
-                errors.append(f"{where}: source prefix matches no parameter (source has e.g. {sorted(src_shapes)[:5]})")
+                errors.append(
+                    f"{where}: source prefix matches no parameter (source has e.g. {sorted(src_shapes)[:5]})"
+                )
                 continue
             for rel in sorted(set(tgt) - set(src)):
                 errors.append(f"{where}: target {tgt[rel]} has no source {_join(src_prefix, rel)}")
@@ -562,10 +610,14 @@ def load_params(target_params: Any, sources: Sequence[ParamSource]) -> tuple[Any
                 t_path = tgt[rel]
                 t_shape = tuple(new_leaves[target_index[t_path]].shape)
                 if tuple(src_shapes[src[rel]]) != t_shape:
-                    errors.append(f"{where}: shape of {src[rel]} {tuple(src_shapes[src[rel]])} != target {t_path} {t_shape}")
+                    errors.append(
+                        f"{where}: shape of {src[rel]} {tuple(src_shapes[src[rel]])} != target {t_path} {t_shape}"
+                    )
                     continue
                 if t_path in origin:
-                    errors.append(f"{where}: target {t_path} is already loaded from {origin[t_path]}")
+                    errors.append(
+                        f"{where}: target {t_path} is already loaded from {origin[t_path]}"
+                    )
                     continue
                 origin[t_path] = f"{source.label}:{src[rel]}"
                 mapping[src[rel]] = t_path
@@ -582,7 +634,9 @@ def load_params(target_params: Any, sources: Sequence[ParamSource]) -> tuple[Any
             values = {}
             for s_path, t_path in mapping.items():
                 t = new_leaves[target_index[t_path]]
-                values[s_path] = jax.device_put(np.asarray(src_leaves[s_path]).astype(t.dtype), t.sharding)
+                values[s_path] = jax.device_put(
+                    np.asarray(src_leaves[s_path]).astype(t.dtype), t.sharding
+                )
         for s_path, t_path in mapping.items():
             t = new_leaves[target_index[t_path]]
             new_leaves[target_index[t_path]] = values[s_path].astype(t.dtype)
@@ -595,13 +649,17 @@ def _read_checkpoint_leaves(params_dir, mapping, target_leaves, target_index) ->
     """Restores only the mapped leaves of an orbax params directory, onto the targets' shardings."""
     with _item_checkpointer() as ckptr:
         md = _metadata_tree(ckptr.metadata(params_dir))
-        flat, treedef = jax.tree_util.tree_flatten_with_path(md, is_leaf=lambda x: hasattr(x, "shape"))
+        flat, treedef = jax.tree_util.tree_flatten_with_path(
+            md, is_leaf=lambda x: hasattr(x, "shape")
+        )
         items, restore_args = [], []
         for key_path, leaf in flat:
             path = paths_lib.path_string(key_path)
             if path in mapping:
                 t = target_leaves[target_index[mapping[path]]]
-                items.append(jax.ShapeDtypeStruct(tuple(leaf.shape), leaf.dtype, sharding=t.sharding))
+                items.append(
+                    jax.ShapeDtypeStruct(tuple(leaf.shape), leaf.dtype, sharding=t.sharding)
+                )
                 restore_args.append(ocp.ArrayRestoreArgs(sharding=t.sharding))
             else:
                 items.append(ocp.PLACEHOLDER)

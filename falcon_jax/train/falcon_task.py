@@ -20,11 +20,10 @@ fails loudly instead of silently training or freezing.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Mapping, Optional
+from collections.abc import Callable, Mapping
+from typing import Any
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
 from falcon_jax.configs_lib import model_config_from, to_jsonable
 from falcon_jax.models.example import example_batch
@@ -45,7 +44,9 @@ SCANNED_PARAMS = (
 )
 
 
-def stage_rules(kind: str, *, train_action_token: bool = True, train_vision: bool = True) -> tuple[list, list]:
+def stage_rules(
+    kind: str, *, train_action_token: bool = True, train_vision: bool = True
+) -> tuple[list, list]:
     """(rules, trainable group names) of a stage kind over the FALCON / ESM parameter tree."""
     token_group = "adapter" if kind == "stage1" else "vlm"
     token = ("action_token", token_group if train_action_token else "frozen")
@@ -54,22 +55,38 @@ def stage_rules(kind: str, *, train_action_token: bool = True, train_vision: boo
     if kind == "vla_2d":
         return [(r"vlm/.*", "vlm"), ("action_token", "vlm"), (PREDICTOR, "vlm")], ["vlm"]
     if kind == "stage1":
-        return [(ADAPTER, "adapter"), token, (r"vlm/.*", "frozen"), (r"esm/.*", "frozen"),
-                (PREDICTOR, "frozen")], ["adapter"]
+        return [
+            (ADAPTER, "adapter"),
+            token,
+            (r"vlm/.*", "frozen"),
+            (r"esm/.*", "frozen"),
+            (PREDICTOR, "frozen"),
+        ], ["adapter"]
     if kind == "stage2":
-        vision = [(r"vlm/vision_model/.*", "vlm" if train_vision else "frozen"),
-                  (r"vlm/(?!vision_model/).*", "vlm")]
-        return [(ADAPTER, "vlm"), token, *vision, (r"esm/.*", "frozen"), (PREDICTOR, "frozen")], ["vlm"]
+        vision = [
+            (r"vlm/vision_model/.*", "vlm" if train_vision else "frozen"),
+            (r"vlm/(?!vision_model/).*", "vlm"),
+        ]
+        return [(ADAPTER, "vlm"), token, *vision, (r"esm/.*", "frozen"), (PREDICTOR, "frozen")], [
+            "vlm"
+        ]
     raise ValueError(f"unknown stage kind {kind!r}")
 
 
 def stage_config(name: str, stage: Mapping[str, Any]) -> dict:
     """``config.stages.<name>`` → the trainer's ``StageConfig`` dict."""
     kind = stage["kind"]
-    rules, groups = stage_rules(kind, train_action_token=stage.get("train_action_token", True),
-                                train_vision=stage.get("train_vision", True))
-    group = dict(lr=float(stage["lr"]), schedule=stage.get("schedule", "constant"),
-                 warmup_steps=int(stage.get("warmup_steps", 0)), weight_decay=float(stage.get("weight_decay", 0.0)))
+    rules, groups = stage_rules(
+        kind,
+        train_action_token=stage.get("train_action_token", True),
+        train_vision=stage.get("train_vision", True),
+    )
+    group = dict(
+        lr=float(stage["lr"]),
+        schedule=stage.get("schedule", "constant"),
+        warmup_steps=int(stage.get("warmup_steps", 0)),
+        weight_decay=float(stage.get("weight_decay", 0.0)),
+    )
     if group["schedule"] == "cosine":
         group["decay_steps"] = int(stage["steps"])
     out_groups: dict = {"frozen": None}
@@ -81,7 +98,9 @@ def stage_config(name: str, stage: Mapping[str, Any]) -> dict:
     clip = float(stage.get("grad_clip", 0.0))
     ema = float(stage.get("ema_decay", 0.0))
     return dict(
-        name=name, rules=[list(r) for r in rules], groups=out_groups,
+        name=name,
+        rules=[list(r) for r in rules],
+        groups=out_groups,
         clip_grad_norm=clip if clip > 0 else None,
         grad_accum_steps=int(stage.get("accumulate", 1)),
         ema_decay=ema if ema > 0 else None,
@@ -128,11 +147,20 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     use_dropout = bool(loss_cfg.get("dropout", True))
 
     def loss_fn(params, batch, rng):
-        out = model.apply({"params": params}, batch, deterministic=not use_dropout, rngs={"dropout": rng})
+        out = model.apply(
+            {"params": params}, batch, deterministic=not use_dropout, rngs={"dropout": rng}
+        )
         mask = batch["action_mask"] & batch["frame_mask"][..., None]
         labels = batch["action"]
-        losses = action_loss(out["arm"], out["gripper"], labels[..., :6], labels[..., 6], mask,
-                             arm_loss=arm_loss, gripper_weight=gripper_weight)
+        losses = action_loss(
+            out["arm"],
+            out["gripper"],
+            labels[..., :6],
+            labels[..., 6],
+            mask,
+            arm_loss=arm_loss,
+            gripper_weight=gripper_weight,
+        )
         metrics = {k: v for k, v in losses.items() if k != "loss"}
         # The loss is a masked mean: weight micro-batches by their valid rows under accumulation.
         metrics["loss_weight"] = jnp.sum(mask.astype(jnp.float32))
@@ -166,18 +194,29 @@ def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
         depth_frames, camera_frames = sample_condition_masks(rng, b, s, scheme=scheme, p=p)
         valid = batch["depth_mask_primary"].astype(bool) & batch["frame_mask"][:, :, None, None]
         out = model.apply(
-            {"params": params["esm"]}, images, heads=heads,
-            depth=batch["depth_primary"], depth_mask=valid, depth_frames=depth_frames,
-            extrinsics=batch["extrinsics_primary"], intrinsics=batch["intrinsics_primary"],
+            {"params": params["esm"]},
+            images,
+            heads=heads,
+            depth=batch["depth_primary"],
+            depth_mask=valid,
+            depth_frames=depth_frames,
+            extrinsics=batch["extrinsics_primary"],
+            intrinsics=batch["intrinsics_primary"],
             camera_frames=camera_frames,
         )
         losses = esm_losses.esm_loss(
             out,
-            {"extrinsics": batch["extrinsics_primary"], "intrinsics": batch["intrinsics_primary"],
-             "depth": batch["depth_primary"], "point_mask": valid},
+            {
+                "extrinsics": batch["extrinsics_primary"],
+                "intrinsics": batch["intrinsics_primary"],
+                "depth": batch["depth_primary"],
+                "point_mask": valid,
+            },
             frame_mask=batch["frame_mask"],
         )
         metrics = {k: v for k, v in losses.items() if k != "objective" and jnp.ndim(v) == 0}
         return losses["objective"], metrics
 
-    return FalconTask(kind="esm_pretrain", model_config=mc, init_params=init_params, loss_fn=loss_fn)
+    return FalconTask(
+        kind="esm_pretrain", model_config=mc, init_params=init_params, loss_fn=loss_fn
+    )

@@ -6,7 +6,8 @@ import contextlib
 import dataclasses
 import logging
 import time
-from typing import Any, Callable, Iterator, Mapping, Optional
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -29,8 +30,15 @@ class NonFiniteError(FloatingPointError):
       last_checkpoint: the newest finalised checkpoint step (untouched), or ``None``.
     """
 
-    def __init__(self, step: int, metrics: Mapping[str, Any], state: TrainState, last_checkpoint: Optional[int]):
-        self.step, self.metrics, self.state, self.last_checkpoint = step, dict(metrics), state, last_checkpoint
+    def __init__(
+        self, step: int, metrics: Mapping[str, Any], state: TrainState, last_checkpoint: int | None
+    ):
+        self.step, self.metrics, self.state, self.last_checkpoint = (
+            step,
+            dict(metrics),
+            state,
+            last_checkpoint,
+        )
         loss, gnorm = metrics.get("loss"), metrics.get("grad_norm")
         super().__init__(
             f"non-finite loss or gradients at step {step} (loss={loss}, grad_norm={gnorm}): the update was not "
@@ -56,15 +64,17 @@ class LoopConfig:
     log_every: int = 50
     progress_bar: bool = True
     transfer_guard: bool = True
-    peak_flops_per_device: Optional[float] = None
-    model_flops_per_step: Optional[float] = None
+    peak_flops_per_device: float | None = None
+    model_flops_per_step: float | None = None
 
     def __post_init__(self):
         if self.num_steps < 0 or self.log_every < 1:
-            raise ValueError(f"LoopConfig: expected num_steps >= 0 and log_every >= 1, got {self.num_steps}, {self.log_every}")
+            raise ValueError(
+                f"LoopConfig: expected num_steps >= 0 and log_every >= 1, got {self.num_steps}, {self.log_every}"
+            )
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "LoopConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> LoopConfig:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"LoopConfig.from_dict: unknown key(s) {unknown}")
@@ -81,10 +91,10 @@ def train_loop(
     data_iter: Iterator[Mapping[str, np.ndarray]],
     config: LoopConfig,
     *,
-    checkpointer: Optional[Checkpointer] = None,
-    assets: Optional[Mapping[str, Any]] = None,
-    writer: Optional[metrics_lib.MetricWriter] = None,
-    on_log: Optional[Callable[[int, dict], None]] = None,
+    checkpointer: Checkpointer | None = None,
+    assets: Mapping[str, Any] | None = None,
+    writer: metrics_lib.MetricWriter | None = None,
+    on_log: Callable[[int, dict], None] | None = None,
 ) -> TrainState:
     """Trains ``state`` up to ``config.num_steps`` updates.
 
@@ -110,7 +120,9 @@ def train_loop(
         return state
     has_state = hasattr(data_iter, "get_state")
     if checkpointer is not None and not has_state:
-        raise ValueError("train_loop: the data iterator has no get_state(); checkpoints could not resume its stream")
+        raise ValueError(
+            "train_loop: the data iterator has no get_state(); checkpoints could not resume its stream"
+        )
 
     def pull():
         data_state = data_iter.get_state() if has_state else None
@@ -138,7 +150,11 @@ def train_loop(
         desc=f"train[{program.optimizer.stage.name}]",
         dynamic_ncols=True,
     )
-    guard = (lambda: jax.transfer_guard("disallow")) if config.transfer_guard else contextlib.nullcontext
+    guard = (
+        (lambda: jax.transfer_guard("disallow"))
+        if config.transfer_guard
+        else contextlib.nullcontext
+    )
     step = start
     window_start, window_steps = time.perf_counter(), 0
     try:
@@ -167,12 +183,16 @@ def train_loop(
                     host["mfu"] = utilisation
                 if writer is not None:
                     writer.scalars(step, host)
-                pbar.set_postfix(loss=f"{host['loss']:.4g}", gnorm=f"{host['grad_norm']:.3g}", refresh=False)
+                pbar.set_postfix(
+                    loss=f"{host['loss']:.4g}", gnorm=f"{host['grad_norm']:.3g}", refresh=False
+                )
                 log.info("step %d: %s", step, ", ".join(f"{k}={v:.5g}" for k, v in host.items()))
                 if on_log is not None:
                     on_log(step, host)
                 window_start, window_steps = time.perf_counter(), 0
-            if checkpointer is not None and (checkpointer.should_save(step) or step == config.num_steps):
+            if checkpointer is not None and (
+                checkpointer.should_save(step) or step == config.num_steps
+            ):
                 checkpointer.save(step, state, data_state=next_data_state, assets=assets)
                 last_checkpoint = step
             batch = next_batch

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 
@@ -29,7 +30,7 @@ PEAK_BF16_FLOPS = (
 )
 
 
-def peak_flops_per_device(device: Optional[Any] = None, override: Optional[float] = None) -> Optional[float]:
+def peak_flops_per_device(device: Any | None = None, override: float | None = None) -> float | None:
     """Peak bf16 FLOP/s of ``device`` (default: the first local device), or ``override``.
 
     Returns ``None`` for unknown kinds (e.g. CPU), in which case MFU is not reported.
@@ -44,7 +45,7 @@ def peak_flops_per_device(device: Optional[Any] = None, override: Optional[float
     return None
 
 
-def compiled_flops_per_device(compiled: Any) -> Optional[float]:
+def compiled_flops_per_device(compiled: Any) -> float | None:
     """FLOPs of one call of an AOT-compiled function, per device.
 
     XLA's ``cost_analysis()`` of an SPMD program describes the per-device (partitioned) module. It
@@ -63,7 +64,9 @@ def compiled_flops_per_device(compiled: Any) -> Optional[float]:
     return flops if flops > 0 else None
 
 
-def mfu(flops_per_device_per_step: Optional[float], step_time_s: float, peak: Optional[float]) -> Optional[float]:
+def mfu(
+    flops_per_device_per_step: float | None, step_time_s: float, peak: float | None
+) -> float | None:
     if not flops_per_device_per_step or not peak or step_time_s <= 0:
         return None
     return flops_per_device_per_step / step_time_s / peak
@@ -72,7 +75,7 @@ def mfu(flops_per_device_per_step: Optional[float], step_time_s: float, peak: Op
 class MetricWriter:
     """Scalars to TensorBoard event files (process 0 only; a no-op elsewhere or when disabled)."""
 
-    def __init__(self, logdir: Optional[str], enabled: bool = True):
+    def __init__(self, logdir: str | None, enabled: bool = True):
         self._writer = None
         if logdir and enabled and jax.process_index() == 0:
             from tensorboardX import SummaryWriter

@@ -28,7 +28,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from typing import Any, Callable, Mapping, Optional, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +49,9 @@ class StageRulesError(ValueError):
 def _reject_unknown(cls_name: str, d: Mapping[str, Any], allowed: Sequence[str]) -> None:
     unknown = sorted(set(d) - set(allowed))
     if unknown:
-        raise ValueError(f"{cls_name}.from_dict: unknown key(s) {unknown}; expected a subset of {sorted(allowed)}")
+        raise ValueError(
+            f"{cls_name}.from_dict: unknown key(s) {unknown}; expected a subset of {sorted(allowed)}"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,10 +77,10 @@ class GroupConfig:
     lr: float
     schedule: str = "constant"
     warmup_steps: int = 0
-    decay_steps: Optional[int] = None
+    decay_steps: int | None = None
     min_lr_ratio: float = 0.0
     weight_decay: float = 0.0
-    weight_decay_exclude: Optional[str] = None
+    weight_decay_exclude: str | None = None
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
@@ -86,9 +89,13 @@ class GroupConfig:
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"GroupConfig.lr: expected a finite positive float, got {self.lr!r}")
         if self.schedule not in SCHEDULES:
-            raise ValueError(f"GroupConfig.schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
+            raise ValueError(
+                f"GroupConfig.schedule: expected one of {SCHEDULES}, got {self.schedule!r}"
+            )
         if int(self.warmup_steps) != self.warmup_steps or self.warmup_steps < 0:
-            raise ValueError(f"GroupConfig.warmup_steps: expected an int >= 0, got {self.warmup_steps!r}")
+            raise ValueError(
+                f"GroupConfig.warmup_steps: expected an int >= 0, got {self.warmup_steps!r}"
+            )
         if self.schedule == "cosine":
             if self.decay_steps is None or self.decay_steps <= self.warmup_steps:
                 raise ValueError(
@@ -96,21 +103,27 @@ class GroupConfig:
                     f"got decay_steps={self.decay_steps!r}, warmup_steps={self.warmup_steps}"
                 )
         if not 0.0 <= self.min_lr_ratio <= 1.0:
-            raise ValueError(f"GroupConfig.min_lr_ratio: expected a value in [0, 1], got {self.min_lr_ratio!r}")
+            raise ValueError(
+                f"GroupConfig.min_lr_ratio: expected a value in [0, 1], got {self.min_lr_ratio!r}"
+            )
         if self.weight_decay < 0:
             raise ValueError(f"GroupConfig.weight_decay: expected >= 0, got {self.weight_decay!r}")
         if not (0.0 <= self.b1 < 1.0 and 0.0 <= self.b2 < 1.0):
-            raise ValueError(f"GroupConfig.b1/b2: expected values in [0, 1), got b1={self.b1!r}, b2={self.b2!r}")
+            raise ValueError(
+                f"GroupConfig.b1/b2: expected values in [0, 1), got b1={self.b1!r}, b2={self.b2!r}"
+            )
         if not self.eps > 0:
             raise ValueError(f"GroupConfig.eps: expected > 0, got {self.eps!r}")
         if self.weight_decay_exclude is not None:
             try:
                 re.compile(self.weight_decay_exclude)
             except re.error as e:
-                raise ValueError(f"GroupConfig.weight_decay_exclude: invalid regex {self.weight_decay_exclude!r}: {e}")
+                raise ValueError(
+                    f"GroupConfig.weight_decay_exclude: invalid regex {self.weight_decay_exclude!r}: {e}"
+                ) from e
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "GroupConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> GroupConfig:
         _reject_unknown("GroupConfig", d, [f.name for f in dataclasses.fields(cls)])
         if "lr" not in d:
             raise ValueError(f"GroupConfig.from_dict: missing required key 'lr' in {dict(d)}")
@@ -137,7 +150,7 @@ class GroupConfig:
         return schedule
 
 
-def _parse_group(name: str, value: Any) -> Optional[GroupConfig]:
+def _parse_group(name: str, value: Any) -> GroupConfig | None:
     if value is None or value == FROZEN:
         return None
     if isinstance(value, GroupConfig):
@@ -170,10 +183,10 @@ class StageConfig:
 
     name: str
     rules: tuple
-    groups: Mapping[str, Optional[GroupConfig]]
-    clip_grad_norm: Optional[float] = None
+    groups: Mapping[str, GroupConfig | None]
+    clip_grad_norm: float | None = None
     grad_accum_steps: int = 1
-    ema_decay: Optional[float] = None
+    ema_decay: float | None = None
     frozen_dtype: str = "float32"
     allow_unused_rules: bool = False
 
@@ -181,11 +194,15 @@ class StageConfig:
         rules = tuple(tuple(r) for r in self.rules)
         for i, rule in enumerate(rules):
             if len(rule) != 2 or not all(isinstance(x, str) for x in rule):
-                raise ValueError(f"StageConfig.rules[{i}]: expected a (regex, group) pair of strings, got {rule!r}")
+                raise ValueError(
+                    f"StageConfig.rules[{i}]: expected a (regex, group) pair of strings, got {rule!r}"
+                )
             try:
                 re.compile(rule[0])
             except re.error as e:
-                raise ValueError(f"StageConfig.rules[{i}]: invalid regex {rule[0]!r}: {e}") from None
+                raise ValueError(
+                    f"StageConfig.rules[{i}]: invalid regex {rule[0]!r}: {e}"
+                ) from None
         groups = {str(k): _parse_group(k, v) for k, v in dict(self.groups).items()}
         for i, (regex, group) in enumerate(rules):
             if group not in groups:
@@ -196,17 +213,23 @@ class StageConfig:
         if not rules:
             raise ValueError(f"stage {self.name!r}: StageConfig.rules is empty")
         if self.clip_grad_norm is not None and not self.clip_grad_norm > 0:
-            raise ValueError(f"StageConfig.clip_grad_norm: expected None or > 0, got {self.clip_grad_norm!r}")
+            raise ValueError(
+                f"StageConfig.clip_grad_norm: expected None or > 0, got {self.clip_grad_norm!r}"
+            )
         if int(self.grad_accum_steps) != self.grad_accum_steps or self.grad_accum_steps < 1:
-            raise ValueError(f"StageConfig.grad_accum_steps: expected an int >= 1, got {self.grad_accum_steps!r}")
+            raise ValueError(
+                f"StageConfig.grad_accum_steps: expected an int >= 1, got {self.grad_accum_steps!r}"
+            )
         if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
-            raise ValueError(f"StageConfig.ema_decay: expected None or a value in (0, 1), got {self.ema_decay!r}")
+            raise ValueError(
+                f"StageConfig.ema_decay: expected None or a value in (0, 1), got {self.ema_decay!r}"
+            )
         canonical_dtype(self.frozen_dtype)  # raises on an unknown name
         object.__setattr__(self, "rules", rules)
         object.__setattr__(self, "groups", groups)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "StageConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> StageConfig:
         _reject_unknown("StageConfig", d, [f.name for f in dataclasses.fields(cls)])
         for key in ("name", "rules", "groups"):
             if key not in d:
@@ -268,7 +291,8 @@ def label_params(params: Any, stage: StageConfig) -> Any:
         problems.append(
             f"{len(multiple)} of {n} parameters matched by more than one rule:\n"
             + "\n".join(
-                f"  {p}: " + ", ".join(_format_rule(i, stage.rules[i]) for i in hits) for p, hits in multiple
+                f"  {p}: " + ", ".join(_format_rule(i, stage.rules[i]) for i in hits)
+                for p, hits in multiple
             )
         )
     unused = [i for i, count in enumerate(used) if count == 0]
@@ -392,7 +416,9 @@ def make_optimizer(stage: StageConfig, params: Any) -> StageOptimizer:
         chain = [optax.scale_by_adam(b1=cfg.b1, b2=cfg.b2, eps=cfg.eps)]
         if cfg.weight_decay > 0:
             exclude = re.compile(cfg.weight_decay_exclude) if cfg.weight_decay_exclude else None
-            decay_mask = _mask_like(template, lambda path: exclude is None or not exclude.fullmatch(path))
+            decay_mask = _mask_like(
+                template, lambda path: exclude is None or not exclude.fullmatch(path)
+            )
             chain.append(optax.add_decayed_weights(cfg.weight_decay, mask=decay_mask))
         chain.append(optax.scale_by_learning_rate(schedule))
         transforms[group] = optax.chain(*chain)
@@ -412,7 +438,9 @@ def frozen_state_paths(opt_state: Any, params: Any, mask: Any) -> list[str]:
     and has its shape (how optax nests per-parameter moments inside its states).
     """
     frozen = {}
-    for (path, p), (_, m) in zip(paths_lib.leaves_with_paths(params), paths_lib.leaves_with_paths(mask)):
+    for (path, p), (_, m) in zip(
+        paths_lib.leaves_with_paths(params), paths_lib.leaves_with_paths(mask)
+    ):
         if not m:
             frozen[tuple(path.split("/"))] = tuple(p.shape)
     offenders = []

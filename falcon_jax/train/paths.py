@@ -8,7 +8,8 @@ their integer, named-tuple fields by their name, so optimizer-state leaves have 
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import jax
 

@@ -8,13 +8,15 @@ full model ever exists) -> ``jax.jit(step, in_shardings, out_shardings, donate_a
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Mapping, Optional
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding
 
-from falcon_jax.train import optim, sharding as sharding_lib
+from falcon_jax.train import optim
+from falcon_jax.train import sharding as sharding_lib
 from falcon_jax.train.optim import StageConfig, StageOptimizer
 from falcon_jax.train.step import LossFn, TrainState, init_state, make_train_step
 
@@ -22,21 +24,29 @@ InitParamsFn = Callable[[jax.Array], Any]
 
 
 def _with_sharding(abstract: Any, shardings: Any) -> Any:
-    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
+    )
 
 
-def state_shardings(abstract_state: TrainState, mesh: Mesh, config: sharding_lib.ShardingConfig) -> TrainState:
+def state_shardings(
+    abstract_state: TrainState, mesh: Mesh, config: sharding_lib.ShardingConfig
+) -> TrainState:
     """Shardings of every leaf of a train state (params by rules, the rest mirrors the params)."""
     params = sharding_lib.param_shardings(abstract_state.params, mesh, config)
     repl = sharding_lib.replicated(mesh)
     return TrainState(
         step=repl,
         params=params,
-        opt_state=sharding_lib.shardings_like(abstract_state.opt_state, abstract_state.params, params, mesh),
+        opt_state=sharding_lib.shardings_like(
+            abstract_state.opt_state, abstract_state.params, params, mesh
+        ),
         ema=(
             None
             if abstract_state.ema is None
-            else sharding_lib.shardings_like(abstract_state.ema, abstract_state.params, params, mesh)
+            else sharding_lib.shardings_like(
+                abstract_state.ema, abstract_state.params, params, mesh
+            )
         ),
         rng=repl,
     )
@@ -87,7 +97,7 @@ def build_program(
     loss_fn: LossFn,
     stage: StageConfig,
     mesh: Mesh,
-    sharding: Optional[sharding_lib.ShardingConfig] = None,
+    sharding: sharding_lib.ShardingConfig | None = None,
 ) -> TrainProgram:
     """Compiles a stage for ``mesh``.
 
@@ -102,7 +112,9 @@ def build_program(
     sharding = sharding or sharding_lib.ShardingConfig()
     # Raw key data of the default PRNG implementation ((2,) for threefry, (4,) for rbg).
     rng_shape = jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0)))
-    abstract_params = jax.eval_shape(lambda rng: init_params(jax.random.wrap_key_data(rng)), rng_shape)
+    abstract_params = jax.eval_shape(
+        lambda rng: init_params(jax.random.wrap_key_data(rng)), rng_shape
+    )
     optimizer = optim.make_optimizer(stage, abstract_params)
 
     def init_fn(rng):
@@ -128,7 +140,10 @@ def build_program(
         batch_sharding=batch_sharding,
         init=jax.jit(init_fn, in_shardings=repl, out_shardings=shardings),
         init_from_params=jax.jit(
-            init_from_params_fn, in_shardings=(shardings.params, repl), out_shardings=shardings, donate_argnums=0
+            init_from_params_fn,
+            in_shardings=(shardings.params, repl),
+            out_shardings=shardings,
+            donate_argnums=0,
         ),
         step=jax.jit(
             make_train_step(loss_fn, optimizer, mesh=mesh),

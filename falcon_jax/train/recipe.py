@@ -16,9 +16,10 @@ from __future__ import annotations
 import json
 import logging
 import os
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
-from falcon_jax.configs_lib import model_config_from, to_jsonable
+from falcon_jax.configs_lib import to_jsonable
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -56,7 +57,9 @@ def make_tokenizer(config: Any, workdir: str):
     kind = tc.get("kind", "word")
     if kind == "kosmos2":
         if not tc.get("path"):
-            raise ValueError("config.tokenizer.path must point to Kosmos-2's sentencepiece.bpe.model")
+            raise ValueError(
+                "config.tokenizer.path must point to Kosmos-2's sentencepiece.bpe.model"
+            )
         tok = Kosmos2Tokenizer.from_file(tc["path"])
     elif kind == "word":
         corpus = list(tc.get("corpus", ())) + training_instructions(config)
@@ -89,8 +92,10 @@ def _resolve_source(spec: str, config: Any) -> str:
                 return value
         elif option:
             return option
-    raise ValueError(f"init_from source {spec!r}: set --config.{spec.split('|')[0].lstrip('$')} "
-                     "(e.g. an ESM converted with `python -m falcon_jax.convert esm`)")
+    raise ValueError(
+        f"init_from source {spec!r}: set --config.{spec.split('|')[0].lstrip('$')} "
+        "(e.g. an ESM converted with `python -m falcon_jax.convert esm`)"
+    )
 
 
 def _param_sources(config: Any, name: str, workdir: str) -> list:
@@ -103,12 +108,13 @@ def _param_sources(config: Any, name: str, workdir: str) -> list:
         entry = to_jsonable(entry)
         src = _resolve_source(entry["source"], config)
         if src.startswith("stage:"):
-            ckpt = os.path.join(workdir, src[len("stage:"):], "checkpoints")
+            ckpt = os.path.join(workdir, src[len("stage:") :], "checkpoints")
         else:
             ckpt = src
         if not os.path.isdir(ckpt):
             raise FileNotFoundError(
-                f"stage {name!r} init_from[{i}]: no checkpoint directory {ckpt!r} (source {entry['source']!r})")
+                f"stage {name!r} init_from[{i}]: no checkpoint directory {ckpt!r} (source {entry['source']!r})"
+            )
         subtrees = entry.get("subtrees") or {p: p for p in entry.get("paths", ("",))}
         sources.append(ParamSource(subtrees=subtrees, checkpoint=ckpt, name=src))
     return sources
@@ -121,7 +127,9 @@ def stage_data_config(config: Any, stage: Any, model_config) -> dict:
     data = dict(to_jsonable(config.data))
     global_batch = int(stage["batch_size"])
     if global_batch % jax.process_count():
-        raise ValueError(f"batch_size {global_batch} is not divisible by {jax.process_count()} processes")
+        raise ValueError(
+            f"batch_size {global_batch} is not divisible by {jax.process_count()} processes"
+        )
     data["batch_size"] = global_batch // jax.process_count()
     if stage["kind"] == "esm_pretrain":
         data["load_depth"] = True
@@ -161,8 +169,12 @@ def trainer_config(config: Any, name: str, stage: Any, model_config=None) -> dic
         "progress_bar": bool(config.get("progress_bar", True)),
     }
     if model_config is not None:
-        flops = stage_model_flops(model_config, stage, batch=int(stage["batch_size"]),
-                                  text_len=int(config.data.text_length))
+        flops = stage_model_flops(
+            model_config,
+            stage,
+            batch=int(stage["batch_size"]),
+            text_len=int(config.data.text_length),
+        )
         if flops:
             train["model_flops_per_step"] = float(flops)
     return {
@@ -172,8 +184,13 @@ def trainer_config(config: Any, name: str, stage: Any, model_config=None) -> dic
         "stage": stage_config(name, to_jsonable(stage)),
         "train": train,
         "checkpoint": to_jsonable(config.get("checkpoint", {})),
-        "resume_ignore": ["train/num_steps", "train/progress_bar", "train/log_every", "train/model_flops_per_step",
-                          "stage_spec/steps"],
+        "resume_ignore": [
+            "train/num_steps",
+            "train/progress_bar",
+            "train/log_every",
+            "train/model_flops_per_step",
+            "stage_spec/steps",
+        ],
         # Provenance of the run (stored with the checkpoint, checked on resume).
         "model": to_jsonable(config.model),
         "data": to_jsonable(config.data),
@@ -182,8 +199,15 @@ def trainer_config(config: Any, name: str, stage: Any, model_config=None) -> dic
     }
 
 
-def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool = False,
-              allow_config_mismatch: bool = False):
+def run_stage(
+    config: Any,
+    name: str,
+    workdir: str,
+    tokenizer,
+    *,
+    dry_run: bool = False,
+    allow_config_mismatch: bool = False,
+):
     """Trains one stage of ``config`` under ``<workdir>/<name>``; returns the trainer's RunResult."""
     from falcon_jax.data import make_dataset
     from falcon_jax.train import run_training
@@ -198,16 +222,23 @@ def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool 
     info_box: dict = {}
 
     def make_train_iterator(seed, process_index, process_count):
-        it, info = make_dataset(data_cfg, tokenizer, seed=seed, process_index=process_index,
-                                process_count=process_count)
+        it, info = make_dataset(
+            data_cfg, tokenizer, seed=seed, process_index=process_index, process_count=process_count
+        )
         info_box["info"] = info
         return it
 
     stage_dir = os.path.join(workdir, name)
     sources = None if dry_run else _param_sources(config, name, workdir)
     if dry_run:
-        return run_training(tcfg, init_params=task.init_params, loss_fn=task.loss_fn,
-                            make_train_iterator=make_train_iterator, workdir=stage_dir, dry_run=True)
+        return run_training(
+            tcfg,
+            init_params=task.init_params,
+            loss_fn=task.loss_fn,
+            make_train_iterator=make_train_iterator,
+            workdir=stage_dir,
+            dry_run=True,
+        )
 
     # Filled in two steps: the statistics exist only once the data iterator was built, which
     # run_training does before it first saves.
@@ -222,13 +253,26 @@ def run_stage(config: Any, name: str, workdir: str, tokenizer, *, dry_run: bool 
         assets["data_info"] = {"names": info.names, "weights": info.weights, "report": info.report}
         return it
 
-    return run_training(tcfg, init_params=task.init_params, loss_fn=task.loss_fn,
-                        make_train_iterator=iterator_with_assets, workdir=stage_dir, assets=assets,
-                        param_sources=sources, allow_config_mismatch=allow_config_mismatch)
+    return run_training(
+        tcfg,
+        init_params=task.init_params,
+        loss_fn=task.loss_fn,
+        make_train_iterator=iterator_with_assets,
+        workdir=stage_dir,
+        assets=assets,
+        param_sources=sources,
+        allow_config_mismatch=allow_config_mismatch,
+    )
 
 
-def run_recipe(config: Any, workdir: str, *, stages: Optional[Sequence[str]] = None, dry_run: bool = False,
-               allow_config_mismatch: bool = False) -> dict:
+def run_recipe(
+    config: Any,
+    workdir: str,
+    *,
+    stages: Sequence[str] | None = None,
+    dry_run: bool = False,
+    allow_config_mismatch: bool = False,
+) -> dict:
     """Runs ``stages`` (default ``config.run_stages``) in order. Returns ``{stage: RunResult}``."""
     stages = list(stages or config.run_stages)
     unknown = [s for s in stages if s not in config.stages]
@@ -244,6 +288,12 @@ def run_recipe(config: Any, workdir: str, *, stages: Optional[Sequence[str]] = N
     results = {}
     for name in stages:
         log.info("=== stage %s (%s) ===", name, config.stages[name]["kind"])
-        results[name] = run_stage(config, name, workdir, tokenizer, dry_run=dry_run,
-                                  allow_config_mismatch=allow_config_mismatch)
+        results[name] = run_stage(
+            config,
+            name,
+            workdir,
+            tokenizer,
+            dry_run=dry_run,
+            allow_config_mismatch=allow_config_mismatch,
+        )
     return results

@@ -27,14 +27,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import jax
 
 from falcon_jax.train import sharding as sharding_lib
 from falcon_jax.train.checkpoints import (
-    Checkpointer,
     CheckpointConfig,
+    Checkpointer,
     LoadReport,
     ParamSource,
     check_resume_config,
@@ -61,10 +62,10 @@ class RunResult:
     """
 
     program: TrainProgram
-    state: Optional[TrainState]
-    resumed_from: Optional[int] = None
-    load_report: Optional[LoadReport] = None
-    dry_run_report: Optional[str] = None
+    state: TrainState | None
+    resumed_from: int | None = None
+    load_report: LoadReport | None = None
+    dry_run_report: str | None = None
 
 
 def plain_config(config: Any) -> dict:
@@ -81,11 +82,11 @@ def run_training(
     loss_fn: LossFn,
     make_train_iterator: Callable[..., Iterator],
     workdir: str,
-    assets: Optional[Mapping[str, Any]] = None,
-    param_sources: Optional[Sequence[ParamSource]] = None,
+    assets: Mapping[str, Any] | None = None,
+    param_sources: Sequence[ParamSource] | None = None,
     dry_run: bool = False,
     allow_config_mismatch: bool = False,
-    devices: Optional[Sequence[Any]] = None,
+    devices: Sequence[Any] | None = None,
 ) -> RunResult:
     """Builds the mesh and the stage program, resumes or initialises, trains, checkpoints.
 
@@ -108,22 +109,33 @@ def run_training(
     mesh = sharding_lib.make_mesh(cfg.get("mesh"), devices)
     stage = StageConfig.from_dict(cfg["stage"])
     program = build_program(
-        init_params, loss_fn, stage, mesh, sharding_lib.ShardingConfig.from_dict(cfg.get("sharding", {}))
+        init_params,
+        loss_fn,
+        stage,
+        mesh,
+        sharding_lib.ShardingConfig.from_dict(cfg.get("sharding", {})),
     )
     sizes = program.optimizer.group_sizes(program.abstract_state.params)
     log.info(
         "stage %r on mesh %s: %s",
         stage.name,
         dict(mesh.shape),
-        ", ".join(f"{g}={n:,} ({'frozen' if stage.groups[g] is None else 'trained'})" for g, n in sizes.items()),
+        ", ".join(
+            f"{g}={n:,} ({'frozen' if stage.groups[g] is None else 'trained'})"
+            for g, n in sizes.items()
+        ),
     )
     if dry_run:
         return RunResult(program=program, state=None, dry_run_report=program.describe())
 
     loop_config = LoopConfig.from_dict(cfg["train"])
-    checkpointer = Checkpointer(os.path.join(workdir, "checkpoints"), CheckpointConfig.from_dict(cfg.get("checkpoint", {})))
+    checkpointer = Checkpointer(
+        os.path.join(workdir, "checkpoints"), CheckpointConfig.from_dict(cfg.get("checkpoint", {}))
+    )
     seed = int(cfg.get("seed", 0))
-    data_iter = make_train_iterator(seed=seed, process_index=jax.process_index(), process_count=jax.process_count())
+    data_iter = make_train_iterator(
+        seed=seed, process_index=jax.process_index(), process_count=jax.process_count()
+    )
     rng = jax.random.PRNGKey(seed)
     result = RunResult(program=program, state=None)
 
@@ -144,7 +156,9 @@ def run_training(
         if restored.data_state is not None:
             data_iter.set_state(restored.data_state)
         else:
-            log.warning("checkpoint %d holds no data-iterator state; the data stream restarts", latest)
+            log.warning(
+                "checkpoint %d holds no data-iterator state; the data stream restarts", latest
+            )
         result.resumed_from = latest
         log.info("resumed from %s", checkpointer.step_directory(latest))
     else:

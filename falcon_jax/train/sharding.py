@@ -33,12 +33,14 @@ import logging
 import math
 import os
 import re
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import numpy as np
 from jax.experimental import mesh_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from falcon_jax.train import paths as paths_lib
 
@@ -68,15 +70,17 @@ class MeshConfig:
     pure FSDP over all devices, ``{}`` pure data parallelism.
     """
 
-    data: Optional[int] = None
+    data: int | None = None
     fsdp: int = 1
     tensor: int = 1
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "MeshConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> MeshConfig:
         unknown = sorted(set(d) - set(MESH_AXES))
         if unknown:
-            raise ValueError(f"MeshConfig.from_dict: unknown mesh axes {unknown}; expected a subset of {list(MESH_AXES)}")
+            raise ValueError(
+                f"MeshConfig.from_dict: unknown mesh axes {unknown}; expected a subset of {list(MESH_AXES)}"
+            )
         return cls(**{k: None if v is None else int(v) for k, v in d.items()})
 
     def resolve(self, num_devices: int) -> tuple[int, int, int]:
@@ -88,7 +92,9 @@ class MeshConfig:
             if s != -1 and s < 1:
                 raise ValueError(f"MeshConfig.{name}: expected -1 or a size >= 1, got {s}")
         if sizes.count(-1) > 1:
-            raise ValueError(f"MeshConfig: at most one axis may be -1, got {dict(zip(MESH_AXES, sizes))}")
+            raise ValueError(
+                f"MeshConfig: at most one axis may be -1, got {dict(zip(MESH_AXES, sizes))}"
+            )
         known = math.prod(s for s in sizes if s != -1)
         if -1 in sizes:
             if num_devices % known:
@@ -105,7 +111,9 @@ class MeshConfig:
         return tuple(sizes)
 
 
-def make_mesh(config: Union[MeshConfig, Mapping[str, int], None] = None, devices: Optional[Sequence] = None) -> Mesh:
+def make_mesh(
+    config: MeshConfig | Mapping[str, int] | None = None, devices: Sequence | None = None
+) -> Mesh:
     """A ``(data, fsdp, tensor)`` mesh over ``devices`` (default: all devices of all processes).
 
     Axis types are ``Auto`` (GSPMD propagation, the semantics the train step is written for) on
@@ -123,13 +131,15 @@ def make_mesh(config: Union[MeshConfig, Mapping[str, int], None] = None, devices
     try:
         device_array = mesh_utils.create_device_mesh(shape, devices)
     except (ValueError, NotImplementedError, AssertionError) as e:
-        log.warning("mesh_utils.create_device_mesh(%s) failed (%s); using the devices in order", shape, e)
+        log.warning(
+            "mesh_utils.create_device_mesh(%s) failed (%s); using the devices in order", shape, e
+        )
         device_array = np.asarray(devices, dtype=object).reshape(shape)
     auto = (jax.sharding.AxisType.Auto,) * len(MESH_AXES)
     return Mesh(device_array, MESH_AXES, axis_types=auto)
 
 
-RuleSpec = Union[str, tuple]
+RuleSpec = str | tuple
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,12 +164,16 @@ class ShardingConfig:
         rules = []
         for i, rule in enumerate(self.rules):
             if len(rule) != 2:
-                raise ValueError(f"ShardingConfig.rules[{i}]: expected a (regex, spec) pair, got {rule!r}")
+                raise ValueError(
+                    f"ShardingConfig.rules[{i}]: expected a (regex, spec) pair, got {rule!r}"
+                )
             regex, spec = rule
             try:
                 re.compile(regex)
             except re.error as e:
-                raise ValueError(f"ShardingConfig.rules[{i}]: invalid regex {regex!r}: {e}") from None
+                raise ValueError(
+                    f"ShardingConfig.rules[{i}]: invalid regex {regex!r}: {e}"
+                ) from None
             if isinstance(spec, str):
                 if spec not in ("fsdp", "replicate"):
                     raise ValueError(
@@ -167,14 +181,20 @@ class ShardingConfig:
                         f"logical axis names, got {spec!r}"
                     )
             else:
-                spec = tuple(None if s is None else (AUTO if s is Ellipsis else str(s)) for s in spec)
+                spec = tuple(
+                    None if s is None else (AUTO if s is Ellipsis else str(s)) for s in spec
+                )
                 if spec.count(AUTO) > 1:
-                    raise ValueError(f"ShardingConfig.rules[{i}] {regex!r}: at most one '...' per spec, got {spec}")
+                    raise ValueError(
+                        f"ShardingConfig.rules[{i}] {regex!r}: at most one '...' per spec, got {spec}"
+                    )
             rules.append((regex, spec))
         logical = {}
         for i, rule in enumerate(self.logical_axis_rules):
             if len(rule) != 2:
-                raise ValueError(f"ShardingConfig.logical_axis_rules[{i}]: expected a (name, mesh axes) pair, got {rule!r}")
+                raise ValueError(
+                    f"ShardingConfig.logical_axis_rules[{i}]: expected a (name, mesh axes) pair, got {rule!r}"
+                )
             name, axes = rule
             axes = _as_axes(axes)
             for a in axes:
@@ -188,13 +208,15 @@ class ShardingConfig:
             try:
                 re.compile(regex)
             except (re.error, TypeError) as e:
-                raise ValueError(f"ShardingConfig.scanned[{i}]: invalid regex {regex!r}: {e}") from None
+                raise ValueError(
+                    f"ShardingConfig.scanned[{i}]: invalid regex {regex!r}: {e}"
+                ) from None
         object.__setattr__(self, "rules", tuple(rules))
         object.__setattr__(self, "scanned", tuple(self.scanned))
         object.__setattr__(self, "logical_axis_rules", tuple(logical.items()))
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ShardingConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> ShardingConfig:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"ShardingConfig.from_dict: unknown key(s) {unknown}")
@@ -242,7 +264,9 @@ def partition_spec(
             i = spec.index(AUTO)
             n_auto = len(shape) - (len(spec) - 1)
             if n_auto < 0:
-                raise ValueError(f"parameter {path!r} of shape {shape}: sharding spec {spec} has more entries than dimensions")
+                raise ValueError(
+                    f"parameter {path!r} of shape {shape}: sharding spec {spec} has more entries than dimensions"
+                )
             names = list(spec[:i]) + [AUTO] * n_auto + list(spec[i + 1 :])
         else:
             if len(spec) != len(shape):
@@ -283,14 +307,16 @@ def partition_spec(
     return P(*[_spec_entry(a) for a in assigned])
 
 
-def param_partition_specs(abstract_params: Any, mesh_shape: Mapping[str, int], config: ShardingConfig) -> Any:
+def param_partition_specs(
+    abstract_params: Any, mesh_shape: Mapping[str, int], config: ShardingConfig
+) -> Any:
     """``PartitionSpec`` per parameter, for a tree of arrays or ``ShapeDtypeStruct``s."""
     return paths_lib.map_with_paths(
         lambda path, x: partition_spec(path, x.shape, x.dtype, mesh_shape, config), abstract_params
     )
 
 
-def param_shardings(abstract_params: Any, mesh: Mesh, config: Optional[ShardingConfig] = None) -> Any:
+def param_shardings(abstract_params: Any, mesh: Mesh, config: ShardingConfig | None = None) -> Any:
     """``NamedSharding`` per parameter (never allocates: works on ``jax.eval_shape`` output)."""
     config = config or ShardingConfig()
     specs = param_partition_specs(abstract_params, dict(mesh.shape), config)
@@ -372,7 +398,9 @@ def make_global_batch(local_batch: Mapping[str, Any], mesh: Mesh) -> dict:
             f"batch: the per-process batch size {local_rows} is not divisible by the {local_shards} batch "
             f"shards on this process (mesh {dict(mesh.shape)}; batch axes {BATCH_AXES})"
         )
-    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), dict(local_batch))
+    return jax.tree.map(
+        lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), dict(local_batch)
+    )
 
 
 def describe_shardings(tree: Any, shardings: Any, *, title: str = "", print_fn=print) -> str:
@@ -396,8 +424,18 @@ def describe_shardings(tree: Any, shardings: Any, *, title: str = "", print_fn=p
         total_global += global_bytes
         total_device += per_device
         spec = getattr(sharding, "spec", None)
-        spec_text = "replicated" if spec is None or all(s is None for s in spec) else str(tuple(spec))
-        rows.append((path or "<root>", str(shape), str(np.dtype(x.dtype)), spec_text, _fmt_bytes(per_device)))
+        spec_text = (
+            "replicated" if spec is None or all(s is None for s in spec) else str(tuple(spec))
+        )
+        rows.append(
+            (
+                path or "<root>",
+                str(shape),
+                str(np.dtype(x.dtype)),
+                spec_text,
+                _fmt_bytes(per_device),
+            )
+        )
     header = ("path", "shape", "dtype", "spec", "bytes/device")
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
     line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()
@@ -435,7 +473,7 @@ def _launched_as_cluster() -> bool:
     return "," in env.get("TPU_WORKER_HOSTNAMES", "")
 
 
-def maybe_initialize_distributed(config: Optional[Mapping[str, Any]] = None) -> bool:
+def maybe_initialize_distributed(config: Mapping[str, Any] | None = None) -> bool:
     """Calls ``jax.distributed.initialize`` when the job is multi-process; must run before any
     other JAX call.
 
@@ -449,12 +487,17 @@ def maybe_initialize_distributed(config: Optional[Mapping[str, Any]] = None) -> 
       Whether ``jax.distributed.initialize`` was called.
     """
     config = dict(config or {})
-    unknown = sorted(set(config) - {"enabled", "coordinator_address", "num_processes", "process_id", "local_device_ids"})
+    unknown = sorted(
+        set(config)
+        - {"enabled", "coordinator_address", "num_processes", "process_id", "local_device_ids"}
+    )
     if unknown:
         raise ValueError(f"distributed config: unknown key(s) {unknown}")
     enabled = config.pop("enabled", "auto")
     if enabled not in (True, False, "auto"):
-        raise ValueError(f"distributed config 'enabled': expected True, False or 'auto', got {enabled!r}")
+        raise ValueError(
+            f"distributed config 'enabled': expected True, False or 'auto', got {enabled!r}"
+        )
     if enabled is False:
         return False
     if enabled == "auto":

@@ -10,18 +10,22 @@ keeps float32 master weights for every trainable parameter.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from falcon_jax.train.optim import StageOptimizer
 from falcon_jax.train.sharding import BATCH_AXES
 
-LossFn = Callable[[Any, Mapping[str, jax.Array], jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]]
+LossFn = Callable[
+    [Any, Mapping[str, jax.Array], jax.Array], tuple[jax.Array, Mapping[str, jax.Array]]
+]
 RESERVED_METRICS = ("loss", "grad_norm", "finite")
 # Optional entry of the loss_fn metrics: the weight of a micro-batch's mean loss (e.g. its number of
 # valid, unmasked elements). Micro-batches are then averaged with these weights, which makes
@@ -55,8 +59,12 @@ class TrainState:
     def ema_params(self) -> Any:
         """The full inference tree with EMA weights in place of the trainable ones."""
         if self.ema is None:
-            raise ValueError("TrainState.ema_params: this run keeps no EMA (StageConfig.ema_decay is None)")
-        return jax.tree.map(lambda e, p: p if e is None else e, self.ema, self.params, is_leaf=lambda x: x is None)
+            raise ValueError(
+                "TrainState.ema_params: this run keeps no EMA (StageConfig.ema_decay is None)"
+            )
+        return jax.tree.map(
+            lambda e, p: p if e is None else e, self.ema, self.params, is_leaf=lambda x: x is None
+        )
 
 
 def init_state(params: Any, optimizer: StageOptimizer, rng: jax.Array) -> TrainState:
@@ -144,11 +152,16 @@ def make_train_step(loss_fn: LossFn, optimizer: StageOptimizer, *, mesh=None) ->
 
             def body(carry, xs):
                 i, micro_batch = xs
-                (l, m), g = grad_fn(trainable, micro_batch, jax.random.fold_in(key, i))
+                (loss, m), g = grad_fn(trainable, micro_batch, jax.random.fold_in(key, i))
                 w = f32(m.pop(LOSS_WEIGHT, 1.0))
                 g_sum, l_sum, m_sum, w_sum = carry
                 acc = lambda total, x: total + w * f32(x)
-                return (jax.tree.map(acc, g_sum, g), acc(l_sum, l), jax.tree.map(acc, m_sum, m), w_sum + w), None
+                return (
+                    jax.tree.map(acc, g_sum, g),
+                    acc(l_sum, loss),
+                    jax.tree.map(acc, m_sum, m),
+                    w_sum + w,
+                ), None
 
             init = (
                 jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), trainable),

@@ -6,7 +6,7 @@ the worked example of docs/training_infra.md. Nothing here is FALCON-specific.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -48,10 +48,14 @@ class ToyModel(nn.Module):
 
 
 def toy_init_params(rng: jax.Array, *, width: int = WIDTH, depth: int = DEPTH) -> Any:
-    return ToyModel(width=width, depth=depth).init(rng, jnp.zeros((1, IN_DIM), jnp.float32))["params"]
+    return ToyModel(width=width, depth=depth).init(rng, jnp.zeros((1, IN_DIM), jnp.float32))[
+        "params"
+    ]
 
 
-def toy_loss_fn(params: Any, batch: dict, rng: jax.Array, *, width: int = WIDTH, depth: int = DEPTH):
+def toy_loss_fn(
+    params: Any, batch: dict, rng: jax.Array, *, width: int = WIDTH, depth: int = DEPTH
+):
     """Mean squared error (a mean over the batch, so gradient accumulation is exact)."""
     del rng
     pred = ToyModel(width=width, depth=depth).apply({"params": params}, batch["x"])
@@ -79,7 +83,7 @@ class ToyIterator:
         seed: int = 0,
         process_index: int = 0,
         process_count: int = 1,
-        nan_at: Optional[int] = None,
+        nan_at: int | None = None,
     ):
         if global_batch_size % process_count:
             raise ValueError(
@@ -111,7 +115,9 @@ class ToyIterator:
 
     def set_state(self, state: dict) -> None:
         if state.get("seed") != self.seed:
-            raise ValueError(f"ToyIterator.set_state: state has seed {state.get('seed')}, iterator has {self.seed}")
+            raise ValueError(
+                f"ToyIterator.set_state: state has seed {state.get('seed')}, iterator has {self.seed}"
+            )
         self._index = int(state["index"])
 
 

@@ -11,7 +11,11 @@ Public API::
 See ``docs/esm.md``.
 """
 
-from falcon_jax.models.esm.conditioning import frames_to_mask, sample_condition_masks, select_frames_official
+from falcon_jax.models.esm.conditioning import (
+    frames_to_mask,
+    sample_condition_masks,
+    select_frames_official,
+)
 from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.geometry import (
     check_rigid_extrinsics,

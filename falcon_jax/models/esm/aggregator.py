@@ -15,7 +15,7 @@ layers asked for are kept (a carried buffer), so the policy path holds one layer
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -45,19 +45,30 @@ class AlternatingLayer(nn.Module):
         tokens, kept = carry  # (B, S, T, C), (n_keep, B, S, T, 2C)
         cfg = self.config
         b, s, t, c = tokens.shape
-        kwargs = dict(num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio, eps=1e-5, init_values=cfg.init_values,
-                      qk_norm=True, dtype=canonical_dtype(cfg.dtype), param_dtype=canonical_dtype(cfg.param_dtype),
-                      attention_impl=cfg.attention_impl)
+        kwargs = dict(
+            num_heads=cfg.num_heads,
+            mlp_ratio=cfg.mlp_ratio,
+            eps=1e-5,
+            init_values=cfg.init_values,
+            qk_norm=True,
+            dtype=canonical_dtype(cfg.dtype),
+            param_dtype=canonical_dtype(cfg.param_dtype),
+            attention_impl=cfg.attention_impl,
+        )
         cls = nn.remat(Block) if cfg.remat else Block
         frame_out = cls(**kwargs, name="frame_blocks")(tokens.reshape(b * s, t, c), *rope_frame)
         frame_out = frame_out.reshape(b, s, t, c)
-        global_out = cls(**kwargs, name="global_blocks")(frame_out.reshape(b, s * t, c), *rope_global)
+        global_out = cls(**kwargs, name="global_blocks")(
+            frame_out.reshape(b, s * t, c), *rope_global
+        )
         global_out = global_out.reshape(b, s, t, c)
         if kept.shape[0]:
             layer = jnp.concatenate([frame_out, global_out], axis=-1)
             idx = jnp.maximum(slot, 0)
             current = jax.lax.dynamic_index_in_dim(kept, idx, 0, keepdims=False)
-            kept = jax.lax.dynamic_update_index_in_dim(kept, jnp.where(slot >= 0, layer, current), idx, 0)
+            kept = jax.lax.dynamic_update_index_in_dim(
+                kept, jnp.where(slot >= 0, layer, current), idx, 0
+            )
         return (global_out, kept), None
 
 
@@ -67,10 +78,18 @@ class Aggregator(nn.Module):
     config: ESMConfig
 
     @nn.compact
-    def __call__(self, images: jax.Array, *, depth_input: Optional[jax.Array] = None,
-                 depth_frames: Optional[jax.Array] = None, pose_encoding: Optional[jax.Array] = None,
-                 camera_frames: Optional[jax.Array] = None, keep_layers: Sequence[int] = (),
-                 dino_tokens: Optional[jax.Array] = None, patch_tokens_only: bool = False):
+    def __call__(
+        self,
+        images: jax.Array,
+        *,
+        depth_input: jax.Array | None = None,
+        depth_frames: jax.Array | None = None,
+        pose_encoding: jax.Array | None = None,
+        camera_frames: jax.Array | None = None,
+        keep_layers: Sequence[int] = (),
+        dino_tokens: jax.Array | None = None,
+        patch_tokens_only: bool = False,
+    ):
         """Runs the aggregator.
 
         Args:
@@ -102,16 +121,25 @@ class Aggregator(nn.Module):
                 return patch_tokens
         else:
             if tuple(dino_tokens.shape) != (b, s, gh * gw, c):
-                raise ValueError(f"dino_tokens: expected (B, S, P, C) = {(b, s, gh * gw, c)} for images "
-                                 f"{tuple(images.shape)}, got {tuple(dino_tokens.shape)}")
+                raise ValueError(
+                    f"dino_tokens: expected (B, S, P, C) = {(b, s, gh * gw, c)} for images "
+                    f"{tuple(images.shape)}, got {tuple(dino_tokens.shape)}"
+                )
             patch_tokens = dino_tokens.astype(jnp.float32)
         self.sow("intermediates", "dino_patch_tokens", patch_tokens)
 
         # Depth conditioning: depth token on depth frames, learned placeholder on every other frame.
-        placeholder = self.param("depth_placeholder", nn.initializers.zeros, (1, 1, c), pdt).astype(jnp.float32)
+        placeholder = self.param("depth_placeholder", nn.initializers.zeros, (1, 1, c), pdt).astype(
+            jnp.float32
+        )
         if depth_input is not None:
-            depth_tokens = PatchEmbed(c, p, dt, pdt, name="depth_patch_embed")(
-                depth_input.reshape(b * s, h, w, 2)).astype(jnp.float32).reshape(b, s, gh * gw, c)
+            depth_tokens = (
+                PatchEmbed(c, p, dt, pdt, name="depth_patch_embed")(
+                    depth_input.reshape(b * s, h, w, 2)
+                )
+                .astype(jnp.float32)
+                .reshape(b, s, gh * gw, c)
+            )
             self.sow("intermediates", "depth_tokens", depth_tokens)
             added = jnp.where(depth_frames[:, :, None, None], depth_tokens, placeholder[None])
         else:
@@ -120,11 +148,14 @@ class Aggregator(nn.Module):
 
         small = nn.initializers.normal(1e-6)
         camera_token = self.param("camera_token", small, (1, 2, 1, c), pdt).astype(jnp.float32)
-        register_token = self.param("register_token", small, (1, 2, cfg.num_register_tokens, c), pdt).astype(jnp.float32)
+        register_token = self.param(
+            "register_token", small, (1, 2, cfg.num_register_tokens, c), pdt
+        ).astype(jnp.float32)
         camera = expand_first_frame_tokens(camera_token, b, s)
         if pose_encoding is not None:
-            gt = nn.Dense(c, dtype=jnp.float32, param_dtype=pdt, kernel_init=dense_init,
-                          name="pose_embedding")(pose_encoding.astype(jnp.float32))
+            gt = nn.Dense(
+                c, dtype=jnp.float32, param_dtype=pdt, kernel_init=dense_init, name="pose_embedding"
+            )(pose_encoding.astype(jnp.float32))
             self.sow("intermediates", "camera_token_gt", gt)
             camera = jnp.where(camera_frames[:, :, None, None], gt[:, :, None, :], camera)
         registers = expand_first_frame_tokens(register_token, b, s)
@@ -155,5 +186,7 @@ class Aggregator(nn.Module):
             length=cfg.depth,
             unroll=min(max(int(cfg.scan_unroll), 1), cfg.depth),
         )
-        (_, kept), _ = scanned(cfg, name="aa_layers")((tokens, kept), jnp.asarray(slots), rope_frame, rope_global)
+        (_, kept), _ = scanned(cfg, name="aa_layers")(
+            (tokens, kept), jnp.asarray(slots), rope_frame, rope_global
+        )
         return {i: kept[j] for j, i in enumerate(keep)}

@@ -35,14 +35,27 @@ class CameraHead(nn.Module):
         dt = canonical_dtype(cfg.head_dtype)
         pdt = canonical_dtype(cfg.param_dtype)
         empty = self.param("empty_pose_tokens", nn.initializers.zeros, (1, 1, cfg.pose_dim), pdt)
-        embed_pose = nn.Dense(d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="embed_pose")
-        modulation = nn.Dense(3 * d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="poseLN_modulation")
+        embed_pose = nn.Dense(
+            d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="embed_pose"
+        )
+        modulation = nn.Dense(
+            3 * d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="poseLN_modulation"
+        )
         trunk = block_stack(
             cfg.camera_trunk_depth,
-            dict(num_heads=cfg.camera_num_heads, mlp_ratio=cfg.camera_mlp_ratio, eps=1e-5,
-                 init_values=cfg.camera_init_values, qk_norm=False, dtype=dt, param_dtype=pdt,
-                 attention_impl=cfg.attention_impl),
-            cfg.remat, name="trunk", unroll=cfg.scan_unroll,
+            dict(
+                num_heads=cfg.camera_num_heads,
+                mlp_ratio=cfg.camera_mlp_ratio,
+                eps=1e-5,
+                init_values=cfg.camera_init_values,
+                qk_norm=False,
+                dtype=dt,
+                param_dtype=pdt,
+                attention_impl=cfg.attention_impl,
+            ),
+            cfg.remat,
+            name="trunk",
+            unroll=cfg.scan_unroll,
         )
         trunk_norm = layer_norm(1e-5, "trunk_norm", pdt)
         pose_branch = Mlp(d // 2, cfg.pose_dim, dt, pdt, name="pose_branch")

@@ -16,7 +16,7 @@ The VLA path of the release uses a deterministic fraction instead (:func:`select
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +32,9 @@ def _official_counts(key: jax.Array, batch_size: int, num_frames: int) -> jax.Ar
     return jnp.where(none, 0, count)
 
 
-def sample_condition_masks(rng: jax.Array, batch_size: int, num_frames: int, scheme: str = "official",
-                           p: float = 0.66) -> tuple[jax.Array, jax.Array]:
+def sample_condition_masks(
+    rng: jax.Array, batch_size: int, num_frames: int, scheme: str = "official", p: float = 0.66
+) -> tuple[jax.Array, jax.Array]:
     """Draws (depth_frames, camera_frames), two (B, S) bool masks, per sample from ``rng``.
 
     Args:
@@ -43,9 +44,13 @@ def sample_condition_masks(rng: jax.Array, batch_size: int, num_frames: int, sch
       p: Bernoulli probability of the "bernoulli" scheme.
     """
     if scheme not in ("official", "bernoulli"):
-        raise ValueError(f"sample_condition_masks: scheme must be 'official' or 'bernoulli', got {scheme!r}")
+        raise ValueError(
+            f"sample_condition_masks: scheme must be 'official' or 'bernoulli', got {scheme!r}"
+        )
     if num_frames < 1 or batch_size < 1:
-        raise ValueError(f"sample_condition_masks: batch_size and num_frames must be ≥ 1, got {batch_size}, {num_frames}")
+        raise ValueError(
+            f"sample_condition_masks: batch_size and num_frames must be ≥ 1, got {batch_size}, {num_frames}"
+        )
     k_depth, k_cam, k_perm = jax.random.split(rng, 3)
     shape = (batch_size, num_frames)
     if scheme == "bernoulli":
@@ -63,8 +68,13 @@ def sample_condition_masks(rng: jax.Array, batch_size: int, num_frames: int, sch
     return depth_frames, camera_frames
 
 
-def select_frames_official(num_frames: int, fraction: float, *, kind: str = "camera",
-                           rng: Optional[np.random.Generator] = None) -> list[int]:
+def select_frames_official(
+    num_frames: int,
+    fraction: float,
+    *,
+    kind: str = "camera",
+    rng: np.random.Generator | None = None,
+) -> list[int]:
     """Frame indices of the release's VLA path (``select_*_gt_infer``, behaviour 15).
 
     ``num = int(round(S · fraction))`` with Python's banker's rounding (S = 1, fraction 0.5 → 0).
@@ -86,8 +96,9 @@ def select_frames_official(num_frames: int, fraction: float, *, kind: str = "cam
     return sorted([0] + [int(i) for i in others])
 
 
-def frames_to_mask(frames: Optional[Sequence[int]], batch_size: int, num_frames: int,
-                   name: str = "frames") -> np.ndarray:
+def frames_to_mask(
+    frames: Sequence[int] | None, batch_size: int, num_frames: int, name: str = "frames"
+) -> np.ndarray:
     """A list of frame indices (shared by the batch) → a (B, S) bool mask."""
     mask = np.zeros((batch_size, num_frames), bool)
     for i in frames or ():

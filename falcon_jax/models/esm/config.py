@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from collections.abc import Mapping
+from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
 
@@ -85,19 +86,35 @@ class ESMConfig:
         def fail(msg):
             raise ValueError(f"ESMConfig: {msg}")
 
-        for name in ("img_size", "patch_size", "embed_dim", "depth", "num_heads", "dino_depth",
-                     "dino_num_heads", "camera_trunk_depth", "camera_num_heads", "camera_iterations",
-                     "dpt_features"):
+        for name in (
+            "img_size",
+            "patch_size",
+            "embed_dim",
+            "depth",
+            "num_heads",
+            "dino_depth",
+            "dino_num_heads",
+            "camera_trunk_depth",
+            "camera_num_heads",
+            "camera_iterations",
+            "dpt_features",
+        ):
             if int(getattr(self, name)) <= 0:
                 fail(f"{name} must be positive, got {getattr(self, name)}")
         if self.embed_dim % self.num_heads:
             fail(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         if (self.embed_dim // self.num_heads) % 4:
-            fail(f"head dim {self.embed_dim // self.num_heads} must be a multiple of 4 for the 2-D RoPE")
+            fail(
+                f"head dim {self.embed_dim // self.num_heads} must be a multiple of 4 for the 2-D RoPE"
+            )
         if self.embed_dim % self.dino_num_heads:
-            fail(f"embed_dim {self.embed_dim} is not divisible by dino_num_heads {self.dino_num_heads}")
+            fail(
+                f"embed_dim {self.embed_dim} is not divisible by dino_num_heads {self.dino_num_heads}"
+            )
         if self.token_dim % self.camera_num_heads:
-            fail(f"token_dim {self.token_dim} is not divisible by camera_num_heads {self.camera_num_heads}")
+            fail(
+                f"token_dim {self.token_dim} is not divisible by camera_num_heads {self.camera_num_heads}"
+            )
         if self.img_size < self.patch_size:
             fail(f"img_size {self.img_size} is smaller than patch_size {self.patch_size}")
         if len(self.dpt_out_channels) != 4:
@@ -141,35 +158,45 @@ class ESMConfig:
     # ------------------------------------------------------------------ constructors
 
     @classmethod
-    def full(cls, **overrides) -> "ESMConfig":
+    def full(cls, **overrides) -> ESMConfig:
         """Official sizes: DINOv2 ViT-L/14-reg, 24 + 24 blocks at width 1024, 4-block camera trunk."""
         return cls(**overrides)
 
     @classmethod
-    def tiny(cls, **overrides) -> "ESMConfig":
+    def tiny(cls, **overrides) -> ESMConfig:
         """CPU-test sizes (those of the official golden fixtures)."""
         base = dict(
-            img_size=70, embed_dim=64, depth=2, num_heads=4, dino_depth=2, dino_num_heads=4,
-            camera_trunk_depth=2, camera_num_heads=4, dpt_features=16,
-            dpt_out_channels=(16, 32, 64, 64), dpt_layers=(0, 0, 1, 1),
+            img_size=70,
+            embed_dim=64,
+            depth=2,
+            num_heads=4,
+            dino_depth=2,
+            dino_num_heads=4,
+            camera_trunk_depth=2,
+            camera_num_heads=4,
+            dpt_features=16,
+            dpt_out_channels=(16, 32, 64, 64),
+            dpt_layers=(0, 0, 1, 1),
         )
         base.update(overrides)
         return cls(**base)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ESMConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> ESMConfig:
         """Builds a config from a plain mapping; unknown keys are an error."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"ESMConfig.from_dict: unknown keys {unknown}; valid keys are {sorted(names)}")
+            raise ValueError(
+                f"ESMConfig.from_dict: unknown keys {unknown}; valid keys are {sorted(names)}"
+            )
         return cls(**dict(d))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_official_hyperparameters(cls, hp: Optional[Mapping[str, Any]], **overrides) -> "ESMConfig":
+    def from_official_hyperparameters(cls, hp: Mapping[str, Any] | None, **overrides) -> ESMConfig:
         """Config from the ``hyperparameters`` object of the fixtures' ``esm.json`` (official names).
 
         ``None`` gives the official full-size defaults. Every official argument that this port does
@@ -196,29 +223,55 @@ class ESMConfig:
         cam = section("CameraHead")
         cam_fwd = hp.get("CameraHead.forward", {})
         dpt = section("DPTHead")
-        for key, allowed in (("aa_order", (["frame", "global"],)), ("aa_block_size", (1,)),
-                             ("qk_norm", (True,)), ("qkv_bias", (True,)), ("proj_bias", (True,)),
-                             ("ffn_bias", (True,)), ("pose_hidden_dim", (9,)),
-                             ("patch_embed", ("dinov2_vitl14_reg",)), ("block_fn", ("Block",))):
+        for key, allowed in (
+            ("aa_order", (["frame", "global"],)),
+            ("aa_block_size", (1,)),
+            ("qk_norm", (True,)),
+            ("qkv_bias", (True,)),
+            ("proj_bias", (True,)),
+            ("ffn_bias", (True,)),
+            ("pose_hidden_dim", (9,)),
+            ("patch_embed", ("dinov2_vitl14_reg",)),
+            ("block_fn", ("Block",)),
+        ):
             expect("ReplaceAggregator_Depth", agg, key, allowed)
-        for key, allowed in (("ffn_layer", ("mlp",)), ("interpolate_antialias", (True,)),
-                             ("interpolate_offset", (0.0, 0)), ("qk_norm", (False,)),
-                             ("in_chans", (3,)), ("drop_path_rate", (0.0, 0))):
+        for key, allowed in (
+            ("ffn_layer", ("mlp",)),
+            ("interpolate_antialias", (True,)),
+            ("interpolate_offset", (0.0, 0)),
+            ("qk_norm", (False,)),
+            ("in_chans", (3,)),
+            ("drop_path_rate", (0.0, 0)),
+        ):
             expect("aggregator.patch_embed", dino, key, allowed)
-        for key, allowed in (("pose_encoding_type", ("absT_quaR_FoV",)), ("trans_act", ("linear",)),
-                             ("quat_act", ("linear",)), ("fl_act", ("relu",))):
+        for key, allowed in (
+            ("pose_encoding_type", ("absT_quaR_FoV",)),
+            ("trans_act", ("linear",)),
+            ("quat_act", ("linear",)),
+            ("fl_act", ("relu",)),
+        ):
             expect("CameraHead", cam, key, allowed)
-        for key, allowed in (("output_dim", (2,)), ("activation", ("exp",)), ("conf_activation", ("expp1",)),
-                             ("pos_embed", (True,)), ("feature_only", (False,)), ("down_ratio", (1,))):
+        for key, allowed in (
+            ("output_dim", (2,)),
+            ("activation", ("exp",)),
+            ("conf_activation", ("expp1",)),
+            ("pos_embed", (True,)),
+            ("feature_only", (False,)),
+            ("down_ratio", (1,)),
+        ):
             expect("DPTHead", dpt, key, allowed)
 
         embed_dim = int(agg.get("embed_dim", 1024))
         for name, sec in (("aggregator.patch_embed", dino),):
             if int(sec.get("embed_dim", embed_dim)) != embed_dim:
-                raise ValueError(f"hyperparameters[{name!r}]['embed_dim'] must equal the aggregator width {embed_dim}")
+                raise ValueError(
+                    f"hyperparameters[{name!r}]['embed_dim'] must equal the aggregator width {embed_dim}"
+                )
         for name, sec in (("CameraHead", cam), ("DPTHead", dpt)):
             if int(sec.get("dim_in", 2 * embed_dim)) != 2 * embed_dim:
-                raise ValueError(f"hyperparameters[{name!r}]['dim_in'] must be 2·embed_dim = {2 * embed_dim}")
+                raise ValueError(
+                    f"hyperparameters[{name!r}]['dim_in'] must be 2·embed_dim = {2 * embed_dim}"
+                )
         if int(dino.get("patch_size", agg.get("patch_size", 14))) != int(agg.get("patch_size", 14)):
             raise ValueError("hyperparameters: DINO and aggregator patch sizes differ")
         if int(dpt.get("patch_size", agg.get("patch_size", 14))) != int(agg.get("patch_size", 14)):

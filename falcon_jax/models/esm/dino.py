@@ -30,11 +30,15 @@ class PatchConv(nn.Module):
         """x: (N, H, W, C_in) → (N, H/p, W/p, features)."""
         n, h, w, c = x.shape
         p = self.patch_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.features), self.param_dtype)
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (p, p, c, self.features), self.param_dtype
+        )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
         patches = x.reshape(n, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
         patches = patches.reshape(n, h // p, w // p, p * p * c)
-        y = jnp.dot(patches.astype(self.dtype), kernel.reshape(p * p * c, self.features).astype(self.dtype))
+        y = jnp.dot(
+            patches.astype(self.dtype), kernel.reshape(p * p * c, self.features).astype(self.dtype)
+        )
         return y + bias.astype(self.dtype)
 
 
@@ -48,7 +52,9 @@ class PatchEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return PatchConv(self.features, self.patch_size, self.dtype, self.param_dtype, name="proj")(x)
+        return PatchConv(self.features, self.patch_size, self.dtype, self.param_dtype, name="proj")(
+            x
+        )
 
 
 def interpolate_pos_embed(pos_embed: jax.Array, grid: int, out_hw: tuple[int, int]) -> jax.Array:
@@ -63,7 +69,9 @@ def interpolate_pos_embed(pos_embed: jax.Array, grid: int, out_hw: tuple[int, in
         return pos_embed
     cls_pos = pos_embed[:, :1].astype(jnp.float32)
     patch_pos = pos_embed[:, 1:].astype(jnp.float32).reshape(1, grid, grid, -1)
-    patch_pos = jax.image.resize(patch_pos, (1, h, w, patch_pos.shape[-1]), method="bicubic", antialias=True)
+    patch_pos = jax.image.resize(
+        patch_pos, (1, h, w, patch_pos.shape[-1]), method="bicubic", antialias=True
+    )
     out = jnp.concatenate([cls_pos, patch_pos.reshape(1, h * w, -1)], axis=1)
     return out.astype(pos_embed.dtype)
 
@@ -91,19 +99,37 @@ class DinoPatchEmbed(nn.Module):
         grid = cfg.pos_embed_grid
         small = nn.initializers.normal(1e-6)
         cls_token = self.param("cls_token", small, (1, 1, c), pdt)
-        pos_embed = self.param("pos_embed", nn.initializers.truncated_normal(0.02), (1, 1 + grid * grid, c), pdt)
-        register_tokens = self.param("register_tokens", small, (1, cfg.dino_num_register_tokens, c), pdt)
+        pos_embed = self.param(
+            "pos_embed", nn.initializers.truncated_normal(0.02), (1, 1 + grid * grid, c), pdt
+        )
+        register_tokens = self.param(
+            "register_tokens", small, (1, cfg.dino_num_register_tokens, c), pdt
+        )
         pos = interpolate_pos_embed(pos_embed, grid, (h, w)).astype(jnp.float32)
         self.sow("intermediates", "dino_pos_embed_interp", pos)
-        x = jnp.concatenate([jnp.broadcast_to(cls_token.astype(jnp.float32), (n, 1, c)), x], axis=1) + pos
-        regs = jnp.broadcast_to(register_tokens.astype(jnp.float32), (n, cfg.dino_num_register_tokens, c))
+        x = (
+            jnp.concatenate([jnp.broadcast_to(cls_token.astype(jnp.float32), (n, 1, c)), x], axis=1)
+            + pos
+        )
+        regs = jnp.broadcast_to(
+            register_tokens.astype(jnp.float32), (n, cfg.dino_num_register_tokens, c)
+        )
         x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
         x = block_stack(
             cfg.dino_depth,
-            dict(num_heads=cfg.dino_num_heads, mlp_ratio=cfg.dino_mlp_ratio, eps=1e-6,
-                 init_values=cfg.dino_init_values, qk_norm=False, dtype=dt, param_dtype=pdt,
-                 attention_impl=cfg.attention_impl),
-            cfg.remat, name="blocks", unroll=cfg.scan_unroll,
+            dict(
+                num_heads=cfg.dino_num_heads,
+                mlp_ratio=cfg.dino_mlp_ratio,
+                eps=1e-6,
+                init_values=cfg.dino_init_values,
+                qk_norm=False,
+                dtype=dt,
+                param_dtype=pdt,
+                attention_impl=cfg.attention_impl,
+            ),
+            cfg.remat,
+            name="blocks",
+            unroll=cfg.scan_unroll,
         )(x)
         x = layer_norm(1e-6, "norm", pdt)(x)
-        return x[:, 1 + cfg.dino_num_register_tokens:]
+        return x[:, 1 + cfg.dino_num_register_tokens :]

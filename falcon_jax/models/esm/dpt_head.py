@@ -12,7 +12,8 @@ align_corners=True bilinear resizes (written by hand: ``jax.image.resize`` has n
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -22,7 +23,6 @@ import numpy as np
 from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.layers import layer_norm
 from falcon_jax.nn.precision import canonical_dtype
-
 
 # ----------------------------------------------------------------------------- fixed functions
 
@@ -63,10 +63,14 @@ def uv_pos_embed(grid_h: int, grid_w: int, channels: int, aspect_ratio: float) -
     of the channels embeds x, the second y, each as [sin(p·ω), cos(p·ω)], ω_j = 100^(−j/(C/4)).
     Evaluated in float64 and rounded to float32 once, at trace time.
     """
-    diag = (aspect_ratio ** 2 + 1.0) ** 0.5
+    diag = (aspect_ratio**2 + 1.0) ** 0.5
     span_x, span_y = aspect_ratio / diag, 1.0 / diag
-    xs = np.linspace(-span_x * (grid_w - 1) / grid_w, span_x * (grid_w - 1) / grid_w, grid_w, dtype=np.float32)
-    ys = np.linspace(-span_y * (grid_h - 1) / grid_h, span_y * (grid_h - 1) / grid_h, grid_h, dtype=np.float32)
+    xs = np.linspace(
+        -span_x * (grid_w - 1) / grid_w, span_x * (grid_w - 1) / grid_w, grid_w, dtype=np.float32
+    )
+    ys = np.linspace(
+        -span_y * (grid_h - 1) / grid_h, span_y * (grid_h - 1) / grid_h, grid_h, dtype=np.float32
+    )
 
     def embed(pos, dim):
         omega = 1.0 / 100.0 ** (np.arange(dim // 2, dtype=np.float64) / (dim / 2.0))
@@ -98,12 +102,27 @@ def safe_exp(x: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- layers
 
 
-def conv(features: int, kernel: int, name: str, stride: int = 1, bias: bool = True,
-         dtype: Any = jnp.float32, param_dtype: Any = jnp.float32) -> nn.Conv:
+def conv(
+    features: int,
+    kernel: int,
+    name: str,
+    stride: int = 1,
+    bias: bool = True,
+    dtype: Any = jnp.float32,
+    param_dtype: Any = jnp.float32,
+) -> nn.Conv:
     """PyTorch-style Conv2d (padding (k−1)/2 on each side) in NHWC."""
     pad = (kernel - 1) // 2
-    return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
-                   use_bias=bias, dtype=dtype, param_dtype=param_dtype, name=name)
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        use_bias=bias,
+        dtype=dtype,
+        param_dtype=param_dtype,
+        name=name,
+    )
 
 
 class PatchConvTranspose(nn.Module):
@@ -122,7 +141,9 @@ class PatchConvTranspose(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         n, h, w, c = x.shape
         s = self.stride
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (s, s, c, self.features), self.param_dtype)
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (s, s, c, self.features), self.param_dtype
+        )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
         y = jnp.einsum("nijc,abco->niajbo", x.astype(self.dtype), kernel.astype(self.dtype))
         return y.reshape(n, h * s, w * s, self.features) + bias.astype(self.dtype)
@@ -139,7 +160,9 @@ class ResidualConvUnit(nn.Module):
     def __call__(self, x):
         x = jax.nn.relu(x)
         out = conv(self.features, 3, "conv1", dtype=self.dtype, param_dtype=self.param_dtype)(x)
-        out = conv(self.features, 3, "conv2", dtype=self.dtype, param_dtype=self.param_dtype)(jax.nn.relu(out))
+        out = conv(self.features, 3, "conv2", dtype=self.dtype, param_dtype=self.param_dtype)(
+            jax.nn.relu(out)
+        )
         return out + x
 
 
@@ -154,7 +177,9 @@ class FusionBlock(nn.Module):
     @nn.compact
     def __call__(self, x, skip=None, *, out_hw):
         if self.has_residual:
-            x = x + ResidualConvUnit(self.features, self.dtype, self.param_dtype, name="resConfUnit1")(skip)
+            x = x + ResidualConvUnit(
+                self.features, self.dtype, self.param_dtype, name="resConfUnit1"
+            )(skip)
         x = ResidualConvUnit(self.features, self.dtype, self.param_dtype, name="resConfUnit2")(x)
         x = resize_bilinear_align_corners(x, out_hw)
         return conv(self.features, 1, "out_conv", dtype=self.dtype, param_dtype=self.param_dtype)(x)

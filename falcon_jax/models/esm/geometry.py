@@ -8,7 +8,7 @@ axes; intrinsics are pixel matrices of the image as fed to the model; quaternion
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -33,8 +33,13 @@ def closed_form_inverse_se3(pose: jax.Array) -> jax.Array:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def normalize_extrinsics(extrinsics: jax.Array, frame_mask: Optional[jax.Array] = None, *,
-                         mode: str = "official", min_distance: float = 1e-4) -> jax.Array:
+def normalize_extrinsics(
+    extrinsics: jax.Array,
+    frame_mask: jax.Array | None = None,
+    *,
+    mode: str = "official",
+    min_distance: float = 1e-4,
+) -> jax.Array:
     """Re-expresses (B, S, 3, 4) extrinsics relative to frame 0 and normalises their scale.
 
     E'ᵢ = Eᵢ·E₀⁻¹; the translations are divided by the mean over the frames in ``frame_mask``
@@ -52,7 +57,9 @@ def normalize_extrinsics(extrinsics: jax.Array, frame_mask: Optional[jax.Array] 
     w = frame_mask.astype(extrinsics.dtype)
     count = jnp.maximum(w.sum(axis=1), 1.0)
     if mode == "official":
-        rel = jnp.matmul(homogeneous(extrinsics), closed_form_inverse_se3(extrinsics[:, :1]), precision=_HI)
+        rel = jnp.matmul(
+            homogeneous(extrinsics), closed_form_inverse_se3(extrinsics[:, :1]), precision=_HI
+        )
         rel = rel[:, :, :3]
         t = rel[..., 3]
         dist = jnp.linalg.norm(t - t[:, :1], axis=-1)
@@ -62,15 +69,18 @@ def normalize_extrinsics(extrinsics: jax.Array, frame_mask: Optional[jax.Array] 
         r0 = extrinsics[:, :1, :, :3]
         t0 = extrinsics[:, :1, :, 3]
         r = jnp.matmul(extrinsics[..., :3], jnp.swapaxes(r0, -1, -2), precision=_HI)
-        t = extrinsics[..., 3] - jnp.einsum("bsij,bsj->bsi", r, jnp.broadcast_to(t0, extrinsics[..., 3].shape),
-                                            precision=_HI)
+        t = extrinsics[..., 3] - jnp.einsum(
+            "bsij,bsj->bsi", r, jnp.broadcast_to(t0, extrinsics[..., 3].shape), precision=_HI
+        )
         # Frame 0 is the identity by construction, not by round-off.
         r = r.at[:, 0].set(jnp.eye(3, dtype=r.dtype))
         t = t.at[:, 0].set(0.0)
         dist = jnp.linalg.norm(t, axis=-1)
         mean = (dist * w).sum(axis=1) / count
         coincident = mean < min_distance
-        t = jnp.where(coincident[:, None, None], 0.0, t / jnp.where(coincident, 1.0, mean)[:, None, None])
+        t = jnp.where(
+            coincident[:, None, None], 0.0, t / jnp.where(coincident, 1.0, mean)[:, None, None]
+        )
         return jnp.concatenate([r, t[..., None]], axis=-1)
     raise ValueError(f"normalize_extrinsics: mode must be 'official' or 'robust', got {mode!r}")
 
@@ -90,19 +100,27 @@ def matrix_to_quaternion(r: jax.Array) -> jax.Array:
     """
     m = r.reshape(r.shape[:-2] + (9,))
     m00, m01, m02, m10, m11, m12, m20, m21, m22 = [m[..., i] for i in range(9)]
-    q_abs = _sqrt_positive(jnp.stack([
-        1.0 + m00 + m11 + m22,
-        1.0 + m00 - m11 - m22,
-        1.0 - m00 + m11 - m22,
-        1.0 - m00 - m11 + m22,
-    ], axis=-1))
+    q_abs = _sqrt_positive(
+        jnp.stack(
+            [
+                1.0 + m00 + m11 + m22,
+                1.0 + m00 - m11 - m22,
+                1.0 - m00 + m11 - m22,
+                1.0 - m00 - m11 + m22,
+            ],
+            axis=-1,
+        )
+    )
     # Row k is the quaternion (r, i, j, k) multiplied by 4·q_k.
-    cand = jnp.stack([
-        jnp.stack([q_abs[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], axis=-1),
-        jnp.stack([m21 - m12, q_abs[..., 1] ** 2, m10 + m01, m02 + m20], axis=-1),
-        jnp.stack([m02 - m20, m10 + m01, q_abs[..., 2] ** 2, m12 + m21], axis=-1),
-        jnp.stack([m10 - m01, m20 + m02, m21 + m12, q_abs[..., 3] ** 2], axis=-1),
-    ], axis=-2)
+    cand = jnp.stack(
+        [
+            jnp.stack([q_abs[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], axis=-1),
+            jnp.stack([m21 - m12, q_abs[..., 1] ** 2, m10 + m01, m02 + m20], axis=-1),
+            jnp.stack([m02 - m20, m10 + m01, q_abs[..., 2] ** 2, m12 + m21], axis=-1),
+            jnp.stack([m10 - m01, m20 + m02, m21 + m12, q_abs[..., 3] ** 2], axis=-1),
+        ],
+        axis=-2,
+    )
     cand = cand / (2.0 * jnp.maximum(q_abs, 0.1))[..., None]
     best = jnp.argmax(q_abs, axis=-1)
     q_rijk = jnp.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
@@ -114,16 +132,26 @@ def quaternion_to_matrix(q: jax.Array) -> jax.Array:
     """(…, 4) quaternions (x, y, z, w), not necessarily unit, → (…, 3, 3) rotation matrices."""
     i, j, k, w = [q[..., n] for n in range(4)]
     two_s = 2.0 / jnp.sum(q * q, axis=-1)
-    out = jnp.stack([
-        1 - two_s * (j * j + k * k), two_s * (i * j - k * w), two_s * (i * k + j * w),
-        two_s * (i * j + k * w), 1 - two_s * (i * i + k * k), two_s * (j * k - i * w),
-        two_s * (i * k - j * w), two_s * (j * k + i * w), 1 - two_s * (i * i + j * j),
-    ], axis=-1)
+    out = jnp.stack(
+        [
+            1 - two_s * (j * j + k * k),
+            two_s * (i * j - k * w),
+            two_s * (i * k + j * w),
+            two_s * (i * j + k * w),
+            1 - two_s * (i * i + k * k),
+            two_s * (j * k - i * w),
+            two_s * (i * k - j * w),
+            two_s * (j * k + i * w),
+            1 - two_s * (i * i + j * j),
+        ],
+        axis=-1,
+    )
     return out.reshape(q.shape[:-1] + (3, 3))
 
 
-def extrinsics_to_pose_encoding(extrinsics: jax.Array, intrinsics: jax.Array,
-                                image_hw: Sequence[int]) -> jax.Array:
+def extrinsics_to_pose_encoding(
+    extrinsics: jax.Array, intrinsics: jax.Array, image_hw: Sequence[int]
+) -> jax.Array:
     """(…, 3, 4) extrinsics + (…, 3, 3) pixel intrinsics → (…, 9) absT_quaR_FoV encoding.
 
     fov_h = 2·atan((H/2)/f_y), fov_w = 2·atan((W/2)/f_x); the principal point is ignored.
@@ -133,7 +161,9 @@ def extrinsics_to_pose_encoding(extrinsics: jax.Array, intrinsics: jax.Array,
     quat = matrix_to_quaternion(extrinsics[..., :3, :3])
     fov_h = 2.0 * jnp.arctan((h / 2.0) / intrinsics[..., 1, 1])
     fov_w = 2.0 * jnp.arctan((w / 2.0) / intrinsics[..., 0, 0])
-    return jnp.concatenate([t, quat, fov_h[..., None], fov_w[..., None]], axis=-1).astype(jnp.float32)
+    return jnp.concatenate([t, quat, fov_h[..., None], fov_w[..., None]], axis=-1).astype(
+        jnp.float32
+    )
 
 
 def pose_encoding_to_extrinsics_intrinsics(pose: jax.Array, image_hw: Sequence[int]):
@@ -148,15 +178,20 @@ def pose_encoding_to_extrinsics_intrinsics(pose: jax.Array, image_hw: Sequence[i
     fx = (w / 2.0) / jnp.tan(pose[..., 8] / 2.0)
     zeros = jnp.zeros_like(fx)
     ones = jnp.ones_like(fx)
-    intrinsics = jnp.stack([
-        jnp.stack([fx, zeros, zeros + w / 2.0], -1),
-        jnp.stack([zeros, fy, zeros + h / 2.0], -1),
-        jnp.stack([zeros, zeros, ones], -1),
-    ], axis=-2)
+    intrinsics = jnp.stack(
+        [
+            jnp.stack([fx, zeros, zeros + w / 2.0], -1),
+            jnp.stack([zeros, fy, zeros + h / 2.0], -1),
+            jnp.stack([zeros, zeros, ones], -1),
+        ],
+        axis=-2,
+    )
     return extrinsics, intrinsics
 
 
-def normalize_depth(depth: jax.Array, depth_mask: jax.Array, frame_mask: jax.Array, eps: float = 1e-8) -> jax.Array:
+def normalize_depth(
+    depth: jax.Array, depth_mask: jax.Array, frame_mask: jax.Array, eps: float = 1e-8
+) -> jax.Array:
     """Official depth normalisation: D / (mean valid depth of the sample + eps) · mask.
 
     Args:
@@ -176,14 +211,18 @@ def normalize_depth(depth: jax.Array, depth_mask: jax.Array, frame_mask: jax.Arr
     return jnp.where((count > 0)[:, None, None, None], norm, 0.0)
 
 
-def depth_to_world_points(depth: jax.Array, intrinsics: jax.Array, extrinsics: jax.Array) -> jax.Array:
+def depth_to_world_points(
+    depth: jax.Array, intrinsics: jax.Array, extrinsics: jax.Array
+) -> jax.Array:
     """Unprojects (B, S, H, W) depth to world points (B, S, H, W, 3).
 
     Pixel (u, v) = (column, row) without +0.5 (VGGT convention); camera point d·K⁻¹[u, v, 1];
     world point = R_c2w·p + t_c2w with the closed-form inverse of the world→camera extrinsics.
     """
     h, w = depth.shape[-2:]
-    v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    v, u = jnp.meshgrid(
+        jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+    )
     fx = intrinsics[..., 0, 0][..., None, None]
     fy = intrinsics[..., 1, 1][..., None, None]
     cx = intrinsics[..., 0, 2][..., None, None]
@@ -195,7 +234,7 @@ def depth_to_world_points(depth: jax.Array, intrinsics: jax.Array, extrinsics: j
     return jnp.einsum("bsij,bshwj->bshwi", r, cam, precision=_HI) + t[:, :, None, None, :]
 
 
-def concrete_value(x) -> Optional[np.ndarray]:
+def concrete_value(x) -> np.ndarray | None:
     """``x`` as numpy, or None when it is traced (inside ``jit`` / ``grad``): public-API test."""
     try:
         return np.asarray(x)
@@ -203,14 +242,20 @@ def concrete_value(x) -> Optional[np.ndarray]:
         return None
 
 
-def check_rigid_extrinsics(extrinsics, frame_mask=None, *, name: str = "extrinsics", tol: float = 1e-3) -> None:
+def check_rigid_extrinsics(
+    extrinsics, frame_mask=None, *, name: str = "extrinsics", tol: float = 1e-3
+) -> None:
     """Raises ValueError unless every selected (B, S, 3, 4) extrinsic has a proper rotation.
 
     Checks max|RᵀR − I| ≤ tol and det(R) = +1 within tol, on concrete (numpy-convertible) values
     only; traced values are skipped (validate the data pipeline's output instead).
     """
     e = concrete_value(extrinsics)
-    sel = np.ones(np.shape(extrinsics)[:2], bool) if frame_mask is None else concrete_value(frame_mask)
+    sel = (
+        np.ones(np.shape(extrinsics)[:2], bool)
+        if frame_mask is None
+        else concrete_value(frame_mask)
+    )
     if e is None or sel is None:
         return
     e = e.astype(np.float64)

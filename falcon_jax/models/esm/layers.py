@@ -10,7 +10,7 @@ under autocast.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -23,11 +23,18 @@ from falcon_jax.nn.attention import dot_product_attention
 dense_init = nn.initializers.truncated_normal(stddev=0.02)
 
 
-def layer_norm(eps: float, name: str, param_dtype: Any = jnp.float32, affine: bool = True) -> nn.LayerNorm:
+def layer_norm(
+    eps: float, name: str, param_dtype: Any = jnp.float32, affine: bool = True
+) -> nn.LayerNorm:
     """PyTorch-equivalent LayerNorm in float32 (two-pass variance, not E[x²]−E[x]²)."""
     return nn.LayerNorm(
-        epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype, use_bias=affine, use_scale=affine,
-        use_fast_variance=False, name=name,
+        epsilon=eps,
+        dtype=jnp.float32,
+        param_dtype=param_dtype,
+        use_bias=affine,
+        use_scale=affine,
+        use_fast_variance=False,
+        name=name,
     )
 
 
@@ -44,7 +51,9 @@ class LayerScale(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],), self.param_dtype)
+        gamma = self.param(
+            "gamma", nn.initializers.constant(self.init_value), (x.shape[-1],), self.param_dtype
+        )
         return x * gamma
 
 
@@ -58,11 +67,21 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(self.hidden_dim, dtype=self.dtype, param_dtype=self.param_dtype,
-                     kernel_init=dense_init, name="fc1")(x)
+        x = nn.Dense(
+            self.hidden_dim,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            kernel_init=dense_init,
+            name="fc1",
+        )(x)
         x = gelu(x)
-        return nn.Dense(self.out_dim, dtype=self.dtype, param_dtype=self.param_dtype,
-                        kernel_init=dense_init, name="fc2")(x)
+        return nn.Dense(
+            self.out_dim,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            kernel_init=dense_init,
+            name="fc2",
+        )(x)
 
 
 # ----------------------------------------------------------------------------- 2-D RoPE
@@ -87,7 +106,9 @@ def rope_tables(positions: np.ndarray, head_dim: int, base: float) -> tuple[np.n
     Angles are formed in float32 like the reference; cos/sin are then correctly rounded.
     """
     d = head_dim // 2
-    inv_freq = (1.0 / (np.float32(base) ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))).astype(np.float32)
+    inv_freq = (
+        1.0 / (np.float32(base) ** (np.arange(0, d, 2, dtype=np.float32) / np.float32(d)))
+    ).astype(np.float32)
 
     def half(p):
         angles = p.astype(np.float32)[:, None] * inv_freq[None, :]
@@ -134,13 +155,19 @@ class Attention(nn.Module):
     attention_impl: str = "auto"
 
     @nn.compact
-    def __call__(self, x: jax.Array, rope_cos: Optional[jax.Array] = None,
-                 rope_sin: Optional[jax.Array] = None) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, rope_cos: jax.Array | None = None, rope_sin: jax.Array | None = None
+    ) -> jax.Array:
         """x: (B, T, C) → (B, T, C); rope tables (T, head_dim) or None."""
         b, t, c = x.shape
         hd = c // self.num_heads
-        qkv = nn.Dense(3 * c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init,
-                       name="qkv")(x)
+        qkv = nn.Dense(
+            3 * c,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            kernel_init=dense_init,
+            name="qkv",
+        )(x)
         qkv = qkv.reshape(b, t, 3, self.num_heads, hd)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.qk_norm:
@@ -151,10 +178,13 @@ class Attention(nn.Module):
             q = apply_rope_2d(q.astype(jnp.float32), rope_cos, rope_sin)
             k = apply_rope_2d(k.astype(jnp.float32), rope_cos, rope_sin)
         dt = self.dtype
-        out = dot_product_attention(q.astype(dt), k.astype(dt), v.astype(dt), implementation=self.attention_impl)
+        out = dot_product_attention(
+            q.astype(dt), k.astype(dt), v.astype(dt), implementation=self.attention_impl
+        )
         out = out.reshape(b, t, c)
-        return nn.Dense(c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init,
-                        name="proj")(out)
+        return nn.Dense(
+            c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init, name="proj"
+        )(out)
 
 
 class Block(nn.Module):
@@ -177,13 +207,20 @@ class Block(nn.Module):
     attention_impl: str = "auto"
 
     @nn.compact
-    def __call__(self, x: jax.Array, rope_cos: Optional[jax.Array] = None,
-                 rope_sin: Optional[jax.Array] = None) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, rope_cos: jax.Array | None = None, rope_sin: jax.Array | None = None
+    ) -> jax.Array:
         """x: (B, T, C) float32 residual stream → (B, T, C) float32."""
         c = x.shape[-1]
         h = layer_norm(self.eps, "norm1", self.param_dtype)(x)
-        h = Attention(self.num_heads, self.qk_norm, self.dtype, self.param_dtype, self.attention_impl,
-                      name="attn")(h, rope_cos, rope_sin)
+        h = Attention(
+            self.num_heads,
+            self.qk_norm,
+            self.dtype,
+            self.param_dtype,
+            self.attention_impl,
+            name="attn",
+        )(h, rope_cos, rope_sin)
         x = x + LayerScale(self.init_values, self.param_dtype, name="ls1")(h).astype(jnp.float32)
         h = layer_norm(self.eps, "norm2", self.param_dtype)(x)
         h = Mlp(int(c * self.mlp_ratio), c, self.dtype, self.param_dtype, name="mlp")(h)

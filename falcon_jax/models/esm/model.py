@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -30,18 +30,31 @@ def _is_concrete(x) -> bool:
     return x is not None and concrete_value(x) is not None
 
 
-def validate_esm_inputs(config: ESMConfig, images, depth=None, depth_mask=None, intrinsics=None,
-                        extrinsics=None, depth_frames=None, camera_frames=None, heads=()) -> None:
+def validate_esm_inputs(
+    config: ESMConfig,
+    images,
+    depth=None,
+    depth_mask=None,
+    intrinsics=None,
+    extrinsics=None,
+    depth_frames=None,
+    camera_frames=None,
+    heads=(),
+) -> None:
     """Raises ValueError (naming the argument, expected vs got) on malformed ESM inputs.
 
     Shapes are always checked; the rigidity of the selected extrinsics only on concrete values.
     """
     if getattr(images, "ndim", None) != 5 or images.shape[-1] != 3:
-        raise ValueError(f"images: expected (B, S, H, W, 3), got shape {getattr(images, 'shape', None)}")
+        raise ValueError(
+            f"images: expected (B, S, H, W, 3), got shape {getattr(images, 'shape', None)}"
+        )
     b, s, h, w, _ = images.shape
     p = config.patch_size
     if h % p or w % p:
-        raise ValueError(f"images: height and width must be multiples of the patch size {p}, got {h}×{w}")
+        raise ValueError(
+            f"images: height and width must be multiples of the patch size {p}, got {h}×{w}"
+        )
     bad = [x for x in heads if x not in HEADS]
     if bad:
         raise ValueError(f"heads: unknown {bad}; expected a subset of {HEADS}")
@@ -53,8 +66,14 @@ def validate_esm_inputs(config: ESMConfig, images, depth=None, depth_mask=None, 
             return
         if tuple(x.shape) != tuple(shape):
             what = "frames" if len(x.shape) > 1 and x.shape[0] == b and x.shape[1] != s else "shape"
-            detail = f"{x.shape[1]} frames, images have {s}" if what == "frames" else f"shape {tuple(x.shape)}"
-            raise ValueError(f"{name}: expected shape {tuple(shape)} to match images {tuple(images.shape)}, got {detail}")
+            detail = (
+                f"{x.shape[1]} frames, images have {s}"
+                if what == "frames"
+                else f"shape {tuple(x.shape)}"
+            )
+            raise ValueError(
+                f"{name}: expected shape {tuple(shape)} to match images {tuple(images.shape)}, got {detail}"
+            )
 
     check("depth", depth, (b, s, h, w))
     check("depth_mask", depth_mask, (b, s, h, w))
@@ -63,13 +82,17 @@ def validate_esm_inputs(config: ESMConfig, images, depth=None, depth_mask=None, 
     check("depth_frames", depth_frames, (b, s))
     check("camera_frames", camera_frames, (b, s))
     if depth is not None and depth_mask is None:
-        raise ValueError("depth_mask is required when depth is given (the official model feeds it as a channel)")
+        raise ValueError(
+            "depth_mask is required when depth is given (the official model feeds it as a channel)"
+        )
     if depth is None and depth_mask is not None:
         raise ValueError("depth_mask given without depth")
     if depth_frames is not None and depth is None:
         raise ValueError("depth_frames given without depth")
     if (extrinsics is None) != (intrinsics is None):
-        raise ValueError("extrinsics and intrinsics must be given together (the pose encoding needs both)")
+        raise ValueError(
+            "extrinsics and intrinsics must be given together (the pose encoding needs both)"
+        )
     if camera_frames is not None and extrinsics is None:
         raise ValueError("camera_frames given without extrinsics / intrinsics")
     if _is_concrete(extrinsics) and (camera_frames is None or _is_concrete(camera_frames)):
@@ -99,9 +122,21 @@ class EmbodiedSpatialModel(nn.Module):
         validate_esm_inputs(self.config, images)
         return self.aggregator(imagenet_normalize(images), patch_tokens_only=True)
 
-    def __call__(self, images, *, depth=None, depth_mask=None, intrinsics=None, extrinsics=None,
-                 depth_frames=None, camera_frames=None, heads: Sequence[str] = ("camera", "depth"),
-                 return_layers: bool = False, train: bool = False, dino_tokens=None) -> dict:
+    def __call__(
+        self,
+        images,
+        *,
+        depth=None,
+        depth_mask=None,
+        intrinsics=None,
+        extrinsics=None,
+        depth_frames=None,
+        camera_frames=None,
+        heads: Sequence[str] = ("camera", "depth"),
+        return_layers: bool = False,
+        train: bool = False,
+        dino_tokens=None,
+    ) -> dict:
         """Runs the ESM.
 
         Args:
@@ -128,8 +163,17 @@ class EmbodiedSpatialModel(nn.Module):
         del train
         cfg = self.config
         heads = tuple(heads)
-        validate_esm_inputs(cfg, images, depth, depth_mask, intrinsics, extrinsics, depth_frames,
-                            camera_frames, heads)
+        validate_esm_inputs(
+            cfg,
+            images,
+            depth,
+            depth_mask,
+            intrinsics,
+            extrinsics,
+            depth_frames,
+            camera_frames,
+            heads,
+        )
         b, s, h, w, _ = images.shape
         initializing = self.is_initializing()
         if initializing:
@@ -161,21 +205,33 @@ class EmbodiedSpatialModel(nn.Module):
             if camera_frames is None:
                 camera_frames = jnp.ones((b, s), bool)
             camera_frames = jnp.asarray(camera_frames, bool)
-            rel = normalize_extrinsics(jnp.asarray(extrinsics, jnp.float32), camera_frames,
-                                       mode=cfg.camera_norm, min_distance=cfg.camera_norm_min_distance)
-            pose_encoding = extrinsics_to_pose_encoding(rel, jnp.asarray(intrinsics, jnp.float32), (h, w))
+            rel = normalize_extrinsics(
+                jnp.asarray(extrinsics, jnp.float32),
+                camera_frames,
+                mode=cfg.camera_norm,
+                min_distance=cfg.camera_norm_min_distance,
+            )
+            pose_encoding = extrinsics_to_pose_encoding(
+                rel, jnp.asarray(intrinsics, jnp.float32), (h, w)
+            )
             self.sow("intermediates", "pose_encoding_gt", pose_encoding)
 
         dense_heads = [x for x in ("depth", "point") if x in heads]
         keep = set(range(cfg.depth)) if return_layers else {cfg.depth - 1}
         if dense_heads:
             keep |= set(cfg.dpt_layers)
-        layers = self.aggregator(images, depth_input=depth_input, depth_frames=depth_frames,
-                                 pose_encoding=pose_encoding, camera_frames=camera_frames,
-                                 keep_layers=tuple(sorted(keep)), dino_tokens=dino_tokens)
+        layers = self.aggregator(
+            images,
+            depth_input=depth_input,
+            depth_frames=depth_frames,
+            pose_encoding=pose_encoding,
+            camera_frames=camera_frames,
+            keep_layers=tuple(sorted(keep)),
+            dino_tokens=dino_tokens,
+        )
         tokens_last = layers[cfg.depth - 1]
         out = {
-            "spatial_tokens": tokens_last[:, :, cfg.num_special_tokens:],
+            "spatial_tokens": tokens_last[:, :, cfg.num_special_tokens :],
             "tokens_last": tokens_last,
         }
         if return_layers:
@@ -209,13 +265,18 @@ def imagenet_normalize(images: jax.Array) -> jax.Array:
     return (images.astype(jnp.float32) - mean) / std
 
 
-def _init_inputs(config: ESMConfig, num_frames: int, image_hw: Optional[tuple[int, int]]):
+def _init_inputs(config: ESMConfig, num_frames: int, image_hw: tuple[int, int] | None):
     hw = image_hw or (2 * config.patch_size, 2 * config.patch_size)
     return jax.ShapeDtypeStruct((1, num_frames) + tuple(hw) + (3,), jnp.float32)
 
 
-def init_esm(config: ESMConfig, rng: jax.Array, *, num_frames: int = 1,
-             image_hw: Optional[tuple[int, int]] = None) -> dict:
+def init_esm(
+    config: ESMConfig,
+    rng: jax.Array,
+    *,
+    num_frames: int = 1,
+    image_hw: tuple[int, int] | None = None,
+) -> dict:
     """Fresh parameters ``{"params": ...}`` of every ESM part (shapes do not depend on the input size)."""
     spec = _init_inputs(config, num_frames, image_hw)
     model = EmbodiedSpatialModel(config)
@@ -252,6 +313,8 @@ def esm_param_counts(config: ESMConfig) -> dict[str, int]:
         "depth_head": _count(shapes["depth_head"]),
         "point_head": _count(shapes["point_head"]) if "point_head" in shapes else 0,
     }
-    counts["total"] = counts["patch_embed"] + counts["aggregator"] + counts["camera_head"] + counts["depth_head"]
+    counts["total"] = (
+        counts["patch_embed"] + counts["aggregator"] + counts["camera_head"] + counts["depth_head"]
+    )
     counts["official_total"] = counts["total"] + 2 * config.embed_dim
     return counts

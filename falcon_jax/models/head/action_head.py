@@ -9,8 +9,6 @@ so a 2D checkpoint's predictor loads into FALCON by name, as in the paper's reci
 
 from __future__ import annotations
 
-from typing import Optional
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -35,7 +33,9 @@ class SpatialActionHead(nn.Module):
             elif c.fusion == "cross_attention":
                 # Only the attention output is zero-initialised: zeroing the adapter as well would
                 # leave both with zero gradient (values and output projection both zero).
-                self.spatial_injector = SpatialAdapter(c.feature_dim, c.adapter_widths, zero_init_output=False, **kw)
+                self.spatial_injector = SpatialAdapter(
+                    c.feature_dim, c.adapter_widths, zero_init_output=False, **kw
+                )
             else:
                 self.spatial_injector = SpatialAdapter(c.feature_dim, c.adapter_widths, **kw)
             if c.fusion == "cross_attention":
@@ -50,13 +50,13 @@ class SpatialActionHead(nn.Module):
     # ------------------------------------------------------------------ pieces
 
     def vlm_tokens(self, spatial_tokens: jax.Array) -> jax.Array:
-        """"vlm_tokens" fusion: (B, T, P, Ds) → (B, T, K, D) adapted tokens for the VLM sequence."""
+        """ "vlm_tokens" fusion: (B, T, P, Ds) → (B, T, K, D) adapted tokens for the VLM sequence."""
         c = self.config
         if not (c.use_spatial and c.fusion == "vlm_tokens"):
             raise ValueError("vlm_tokens() is only defined for fusion='vlm_tokens'")
         return self.spatial_injector(pool_to_k_tokens(spatial_tokens, c.vlm_tokens))
 
-    def fuse(self, action_feature: jax.Array, spatial_tokens: Optional[jax.Array]) -> dict:
+    def fuse(self, action_feature: jax.Array, spatial_tokens: jax.Array | None) -> dict:
         """(B, T, D), (B, T, P, Ds) → {'fused' (B, T, D), 'spatial_feat', 'spatial_feat_adapted'}."""
         c = self.config
         out = {}
@@ -64,12 +64,16 @@ class SpatialActionHead(nn.Module):
             out["fused"] = action_feature
             return out
         if spatial_tokens is None:
-            raise ValueError("this head fuses spatial tokens (use_spatial=True) but none were given")
+            raise ValueError(
+                "this head fuses spatial tokens (use_spatial=True) but none were given"
+            )
         _check_pair(action_feature, spatial_tokens, c)
         if c.fusion == "cross_attention":
             adapted = self.spatial_injector(spatial_tokens)  # (B, T, P, D)
             out["spatial_feat_adapted"] = adapted
-            out["fused"] = action_feature + self.cross_attn(action_feature, adapted).astype(action_feature.dtype)
+            out["fused"] = action_feature + self.cross_attn(action_feature, adapted).astype(
+                action_feature.dtype
+            )
             return out
         pooled = pool_tokens(spatial_tokens, c.spatial_pooling)
         adapted = self.spatial_injector(pooled)
@@ -77,12 +81,14 @@ class SpatialActionHead(nn.Module):
         out["spatial_feat_adapted"] = adapted
         if c.fusion == "film":
             gamma, beta = jnp.split(adapted.astype(jnp.float32), 2, axis=-1)
-            out["fused"] = (action_feature.astype(jnp.float32) * (1.0 + gamma) + beta).astype(action_feature.dtype)
+            out["fused"] = (action_feature.astype(jnp.float32) * (1.0 + gamma) + beta).astype(
+                action_feature.dtype
+            )
         else:  # add
             out["fused"] = action_feature + adapted.astype(action_feature.dtype)
         return out
 
-    def predict(self, fused: jax.Array, state: Optional[tuple] = None) -> dict:
+    def predict(self, fused: jax.Array, state: tuple | None = None) -> dict:
         """(B, T, D) fused features → arm (B, T, C, 6), gripper (B, T, C, 1) [+ LSTM state]."""
         c = self.config
         b, t, _ = fused.shape
@@ -99,15 +105,23 @@ class SpatialActionHead(nn.Module):
         out["gripper"] = self.gripper(hidden).reshape(b, t, c.chunk, 1)
         return out
 
-    def __call__(self, action_feature: jax.Array, spatial_tokens: Optional[jax.Array] = None,
-                 state: Optional[tuple] = None) -> dict:
+    def __call__(
+        self,
+        action_feature: jax.Array,
+        spatial_tokens: jax.Array | None = None,
+        state: tuple | None = None,
+    ) -> dict:
         """Full head. Returns the dict of ``fuse`` and ``predict`` merged."""
         if action_feature.ndim != 3 or action_feature.shape[-1] != self.config.feature_dim:
             raise ValueError(
                 f"action_feature: expected (B, T, {self.config.feature_dim}), got {action_feature.shape}"
             )
-        if self.is_initializing() and self.config.use_spatial and self.config.fusion == "vlm_tokens" \
-                and spatial_tokens is not None:
+        if (
+            self.is_initializing()
+            and self.config.use_spatial
+            and self.config.fusion == "vlm_tokens"
+            and spatial_tokens is not None
+        ):
             self.vlm_tokens(spatial_tokens)  # create the adapter's parameters
         out = self.fuse(action_feature, spatial_tokens)
         out.update(self.predict(out["fused"], state))
@@ -116,7 +130,9 @@ class SpatialActionHead(nn.Module):
 
 def _check_pair(action_feature, spatial_tokens, c: HeadConfig):
     if spatial_tokens.ndim != 4 or spatial_tokens.shape[-1] != c.spatial_dim:
-        raise ValueError(f"spatial_tokens: expected (B, T, P, {c.spatial_dim}), got {spatial_tokens.shape}")
+        raise ValueError(
+            f"spatial_tokens: expected (B, T, P, {c.spatial_dim}), got {spatial_tokens.shape}"
+        )
     if spatial_tokens.shape[:2] != action_feature.shape[:2]:
         raise ValueError(
             f"spatial_tokens (B, T) = {spatial_tokens.shape[:2]} does not match action_feature "

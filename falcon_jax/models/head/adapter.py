@@ -20,7 +20,14 @@ from falcon_jax.nn.precision import canonical_dtype
 _LN_EPS = 1e-5
 
 
-def dense(features: int, name: str, dtype: Any, param_dtype: Any, zero: bool = False, use_bias: bool = True):
+def dense(
+    features: int,
+    name: str,
+    dtype: Any,
+    param_dtype: Any,
+    zero: bool = False,
+    use_bias: bool = True,
+):
     """A Linear with the official head initialisation (xavier-uniform weights, zero bias)."""
     return nn.Dense(
         features,

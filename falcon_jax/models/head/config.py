@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 FUSIONS = ("add", "cross_attention", "film", "vlm_tokens")
 PREDICTORS = ("mlp", "lstm")
@@ -62,15 +63,23 @@ class HeadConfig:
         if self.fusion not in FUSIONS:
             raise ValueError(f"head.fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if self.pooling is not None and self.pooling not in POOLINGS:
-            raise ValueError(f"head.pooling must be one of {POOLINGS} or None, got {self.pooling!r}")
+            raise ValueError(
+                f"head.pooling must be one of {POOLINGS} or None, got {self.pooling!r}"
+            )
         if self.chunk < 1 or self.window < 1:
-            raise ValueError(f"head.chunk and head.window must be >= 1, got {self.chunk}, {self.window}")
+            raise ValueError(
+                f"head.chunk and head.window must be >= 1, got {self.chunk}, {self.window}"
+            )
         if self.predictor == "mlp" and self.window != 1:
-            raise ValueError("the MLP predictor sees one step (window 1); use predictor='lstm' for history")
+            raise ValueError(
+                "the MLP predictor sees one step (window 1); use predictor='lstm' for history"
+            )
         if len(self.adapter_widths) != 2:
             raise ValueError(f"head.adapter_widths must have 2 entries, got {self.adapter_widths}")
         if len(self.mlp_head_widths) != 3:
-            raise ValueError(f"head.mlp_head_widths must have 3 entries, got {self.mlp_head_widths}")
+            raise ValueError(
+                f"head.mlp_head_widths must have 3 entries, got {self.mlp_head_widths}"
+            )
         if self.fusion == "cross_attention" and self.feature_dim % self.cross_attention_heads:
             raise ValueError(
                 f"feature_dim {self.feature_dim} not divisible by cross_attention_heads {self.cross_attention_heads}"
@@ -89,28 +98,34 @@ class HeadConfig:
         return self.fc_mlp_width or self.feature_dim // 2
 
     @classmethod
-    def full(cls, **overrides) -> "HeadConfig":
+    def full(cls, **overrides) -> HeadConfig:
         """Official sizes (Kosmos-2 D = 2048, ESM Ds = 2048, FC decoder, chunk 5)."""
         return cls(**overrides)
 
     @classmethod
-    def calvin(cls, **overrides) -> "HeadConfig":
+    def calvin(cls, **overrides) -> HeadConfig:
         """The paper's CALVIN head: LSTM, history 16, chunk 10, mean pooling (official)."""
         kw = dict(predictor="lstm", window=16, chunk=10, hidden_size=1024, lstm_layers=4)
         kw.update(overrides)
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **overrides) -> "HeadConfig":
+    def tiny(cls, **overrides) -> HeadConfig:
         kw = dict(
-            feature_dim=32, spatial_dim=128, chunk=3, hidden_size=24, adapter_widths=(40, 48),
-            mlp_head_widths=(64, 48, 32), cross_attention_heads=4, vlm_tokens=4,
+            feature_dim=32,
+            spatial_dim=128,
+            chunk=3,
+            hidden_size=24,
+            adapter_widths=(40, 48),
+            mlp_head_widths=(64, 48, 32),
+            cross_attention_heads=4,
+            vlm_tokens=4,
         )
         kw.update(overrides)
         return cls(**kw)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "HeadConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> HeadConfig:
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)

@@ -19,7 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from falcon_jax.models.head.adapter import SpatialAdapter, dense
+from falcon_jax.models.head.adapter import dense
 from falcon_jax.nn.attention import dot_product_attention
 from falcon_jax.nn.precision import canonical_dtype
 

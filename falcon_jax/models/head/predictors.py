@@ -6,7 +6,8 @@ Submodule names mirror the official ``FCDecoder_ESM`` / ``LSTMDecoder_ESM`` (``m
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -25,7 +26,7 @@ class MLPHead(nn.Module):
 
     out_dim: int
     widths: Sequence[int] = (1024, 512, 256)
-    activation: Optional[str] = None  # "tanh" or None
+    activation: str | None = None  # "tanh" or None
     dtype: Any = "float32"
     param_dtype: Any = "float32"
 
@@ -84,7 +85,9 @@ class LSTMLayer(nn.Module):
         w_ih = self.param("w_ih", init, (x.shape[-1], 4 * self.hidden), pdt)
         w_hh = self.param("w_hh", init, (self.hidden, 4 * self.hidden), pdt)
         bias = self.param("bias", init, (4 * self.hidden,), pdt)
-        x_proj = jnp.dot(x.astype(dt), w_ih.astype(dt)).astype(jnp.float32) + bias.astype(jnp.float32)
+        x_proj = jnp.dot(x.astype(dt), w_ih.astype(dt)).astype(jnp.float32) + bias.astype(
+            jnp.float32
+        )
 
         def cell(carry, xp):
             h, c = carry
@@ -108,16 +111,20 @@ class StackedLSTM(nn.Module):
     param_dtype: Any = "float32"
 
     @nn.compact
-    def __call__(self, x: jax.Array, state: Optional[tuple] = None):
+    def __call__(self, x: jax.Array, state: tuple | None = None):
         b = x.shape[0]
         if state is None:
             state = self.zero_state(b)
         h0, c0 = state
         if h0.shape != (self.num_layers, b, self.hidden):
-            raise ValueError(f"LSTM state: expected (layers, B, H) = {(self.num_layers, b, self.hidden)}, got {h0.shape}")
+            raise ValueError(
+                f"LSTM state: expected (layers, B, H) = {(self.num_layers, b, self.hidden)}, got {h0.shape}"
+            )
         hs, cs = [], []
         for k in range(self.num_layers):  # layer 0 has a different input width: not scannable
-            x, (h, c) = LSTMLayer(self.hidden, self.dtype, self.param_dtype, name=f"layer_{k}")(x, h0[k], c0[k])
+            x, (h, c) = LSTMLayer(self.hidden, self.dtype, self.param_dtype, name=f"layer_{k}")(
+                x, h0[k], c0[k]
+            )
             hs.append(h)
             cs.append(c)
         return x, (jnp.stack(hs), jnp.stack(cs))

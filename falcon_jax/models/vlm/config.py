@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
 
@@ -62,12 +63,24 @@ class Kosmos2VisionConfig:
 
     def __post_init__(self):
         if self.width % self.heads:
-            raise ValueError(f"vision.width {self.width} is not divisible by vision.heads {self.heads}")
+            raise ValueError(
+                f"vision.width {self.width} is not divisible by vision.heads {self.heads}"
+            )
         if self.image_size % self.patch_size:
             raise ValueError(
                 f"vision.image_size {self.image_size} is not a multiple of vision.patch_size {self.patch_size}"
             )
-        if min(self.width, self.layers, self.heads, self.mlp_dim, self.patch_size, self.num_channels) < 1:
+        if (
+            min(
+                self.width,
+                self.layers,
+                self.heads,
+                self.mlp_dim,
+                self.patch_size,
+                self.num_channels,
+            )
+            < 1
+        ):
             raise ValueError(f"vision sizes must be positive, got {self}")
 
     @property
@@ -80,7 +93,7 @@ class Kosmos2VisionConfig:
         return self.num_patches + 1
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2VisionConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2VisionConfig:
         d = _as_dict(d)
         _reject_unknown(cls, d, "Kosmos2Config.vision")
         return cls(**d)
@@ -135,14 +148,16 @@ class Kosmos2TextConfig:
         for name in ("pad_token_id", "bos_token_id", "eos_token_id"):
             tid = getattr(self, name)
             if not 0 <= tid < self.vocab_size:
-                raise ValueError(f"text.{name} {tid} is outside the vocabulary [0, {self.vocab_size})")
+                raise ValueError(
+                    f"text.{name} {tid} is outside the vocabulary [0, {self.vocab_size})"
+                )
 
     @property
     def embed_scale(self) -> float:
         return math.sqrt(self.width) if self.scale_embedding else 1.0
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2TextConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2TextConfig:
         d = _as_dict(d)
         _reject_unknown(cls, d, "Kosmos2Config.text")
         return cls(**d)
@@ -185,13 +200,17 @@ class Kosmos2Config:
             object.__setattr__(self, "vision", Kosmos2VisionConfig.from_dict(self.vision))
         if isinstance(self.text, Mapping):
             object.__setattr__(self, "text", Kosmos2TextConfig.from_dict(self.text))
-        if not isinstance(self.vision, Kosmos2VisionConfig) or not isinstance(self.text, Kosmos2TextConfig):
+        if not isinstance(self.vision, Kosmos2VisionConfig) or not isinstance(
+            self.text, Kosmos2TextConfig
+        ):
             raise ValueError(
                 "Kosmos2Config.vision / .text must be Kosmos2VisionConfig / Kosmos2TextConfig (or dicts), got "
                 f"{type(self.vision).__name__} / {type(self.text).__name__}"
             )
         if self.latent_query_num < 1:
-            raise ValueError(f"Kosmos2Config.latent_query_num must be >= 1, got {self.latent_query_num}")
+            raise ValueError(
+                f"Kosmos2Config.latent_query_num must be >= 1, got {self.latent_query_num}"
+            )
         canonical_dtype(self.dtype)
         canonical_dtype(self.param_dtype)
         if self.attention_impl not in _ATTENTION_IMPLS:
@@ -218,26 +237,32 @@ class Kosmos2Config:
     # ------------------------------------------------------------------ constructors
 
     @classmethod
-    def full(cls, **overrides) -> "Kosmos2Config":
+    def full(cls, **overrides) -> Kosmos2Config:
         """HF ``microsoft/kosmos-2-patch14-224`` sizes (1.66 B parameters)."""
         return cls(**overrides)
 
     @classmethod
-    def tiny(cls, **overrides) -> "Kosmos2Config":
+    def tiny(cls, **overrides) -> Kosmos2Config:
         """A few-thousand-parameter Kosmos-2 for CPU tests (28 px images, 4 image tokens)."""
         base = dict(
             vision=Kosmos2VisionConfig(
                 width=32, layers=2, heads=4, mlp_dim=64, image_size=28, patch_size=14
             ),
-            text=Kosmos2TextConfig(vocab_size=1200, width=32, layers=2, heads=4, ffn_dim=64,
-                                   max_position_embeddings=512),
+            text=Kosmos2TextConfig(
+                vocab_size=1200,
+                width=32,
+                layers=2,
+                heads=4,
+                ffn_dim=64,
+                max_position_embeddings=512,
+            ),
             latent_query_num=4,
         )
         base.update(overrides)
         return cls(**base)
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Kosmos2Config":
+    def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2Config:
         """From a (possibly nested) dict or ConfigDict; unknown keys at any level raise, naming them."""
         d = _as_dict(d)
         _reject_unknown(cls, d, "Kosmos2Config")
@@ -252,7 +277,7 @@ class Kosmos2Config:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_hf(cls, config_dict: Mapping[str, Any], **overrides) -> "Kosmos2Config":
+    def from_hf(cls, config_dict: Mapping[str, Any], **overrides) -> Kosmos2Config:
         """From HF ``transformers.Kosmos2Config.to_dict()`` (or the ``config.json`` of a checkpoint).
 
         Raises on architecture switches falcon_jax does not implement (other activations, layerdrop,
@@ -262,13 +287,17 @@ class Kosmos2Config:
             raise ValueError(f"hf config: expected a dict, got {type(config_dict).__name__}")
         for key in ("text_config", "vision_config"):
             if not isinstance(config_dict.get(key), Mapping):
-                raise ValueError(f"hf config: missing or invalid {key!r} (got {type(config_dict.get(key)).__name__})")
+                raise ValueError(
+                    f"hf config: missing or invalid {key!r} (got {type(config_dict.get(key)).__name__})"
+                )
         t, v = config_dict["text_config"], config_dict["vision_config"]
 
         def need(section, d, key, expected):
             got = d.get(key, expected)
             if got != expected:
-                raise ValueError(f"hf config: {section}.{key} = {got!r} is not supported (expected {expected!r})")
+                raise ValueError(
+                    f"hf config: {section}.{key} = {got!r} is not supported (expected {expected!r})"
+                )
 
         need("text_config", t, "activation_function", "gelu")
         need("text_config", t, "layerdrop", 0.0)
@@ -277,11 +306,15 @@ class Kosmos2Config:
         image_size, patch_size = v.get("image_size", 224), v.get("patch_size", 14)
         if isinstance(image_size, (list, tuple)):
             if len(set(image_size)) != 1:
-                raise ValueError(f"hf config: vision_config.image_size must be square, got {image_size}")
+                raise ValueError(
+                    f"hf config: vision_config.image_size must be square, got {image_size}"
+                )
             image_size = image_size[0]
         if isinstance(patch_size, (list, tuple)):
             if len(set(patch_size)) != 1:
-                raise ValueError(f"hf config: vision_config.patch_size must be square, got {patch_size}")
+                raise ValueError(
+                    f"hf config: vision_config.patch_size must be square, got {patch_size}"
+                )
             patch_size = patch_size[0]
         eos = t.get("eos_token_id", 2)
         if isinstance(eos, (list, tuple)):
@@ -313,8 +346,12 @@ class Kosmos2Config:
             bos_token_id=int(t.get("bos_token_id", 0)),
             eos_token_id=int(eos),
         )
-        return cls(vision=vision, text=text, latent_query_num=int(config_dict.get("latent_query_num", 64)),
-                   **overrides)
+        return cls(
+            vision=vision,
+            text=text,
+            latent_query_num=int(config_dict.get("latent_query_num", 64)),
+            **overrides,
+        )
 
     def to_hf(self) -> dict:
         """The matching HF ``Kosmos2Config(**d)`` keyword arguments (for building reference models)."""
@@ -322,18 +359,33 @@ class Kosmos2Config:
         return dict(
             latent_query_num=self.latent_query_num,
             vision_config=dict(
-                hidden_size=v.width, intermediate_size=v.mlp_dim, num_hidden_layers=v.layers,
-                num_attention_heads=v.heads, num_channels=v.num_channels, image_size=v.image_size,
-                patch_size=v.patch_size, hidden_act="quick_gelu", layer_norm_eps=v.layer_norm_eps,
+                hidden_size=v.width,
+                intermediate_size=v.mlp_dim,
+                num_hidden_layers=v.layers,
+                num_attention_heads=v.heads,
+                num_channels=v.num_channels,
+                image_size=v.image_size,
+                patch_size=v.patch_size,
+                hidden_act="quick_gelu",
+                layer_norm_eps=v.layer_norm_eps,
                 attention_dropout=v.attention_dropout,
             ),
             text_config=dict(
-                vocab_size=t.vocab_size, embed_dim=t.width, layers=t.layers, attention_heads=t.heads,
-                ffn_dim=t.ffn_dim, max_position_embeddings=t.max_position_embeddings,
-                activation_function="gelu", layer_norm_eps=t.layer_norm_eps,
-                scale_embedding=t.scale_embedding, dropout=t.dropout,
-                attention_dropout=t.attention_dropout, activation_dropout=t.activation_dropout,
-                layerdrop=0.0, pad_token_id=t.pad_token_id, bos_token_id=t.bos_token_id,
+                vocab_size=t.vocab_size,
+                embed_dim=t.width,
+                layers=t.layers,
+                attention_heads=t.heads,
+                ffn_dim=t.ffn_dim,
+                max_position_embeddings=t.max_position_embeddings,
+                activation_function="gelu",
+                layer_norm_eps=t.layer_norm_eps,
+                scale_embedding=t.scale_embedding,
+                dropout=t.dropout,
+                attention_dropout=t.attention_dropout,
+                activation_dropout=t.activation_dropout,
+                layerdrop=0.0,
+                pad_token_id=t.pad_token_id,
+                bos_token_id=t.bos_token_id,
                 eos_token_id=t.eos_token_id,
             ),
         )

@@ -9,7 +9,8 @@ connector's cross-attention (queries and keys/values from different inputs) stay
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,16 +25,21 @@ def _fuse(attn: Mapping[str, Any], where: str) -> dict:
     for leaf in ("kernel", "bias"):
         arrays = [p.get(leaf) for p in parts]
         if any(a is None for a in arrays):
-            raise ValueError(f"{where}: q/k/v projections must all have a {leaf!r}; got "
-                             f"{[sorted(p) for p in parts]}")
+            raise ValueError(
+                f"{where}: q/k/v projections must all have a {leaf!r}; got "
+                f"{[sorted(p) for p in parts]}"
+            )
         shapes = {tuple(a.shape) for a in arrays}
         if len(shapes) != 1:
-            raise ValueError(f"{where}: q/k/v {leaf} shapes differ: {[tuple(a.shape) for a in arrays]}")
+            raise ValueError(
+                f"{where}: q/k/v {leaf} shapes differ: {[tuple(a.shape) for a in arrays]}"
+            )
         # Columns q | k | v along the output axis (last; stacked layers keep their leading axis).
         if all(isinstance(a, jax.ShapeDtypeStruct) for a in arrays):  # abstract trees stay abstract
             a = arrays[0]
-            fused[leaf] = jax.ShapeDtypeStruct(a.shape[:-1] + (3 * a.shape[-1],), a.dtype,
-                                               sharding=getattr(a, "sharding", None))
+            fused[leaf] = jax.ShapeDtypeStruct(
+                a.shape[:-1] + (3 * a.shape[-1],), a.dtype, sharding=getattr(a, "sharding", None)
+            )
         else:
             fused[leaf] = jnp.concatenate(arrays, axis=-1)
     out["qkv_proj"] = fused

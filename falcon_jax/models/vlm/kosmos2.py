@@ -11,7 +11,7 @@ Methods (call them through ``apply(..., method=...)`` or ``self.vlm.<method>`` f
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -25,7 +25,7 @@ from falcon_jax.models.vlm.text import TextDecoder
 from falcon_jax.models.vlm.vision import VisionTower
 
 
-def concrete_value(x: Any) -> Optional[np.ndarray]:
+def concrete_value(x: Any) -> np.ndarray | None:
     """``x`` as numpy when its value is known (eager call), None while it is being traced.
 
     Used to validate data-dependent preconditions eagerly; under ``jit`` they are the caller's
@@ -46,7 +46,9 @@ def position_ids_from_input_ids(input_ids: jax.Array, padding_idx: int) -> jax.A
     return jnp.cumsum(not_pad, axis=1) * not_pad + padding_idx
 
 
-def place_image_embeds(token_embeds: jax.Array, image_embeds: jax.Array, position_mask: jax.Array) -> jax.Array:
+def place_image_embeds(
+    token_embeds: jax.Array, image_embeds: jax.Array, position_mask: jax.Array
+) -> jax.Array:
     """Writes image tokens where ``position_mask`` is True (HF ``inputs_embeds[mask] = image_embeds``).
 
     Args:
@@ -117,19 +119,23 @@ class Kosmos2(nn.Module):
         ids = concrete_value(input_ids)
         vocab = self.config.text.vocab_size
         if ids is not None and ids.size and (ids.min() < 0 or ids.max() >= vocab):
-            raise ValueError(f"input_ids: values must lie in [0, {vocab}), got range [{ids.min()}, {ids.max()}]")
+            raise ValueError(
+                f"input_ids: values must lie in [0, {vocab}), got range [{ids.min()}, {ids.max()}]"
+            )
         return self.text_model.embed(input_ids)
 
     def decode(
         self,
         inputs_embeds: jax.Array,
         attention_mask: jax.Array,
-        position_ids: Optional[jax.Array] = None,
+        position_ids: jax.Array | None = None,
         *,
         deterministic: bool = True,
     ) -> jax.Array:
         """Text decoder on raw embeddings -> (N, L, D) final hidden states (see ``TextDecoder.decode``)."""
-        return self.text_model.decode(inputs_embeds, attention_mask, position_ids, deterministic=deterministic)
+        return self.text_model.decode(
+            inputs_embeds, attention_mask, position_ids, deterministic=deterministic
+        )
 
     def logits(self, hidden_states: jax.Array) -> jax.Array:
         """(N, L, D) -> (N, L, vocab) through the LM head tied to ``embed_tokens``."""
@@ -155,9 +161,13 @@ class Kosmos2(nn.Module):
         Returns:
           (N, L, D) float32 hidden states after the final LayerNorm.
         """
-        check_image_positions(image_embeds_position_mask, self.config.num_image_tokens)  # fail before the towers
+        check_image_positions(
+            image_embeds_position_mask, self.config.num_image_tokens
+        )  # fail before the towers
         image_embeds = self.encode_images(pixel_values, deterministic=deterministic)
-        embeds = place_image_embeds(self.embed_tokens(input_ids), image_embeds, image_embeds_position_mask)
+        embeds = place_image_embeds(
+            self.embed_tokens(input_ids), image_embeds, image_embeds_position_mask
+        )
         positions = position_ids_from_input_ids(input_ids, self.config.text.pad_token_id)
         return self.decode(embeds, attention_mask, positions, deterministic=deterministic)
 
@@ -172,7 +182,7 @@ def dummy_inputs(config: Kosmos2Config, batch: int = 1) -> tuple:
     pixels = jnp.zeros((batch, v.image_size, v.image_size, v.num_channels), jnp.float32)
     ids = jnp.full((batch, length), config.text.bos_token_id, jnp.int32)
     mask = jnp.ones((batch, length), bool)
-    image_mask = jnp.zeros((batch, length), bool).at[:, 1:m + 1].set(True)
+    image_mask = jnp.zeros((batch, length), bool).at[:, 1 : m + 1].set(True)
     return pixels, ids, mask, image_mask
 
 

@@ -8,7 +8,8 @@ float32, so a bf16 run keeps 24-layer stacks free of accumulated round-off.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -37,7 +38,7 @@ def layer_norm(eps: float, param_dtype: Any, name: str) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype, name=name)
 
 
-def sinusoidal_positions(position_ids: jax.Array, dim: int, padding_idx: Optional[int]) -> jax.Array:
+def sinusoidal_positions(position_ids: jax.Array, dim: int, padding_idx: int | None) -> jax.Array:
     """fairseq / M2M-100 sinusoidal embeddings, computed on the fly (no table).
 
     Row ``p`` is ``[sin(p w_0) .. sin(p w_{h-1}) | cos(p w_0) .. cos(p w_{h-1})]`` with
@@ -97,9 +98,9 @@ class MultiHeadAttention(nn.Module):
     def __call__(
         self,
         inputs_q: jax.Array,
-        inputs_kv: Optional[jax.Array] = None,
+        inputs_kv: jax.Array | None = None,
         *,
-        key_mask: Optional[jax.Array] = None,
+        key_mask: jax.Array | None = None,
         is_causal: bool = False,
     ) -> jax.Array:
         """Attention of ``inputs_q`` (B, Tq, W) over ``inputs_kv`` (B, Tk, W) (default: itself).
@@ -113,15 +114,22 @@ class MultiHeadAttention(nn.Module):
         """
         self_attention = inputs_kv is None
         if self.fused_qkv and not self_attention:
-            raise ValueError(f"{self.name}: fused_qkv projects self-attention only; this call attends "
-                             "over separate inputs_kv")
+            raise ValueError(
+                f"{self.name}: fused_qkv projects self-attention only; this call attends "
+                "over separate inputs_kv"
+            )
         if self_attention:
             inputs_kv = inputs_q
         head_dim = self.width // self.heads
 
         def proj(name, width=self.width):
-            return nn.Dense(width, dtype=self.dtype, param_dtype=self.param_dtype,
-                            kernel_init=dense_init, name=name)
+            return nn.Dense(
+                width,
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+                kernel_init=dense_init,
+                name=name,
+            )
 
         b, tq, _ = inputs_q.shape
         tk = inputs_kv.shape[1]
@@ -135,8 +143,9 @@ class MultiHeadAttention(nn.Module):
         mask = None if key_mask is None else key_mask.astype(bool)[:, None, None, :]
 
         if self.deterministic or self.dropout_rate == 0.0:
-            out = dot_product_attention(q, k, v, mask=mask, is_causal=is_causal,
-                                        implementation=self.attention_impl)
+            out = dot_product_attention(
+                q, k, v, mask=mask, is_causal=is_causal, implementation=self.attention_impl
+            )
         else:
             # Fused kernels do not expose dropout on the probabilities: explicit math at train time.
             out = _attention_with_dropout(q, k, v, mask, is_causal, nn.Dropout(self.dropout_rate))
@@ -160,8 +169,15 @@ def _attention_with_dropout(q, k, v, mask, is_causal, dropout: nn.Dropout):
     return jnp.einsum("bnqk,bknh->bqnh", probs.astype(v.dtype), v)
 
 
-def scanned(block: Callable[..., nn.Module], *, length: int, remat: bool, name: str, unroll: int = 1,
-            **block_kwargs):
+def scanned(
+    block: Callable[..., nn.Module],
+    *,
+    length: int,
+    remat: bool,
+    name: str,
+    unroll: int = 1,
+    **block_kwargs,
+):
     """``length`` copies of ``block`` as one ``nn.scan`` (parameters stacked on a leading axis).
 
     The block's ``__call__(carry, key_mask) -> (carry, None)`` receives the same ``key_mask`` in

@@ -23,7 +23,9 @@ def clip_normalize(images: jax.Array) -> jax.Array:
       (..., H, W, 3) float32 CLIP-normalised pixels (``Kosmos2.encode_images`` input).
     """
     if images.shape[-1] != 3:
-        raise ValueError(f"images: expected (..., H, W, 3) RGB channels-last, got {tuple(images.shape)}")
+        raise ValueError(
+            f"images: expected (..., H, W, 3) RGB channels-last, got {tuple(images.shape)}"
+        )
     x = images.astype(jnp.float32)
     if images.dtype == jnp.uint8:
         x = x / 255.0

@@ -15,7 +15,7 @@ the token, image and action embeddings.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -58,14 +58,24 @@ def build_falcon_sequence(
     if tuple(text_mask.shape) != (n, length):
         raise ValueError(f"text_mask: expected {(n, length)}, got {tuple(text_mask.shape)}")
     if length < 2:
-        raise ValueError(f"token_embeds: the text needs at least BOS and EOS (L >= 2), got L = {length}")
+        raise ValueError(
+            f"token_embeds: the text needs at least BOS and EOS (L >= 2), got L = {length}"
+        )
     image_embeds = list(image_embeds)
     for i, block in enumerate(image_embeds):
         if block.ndim != 3 or block.shape[0] != n or block.shape[2] != dim:
-            raise ValueError(f"image_embeds[{i}]: expected ({n}, M, {dim}), got {tuple(block.shape)}")
-    if action_embeds.ndim != 3 or action_embeds.shape[0] != n or action_embeds.shape[2] != dim \
-            or action_embeds.shape[1] < 1:
-        raise ValueError(f"action_embeds: expected ({n}, A >= 1, {dim}), got {tuple(action_embeds.shape)}")
+            raise ValueError(
+                f"image_embeds[{i}]: expected ({n}, M, {dim}), got {tuple(block.shape)}"
+            )
+    if (
+        action_embeds.ndim != 3
+        or action_embeds.shape[0] != n
+        or action_embeds.shape[2] != dim
+        or action_embeds.shape[1] < 1
+    ):
+        raise ValueError(
+            f"action_embeds: expected ({n}, A >= 1, {dim}), got {tuple(action_embeds.shape)}"
+        )
     text_mask = text_mask.astype(bool)
     _check_right_padded(text_mask)
 
@@ -73,8 +83,10 @@ def build_falcon_sequence(
     num_action = int(action_embeds.shape[1])
     dtype = token_embeds.dtype
     # Source rows: [tokens (L) | image blocks (sum M) | actions (A)].
-    source = jnp.concatenate([token_embeds] + [b.astype(dtype) for b in image_embeds]
-                             + [action_embeds.astype(dtype)], axis=1)
+    source = jnp.concatenate(
+        [token_embeds] + [b.astype(dtype) for b in image_embeds] + [action_embeds.astype(dtype)],
+        axis=1,
+    )
     source_mask = jnp.concatenate([text_mask, jnp.ones((n, num_image + num_action), bool)], axis=1)
 
     # `eos` = index (in the text) before which ACT goes: the row's EOS, or the last padded slot.
@@ -84,15 +96,24 @@ def build_falcon_sequence(
         eos = jnp.full((n,), length - 1, jnp.int32)
     eos = eos[:, None]
     p = jnp.arange(length + num_image + num_action, dtype=jnp.int32)[None, :]
-    act_start = num_image + eos                                 # first ACT slot in the output
-    token_before = p - num_image                                # text tokens 1 .. eos-1
-    token_after = p - num_image - num_action                    # text tokens eos .. L-1
+    act_start = num_image + eos  # first ACT slot in the output
+    token_before = p - num_image  # text tokens 1 .. eos-1
+    token_after = p - num_image - num_action  # text tokens eos .. L-1
     index = jnp.where(
-        p == 0, 0,
-        jnp.where(p <= num_image, length + p - 1,
-                  jnp.where(p < act_start, token_before,
-                            jnp.where(p < act_start + num_action, length + num_image + (p - act_start),
-                                      token_after))))
+        p == 0,
+        0,
+        jnp.where(
+            p <= num_image,
+            length + p - 1,
+            jnp.where(
+                p < act_start,
+                token_before,
+                jnp.where(
+                    p < act_start + num_action, length + num_image + (p - act_start), token_after
+                ),
+            ),
+        ),
+    )
     inputs_embeds = jnp.take_along_axis(source, index[..., None], axis=1)
     attention_mask = jnp.take_along_axis(source_mask, index, axis=1)
     action_positions = act_start + jnp.arange(num_action, dtype=jnp.int32)[None, :]

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -28,8 +26,13 @@ class TextFFN(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c, t = self.config, self.config.text
-        dense = lambda n, name: nn.Dense(n, dtype=c.dtype, param_dtype=c.param_dtype,  # noqa: E731
-                                         kernel_init=dense_init, name=name)
+        dense = lambda n, name: nn.Dense(
+            n,
+            dtype=c.dtype,
+            param_dtype=c.param_dtype,  # noqa: E731
+            kernel_init=dense_init,
+            name=name,
+        )
         h = exact_gelu(dense(t.ffn_dim, "fc1")(x).astype(jnp.float32))
         h = nn.Dropout(t.activation_dropout)(h, deterministic=self.deterministic)
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "ffn_layernorm")(h)
@@ -49,9 +52,17 @@ class TextBlock(nn.Module):
         c, t = self.config, self.config.text
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "self_attn_layer_norm")(x)
         h = MultiHeadAttention(
-            width=t.width, heads=t.heads, inner_layernorm=True, layer_norm_eps=t.layer_norm_eps,
-            dropout_rate=t.attention_dropout, deterministic=self.deterministic, dtype=c.dtype,
-            param_dtype=c.param_dtype, attention_impl=c.attention_impl, fused_qkv=c.fused_qkv, name="self_attn",
+            width=t.width,
+            heads=t.heads,
+            inner_layernorm=True,
+            layer_norm_eps=t.layer_norm_eps,
+            dropout_rate=t.attention_dropout,
+            deterministic=self.deterministic,
+            dtype=c.dtype,
+            param_dtype=c.param_dtype,
+            attention_impl=c.attention_impl,
+            fused_qkv=c.fused_qkv,
+            name="self_attn",
         )(h, key_mask=key_mask, is_causal=True)
         x = x + nn.Dropout(t.dropout)(h, deterministic=self.deterministic)
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "final_layer_norm")(x)
@@ -71,9 +82,16 @@ class TextDecoder(nn.Module):
     def setup(self):
         c, t = self.config, self.config.text
         # Output float32: the residual stream starts here.
-        self.embed_tokens = nn.Embed(t.vocab_size, t.width, embedding_init=dense_init, dtype=jnp.float32,
-                                     param_dtype=c.param_dtype)
-        self.layer_norm = nn.LayerNorm(epsilon=t.layer_norm_eps, dtype=jnp.float32, param_dtype=c.param_dtype)
+        self.embed_tokens = nn.Embed(
+            t.vocab_size,
+            t.width,
+            embedding_init=dense_init,
+            dtype=jnp.float32,
+            param_dtype=c.param_dtype,
+        )
+        self.layer_norm = nn.LayerNorm(
+            epsilon=t.layer_norm_eps, dtype=jnp.float32, param_dtype=c.param_dtype
+        )
 
     def embed(self, input_ids: jax.Array) -> jax.Array:
         """(N, L) int ids -> (N, L, D) raw (unscaled) token embeddings, float32."""
@@ -88,7 +106,7 @@ class TextDecoder(nn.Module):
         self,
         inputs_embeds: jax.Array,
         attention_mask: jax.Array,
-        position_ids: Optional[jax.Array] = None,
+        position_ids: jax.Array | None = None,
         *,
         deterministic: bool = True,
     ) -> jax.Array:
@@ -107,20 +125,35 @@ class TextDecoder(nn.Module):
         """
         c, t = self.config, self.config.text
         if inputs_embeds.ndim != 3 or inputs_embeds.shape[-1] != t.width:
-            raise ValueError(f"inputs_embeds: expected (N, L, {t.width}), got {tuple(inputs_embeds.shape)}")
+            raise ValueError(
+                f"inputs_embeds: expected (N, L, {t.width}), got {tuple(inputs_embeds.shape)}"
+            )
         n, length = inputs_embeds.shape[:2]
         if tuple(attention_mask.shape) != (n, length):
-            raise ValueError(f"attention_mask: expected {(n, length)}, got {tuple(attention_mask.shape)}")
+            raise ValueError(
+                f"attention_mask: expected {(n, length)}, got {tuple(attention_mask.shape)}"
+            )
         if position_ids is None:
-            position_ids = jnp.broadcast_to(jnp.arange(length, dtype=jnp.int32) + t.pad_token_id + 1, (n, length))
+            position_ids = jnp.broadcast_to(
+                jnp.arange(length, dtype=jnp.int32) + t.pad_token_id + 1, (n, length)
+            )
         elif tuple(position_ids.shape) != (n, length):
-            raise ValueError(f"position_ids: expected {(n, length)}, got {tuple(position_ids.shape)}")
+            raise ValueError(
+                f"position_ids: expected {(n, length)}, got {tuple(position_ids.shape)}"
+            )
 
         x = inputs_embeds.astype(jnp.float32) * t.embed_scale
         x = x + sinusoidal_positions(position_ids, t.width, t.pad_token_id)
         # HF applies the embedding dropout twice (in forward_embedding and again in forward).
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
-        x, _ = scanned(TextBlock, length=t.layers, remat=c.remat, name="layers", unroll=c.scan_unroll,
-                       config=c, deterministic=deterministic)(x, attention_mask.astype(bool))
+        x, _ = scanned(
+            TextBlock,
+            length=t.layers,
+            remat=c.remat,
+            name="layers",
+            unroll=c.scan_unroll,
+            config=c,
+            deterministic=deterministic,
+        )(x, attention_mask.astype(bool))
         return self.layer_norm(x)

@@ -23,7 +23,7 @@ import collections
 import hashlib
 import os
 import re
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -33,14 +33,25 @@ FALCON_PROMPT_PREFIX = GROUNDING + "An image of a robot "
 
 # Kosmos2Processor's added tokens, in the order (hence with the ids) HF assigns them.
 KOSMOS2_TAG_TOKENS = (
-    "</doc>", "<image>", "</image>", "</chunk>", "</line>", "<phrase>", "</phrase>", "<object>",
-    "</object>", "</delimiter_of_multi_objects/>", GROUNDING,
+    "</doc>",
+    "<image>",
+    "</image>",
+    "</chunk>",
+    "</line>",
+    "<phrase>",
+    "</phrase>",
+    "<object>",
+    "</object>",
+    "</delimiter_of_multi_objects/>",
+    GROUNDING,
 )
 
 
 def kosmos2_added_tokens(num_patch_index_tokens: int = 1024) -> tuple:
     """The tag tokens followed by ``<patch_index_0000>`` .. ``<patch_index_{n-1}>``."""
-    return KOSMOS2_TAG_TOKENS + tuple(f"<patch_index_{i:04d}>" for i in range(num_patch_index_tokens))
+    return KOSMOS2_TAG_TOKENS + tuple(
+        f"<patch_index_{i:04d}>" for i in range(num_patch_index_tokens)
+    )
 
 
 def _check_text(text: str, what: str = "text") -> None:
@@ -102,8 +113,8 @@ class Tokenizer(abc.ABC):
                     f"texts[{i}] {text!r} has {len(row)} tokens (BOS/EOS included), more than "
                     f"max_length={max_length}; raise max_length (text is never truncated)"
                 )
-            ids[i, :len(row)] = row
-            mask[i, :len(row)] = True
+            ids[i, : len(row)] = row
+            mask[i, : len(row)] = True
         return ids, mask
 
 
@@ -128,7 +139,12 @@ class Kosmos2Tokenizer(Tokenizer):
       source: where the model came from (error messages only).
     """
 
-    def __init__(self, model_proto: bytes, num_patch_index_tokens: int = 1024, source: str = "sentencepiece model"):
+    def __init__(
+        self,
+        model_proto: bytes,
+        num_patch_index_tokens: int = 1024,
+        source: str = "sentencepiece model",
+    ):
         import sentencepiece as spm
 
         self._proto = bytes(model_proto)
@@ -146,17 +162,25 @@ class Kosmos2Tokenizer(Tokenizer):
             )
         self._num_pieces = sp.get_piece_size()
         self.mask_id = self._num_pieces + 1
-        specials = {BOS: self.bos_id, PAD: self.pad_id, EOS: self.eos_id, UNK: self.unk_id, "<mask>": self.mask_id}
+        specials = {
+            BOS: self.bos_id,
+            PAD: self.pad_id,
+            EOS: self.eos_id,
+            UNK: self.unk_id,
+            "<mask>": self.mask_id,
+        }
         added = kosmos2_added_tokens(self.num_patch_index_tokens)
         self._added = dict(specials)
         for i, tok in enumerate(added):
             self._added[tok] = self._num_pieces + 2 + i
         self._added_by_id = {i: t for t, i in self._added.items()}
         # Longest first, so a token is never cut by a shorter one that is its prefix.
-        self._split_re = re.compile("|".join(re.escape(t) for t in sorted(self._added, key=len, reverse=True)))
+        self._split_re = re.compile(
+            "|".join(re.escape(t) for t in sorted(self._added, key=len, reverse=True))
+        )
 
     @classmethod
-    def from_file(cls, path: str, num_patch_index_tokens: int = 1024) -> "Kosmos2Tokenizer":
+    def from_file(cls, path: str, num_patch_index_tokens: int = 1024) -> Kosmos2Tokenizer:
         """From a local ``sentencepiece.bpe.model`` (e.g. of ``microsoft/kosmos-2-patch14-224``)."""
         path = os.fspath(path)
         if not os.path.isfile(path):
@@ -185,7 +209,7 @@ class Kosmos2Tokenizer(Tokenizer):
         ids = [self.bos_id]
         start = 0
         for match in self._split_re.finditer(text):
-            ids += self._encode_chunk(text[start:match.start()])
+            ids += self._encode_chunk(text[start : match.start()])
             ids.append(self._added[match.group(0)])
             start = match.end()
         ids += self._encode_chunk(text[start:])
@@ -221,11 +245,13 @@ class Kosmos2Tokenizer(Tokenizer):
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "Kosmos2Tokenizer":
+    def from_dict(cls, d: Mapping) -> Kosmos2Tokenizer:
         proto = base64.b64decode(d["model_proto"])
         digest = hashlib.sha256(proto).hexdigest()
         if d.get("sha256", digest) != digest:
-            raise ValueError(f"tokenizer description: sentencepiece model sha256 {digest} != recorded {d['sha256']}")
+            raise ValueError(
+                f"tokenizer description: sentencepiece model sha256 {digest} != recorded {d['sha256']}"
+            )
         return cls(proto, d.get("num_patch_index_tokens", 1024), source="tokenizer description")
 
 
@@ -261,7 +287,9 @@ class WordTokenizer(Tokenizer):
         self.grounding_id = 4
 
     @classmethod
-    def build(cls, corpus: Iterable[str], *, lowercase: bool = True, min_count: int = 1) -> "WordTokenizer":
+    def build(
+        cls, corpus: Iterable[str], *, lowercase: bool = True, min_count: int = 1
+    ) -> WordTokenizer:
         """Vocabulary = every piece of the corpus seen at least ``min_count`` times, sorted.
 
         Sorting (not first-seen order) makes the ids independent of the corpus order.
@@ -274,13 +302,16 @@ class WordTokenizer(Tokenizer):
         return cls(words, lowercase)
 
     @classmethod
-    def from_instructions(cls, instructions: Iterable[str], **kwargs) -> "WordTokenizer":
+    def from_instructions(cls, instructions: Iterable[str], **kwargs) -> WordTokenizer:
         """Built from ``falcon_prompt(i)`` of every instruction (so the prompt words are known)."""
         return cls.build([falcon_prompt(i) for i in instructions], **kwargs)
 
     @classmethod
     def _pieces(cls, text: str, lowercase: bool) -> list:
-        return [p if (p == GROUNDING or not lowercase) else p.lower() for p in cls._PIECE_RE.findall(text)]
+        return [
+            p if (p == GROUNDING or not lowercase) else p.lower()
+            for p in cls._PIECE_RE.findall(text)
+        ]
 
     @property
     def vocab_size(self) -> int:
@@ -303,7 +334,11 @@ class WordTokenizer(Tokenizer):
             if i in (self.bos_id, self.eos_id, self.pad_id):
                 continue
             tok = self._tokens[i]
-            glue = (not out) or out.endswith(GROUNDING) or (len(tok) == 1 and not tok.isalnum() and tok != "_")
+            glue = (
+                (not out)
+                or out.endswith(GROUNDING)
+                or (len(tok) == 1 and not tok.isalnum() and tok != "_")
+            )
             out += tok if glue else " " + tok
         return out
 
@@ -311,7 +346,7 @@ class WordTokenizer(Tokenizer):
         return {"type": "word", "lowercase": self.lowercase, "words": list(self.words)}
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "WordTokenizer":
+    def from_dict(cls, d: Mapping) -> WordTokenizer:
         return cls(d["words"], d.get("lowercase", True))
 
 
@@ -324,7 +359,9 @@ def falcon_prompt(instruction: str) -> str:
     return FALCON_PROMPT_PREFIX + instruction.strip()
 
 
-def tokenize_instructions(tokenizer: Tokenizer, instructions: Sequence[str], max_length: int) -> tuple:
+def tokenize_instructions(
+    tokenizer: Tokenizer, instructions: Sequence[str], max_length: int
+) -> tuple:
     """``tokenizer.batch`` of the FALCON prompts -> ((N, L) int32 ids, (N, L) bool mask)."""
     if isinstance(instructions, str):
         raise ValueError("instructions: expected a sequence of strings, got a single string")
@@ -342,5 +379,7 @@ def tokenizer_from_dict(d: Mapping) -> Tokenizer:
     """Rebuilds a tokenizer from its ``to_dict()`` description."""
     kind = d.get("type") if isinstance(d, Mapping) else None
     if kind not in _TYPES:
-        raise ValueError(f"tokenizer description: unknown type {kind!r}; expected one of {sorted(_TYPES)}")
+        raise ValueError(
+            f"tokenizer description: unknown type {kind!r}; expected one of {sorted(_TYPES)}"
+        )
     return _TYPES[kind].from_dict(d)

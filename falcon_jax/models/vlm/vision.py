@@ -7,7 +7,13 @@ import jax
 import jax.numpy as jnp
 
 from falcon_jax.models.vlm.config import Kosmos2Config
-from falcon_jax.models.vlm.layers import MultiHeadAttention, dense_init, layer_norm, quick_gelu, scanned
+from falcon_jax.models.vlm.layers import (
+    MultiHeadAttention,
+    dense_init,
+    layer_norm,
+    quick_gelu,
+    scanned,
+)
 
 
 class VisionMLP(nn.Module):
@@ -18,8 +24,13 @@ class VisionMLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c, v = self.config, self.config.vision
-        dense = lambda n, name: nn.Dense(n, dtype=c.dtype, param_dtype=c.param_dtype,  # noqa: E731
-                                         kernel_init=dense_init, name=name)
+        dense = lambda n, name: nn.Dense(
+            n,
+            dtype=c.dtype,
+            param_dtype=c.param_dtype,  # noqa: E731
+            kernel_init=dense_init,
+            name=name,
+        )
         x = quick_gelu(dense(v.mlp_dim, "fc1")(x))
         return dense(v.width, "fc2")(x).astype(jnp.float32)
 
@@ -36,9 +47,15 @@ class VisionLayer(nn.Module):
         c, v = self.config, self.config.vision
         h = layer_norm(v.layer_norm_eps, c.param_dtype, "layer_norm1")(x)
         h = MultiHeadAttention(
-            width=v.width, heads=v.heads, dropout_rate=v.attention_dropout,
-            deterministic=self.deterministic, dtype=c.dtype, param_dtype=c.param_dtype,
-            attention_impl=c.attention_impl, fused_qkv=c.fused_qkv, name="self_attn",
+            width=v.width,
+            heads=v.heads,
+            dropout_rate=v.attention_dropout,
+            deterministic=self.deterministic,
+            dtype=c.dtype,
+            param_dtype=c.param_dtype,
+            attention_impl=c.attention_impl,
+            fused_qkv=c.fused_qkv,
+            name="self_attn",
         )(h)
         x = x + h
         h = layer_norm(v.layer_norm_eps, c.param_dtype, "layer_norm2")(x)
@@ -67,17 +84,33 @@ class VisionTower(nn.Module):
             )
         n = pixel_values.shape[0]
         patches = nn.Conv(
-            v.width, (v.patch_size, v.patch_size), strides=(v.patch_size, v.patch_size), padding="VALID",
-            use_bias=False, dtype=c.dtype, param_dtype=c.param_dtype, kernel_init=dense_init,
+            v.width,
+            (v.patch_size, v.patch_size),
+            strides=(v.patch_size, v.patch_size),
+            padding="VALID",
+            use_bias=False,
+            dtype=c.dtype,
+            param_dtype=c.param_dtype,
+            kernel_init=dense_init,
             name="patch_embedding",
         )(pixel_values.astype(c.dtype))
         patches = patches.reshape(n, v.num_patches, v.width).astype(jnp.float32)  # row-major (y, x)
-        class_embedding = self.param("class_embedding", nn.initializers.normal(v.width ** -0.5),
-                                     (v.width,), c.param_dtype)
-        positions = self.param("position_embedding", dense_init, (v.num_positions, v.width), c.param_dtype)
+        class_embedding = self.param(
+            "class_embedding", nn.initializers.normal(v.width**-0.5), (v.width,), c.param_dtype
+        )
+        positions = self.param(
+            "position_embedding", dense_init, (v.num_positions, v.width), c.param_dtype
+        )
         cls = jnp.broadcast_to(class_embedding.astype(jnp.float32), (n, 1, v.width))
         x = jnp.concatenate([cls, patches], axis=1) + positions.astype(jnp.float32)[None]
         x = layer_norm(v.layer_norm_eps, c.param_dtype, "pre_layernorm")(x)
-        x, _ = scanned(VisionLayer, length=v.layers, remat=c.remat, name="layers", unroll=c.scan_unroll,
-                       config=c, deterministic=deterministic)(x, None)
+        x, _ = scanned(
+            VisionLayer,
+            length=v.layers,
+            remat=c.remat,
+            name="layers",
+            unroll=c.scan_unroll,
+            config=c,
+            deterministic=deterministic,
+        )(x, None)
         return layer_norm(v.layer_norm_eps, c.param_dtype, "post_layernorm")(x)
