@@ -1,27 +1,40 @@
 # One-command entry points (see README):
 #   make demo   install into .venv and run the embedded end-to-end demo on this machine
 #   make test   install into .venv (with test extras) and run the test suite
+#   make lint   ruff check + ruff format --check (CI runs it before the tests)
+# Both install the locked versions (requirements/cpu-py3XX.txt, used as pip constraints); refresh the
+# lock with `bash requirements/lock.sh` after changing a range in pyproject.toml.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
+PYVER := $(shell $(PYTHON) -c 'import sys; print(f"{sys.version_info[0]}{sys.version_info[1]}")')
+LOCK ?= requirements/cpu-py$(PYVER).txt
 
-.PHONY: demo test install install-test clean-venv
+.PHONY: demo test lint install install-test check-lock clean-venv
+
+check-lock:
+	@test -f "$(LOCK)" || { echo "make: no lock file $(LOCK) for Python $(PYVER); locks exist for:" \
+	  $$(ls requirements/cpu-py*.txt | sed 's/.*cpu-py\(.*\)\.txt/\1/'); \
+	  echo "  use one of those Pythons (PYTHON=python3.11) or pass LOCK=<file>"; exit 1; }
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 
-install: $(VENV)/bin/python
-	$(PIP) install --quiet -e ".[sim,rlds]"
+install: check-lock $(VENV)/bin/python
+	$(PIP) install --quiet -c $(LOCK) -e ".[sim,rlds]"
 
-# torch is pinned to the CPU wheel first: a bare range would pull a multi-GB CUDA build.
-install-test: $(VENV)/bin/python
-	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet -e ".[test]"
+# The lock pins torch to the CPU test version: a bare range would pull a multi-GB CUDA build.
+install-test: check-lock $(VENV)/bin/python
+	$(PIP) install --quiet -c $(LOCK) -e ".[test]"
 
 demo: install
 	$(PY) train.py --config configs/demo.py --workdir runs/demo
+
+lint: install-test
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 test: install-test
 	$(PY) -m pytest
