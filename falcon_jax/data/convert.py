@@ -40,24 +40,49 @@ def _progress(iterable, total, desc, enabled):
     return tqdm(iterable, total=total, desc=desc, unit="ep", dynamic_ncols=True)
 
 
-def write_episodes(episodes: Iterable[StandardEpisode], out: str, name: str, split: str, *,
-                   spec: Mapping | None = None, image_encoding: str = "source",
-                   image_size: Sequence[int] | None = None, jpeg_quality: int = 95,
-                   source: str = "") -> dict[str, Any]:
+def write_episodes(
+    episodes: Iterable[StandardEpisode],
+    out: str,
+    name: str,
+    split: str,
+    *,
+    spec: Mapping | None = None,
+    image_encoding: str = "source",
+    image_size: Sequence[int] | None = None,
+    jpeg_quality: int = 95,
+    source: str = "",
+) -> dict[str, Any]:
     """Writes already-standardised episodes (e.g. made in memory by a test or a simulator)."""
-    writer = StoreWriter(out, name, split, spec=spec, image_encoding=image_encoding,
-                         image_size=tuple(image_size) if image_size else None,
-                         jpeg_quality=jpeg_quality, source=source)
+    writer = StoreWriter(
+        out,
+        name,
+        split,
+        spec=spec,
+        image_encoding=image_encoding,
+        image_size=tuple(image_size) if image_size else None,
+        jpeg_quality=jpeg_quality,
+        source=source,
+    )
     for i, ep in enumerate(episodes):
         writer.add_episode(ep, episode=i)
     return writer.close()
 
 
-def convert_rlds(data_dir: str, name: str, out: str, *, splits: Sequence[str] | None = None,
-                 spec: DatasetSpec | Mapping | str | None = None, version: str | None = None,
-                 image_encoding: str = "source", image_size: Sequence[int] | None = None,
-                 jpeg_quality: int = 95, max_episodes: int | None = None,
-                 skip_unlabeled: bool = False, progress: bool = True) -> dict[str, dict]:
+def convert_rlds(
+    data_dir: str,
+    name: str,
+    out: str,
+    *,
+    splits: Sequence[str] | None = None,
+    spec: DatasetSpec | Mapping | str | None = None,
+    version: str | None = None,
+    image_encoding: str = "source",
+    image_size: Sequence[int] | None = None,
+    jpeg_quality: int = 95,
+    max_episodes: int | None = None,
+    skip_unlabeled: bool = False,
+    progress: bool = True,
+) -> dict[str, dict]:
     """Converts every (or the given) split of one RLDS dataset. Returns ``{split: meta}``."""
     from falcon_jax.data import rlds_reader
     from falcon_jax.data.transforms import standardize_episode
@@ -68,9 +93,16 @@ def convert_rlds(data_dir: str, name: str, out: str, *, splits: Sequence[str] | 
     formats = rlds_reader.image_formats(builder, spec)
     metas = {}
     for split in splits or rlds_reader.split_names(builder):
-        writer = StoreWriter(out, name, split, spec=spec.to_dict(), image_encoding=image_encoding,
-                             image_size=tuple(image_size) if image_size else None,
-                             jpeg_quality=jpeg_quality, source=str(builder.data_dir))
+        writer = StoreWriter(
+            out,
+            name,
+            split,
+            spec=spec.to_dict(),
+            image_encoding=image_encoding,
+            image_size=tuple(image_size) if image_size else None,
+            jpeg_quality=jpeg_quality,
+            source=str(builder.data_dir),
+        )
         total = builder.info.splits[split].num_examples if split in builder.info.splits else None
         if max_episodes is not None and total is not None:
             total = min(total, max_episodes)
@@ -89,11 +121,19 @@ def convert_rlds(data_dir: str, name: str, out: str, *, splits: Sequence[str] | 
     return metas
 
 
-def convert_calvin(task_dir: str, out: str, *, name: str = "calvin",
-                   splits: Sequence[str] = ("train", "val"), image_encoding: str = "source",
-                   image_size: Sequence[int] | None = None, jpeg_quality: int = 95,
-                   with_depth: bool = True, max_segments: int | None = None,
-                   progress: bool = True) -> dict[str, dict]:
+def convert_calvin(
+    task_dir: str,
+    out: str,
+    *,
+    name: str = "calvin",
+    splits: Sequence[str] = ("train", "val"),
+    image_encoding: str = "source",
+    image_size: Sequence[int] | None = None,
+    jpeg_quality: int = 95,
+    with_depth: bool = True,
+    max_segments: int | None = None,
+    progress: bool = True,
+) -> dict[str, dict]:
     """Converts a CALVIN task directory (``training`` → ``train``, ``validation`` → ``val``)."""
     from falcon_jax.data.calvin import calvin_split_dir, iter_calvin_chunks, load_annotations
 
@@ -101,19 +141,29 @@ def convert_calvin(task_dir: str, out: str, *, name: str = "calvin",
     for split in splits:
         split_dir = calvin_split_dir(task_dir, split)
         n_seg = len(load_annotations(split_dir, dataset=name))
-        writer = StoreWriter(out, name, split, spec={"name": name, "source_format": "calvin"},
-                             image_encoding=image_encoding,
-                             image_size=tuple(image_size) if image_size else None,
-                             jpeg_quality=jpeg_quality, source=split_dir)
+        writer = StoreWriter(
+            out,
+            name,
+            split,
+            spec={"name": name, "source_format": "calvin"},
+            image_encoding=image_encoding,
+            image_size=tuple(image_size) if image_size else None,
+            jpeg_quality=jpeg_quality,
+            source=split_dir,
+        )
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=min(n_seg, max_segments or n_seg), desc=f"{name}/{split}",
-                       unit="seg", dynamic_ncols=True)
-        for first, ep, segments in iter_calvin_chunks(split_dir, dataset=name,
-                                                      with_depth=with_depth,
-                                                      max_segments=max_segments):
+            bar = tqdm(
+                total=min(n_seg, max_segments or n_seg),
+                desc=f"{name}/{split}",
+                unit="seg",
+                dynamic_ncols=True,
+            )
+        for first, ep, segments in iter_calvin_chunks(
+            split_dir, dataset=name, with_depth=with_depth, max_segments=max_segments
+        ):
             row0 = writer.add_frames(ep, episode=first)
             for s, e, text in segments:
                 writer.add_segment(row0 + (s - first), e - s + 1, text, episode=s)
@@ -125,8 +175,9 @@ def convert_calvin(task_dir: str, out: str, *, name: str = "calvin",
     return metas
 
 
-def convert_config(config: Any, raw_data_dir: str, *, out: str | None = None,
-                   **kw) -> dict[str, dict[str, dict]]:
+def convert_config(
+    config: Any, raw_data_dir: str, *, out: str | None = None, **kw
+) -> dict[str, dict[str, dict]]:
     """Converts every RLDS dataset of a ``config.data`` (its mix and explicit entries), using
     each entry's ``spec`` when it declares one — a custom dataset needs no code, only config.
 
@@ -141,8 +192,9 @@ def convert_config(config: Any, raw_data_dir: str, *, out: str | None = None,
     metas = {}
     for name, _, entry in _entries(cfg):
         spec = entry.spec if entry is not None and entry.spec else None
-        metas[name] = convert_rlds(raw_data_dir, name, out, spec=spec,
-                                   skip_unlabeled=cfg.skip_unlabeled, **kw)
+        metas[name] = convert_rlds(
+            raw_data_dir, name, out, spec=spec, skip_unlabeled=cfg.skip_unlabeled, **kw
+        )
     return metas
 
 
@@ -162,15 +214,23 @@ def _load_config_file(path: str):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m falcon_jax.data.convert",
-                                     description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m falcon_jax.data.convert", description=__doc__.split("\n\n")[0]
+    )
     sub = parser.add_subparsers(dest="source", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--out", required=True, help="store root directory")
-    common.add_argument("--image_encoding", default="source",
-                        choices=["source", "jpeg", "png", "raw"])
-    common.add_argument("--image_size", type=int, nargs=2, metavar=("H", "W"), default=None,
-                        help="store images pre-resized to H×W (bicubic)")
+    common.add_argument(
+        "--image_encoding", default="source", choices=["source", "jpeg", "png", "raw"]
+    )
+    common.add_argument(
+        "--image_size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        default=None,
+        help="store images pre-resized to H×W (bicubic)",
+    )
     common.add_argument("--jpeg_quality", type=int, default=95)
     common.add_argument("--no_progress", action="store_true")
 
@@ -179,14 +239,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     g = r.add_mutually_exclusive_group(required=True)
     g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
     g.add_argument("--mix", help="a named mix of falcon_jax.data.mixes: converts every member")
-    r.add_argument("--spec", default=None,
-                   help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
-                        "(e.g. falcon_sim for falcon_jax.envs.collect datasets)")
+    r.add_argument(
+        "--spec",
+        default=None,
+        help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
+        "(e.g. falcon_sim for falcon_jax.envs.collect datasets)",
+    )
     r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
     r.add_argument("--version", default=None)
     r.add_argument("--max_episodes", type=int, default=None)
-    r.add_argument("--skip_unlabeled", action="store_true",
-                   help="drop episodes without an instruction (counted in the report)")
+    r.add_argument(
+        "--skip_unlabeled",
+        action="store_true",
+        help="drop episodes without an instruction (counted in the report)",
+    )
 
     c = sub.add_parser("calvin", parents=[common], help="a CALVIN task directory")
     c.add_argument("--task_dir", required=True)
@@ -195,22 +261,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     c.add_argument("--no_depth", action="store_true")
     c.add_argument("--max_segments", type=int, default=None)
 
-    k = sub.add_parser("config", parents=[common],
-                       help="every RLDS dataset of a training config's config.data")
+    k = sub.add_parser(
+        "config", parents=[common], help="every RLDS dataset of a training config's config.data"
+    )
     k.add_argument("--config", required=True, help="configs/x.py[:arg] defining get_config()")
     k.add_argument("--data_dir", required=True, help="the raw TFDS data dir")
 
     args = parser.parse_args(argv)
-    kw = dict(image_encoding=args.image_encoding, image_size=args.image_size,
-              jpeg_quality=args.jpeg_quality, progress=not args.no_progress)
+    kw = dict(
+        image_encoding=args.image_encoding,
+        image_size=args.image_size,
+        jpeg_quality=args.jpeg_quality,
+        progress=not args.no_progress,
+    )
     try:
         if args.source == "config":
-            metas = convert_config(_load_config_file(args.config), args.data_dir,
-                                   out=args.out, **kw)
+            metas = convert_config(
+                _load_config_file(args.config), args.data_dir, out=args.out, **kw
+            )
         elif args.source == "calvin":
-            metas = {args.name: convert_calvin(args.task_dir, args.out, name=args.name,
-                                               splits=args.split, with_depth=not args.no_depth,
-                                               max_segments=args.max_segments, **kw)}
+            metas = {
+                args.name: convert_calvin(
+                    args.task_dir,
+                    args.out,
+                    name=args.name,
+                    splits=args.split,
+                    with_depth=not args.no_depth,
+                    max_segments=args.max_segments,
+                    **kw,
+                )
+            }
         else:
             from falcon_jax.data.mixes import resolve_mix
 
@@ -223,18 +303,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                 spec = args.spec  # a registered spec reused under --name (e.g. falcon_sim)
             metas = {}
             for n in names:
-                metas[n] = convert_rlds(args.data_dir, n, args.out, splits=args.split,
-                                        spec=spec, version=args.version,
-                                        max_episodes=args.max_episodes,
-                                        skip_unlabeled=args.skip_unlabeled, **kw)
+                metas[n] = convert_rlds(
+                    args.data_dir,
+                    n,
+                    args.out,
+                    splits=args.split,
+                    spec=spec,
+                    version=args.version,
+                    max_episodes=args.max_episodes,
+                    skip_unlabeled=args.skip_unlabeled,
+                    **kw,
+                )
     except DataValidationError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for n, per_split in metas.items():
         for split, m in per_split.items():
-            print(f"{where(n, split=split)}: {m['num_episodes']} episodes, {m['num_frames']} "
-                  f"frames, views {m['views']} {m['image_formats']}, depth {m['depth_views']}, "
-                  f"proprio {m['proprio_dim']}")
+            print(
+                f"{where(n, split=split)}: {m['num_episodes']} episodes, {m['num_frames']} "
+                f"frames, views {m['views']} {m['image_formats']}, depth {m['depth_views']}, "
+                f"proprio {m['proprio_dim']}"
+            )
     return 0
 
 

@@ -11,8 +11,12 @@ class DataValidationError(ValueError):
     """Bad data or configuration found while building the pipeline."""
 
 
-def where(dataset: str | None = None, episode: int | str | None = None, key: str | None = None,
-          split: str | None = None) -> str:
+def where(
+    dataset: str | None = None,
+    episode: int | str | None = None,
+    key: str | None = None,
+    split: str | None = None,
+) -> str:
     """A uniform location prefix: ``dataset 'bridge_orig' split 'train' episode 12 key 'action'``."""
     parts = []
     if dataset is not None:

@@ -43,8 +43,10 @@ def _patch_importlib_resources() -> None:
     import importlib.util
     import sys
 
-    if "importlib_resources" not in sys.modules and \
-            importlib.util.find_spec("importlib_resources") is None:
+    if (
+        "importlib_resources" not in sys.modules
+        and importlib.util.find_spec("importlib_resources") is None
+    ):
         import importlib.resources
         import importlib.resources.abc
 
@@ -60,19 +62,26 @@ def find_builder_dir(data_dir: str | os.PathLike, name: str, version: str | None
     if not os.path.isdir(base):
         have = sorted(os.listdir(data_dir))
         raise DataValidationError(
-            f"{where(name)}: no directory {base!r}; the data dir holds {have}")
+            f"{where(name)}: no directory {base!r}; the data dir holds {have}"
+        )
     if version is None:
-        versions = [v for v in os.listdir(base)
-                    if os.path.exists(os.path.join(base, v, "dataset_info.json"))]
+        versions = [
+            v
+            for v in os.listdir(base)
+            if os.path.exists(os.path.join(base, v, "dataset_info.json"))
+        ]
         if not versions:
             raise DataValidationError(
-                f"{where(name)}: {base!r} has no version directory with a dataset_info.json")
-        version = max(versions, key=lambda v: tuple(int(p) if p.isdigit() else 0
-                                                    for p in v.split(".")))
+                f"{where(name)}: {base!r} has no version directory with a dataset_info.json"
+            )
+        version = max(
+            versions, key=lambda v: tuple(int(p) if p.isdigit() else 0 for p in v.split("."))
+        )
     path = os.path.join(base, version)
     if not os.path.exists(os.path.join(path, "dataset_info.json")):
         raise DataValidationError(
-            f"{where(name)}: {path!r} is not a TFDS builder directory (no dataset_info.json)")
+            f"{where(name)}: {path!r} is not a TFDS builder directory (no dataset_info.json)"
+        )
     return path
 
 
@@ -104,26 +113,31 @@ def validate_features(builder, spec: DatasetSpec) -> None:
     steps = builder.info.features["steps"] if "steps" in builder.info.features else None
     if steps is None:
         raise DataValidationError(
-            f"{where(spec.name, key='steps')}: not an RLDS dataset (no 'steps' feature)")
+            f"{where(spec.name, key='steps')}: not an RLDS dataset (no 'steps' feature)"
+        )
     for key in required_keys(spec):
         feat = _feature_at(steps, key.split("/"))
         if feat is None:
             raise DataValidationError(
                 f"{where(spec.name, key=key)}: the builder declares no such step feature "
-                f"(spec {spec.name!r} needs it)")
+                f"(spec {spec.name!r} needs it)"
+            )
         if key.startswith("observation/") and key.split("/", 1)[1] in spec.images.values():
             shape, dtype = tuple(feat.shape), np.dtype(feat.np_dtype)
             if dtype != np.uint8 or len(shape) != 3 or shape[-1] != 3:
                 raise DataValidationError(
                     f"{where(spec.name, key=key)}: expected a uint8 image (H, W, 3), declared "
-                    f"{type(feat).__name__} {shape} {dtype}")
+                    f"{type(feat).__name__} {shape} {dtype}"
+                )
         elif isinstance(feat, (tfds.features.Tensor,)) and not isinstance(
-                feat, (tfds.features.Image, tfds.features.Text)):
+            feat, (tfds.features.Image, tfds.features.Text)
+        ):
             dtype = np.dtype(feat.np_dtype)
             is_lang = key == spec.language and spec.language_encoding == "text"
             if not is_lang and dtype.kind not in "biuf":
                 raise DataValidationError(
-                    f"{where(spec.name, key=key)}: expected a numeric tensor, declared {dtype}")
+                    f"{where(spec.name, key=key)}: expected a numeric tensor, declared {dtype}"
+                )
 
 
 def _decoders(builder, spec: DatasetSpec) -> dict:
@@ -154,8 +168,9 @@ def image_formats(builder, spec: DatasetSpec) -> dict[str, str]:
     return out
 
 
-def iter_episodes(builder, split: str, spec: DatasetSpec,
-                  max_episodes: int | None = None) -> Iterator[tuple[int, dict, dict]]:
+def iter_episodes(
+    builder, split: str, spec: DatasetSpec, max_episodes: int | None = None
+) -> Iterator[tuple[int, dict, dict]]:
     """Yields ``(episode_index, batched_steps, episode_metadata)`` as numpy, in file order."""
     _tf()
     import tensorflow_datasets as tfds
@@ -163,9 +178,14 @@ def iter_episodes(builder, split: str, spec: DatasetSpec,
     if split not in builder.info.splits:
         raise DataValidationError(
             f"{where(spec.name, split=split)}: split unknown; the builder has "
-            f"{sorted(builder.info.splits)}")
-    ds = builder.as_dataset(split=split, shuffle_files=False, decoders=_decoders(builder, spec),
-                            read_config=tfds.ReadConfig(add_tfds_id=False))
+            f"{sorted(builder.info.splits)}"
+        )
+    ds = builder.as_dataset(
+        split=split,
+        shuffle_files=False,
+        decoders=_decoders(builder, spec),
+        read_config=tfds.ReadConfig(add_tfds_id=False),
+    )
     for i, ep in enumerate(ds):
         if max_episodes is not None and i >= max_episodes:
             break
@@ -177,7 +197,9 @@ def iter_episodes(builder, split: str, spec: DatasetSpec,
         if n < 0:  # unknown / infinite cardinality
             n = int(steps_ds.reduce(0, lambda c, _: c + 1).numpy())
         if n == 0:
-            raise DataValidationError(f"{where(spec.name, i, split=split)}: empty episode (0 steps)")
+            raise DataValidationError(
+                f"{where(spec.name, i, split=split)}: empty episode (0 steps)"
+            )
         steps = next(iter(tfds.as_numpy(steps_ds.batch(n))))
         meta = tfds.as_numpy(ep["episode_metadata"]) if "episode_metadata" in ep else {}
         yield i, _to_plain(steps), _to_plain(meta)

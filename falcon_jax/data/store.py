@@ -55,14 +55,21 @@ def pack_record(fields: Mapping[str, tuple[str, bytes, tuple[int, ...] | None]])
 
 def unpack_record(blob: bytes) -> dict[str, tuple[str, memoryview, tuple[int, ...] | None]]:
     (n,) = struct.unpack_from("<I", blob, 0)
-    header = json.loads(blob[4:4 + n])
-    body = memoryview(blob)[4 + n:]
-    return {k: (fmt, body[off:off + ln], tuple(shape) if shape is not None else None)
-            for k, (fmt, off, ln, shape) in header.items()}
+    header = json.loads(blob[4 : 4 + n])
+    body = memoryview(blob)[4 + n :]
+    return {
+        k: (fmt, body[off : off + ln], tuple(shape) if shape is not None else None)
+        for k, (fmt, off, ln, shape) in header.items()
+    }
 
 
-def encode_image(img: Any, source_format: str, encoding: str, quality: int = 95,
-                 resize: tuple[int, int] | None = None) -> tuple[str, bytes, tuple[int, ...]]:
+def encode_image(
+    img: Any,
+    source_format: str,
+    encoding: str,
+    quality: int = 95,
+    resize: tuple[int, int] | None = None,
+) -> tuple[str, bytes, tuple[int, ...]]:
     """One frame → (format, payload, shape) in the store's encoding."""
     from PIL import Image
 
@@ -80,8 +87,11 @@ def encode_image(img: Any, source_format: str, encoding: str, quality: int = 95,
     if encoding == "source":
         fmt = source_format if source_format in ("jpeg", "png") else "png"
     buf = io.BytesIO()
-    Image.fromarray(arr).save(buf, format="JPEG" if fmt == "jpeg" else "PNG",
-                              **({"quality": quality} if fmt == "jpeg" else {}))
+    Image.fromarray(arr).save(
+        buf,
+        format="JPEG" if fmt == "jpeg" else "PNG",
+        **({"quality": quality} if fmt == "jpeg" else {}),
+    )
     return fmt, buf.getvalue(), arr.shape
 
 
@@ -118,15 +128,18 @@ class _NpyAppender:
             self.shape = arr.shape[1:]
         elif arr.shape[1:] != self.shape:
             raise DataValidationError(
-                f"{os.path.basename(self.path)}: rows of shape {arr.shape[1:]} after "
-                f"{self.shape}")
+                f"{os.path.basename(self.path)}: rows of shape {arr.shape[1:]} after {self.shape}"
+            )
         self._tmp.write(arr.tobytes())
         self.rows += arr.shape[0]
 
     def close(self) -> None:
         self._tmp.close()
-        header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
-                  "shape": (self.rows, *(self.shape or ()))}
+        header = {
+            "descr": np.lib.format.dtype_to_descr(self.dtype),
+            "fortran_order": False,
+            "shape": (self.rows, *(self.shape or ())),
+        }
         with open(self.path, "wb") as out, open(self.path + ".part", "rb") as src:
             np.lib.format.write_array_header_1_0(out, header)
             while chunk := src.read(1 << 24):
@@ -140,14 +153,24 @@ class StoreWriter:
     ``meta.json`` is written last, so a crashed conversion leaves no readable store.
     """
 
-    def __init__(self, root: str | os.PathLike, name: str, split: str, *, spec: Mapping | None,
-                 image_encoding: str = "source", jpeg_quality: int = 95,
-                 image_size: tuple[int, int] | None = None, source: str = ""):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        name: str,
+        split: str,
+        *,
+        spec: Mapping | None,
+        image_encoding: str = "source",
+        jpeg_quality: int = 95,
+        image_size: tuple[int, int] | None = None,
+        source: str = "",
+    ):
         from array_record.python.array_record_module import ArrayRecordWriter
 
         if image_encoding not in IMAGE_ENCODINGS:
             raise DataValidationError(
-                f"image_encoding {image_encoding!r} unknown; expected one of {IMAGE_ENCODINGS}")
+                f"image_encoding {image_encoding!r} unknown; expected one of {IMAGE_ENCODINGS}"
+            )
         self.dir = os.path.join(os.fspath(root), name, split)
         os.makedirs(self.dir, exist_ok=True)
         if os.path.exists(os.path.join(self.dir, "meta.json")):
@@ -155,8 +178,9 @@ class StoreWriter:
         self.name, self.split, self.spec, self.source = name, split, dict(spec or {}), source
         self.image_encoding, self.jpeg_quality = image_encoding, jpeg_quality
         self.image_size = tuple(image_size) if image_size else None
-        self._writer = ArrayRecordWriter(os.path.join(self.dir, "frames.array_record"),
-                                         "group_size:1")
+        self._writer = ArrayRecordWriter(
+            os.path.join(self.dir, "frames.array_record"), "group_size:1"
+        )
         self._actions = _NpyAppender(os.path.join(self.dir, "action.npy"))
         self._proprio = _NpyAppender(os.path.join(self.dir, "proprio.npy"))
         self._cams: dict[str, _NpyAppender] = {}
@@ -176,25 +200,34 @@ class StoreWriter:
         if self._views is None:
             self._views, self._depth_views = views, sorted(ep.depth)
             self._proprio_dim = ep.proprio.shape[1]
-            self._cam_keys = sorted([f"intrinsics_{v}" for v in ep.intrinsics] +
-                                    [f"extrinsics_{v}" for v in ep.extrinsics])
+            self._cam_keys = sorted(
+                [f"intrinsics_{v}" for v in ep.intrinsics]
+                + [f"extrinsics_{v}" for v in ep.extrinsics]
+            )
         else:
             if views != self._views or sorted(ep.depth) != self._depth_views:
                 raise DataValidationError(
                     f"{where(self.name, episode, split=self.split)}: camera views "
                     f"{views} / depth {sorted(ep.depth)} differ from the first episode's "
-                    f"{self._views} / {self._depth_views}")
+                    f"{self._views} / {self._depth_views}"
+                )
             if ep.proprio.shape[1] != self._proprio_dim:
                 raise DataValidationError(
                     f"{where(self.name, episode, 'proprio', split=self.split)}: proprio has "
-                    f"{ep.proprio.shape[1]} dims, the first episode had {self._proprio_dim}")
+                    f"{ep.proprio.shape[1]} dims, the first episode had {self._proprio_dim}"
+                )
         start = self._frames
         for t in range(n):
             fields = {}
             for v in views:
                 img = ep.images[v][t]
-                fmt, payload, shape = encode_image(img, ep.image_formats[v], self.image_encoding,
-                                                   self.jpeg_quality, self.image_size)
+                fmt, payload, shape = encode_image(
+                    img,
+                    ep.image_formats[v],
+                    self.image_encoding,
+                    self.jpeg_quality,
+                    self.image_size,
+                )
                 fields[f"image/{v}"] = (fmt, payload, shape)
                 if v not in self._image_shapes:
                     self._image_shapes[v], self._formats[v] = list(shape), fmt
@@ -202,7 +235,8 @@ class StoreWriter:
                     raise DataValidationError(
                         f"{where(self.name, episode, 'observation/' + v, split=self.split)}: "
                         f"frame {t} has shape {tuple(shape)}, earlier frames "
-                        f"{tuple(self._image_shapes[v])}")
+                        f"{tuple(self._image_shapes[v])}"
+                    )
             for v, depth in ep.depth.items():
                 d = np.ascontiguousarray(depth[t], np.float32)
                 fields[f"depth/{v}"] = ("zf32", zlib.compress(d.tobytes(), 1), d.shape)
@@ -212,12 +246,15 @@ class StoreWriter:
             self._writer.write(pack_record(fields))
         self._actions.append(ep.action)
         self._proprio.append(ep.proprio)
-        cams = {**{f"intrinsics_{v}": a for v, a in ep.intrinsics.items()},
-                **{f"extrinsics_{v}": a for v, a in ep.extrinsics.items()}}
+        cams = {
+            **{f"intrinsics_{v}": a for v, a in ep.intrinsics.items()},
+            **{f"extrinsics_{v}": a for v, a in ep.extrinsics.items()},
+        }
         if sorted(cams) != self._cam_keys:
             raise DataValidationError(
                 f"{where(self.name, episode, split=self.split)}: camera arrays {sorted(cams)} "
-                f"differ from the first episode's {self._cam_keys}")
+                f"differ from the first episode's {self._cam_keys}"
+            )
         for k, arr in cams.items():
             if k not in self._cams:
                 self._cams[k] = _NpyAppender(os.path.join(self.dir, f"{k}.npy"))
@@ -231,11 +268,13 @@ class StoreWriter:
         """Registers an episode = ``length`` frames from row ``start`` (already written)."""
         if length <= 0:
             raise DataValidationError(
-                f"{where(self.name, episode, split=self.split)}: empty episode (0 steps)")
+                f"{where(self.name, episode, split=self.split)}: empty episode (0 steps)"
+            )
         if start < 0 or start + length > self._frames:
             raise DataValidationError(
                 f"{where(self.name, episode, split=self.split)}: segment [{start}, "
-                f"{start + length}) outside the {self._frames} written frames")
+                f"{start + length}) outside the {self._frames} written frames"
+            )
         self._episodes.append((int(start), int(length)))
         self._language.append(language)
         self._hash.update(f"{start}:{length}:{language}\n".encode())
@@ -248,7 +287,8 @@ class StoreWriter:
         self._writer.close()
         if not self._episodes:
             raise DataValidationError(
-                f"{where(self.name, split=self.split)}: no episodes were written")
+                f"{where(self.name, split=self.split)}: no episodes were written"
+            )
         np.save(os.path.join(self.dir, "episodes.npy"), np.asarray(self._episodes, np.int64))
         for appender in [self._actions, self._proprio, *self._cams.values()]:
             appender.close()
@@ -287,13 +327,15 @@ class EpisodeStore:
         if not os.path.exists(meta_path):
             raise DataValidationError(
                 f"{where(dataset)}: no converted store at {self.path!r} (missing meta.json); "
-                f"convert it first with `python -m falcon_jax.data.convert`")
+                f"convert it first with `python -m falcon_jax.data.convert`"
+            )
         with open(meta_path) as f:
             self.meta = json.load(f)
         if self.meta.get("format_version") != FORMAT_VERSION:
             raise DataValidationError(
                 f"{where(dataset)}: store {self.path!r} has format_version "
-                f"{self.meta.get('format_version')}, expected {FORMAT_VERSION}; re-convert it")
+                f"{self.meta.get('format_version')}, expected {FORMAT_VERSION}; re-convert it"
+            )
         self.name = self.meta["name"]
         self.episodes = np.load(os.path.join(self.path, "episodes.npy"))
         with open(os.path.join(self.path, "language.json")) as f:
@@ -313,7 +355,8 @@ class EpisodeStore:
             path = os.path.join(self.path, f"{key}.npy")
             if not os.path.exists(path):
                 raise DataValidationError(
-                    f"{where(self.name, key=key)}: store {self.path!r} has no array {key!r}")
+                    f"{where(self.name, key=key)}: store {self.path!r} has no array {key!r}"
+                )
             self._arrays[key] = np.load(path, mmap_mode="r")
         return self._arrays[key]
 
@@ -339,7 +382,8 @@ class EpisodeStore:
             import grain
 
             self._frames = grain.sources.ArrayRecordDataSource(
-                [os.path.join(self.path, "frames.array_record")])
+                [os.path.join(self.path, "frames.array_record")]
+            )
         return self._frames
 
     def read_frames(self, rows: Sequence[int]) -> list[dict[str, tuple[str, memoryview, Any]]]:
