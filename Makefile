@@ -26,8 +26,13 @@ install: check-lock $(VENV)/bin/python
 	$(PIP) install --quiet -c $(LOCK) -e ".[sim,rlds]"
 
 # The lock pins torch to the CPU test version: a bare range would pull a multi-GB CUDA build.
+# openpi-client (the reference client the server tests drive) caps numpy below 2 although its wire
+# code (msgpack + numpy buffers) runs on numpy 2; installed without its dependency pins, its own
+# dependencies (websockets, msgpack, dm-tree, pillow) come locked with the test extras.
+OPENPI_CLIENT := openpi-client==0.1.2
 install-test: check-lock $(VENV)/bin/python
 	$(PIP) install --quiet -c $(LOCK) -e ".[test]"
+	$(PIP) install --quiet --no-deps "$(OPENPI_CLIENT)"
 
 demo: install
 	$(PY) train.py --config configs/demo.py --workdir runs/demo
