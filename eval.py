@@ -3,37 +3,31 @@
 
 Runs ``config.eval`` (tasks × variations, CALVIN-style chains, baselines) with policy and simulator
 in one jitted loop; writes results.json / results.md / success.png / videos under ``--out`` and
-prints the table. Override anything: ``--config.eval.episodes=64 --config.eval.execution.mode=chunk``.
-``--checkpoint`` may be a stage's ``checkpoints/`` directory or a converted official checkpoint.
+prints the table. A finished evaluation of the same checkpoint and settings in ``--out`` is reused
+(``--config.eval.force=true`` redoes it). Override anything: ``--config.eval.episodes=64
+--config.eval.execution.mode=chunk --config.eval.baselines=noop,random``. ``--checkpoint`` may be a
+stage's ``checkpoints/`` directory or a converted official checkpoint.
 """
 
-import logging
 import os
-import sys
 
-from absl import app, flags
-from ml_collections import config_flags
+from absl import flags
 
-config_flags.DEFINE_config_file(
-    "config", "configs/demo.py", "ml_collections config file with an 'eval' section"
-)
+from falcon_jax.configs_lib import cli_main
+
 flags.DEFINE_string(
     "checkpoint", None, "checkpoint directory (default: <workdir>/<last stage>/checkpoints)"
 )
 flags.DEFINE_string("workdir", None, "run directory, used to find the default checkpoint")
 flags.DEFINE_string("out", None, "where results go (default: <checkpoint>/../../eval)")
+flags.DEFINE_bool("verbose", False, "show every library's log lines")
 FLAGS = flags.FLAGS
 
 
-def main(argv):
+def main(config, argv):
     del argv
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", stream=sys.stdout
-    )
-    logging.getLogger("absl").setLevel(logging.WARNING)
     from falcon_jax.policy.evaluate import evaluate_from_config
 
-    config = FLAGS.config
     if "eval" not in config:
         raise SystemExit(f"config has no 'eval' section (keys: {sorted(config)})")
     ckpt = FLAGS.checkpoint
@@ -47,4 +41,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli_main(main, doc=__doc__, default_config="configs/demo.py")

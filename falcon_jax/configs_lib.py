@@ -10,6 +10,8 @@ the frozen :class:`FalconConfig` with strict key checking.
 from __future__ import annotations
 
 import dataclasses
+import os
+from collections.abc import Sequence
 from typing import Any
 
 import ml_collections
@@ -102,3 +104,205 @@ def stage(
     )
     d.update(extra)
     return d
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+class ConfigError(ValueError):
+    """A bad config file or ``--config.<path>=<value>`` override; the message is one line."""
+
+
+def load_config_file(path: str) -> ml_collections.ConfigDict:
+    """``get_config()`` of the Python file ``path`` as a ConfigDict (one-line error if missing)."""
+    import importlib.util
+
+    if not os.path.isfile(path):
+        raise ConfigError(f"config file not found: {path} (cwd {os.getcwd()})")
+    spec = importlib.util.spec_from_file_location(f"_falcon_config_{abs(hash(path))}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"config file {path} defines no get_config()")
+    config = module.get_config()
+    if not isinstance(config, ml_collections.ConfigDict):
+        config = ml_collections.ConfigDict(config)
+    return config
+
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+def _parse_scalar(raw: str, like: Any, where: str) -> Any:
+    """``raw`` as the type of ``like`` (bool / int / float / str; anything for ``None``)."""
+    import ast
+
+    if isinstance(like, bool):
+        if raw.lower() in _TRUE:
+            return True
+        if raw.lower() in _FALSE:
+            return False
+        raise ConfigError(f"{where}: expected a bool (true/false), got {raw!r}")
+    if isinstance(like, (int, float)):
+        try:
+            value = float(raw) if isinstance(like, float) else int(raw)
+        except ValueError:
+            kind = type(like).__name__
+            raise ConfigError(f"{where}: expected {kind}, got {raw!r}") from None
+        return value
+    if isinstance(like, str):
+        return raw
+    try:  # no current value to follow (None, or an empty list's elements): a Python literal
+        return ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        return raw
+
+
+def parse_sequence(raw: str, like: Sequence, where: str) -> list | tuple:
+    """A list / tuple override: ``a,b,c`` (elements typed like ``like``'s first element; an empty
+    string is the empty sequence) or a Python literal ``[1, 2]`` / ``("a", "b")``. Returns the
+    container type of ``like``."""
+    import ast
+
+    text = raw.strip()
+    if text.startswith(("[", "(")):
+        try:
+            items = ast.literal_eval(text)
+        except (ValueError, SyntaxError) as e:
+            raise ConfigError(f"{where}: cannot parse {raw!r} as a list ({e})") from None
+        if not isinstance(items, (list, tuple)):
+            items = [items]
+    else:
+        element = like[0] if len(like) else None
+        items = [_parse_scalar(x.strip(), element, where) for x in text.split(",")] if text else []
+    return tuple(items) if isinstance(like, tuple) else list(items)
+
+
+def _is_subsequence(short: str, long: str) -> bool:
+    chars = iter(long)
+    return all(c in chars for c in short)
+
+
+def _close_keys(key: str, options: Sequence[str], prefix: str) -> str:
+    """``closest: …`` (difflib, plus abbreviations such as ``lr`` for ``learning_rate``), then all
+    valid keys of the section when it is small."""
+    import difflib
+
+    abbrev = [o for o in options if len(o) >= 2 and _is_subsequence(o, key) and o[0] == key[0]]
+    close = difflib.get_close_matches(key, list(options), n=3, cutoff=0.5)
+    close = list(dict.fromkeys(abbrev + close))[:3]
+    text = f"closest: {', '.join(f'{prefix}.{k}' for k in close)}" if close else "no close match"
+    return f"{text} (section {prefix} has {len(options)} keys: {', '.join(sorted(options))})"
+
+
+def apply_override(config: ml_collections.ConfigDict, path: str, raw: str) -> None:
+    """Sets ``config.<path>`` from the command-line string ``raw``, typed like the current value.
+
+    Raises:
+      ConfigError: an unknown key (naming the full path and the closest valid keys), a section
+        (not a field) as the target, or a value that does not parse as the field's type.
+    """
+    keys = path.split(".")
+    node, prefix = config, "config"
+    for i, key in enumerate(keys):
+        full = ".".join(["config", *keys[: i + 1]])
+        if not isinstance(node, (ml_collections.ConfigDict, dict)):
+            raise ConfigError(f"unknown config key {full}: {prefix} is a {type(node).__name__}")
+        if key not in node:
+            raise ConfigError(f"unknown config key {full}; {_close_keys(key, list(node), prefix)}")
+        if i < len(keys) - 1:
+            node, prefix = node[key], full
+    key, current = keys[-1], node[keys[-1]]
+    where = f"config.{path}"
+    if isinstance(current, (ml_collections.ConfigDict, dict)):
+        raise ConfigError(
+            f"{where} is a section, not a field; override one of: "
+            + ", ".join(f"{where}.{k}" for k in current)
+        )
+    if isinstance(current, (list, tuple)):
+        value = parse_sequence(raw, current, where)
+    else:
+        value = _parse_scalar(raw, current, where)
+    try:
+        node[key] = value
+    except TypeError as e:  # ml_collections' own type check (e.g. a field that holds a reference)
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def config_from_argv(argv: Sequence[str], default: str) -> tuple[ml_collections.ConfigDict, list]:
+    """Reads ``--config=<file>`` (default ``default``) and every ``--config.<path>=<value>`` from
+    ``argv``; returns the config with the overrides applied (in command-line order) and the other
+    arguments (for absl).
+
+    Values follow the current field's type; list / tuple fields take ``a,b,c`` or a Python literal
+    (``--config.eval.baselines=noop,random``, ``--config.eval.baselines='[]'``).
+    """
+    path, overrides, rest = default, [], [argv[0]] if argv else []
+    args = list(argv[1:])
+    while args:
+        arg = args.pop(0)
+        name, eq, value = arg.partition("=")
+        if name in ("--config", "-config") or name.startswith(("--config.", "-config.")):
+            if not eq:
+                if not args:
+                    raise ConfigError(f"{name} needs a value")
+                value = args.pop(0)
+            if name.lstrip("-") == "config":
+                path = value
+            else:
+                overrides.append((name.lstrip("-")[len("config.") :], value))
+        else:
+            rest.append(arg)
+    config = load_config_file(path)
+    for key, value in overrides:
+        apply_override(config, key, value)
+    return config, rest
+
+
+HELP_ARGS = ("-h", "--help", "--helpshort", "--helpfull", "-?")
+
+CONFIG_HELP = """Config:
+  --config=<file>          ml_collections config file (default: {default})
+  --config.<path>=<value>  override one field, typed like its current value; an unknown path
+                           fails naming the closest valid keys. Lists / tuples take a,b,c or a
+                           Python literal: --config.eval.baselines=noop,random
+                           --config.eval.baselines='[]' --config.run_stages='("stage2",)'"""
+
+
+def _flag_on(argv: Sequence[str], name: str) -> bool:
+    """The value of the absl bool flag ``--name`` in ``argv`` (last one wins), before absl parses."""
+    on = False
+    for a in argv[1:]:
+        if a in (f"--{name}", f"-{name}"):
+            on = True
+        elif a in (f"--no{name}", f"-no{name}"):
+            on = False
+        elif a.startswith((f"--{name}=", f"-{name}=")):
+            on = a.partition("=")[2].lower() in _TRUE
+    return on
+
+
+def cli_main(main, *, doc: str, default_config: str, argv: Sequence[str] | None = None) -> None:
+    """The entry points' shared driver: ``--help`` (exit 0), the logging setup (``--verbose``),
+    the config file and its ``--config.*`` overrides (one-line errors, exit 1), then
+    ``absl.app.run(lambda argv: main(config, argv))`` with the remaining flags."""
+    import sys
+
+    from absl import app, flags
+
+    from falcon_jax import logging_setup
+
+    argv = list(sys.argv if argv is None else argv)
+    prog = os.path.basename(argv[0]) if argv else "falcon_jax"
+    if any(a in HELP_ARGS for a in argv[1:]):
+        print(doc.strip() + "\n")
+        print(CONFIG_HELP.format(default=default_config) + "\n")
+        print(flags.FLAGS.main_module_help())
+        sys.exit(0)
+    logging_setup.configure(verbose=_flag_on(argv, "verbose"))
+    try:
+        config, rest = config_from_argv(argv, default_config)
+    except ConfigError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        sys.exit(1)
+    app.run(lambda remaining: main(config, remaining), argv=rest)

@@ -19,6 +19,12 @@ from falcon_jax.train.step import TrainState
 
 log = logging.getLogger("falcon_jax.train")
 
+NEGATIVE_LOSS_NOTE = (
+    "note: a negative total loss is expected where the loss has a confidence-weighted term (the "
+    "ESM's VGGT depth / point losses, gamma * err * conf - alpha * log(conf), "
+    "falcon_jax/models/esm_losses.py); it falls below 0 once the predicted confidence exceeds 1"
+)
+
 
 class NonFiniteError(FloatingPointError):
     """NaN/inf loss or gradients: training halted without applying the update.
@@ -132,7 +138,11 @@ def train_loop(
     global_batch_size = next(iter(jax.tree.leaves(batch))).shape[0]
     # Compiling ahead of time gives the step's FLOPs and pins its input shardings/shapes: a batch of
     # another shape is an error here, never a silent recompilation.
+    stage_name = program.optimizer.stage.name
+    log.info("compiling %s step (first call; XLA, once per stage) ...", stage_name)
+    t_compile = time.perf_counter()
     compiled = program.step.lower(state, batch).compile()
+    log.info("compiled %s step in %.1f s", stage_name, time.perf_counter() - t_compile)
     n_devices = program.mesh.size
     if config.model_flops_per_step:
         flops = config.model_flops_per_step / n_devices
@@ -147,7 +157,8 @@ def train_loop(
         total=config.num_steps,
         initial=start,
         disable=not (config.progress_bar and jax.process_index() == 0),
-        desc=f"train[{program.optimizer.stage.name}]",
+        desc=f"train[{stage_name}]",
+        unit="step",
         dynamic_ncols=True,
     )
     guard = (
@@ -156,6 +167,7 @@ def train_loop(
         else contextlib.nullcontext
     )
     step = start
+    negative_loss_noted = False
     window_start, window_steps = time.perf_counter(), 0
     try:
         while step < config.num_steps:
@@ -186,7 +198,17 @@ def train_loop(
                 pbar.set_postfix(
                     loss=f"{host['loss']:.4g}", gnorm=f"{host['grad_norm']:.3g}", refresh=False
                 )
-                log.info("step %d: %s", step, ", ".join(f"{k}={v:.5g}" for k, v in host.items()))
+                # Through the logging handler, which writes with tqdm.write (the bar is redrawn
+                # below the line, never overwritten by it).
+                log.info(
+                    "%s step %d: %s",
+                    stage_name,
+                    step,
+                    ", ".join(f"{k}={v:.4g}" for k, v in host.items()),
+                )
+                if host["loss"] < 0 and not negative_loss_noted:
+                    negative_loss_noted = True
+                    log.info(NEGATIVE_LOSS_NOTE)
                 if on_log is not None:
                     on_log(step, host)
                 window_start, window_steps = time.perf_counter(), 0
