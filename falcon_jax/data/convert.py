@@ -16,14 +16,20 @@ Usage::
 Images keep their source encoding by default (``--image_encoding source``: the JPEG bytes of OXE
 are copied, not re-encoded); ``--image_size H W`` stores them pre-resized (re-encoded), which
 halves decode time at 224² (see docs/data.md for measurements).
+
+A dataset's splits are written into hidden ``.<split>.partial-*`` siblings and renamed into
+place only once every split is complete: a failed conversion (a truncated TFRecord shard is
+reported with its file, record and byte offset) publishes nothing and keeps a previous store.
+The command exits with status 2 and the error on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 from falcon_jax.data.errors import DataValidationError, where
@@ -32,12 +38,31 @@ from falcon_jax.data.store import StoreWriter
 from falcon_jax.data.transforms import StandardEpisode
 
 
-def _progress(iterable, total, desc, enabled):
+def _progress(iterable, total, desc, enabled, unit="ep"):
+    """``iterable`` wrapped in a tqdm bar (a bare bar when ``iterable`` is None), or unchanged
+    when disabled."""
     if not enabled:
         return iterable
     from tqdm import tqdm
 
-    return tqdm(iterable, total=total, desc=desc, unit="ep", dynamic_ncols=True)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True)
+
+
+@contextlib.contextmanager
+def _publish_together() -> Iterator[list[StoreWriter]]:
+    """Collects the StoreWriters of one dataset's splits (each closed with ``publish=False``)
+    and publishes them only once every split is written; an exception aborts them all, so a
+    failed conversion publishes no split and leaves a previous store of the dataset as it was.
+    """
+    writers: list[StoreWriter] = []
+    try:
+        yield writers
+    except BaseException:
+        for writer in writers:
+            writer.abort()
+        raise
+    for writer in writers:
+        writer.publish()
 
 
 def write_episodes(
@@ -53,7 +78,7 @@ def write_episodes(
     source: str = "",
 ) -> dict[str, Any]:
     """Writes already-standardised episodes (e.g. made in memory by a test or a simulator)."""
-    writer = StoreWriter(
+    with StoreWriter(
         out,
         name,
         split,
@@ -62,10 +87,10 @@ def write_episodes(
         image_size=tuple(image_size) if image_size else None,
         jpeg_quality=jpeg_quality,
         source=source,
-    )
-    for i, ep in enumerate(episodes):
-        writer.add_episode(ep, episode=i)
-    return writer.close()
+    ) as writer:
+        for i, ep in enumerate(episodes):
+            writer.add_episode(ep, episode=i)
+        return writer.close()
 
 
 def convert_rlds(
@@ -92,32 +117,35 @@ def convert_rlds(
     rlds_reader.validate_features(builder, spec)
     formats = rlds_reader.image_formats(builder, spec)
     metas = {}
-    for split in splits or rlds_reader.split_names(builder):
-        writer = StoreWriter(
-            out,
-            name,
-            split,
-            spec=spec.to_dict(),
-            image_encoding=image_encoding,
-            image_size=tuple(image_size) if image_size else None,
-            jpeg_quality=jpeg_quality,
-            source=str(builder.data_dir),
-        )
-        total = builder.info.splits[split].num_examples if split in builder.info.splits else None
-        if max_episodes is not None and total is not None:
-            total = min(total, max_episodes)
-        skipped = 0
-        it = rlds_reader.iter_episodes(builder, split, spec, max_episodes=max_episodes)
-        for i, steps, _ in _progress(it, total, f"{name}/{split}", progress):
-            ep = standardize_episode(steps, spec, episode=i, image_formats=formats)
-            if not ep.language.strip() and spec.language:
-                if skip_unlabeled:
-                    skipped += 1
-                    continue
-            writer.add_episode(ep, episode=i)
-        meta = writer.close()
-        meta["skipped_unlabeled"] = skipped
-        metas[split] = meta
+    with _publish_together() as writers:
+        for split in splits or rlds_reader.split_names(builder):
+            writer = StoreWriter(
+                out,
+                name,
+                split,
+                spec=spec.to_dict(),
+                image_encoding=image_encoding,
+                image_size=tuple(image_size) if image_size else None,
+                jpeg_quality=jpeg_quality,
+                source=str(builder.data_dir),
+            )
+            writers.append(writer)
+            info = builder.info.splits
+            total = info[split].num_examples if split in info else None
+            if max_episodes is not None and total is not None:
+                total = min(total, max_episodes)
+            skipped = 0
+            it = rlds_reader.iter_episodes(builder, split, spec, max_episodes=max_episodes)
+            for i, steps, _ in _progress(it, total, f"{name}/{split}", progress):
+                ep = standardize_episode(steps, spec, episode=i, image_formats=formats)
+                if not ep.language.strip() and spec.language:
+                    if skip_unlabeled:
+                        skipped += 1
+                        continue
+                writer.add_episode(ep, episode=i)
+            meta = writer.close(publish=False)
+            meta["skipped_unlabeled"] = skipped
+            metas[split] = meta
     return metas
 
 
@@ -138,40 +166,34 @@ def convert_calvin(
     from falcon_jax.data.calvin import calvin_split_dir, iter_calvin_chunks, load_annotations
 
     metas = {}
-    for split in splits:
-        split_dir = calvin_split_dir(task_dir, split)
-        n_seg = len(load_annotations(split_dir, dataset=name))
-        writer = StoreWriter(
-            out,
-            name,
-            split,
-            spec={"name": name, "source_format": "calvin"},
-            image_encoding=image_encoding,
-            image_size=tuple(image_size) if image_size else None,
-            jpeg_quality=jpeg_quality,
-            source=split_dir,
-        )
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=min(n_seg, max_segments or n_seg),
-                desc=f"{name}/{split}",
-                unit="seg",
-                dynamic_ncols=True,
+    with _publish_together() as writers:
+        for split in splits:
+            split_dir = calvin_split_dir(task_dir, split)
+            n_seg = len(load_annotations(split_dir, dataset=name))
+            writer = StoreWriter(
+                out,
+                name,
+                split,
+                spec={"name": name, "source_format": "calvin"},
+                image_encoding=image_encoding,
+                image_size=tuple(image_size) if image_size else None,
+                jpeg_quality=jpeg_quality,
+                source=split_dir,
             )
-        for first, ep, segments in iter_calvin_chunks(
-            split_dir, dataset=name, with_depth=with_depth, max_segments=max_segments
-        ):
-            row0 = writer.add_frames(ep, episode=first)
-            for s, e, text in segments:
-                writer.add_segment(row0 + (s - first), e - s + 1, text, episode=s)
+            writers.append(writer)
+            segments_total = min(n_seg, max_segments or n_seg)
+            bar = _progress(None, segments_total, f"{name}/{split}", progress, unit="seg")
+            for first, ep, segments in iter_calvin_chunks(
+                split_dir, dataset=name, with_depth=with_depth, max_segments=max_segments
+            ):
+                row0 = writer.add_frames(ep, episode=first)
+                for s, e, text in segments:
+                    writer.add_segment(row0 + (s - first), e - s + 1, text, episode=s)
+                if bar is not None:
+                    bar.update(len(segments))
             if bar is not None:
-                bar.update(len(segments))
-        if bar is not None:
-            bar.close()
-        metas[split] = writer.close()
+                bar.close()
+            metas[split] = writer.close(publish=False)
     return metas
 
 
@@ -213,6 +235,99 @@ def _load_config_file(path: str):
     return module.get_config(arg) if arg else module.get_config()
 
 
+# --------------------------------------------------------------------------- command line
+# One ``_add_<source>`` per subcommand: it declares the subparser and sets ``run`` to a function
+# ``(args, **common) -> {name: {split: meta}}``; a new source is one more such pair in
+# _SUBCOMMANDS (``common`` = the encoding / progress options every source shares).
+def _add_rlds(sub, common: argparse.ArgumentParser) -> None:
+    r = sub.add_parser("rlds", parents=[common], help="an RLDS/TFDS dataset (or a named mix)")
+    r.add_argument("--data_dir", required=True)
+    g = r.add_mutually_exclusive_group(required=True)
+    g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
+    g.add_argument("--mix", help="a named mix of falcon_jax.data.mixes: converts every member")
+    r.add_argument(
+        "--spec",
+        default=None,
+        help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
+        "(e.g. falcon_sim for falcon_jax.envs.collect datasets)",
+    )
+    r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
+    r.add_argument("--version", default=None)
+    r.add_argument("--max_episodes", type=int, default=None)
+    r.add_argument(
+        "--skip_unlabeled",
+        action="store_true",
+        help="drop episodes without an instruction (counted in the report)",
+    )
+    r.set_defaults(run=_run_rlds)
+
+
+def _run_rlds(args, **common) -> dict[str, dict[str, dict]]:
+    from falcon_jax.data.mixes import resolve_mix
+
+    names = [args.name] if args.name else [n for n, _ in resolve_mix(args.mix)]
+    spec = None
+    if args.spec and args.spec.endswith(".json"):
+        with open(args.spec) as f:
+            spec = json.load(f)
+    elif args.spec:
+        spec = args.spec  # a registered spec reused under --name (e.g. falcon_sim)
+    return {
+        n: convert_rlds(
+            args.data_dir,
+            n,
+            args.out,
+            splits=args.split,
+            spec=spec,
+            version=args.version,
+            max_episodes=args.max_episodes,
+            skip_unlabeled=args.skip_unlabeled,
+            **common,
+        )
+        for n in names
+    }
+
+
+def _add_calvin(sub, common: argparse.ArgumentParser) -> None:
+    c = sub.add_parser("calvin", parents=[common], help="a CALVIN task directory")
+    c.add_argument("--task_dir", required=True)
+    c.add_argument("--name", default="calvin")
+    c.add_argument("--split", nargs="*", default=["train", "val"])
+    c.add_argument("--no_depth", action="store_true")
+    c.add_argument("--max_segments", type=int, default=None)
+    c.set_defaults(run=_run_calvin)
+
+
+def _run_calvin(args, **common) -> dict[str, dict[str, dict]]:
+    return {
+        args.name: convert_calvin(
+            args.task_dir,
+            args.out,
+            name=args.name,
+            splits=args.split,
+            with_depth=not args.no_depth,
+            max_segments=args.max_segments,
+            **common,
+        )
+    }
+
+
+def _add_config(sub, common: argparse.ArgumentParser) -> None:
+    k = sub.add_parser(
+        "config", parents=[common], help="every RLDS dataset of a training config's config.data"
+    )
+    k.add_argument("--config", required=True, help="configs/x.py[:arg] defining get_config()")
+    k.add_argument("--data_dir", required=True, help="the raw TFDS data dir")
+    k.set_defaults(run=_run_config)
+
+
+def _run_config(args, **common) -> dict[str, dict[str, dict]]:
+    return convert_config(_load_config_file(args.config), args.data_dir, out=args.out, **common)
+
+
+_SUBCOMMANDS = (_add_rlds, _add_calvin, _add_config)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m falcon_jax.data.convert", description=__doc__.split("\n\n")[0]
@@ -233,88 +348,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     common.add_argument("--jpeg_quality", type=int, default=95)
     common.add_argument("--no_progress", action="store_true")
-
-    r = sub.add_parser("rlds", parents=[common], help="an RLDS/TFDS dataset (or a named mix)")
-    r.add_argument("--data_dir", required=True)
-    g = r.add_mutually_exclusive_group(required=True)
-    g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
-    g.add_argument("--mix", help="a named mix of falcon_jax.data.mixes: converts every member")
-    r.add_argument(
-        "--spec",
-        default=None,
-        help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
-        "(e.g. falcon_sim for falcon_jax.envs.collect datasets)",
-    )
-    r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
-    r.add_argument("--version", default=None)
-    r.add_argument("--max_episodes", type=int, default=None)
-    r.add_argument(
-        "--skip_unlabeled",
-        action="store_true",
-        help="drop episodes without an instruction (counted in the report)",
-    )
-
-    c = sub.add_parser("calvin", parents=[common], help="a CALVIN task directory")
-    c.add_argument("--task_dir", required=True)
-    c.add_argument("--name", default="calvin")
-    c.add_argument("--split", nargs="*", default=["train", "val"])
-    c.add_argument("--no_depth", action="store_true")
-    c.add_argument("--max_segments", type=int, default=None)
-
-    k = sub.add_parser(
-        "config", parents=[common], help="every RLDS dataset of a training config's config.data"
-    )
-    k.add_argument("--config", required=True, help="configs/x.py[:arg] defining get_config()")
-    k.add_argument("--data_dir", required=True, help="the raw TFDS data dir")
+    for add in _SUBCOMMANDS:
+        add(sub, common)
 
     args = parser.parse_args(argv)
-    kw = dict(
-        image_encoding=args.image_encoding,
-        image_size=args.image_size,
-        jpeg_quality=args.jpeg_quality,
-        progress=not args.no_progress,
-    )
     try:
-        if args.source == "config":
-            metas = convert_config(
-                _load_config_file(args.config), args.data_dir, out=args.out, **kw
-            )
-        elif args.source == "calvin":
-            metas = {
-                args.name: convert_calvin(
-                    args.task_dir,
-                    args.out,
-                    name=args.name,
-                    splits=args.split,
-                    with_depth=not args.no_depth,
-                    max_segments=args.max_segments,
-                    **kw,
-                )
-            }
-        else:
-            from falcon_jax.data.mixes import resolve_mix
-
-            names = [args.name] if args.name else [n for n, _ in resolve_mix(args.mix)]
-            spec = None
-            if args.spec and args.spec.endswith(".json"):
-                with open(args.spec) as f:
-                    spec = json.load(f)
-            elif args.spec:
-                spec = args.spec  # a registered spec reused under --name (e.g. falcon_sim)
-            metas = {}
-            for n in names:
-                metas[n] = convert_rlds(
-                    args.data_dir,
-                    n,
-                    args.out,
-                    splits=args.split,
-                    spec=spec,
-                    version=args.version,
-                    max_episodes=args.max_episodes,
-                    skip_unlabeled=args.skip_unlabeled,
-                    **kw,
-                )
+        metas = args.run(
+            args,
+            image_encoding=args.image_encoding,
+            image_size=args.image_size,
+            jpeg_quality=args.jpeg_quality,
+            progress=not args.no_progress,
+        )
     except DataValidationError as e:
+        # the failing dataset published no split (see _publish_together); datasets of a mix
+        # converted before it are complete and kept
         print(f"error: {e}", file=sys.stderr)
         return 2
     for n, per_split in metas.items():

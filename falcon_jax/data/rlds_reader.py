@@ -8,12 +8,13 @@ imports this module.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping
+import re
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from falcon_jax.data.errors import DataValidationError, where
+from falcon_jax.data.errors import DataCorruptionError, DataValidationError, where
 from falcon_jax.data.registry import DatasetSpec, required_keys
 
 _TF = None
@@ -171,8 +172,13 @@ def image_formats(builder, spec: DatasetSpec) -> dict[str, str]:
 def iter_episodes(
     builder, split: str, spec: DatasetSpec, max_episodes: int | None = None
 ) -> Iterator[tuple[int, dict, dict]]:
-    """Yields ``(episode_index, batched_steps, episode_metadata)`` as numpy, in file order."""
-    _tf()
+    """Yields ``(episode_index, batched_steps, episode_metadata)`` as numpy, in file order.
+
+    A TensorFlow read error (a truncated or corrupt shard, a missing file) is raised as
+    :class:`DataCorruptionError` naming the dataset, split, episode, shard file and the record
+    index / byte offset TF reports (see :func:`_corrupt_shard_error`).
+    """
+    tf = _tf()
     import tensorflow_datasets as tfds
 
     if split not in builder.info.splits:
@@ -184,25 +190,122 @@ def iter_episodes(
         split=split,
         shuffle_files=False,
         decoders=_decoders(builder, spec),
-        read_config=tfds.ReadConfig(add_tfds_id=False),
+        # one shard at a time, in shard order: the episode order is the file order, and the
+        # tfds_id ('<shard>__<record>') of the last episode read locates a failing record
+        read_config=tfds.ReadConfig(add_tfds_id=True, interleave_cycle_length=1),
     )
-    for i, ep in enumerate(ds):
-        if max_episodes is not None and i >= max_episodes:
-            break
-        # TFDS decodes an episode's steps as one sequence and slices it, so the cardinality is
-        # known and batching them all is one cheap op (tf.data preallocates a batch: never
-        # batch by a huge constant); count only as a fallback
-        steps_ds = ep["steps"]
-        n = int(steps_ds.cardinality().numpy())
-        if n < 0:  # unknown / infinite cardinality
-            n = int(steps_ds.reduce(0, lambda c, _: c + 1).numpy())
-        if n == 0:
-            raise DataValidationError(
-                f"{where(spec.name, i, split=split)}: empty episode (0 steps)"
-            )
-        steps = next(iter(tfds.as_numpy(steps_ds.batch(n))))
-        meta = tfds.as_numpy(ep["episode_metadata"]) if "episode_metadata" in ep else {}
+    episodes = iter(ds)
+    i, last_id = 0, None
+    while max_episodes is None or i < max_episodes:
+        try:
+            ep = next(episodes)
+        except StopIteration:
+            return
+        except tf.errors.OpError as e:
+            raise _corrupt_shard_error(builder, split, spec.name, i, last_id, e) from e
+        last_id = ep.pop("tfds_id").numpy().decode()
+        try:
+            # TFDS decodes an episode's steps as one sequence and slices it, so the cardinality
+            # is known and batching them all is one cheap op (tf.data preallocates a batch:
+            # never batch by a huge constant); count only as a fallback
+            steps_ds = ep["steps"]
+            n = int(steps_ds.cardinality().numpy())
+            if n < 0:  # unknown / infinite cardinality
+                n = int(steps_ds.reduce(0, lambda c, _: c + 1).numpy())
+            if n == 0:
+                raise DataValidationError(
+                    f"{where(spec.name, i, split=split)}: empty episode (0 steps)"
+                )
+            steps = next(iter(tfds.as_numpy(steps_ds.batch(n))))
+            meta = tfds.as_numpy(ep["episode_metadata"]) if "episode_metadata" in ep else {}
+        except tf.errors.OpError as e:  # the record was read but does not decode
+            raise _corrupt_shard_error(
+                builder, split, spec.name, i, last_id, e, current=True
+            ) from e
         yield i, _to_plain(steps), _to_plain(meta)
+        i += 1
+
+
+def _tf_message(err: Exception) -> str:
+    """TF's error text without the ``{{function_node …}}`` prefix and ``[Op:…]`` suffix."""
+    msg = getattr(err, "message", None) or str(err)
+    msg = re.sub(r"^\{\{function_node [^}]*\}\}\s*", "", msg)
+    msg = re.sub(r"\s*\[Op:[^\]]*\].*$", "", msg, flags=re.S)
+    return msg.strip()
+
+
+def _scan_tfrecord(path: str) -> tuple[int, str] | None:
+    """Reads one TFRecord file record by record: ``(records read, TF error)`` at the first
+    failure, ``None`` if the whole file reads."""
+    tf = _tf()
+    count = 0
+    try:
+        for _ in tf.data.TFRecordDataset(path):
+            count += 1
+    except tf.errors.OpError as e:
+        return count, f"{type(e).__name__}: {_tf_message(e)}"
+    return None
+
+
+def _corrupt_shard_error(
+    builder,
+    split: str,
+    dataset: str,
+    episode: int,
+    last_id: str | None,
+    err: Exception,
+    *,
+    current: bool = False,
+) -> DataCorruptionError:
+    """The error for a TF read failure at split episode ``episode``.
+
+    Shards are read one at a time in order, so the failing record is the one after ``last_id``
+    (the tfds_id ``<shard>__<record>`` of the last episode read; with ``current`` it is that
+    episode's own record): in the same shard, or the first record of the next one. A TFRecord
+    shard is re-read record by record to confirm it and take the record index and the byte
+    offset TF reports; if it reads cleanly, the later shards of the split are scanned.
+    """
+    instructions: Sequence = list(builder.info.splits[split].file_instructions)
+    paths = [os.fspath(fi.filename) for fi in instructions]
+    tf_error = f"{type(err).__name__}: {_tf_message(err)}"
+    shard, record = 0, None
+    if last_id is not None:
+        prefix, _, index = last_id.rpartition("__")
+        hits = [k for k, p in enumerate(paths) if p == prefix or p.endswith(os.sep + prefix)]
+        if hits:
+            shard, record = hits[0], int(index) + (0 if current else 1)
+            fi = instructions[shard]
+            if not current and record >= fi.skip + fi.take and shard + 1 < len(paths):
+                shard, record = shard + 1, instructions[shard + 1].skip
+    elif instructions:
+        record = instructions[0].skip
+    is_tfrecord = "tfrecord" in str(getattr(builder.info, "file_format", "tfrecord")).lower()
+    if is_tfrecord and not current:
+        for k in range(shard, len(paths)):
+            found = _scan_tfrecord(paths[k]) if os.path.exists(paths[k]) else None
+            if found is not None:
+                shard, (record, tf_error) = k, found
+                break
+    if not paths:
+        return DataCorruptionError(
+            f"{where(dataset, episode, split=split)}: reading the split failed ({tf_error}); "
+            f"the builder lists no shard files"
+        )
+    offset = re.search(r"record at (?:byte )?(\d+)", tf_error)
+    at = f"record {record} of the shard" if record is not None else "an unknown record"
+    if offset:
+        at += f", byte offset {offset.group(1)}"
+    if not os.path.exists(paths[shard]):
+        what = "the shard file is missing"
+    elif current:
+        what = f"{at} was read but does not decode"
+    else:
+        size = os.path.getsize(paths[shard])
+        what = f"the shard ({size} bytes) is truncated or corrupt at {at}"
+    return DataCorruptionError(
+        f"{where(dataset, episode, split=split, file=paths[shard])}: {what} — {tf_error}; "
+        f"re-download or re-generate this shard"
+    )
 
 
 def _to_plain(tree: Any) -> Any:

@@ -23,22 +23,44 @@ overlapping language segments (CALVIN) reference frames without duplicating them
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
+import shutil
 import struct
+import tempfile
+import uuid
 import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from falcon_jax.data.errors import DataValidationError, where
+from falcon_jax.data.errors import DataCorruptionError, DataValidationError, where
 from falcon_jax.data.transforms import StandardEpisode
 
 FORMAT_VERSION = 1
 IMAGE_ENCODINGS = ("source", "jpeg", "png", "raw")
+# a conversion in progress writes into the hidden sibling ``.<split>.partial-*``
+PARTIAL_MARK = ".partial-"
+FRAMES_FILE = "frames.array_record"
+# meta.json keys the reader relies on (a store missing one is rejected, never defaulted)
+META_KEYS = (
+    "format_version",
+    "name",
+    "split",
+    "num_episodes",
+    "num_frames",
+    "views",
+    "depth_views",
+    "image_shapes",
+    "image_formats",
+    "camera_arrays",
+    "action_dim",
+    "proprio_dim",
+)
 
 
 # --------------------------------------------------------------------------- record packing
@@ -146,11 +168,21 @@ class _NpyAppender:
                 out.write(chunk)
         os.remove(self.path + ".part")
 
+    def abort(self) -> None:
+        self._tmp.close()
+
 
 class StoreWriter:
-    """Writes one (dataset, split) directory; call :meth:`close` to publish ``meta.json``.
+    """Writes one (dataset, split) directory; :meth:`close` publishes it, :meth:`abort` drops it.
 
-    ``meta.json`` is written last, so a crashed conversion leaves no readable store.
+    Everything is written into a hidden sibling ``<root>/<dataset>/.<split>.partial-*`` and
+    renamed to ``<root>/<dataset>/<split>`` only once complete (``meta.json`` included), so a
+    failed or interrupted conversion never leaves a store that looks complete and never
+    replaces a good one. Used as a context manager, an exception inside the block aborts::
+
+        with StoreWriter(root, name, split, spec=spec) as writer:
+            writer.add_episode(ep, episode=0)
+            meta = writer.close()
     """
 
     def __init__(
@@ -171,19 +203,24 @@ class StoreWriter:
             raise DataValidationError(
                 f"image_encoding {image_encoding!r} unknown; expected one of {IMAGE_ENCODINGS}"
             )
-        self.dir = os.path.join(os.fspath(root), name, split)
-        os.makedirs(self.dir, exist_ok=True)
-        if os.path.exists(os.path.join(self.dir, "meta.json")):
-            os.remove(os.path.join(self.dir, "meta.json"))
+        self.dir = store_path(root, name, split)  # where the finished store is published
+        os.makedirs(os.path.dirname(self.dir), exist_ok=True)
+        self._work = tempfile.mkdtemp(
+            prefix=f".{split}{PARTIAL_MARK}", dir=os.path.dirname(self.dir)
+        )
+        self._state = "open"  # → "finished" (written, hidden) → "published" | "aborted"
         self.name, self.split, self.spec, self.source = name, split, dict(spec or {}), source
         self.image_encoding, self.jpeg_quality = image_encoding, jpeg_quality
         self.image_size = tuple(image_size) if image_size else None
-        self._writer = ArrayRecordWriter(
-            os.path.join(self.dir, "frames.array_record"), "group_size:1"
-        )
-        self._actions = _NpyAppender(os.path.join(self.dir, "action.npy"))
-        self._proprio = _NpyAppender(os.path.join(self.dir, "proprio.npy"))
         self._cams: dict[str, _NpyAppender] = {}
+        self._writer = self._actions = self._proprio = None
+        try:
+            self._writer = ArrayRecordWriter(os.path.join(self._work, FRAMES_FILE), "group_size:1")
+            self._actions = _NpyAppender(os.path.join(self._work, "action.npy"))
+            self._proprio = _NpyAppender(os.path.join(self._work, "proprio.npy"))
+        except BaseException:
+            self.abort()
+            raise
         self._episodes: list[tuple[int, int]] = []
         self._language: list[str] = []
         self._frames = 0
@@ -257,7 +294,7 @@ class StoreWriter:
             )
         for k, arr in cams.items():
             if k not in self._cams:
-                self._cams[k] = _NpyAppender(os.path.join(self.dir, f"{k}.npy"))
+                self._cams[k] = _NpyAppender(os.path.join(self._work, f"{k}.npy"))
             self._cams[k].append(arr)
         self._hash.update(ep.action.astype(np.float32).tobytes())
         self._hash.update(ep.proprio.astype(np.float32).tobytes())
@@ -283,16 +320,34 @@ class StoreWriter:
         start = self.add_frames(ep, episode=episode)
         self.add_segment(start, len(ep), ep.language, episode=episode)
 
-    def close(self) -> dict[str, Any]:
+    def close(self, *, publish: bool = True) -> dict[str, Any]:
+        """Finishes every file and writes ``meta.json``; returns the meta. With ``publish``
+        (default) the store is then renamed into place; ``publish=False`` leaves it finished but
+        hidden until :meth:`publish` (to publish several splits only once all are written).
+
+        Any failure aborts: the partial directory is removed and a previous store is kept."""
+        if self._state != "open":
+            raise RuntimeError(f"StoreWriter for {self.dir!r} is already {self._state}")
+        try:
+            meta = self._finish()
+            self._state = "finished"
+            if publish:
+                self.publish()
+        except BaseException:
+            self.abort()
+            raise
+        return meta
+
+    def _finish(self) -> dict[str, Any]:
         self._writer.close()
         if not self._episodes:
             raise DataValidationError(
                 f"{where(self.name, split=self.split)}: no episodes were written"
             )
-        np.save(os.path.join(self.dir, "episodes.npy"), np.asarray(self._episodes, np.int64))
+        np.save(os.path.join(self._work, "episodes.npy"), np.asarray(self._episodes, np.int64))
         for appender in [self._actions, self._proprio, *self._cams.values()]:
             appender.close()
-        with open(os.path.join(self.dir, "language.json"), "w") as f:
+        with open(os.path.join(self._work, "language.json"), "w") as f:
             json.dump(self._language, f)
         meta = {
             "format_version": FORMAT_VERSION,
@@ -311,35 +366,106 @@ class StoreWriter:
             "content_hash": self._hash.hexdigest()[:16],
             "source": self.source,
         }
-        with open(os.path.join(self.dir, "meta.json.tmp"), "w") as f:
+        with open(os.path.join(self._work, "meta.json"), "w") as f:
             json.dump(meta, f, indent=1)
-        os.replace(os.path.join(self.dir, "meta.json.tmp"), os.path.join(self.dir, "meta.json"))
         return meta
+
+    def publish(self) -> None:
+        """Renames the finished work directory to ``self.dir``; a store already there is moved
+        aside first and deleted only once the new one is in place."""
+        if self._state != "finished":
+            raise RuntimeError(f"StoreWriter for {self.dir!r} is {self._state}, not finished")
+        old = None
+        if os.path.lexists(self.dir):
+            old = os.path.join(
+                os.path.dirname(self.dir), f".{self.split}.replaced-{uuid.uuid4().hex[:8]}"
+            )
+            os.rename(self.dir, old)
+        try:
+            os.rename(self._work, self.dir)
+        except BaseException:
+            if old is not None:
+                os.rename(old, self.dir)
+            raise
+        self._state = "published"
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def abort(self) -> None:
+        """Drops everything written so far (idempotent; no-op once published); a previous
+        store is left untouched."""
+        if self._state in ("published", "aborted"):
+            return
+        if self._state == "open":
+            for handle in [self._writer, self._actions, self._proprio, *self._cams.values()]:
+                if handle is None:
+                    continue
+                try:
+                    if handle is self._writer:
+                        handle.close()
+                    else:
+                        handle.abort()
+                except Exception:  # best effort: the directory is removed anyway
+                    pass
+        self._state = "aborted"
+        shutil.rmtree(self._work, ignore_errors=True)
+        with contextlib.suppress(OSError):  # the dataset directory, if nothing else is in it
+            os.rmdir(os.path.dirname(self.dir))
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
 
 
 # --------------------------------------------------------------------------- reader
 class EpisodeStore:
-    """Read side of one (dataset, split) directory. Picklable: handles open lazily per process."""
+    """Read side of one (dataset, split) directory. Picklable: handles open lazily per process.
+
+    Construction validates every file the store will later read against ``meta.json``:
+    ``episodes.npy`` and ``language.json`` (E entries, episode ranges inside the N frames),
+    each ``.npy`` array (present, a valid header of N rows of the expected trailing shape and
+    float32, and exactly as many bytes as that header declares) and ``frames.array_record``
+    (present, a readable index of exactly N records). A missing, truncated or inconsistent file
+    raises :class:`DataCorruptionError` naming the dataset, split and file, so a broken store is
+    reported when the pipeline is built, not at the first batch.
+    """
 
     def __init__(self, path: str | os.PathLike, *, dataset: str | None = None):
         self.path = os.fspath(path)
+        self.name = dataset
+        self.split = os.path.basename(os.path.normpath(self.path))
         meta_path = os.path.join(self.path, "meta.json")
         if not os.path.exists(meta_path):
+            if PARTIAL_MARK in self.split:
+                why = "an unfinished conversion (delete it)"
+            elif os.path.isdir(self.path):
+                why = "the directory exists but has no meta.json: an interrupted conversion"
+            else:
+                why = "missing meta.json"
             raise DataValidationError(
-                f"{where(dataset)}: no converted store at {self.path!r} (missing meta.json); "
+                f"{where(dataset)}: no converted store at {self.path!r} ({why}); "
                 f"convert it first with `python -m falcon_jax.data.convert`"
             )
-        with open(meta_path) as f:
-            self.meta = json.load(f)
+        self.meta = self._load_json("meta.json", dict)
         if self.meta.get("format_version") != FORMAT_VERSION:
             raise DataValidationError(
                 f"{where(dataset)}: store {self.path!r} has format_version "
                 f"{self.meta.get('format_version')}, expected {FORMAT_VERSION}; re-convert it"
             )
-        self.name = self.meta["name"]
-        self.episodes = np.load(os.path.join(self.path, "episodes.npy"))
-        with open(os.path.join(self.path, "language.json")) as f:
-            self.language: list[str] = json.load(f)
+        missing = [k for k in META_KEYS if k not in self.meta]
+        if missing:
+            raise DataCorruptionError(
+                f"{self._at(file=meta_path)}: lacks the keys {missing}; re-convert the store"
+            )
+        self.name, self.split = self.meta["name"], self.meta["split"]
+        self.episodes = self._load_episodes()
+        self.language: list[str] = self._load_language()
+        for key, trailing in self.array_layout().items():
+            self._check_npy(key, trailing)
+        self._check_frames()
         self._arrays: dict[str, np.ndarray] = {}
         self._frames = None
 
@@ -347,6 +473,137 @@ class EpisodeStore:
         state = dict(self.__dict__)
         state["_arrays"], state["_frames"] = {}, None
         return state
+
+    # ------------------------------------------------------------------ validation
+    def _at(self, key: str | None = None, file: str | None = None) -> str:
+        return where(self.name, key=key, split=self.split, file=file)
+
+    def _file(self, name: str) -> str:
+        path = os.path.join(self.path, name)
+        if not os.path.exists(path):
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: missing from the store (meta.json lists "
+                f"{self.meta.get('num_episodes')} episodes, {self.meta.get('num_frames')} "
+                f"frames); re-convert the store"
+            )
+        return path
+
+    def _load_json(self, name: str, kind: type):
+        path = self._file(name) if name != "meta.json" else os.path.join(self.path, name)
+        try:
+            with open(path) as f:
+                value = json.load(f)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: not valid JSON ({os.path.getsize(path)} bytes; "
+                f"truncated or corrupt): {e}; re-convert the store"
+            ) from e
+        if not isinstance(value, kind):
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: expected a JSON {kind.__name__}, found "
+                f"{type(value).__name__}; re-convert the store"
+            )
+        return value
+
+    def _load_episodes(self) -> np.ndarray:
+        path = self._file("episodes.npy")
+        try:
+            episodes = np.load(path)
+        except (ValueError, OSError, EOFError) as e:
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: not a readable .npy file "
+                f"({os.path.getsize(path)} bytes; truncated or corrupt): {e}; re-convert the "
+                f"store"
+            ) from e
+        n_eps, n_frames = self.num_episodes, self.num_frames
+        if episodes.shape != (n_eps, 2) or episodes.dtype.kind not in "iu":
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: expected ({n_eps}, 2) integer (start, length) rows "
+                f"for the {n_eps} episodes of meta.json, found {episodes.shape} {episodes.dtype}"
+            )
+        start, length = episodes[:, 0], episodes[:, 1]
+        outside = np.flatnonzero((start < 0) | (length < 0) | (start + length > n_frames))
+        if outside.size:
+            e = int(outside[0])
+            raise DataCorruptionError(
+                f"{where(self.name, e, split=self.split, file=path)}: frames "
+                f"[{int(start[e])}, {int(start[e] + length[e])}) outside the {n_frames} frames "
+                f"of meta.json"
+            )
+        return episodes
+
+    def _load_language(self) -> list[str]:
+        language = self._load_json("language.json", list)
+        if len(language) != self.num_episodes or not all(isinstance(t, str) for t in language):
+            raise DataCorruptionError(
+                f"{self._at(file=os.path.join(self.path, 'language.json'))}: expected "
+                f"{self.num_episodes} instruction strings (meta.json num_episodes), found "
+                f"{len(language)} entries"
+            )
+        return language
+
+    def array_layout(self) -> dict[str, tuple[int, ...]]:
+        """``{array key: trailing shape}`` of every per-frame ``.npy`` array of the store."""
+        layout = {
+            "action": (int(self.meta["action_dim"]),),
+            "proprio": (int(self.meta["proprio_dim"]),),
+        }
+        for key in self.meta["camera_arrays"]:
+            layout[key] = (3, 3) if key.startswith("intrinsics_") else (3, 4)
+        return layout
+
+    def _check_npy(self, key: str, trailing: tuple[int, ...]) -> None:
+        """Header and byte size of ``<key>.npy`` against meta.json, without mapping it."""
+        path = self._file(f"{key}.npy")
+        size = os.path.getsize(path)
+        try:
+            with open(path, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                else:
+                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                data_offset = f.tell()
+        except (ValueError, OSError, EOFError) as e:
+            raise DataCorruptionError(
+                f"{self._at(key, path)}: not a readable .npy file ({size} bytes; truncated or "
+                f"corrupt header): {e}; re-convert the store"
+            ) from e
+        expected_shape = (self.num_frames, *trailing)
+        if tuple(shape) != expected_shape or dtype != np.float32 or fortran:
+            raise DataCorruptionError(
+                f"{self._at(key, path)}: header declares {tuple(shape)} {dtype}"
+                f"{' (Fortran order)' if fortran else ''}, meta.json implies {expected_shape} "
+                f"float32; re-convert the store"
+            )
+        need = data_offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if size != need:
+            state = "truncated" if size < need else "has trailing bytes"
+            raise DataCorruptionError(
+                f"{self._at(key, path)}: {size} bytes, but its header declares "
+                f"{tuple(shape)} {dtype} = {need} bytes ({state}); re-convert the store"
+            )
+
+    def _check_frames(self) -> None:
+        """``frames.array_record``: a readable index of exactly ``num_frames`` records."""
+        from array_record.python.array_record_module import ArrayRecordReader
+
+        path = self._file(FRAMES_FILE)
+        reader = ArrayRecordReader(path, "readahead_buffer_size:0")
+        ok, records = reader.ok(), reader.num_records()
+        with contextlib.suppress(RuntimeError):  # closing a failed reader re-raises its error
+            reader.close()
+        if not ok:
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: not a readable ArrayRecord file "
+                f"({os.path.getsize(path)} bytes; truncated or corrupt: its index cannot be "
+                f"read); re-convert the store"
+            )
+        if records != self.num_frames:
+            raise DataCorruptionError(
+                f"{self._at(file=path)}: {records} frame records, meta.json num_frames "
+                f"{self.num_frames}; re-convert the store"
+            )
 
     # ------------------------------------------------------------------ arrays
     def array(self, key: str) -> np.ndarray:
@@ -357,7 +614,12 @@ class EpisodeStore:
                 raise DataValidationError(
                     f"{where(self.name, key=key)}: store {self.path!r} has no array {key!r}"
                 )
-            self._arrays[key] = np.load(path, mmap_mode="r")
+            try:
+                self._arrays[key] = np.load(path, mmap_mode="r")
+            except (ValueError, OSError, EOFError) as e:  # changed on disk since validation
+                raise DataCorruptionError(
+                    f"{self._at(key, path)}: cannot be memory-mapped: {e}"
+                ) from e
         return self._arrays[key]
 
     @property
@@ -382,14 +644,20 @@ class EpisodeStore:
             import grain
 
             self._frames = grain.sources.ArrayRecordDataSource(
-                [os.path.join(self.path, "frames.array_record")]
+                [os.path.join(self.path, FRAMES_FILE)]
             )
         return self._frames
 
     def read_frames(self, rows: Sequence[int]) -> list[dict[str, tuple[str, memoryview, Any]]]:
         """Raw (still encoded) records of the given frame rows."""
-        src = self._frame_source()
-        blobs = src.__getitems__([int(r) for r in rows])
+        rows = [int(r) for r in rows]
+        try:
+            blobs = self._frame_source().__getitems__(rows)
+        except RuntimeError as e:  # riegeli / open errors (the file changed since validation)
+            raise DataCorruptionError(
+                f"{self._at(file=os.path.join(self.path, FRAMES_FILE))}: reading frame rows "
+                f"{rows[:8]}{'…' if len(rows) > 8 else ''} failed: {e}"
+            ) from e
         return [unpack_record(b) for b in blobs]
 
 
@@ -411,4 +679,9 @@ def available_splits(root: str | os.PathLike, name: str) -> list[str]:
     d = os.path.join(os.fspath(root), name)
     if not os.path.isdir(d):
         return []
-    return sorted(s for s in os.listdir(d) if os.path.exists(os.path.join(d, s, "meta.json")))
+    # hidden siblings are conversions in progress (``.<split>.partial-*``) or being replaced
+    return sorted(
+        s
+        for s in os.listdir(d)
+        if not s.startswith(".") and os.path.exists(os.path.join(d, s, "meta.json"))
+    )
