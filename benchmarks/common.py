@@ -146,6 +146,31 @@ def environment() -> dict:
     }
 
 
+def torch_environment(device) -> dict:
+    """:func:`environment` for a PyTorch measurement on ``device`` (a ``torch.device``): the same
+    keys where they apply (``backend`` is ``cuda`` / ``cpu``), torch / transformers versions instead
+    of jax / flax."""
+    import torch
+    import transformers
+
+    cuda = device.type == "cuda"
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "host": platform.node(),
+        "backend": device.type,
+        "device_kind": torch.cuda.get_device_name(device)
+        if cuda
+        else platform.processor() or "cpu",
+        "device_count": torch.cuda.device_count() if cuda else 1,
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "transformers": transformers.__version__,
+        "python": platform.python_version(),
+        "argv": sys.argv[1:],
+        **git_commit(),
+    }
+
+
 def load_config(name: str):
     """``configs/<name>.py``'s ``get_config()`` (an ml_collections ConfigDict)."""
     path = os.path.join(REPO, "configs", f"{name}.py")

@@ -306,6 +306,114 @@ def test_bench_rollouts_quick(tmp_path):
     assert 0.0 <= r["success_rate"] <= 1.0
 
 
+# A stand-in of the official ESM class's interface (VGGT_Camera_Replace_Depth: the constructor's
+# img_size / patch_size / embed_dim, forward, and inference returning (predictions, aggregated tokens
+# (B, S, 5 + patches, 2 * embed_dim))) for the PyTorch peer; it logs what each inference call gets.
+STAND_IN_ESM = """
+import json, os
+import torch
+from torch import nn
+
+LOG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "esm_calls.jsonl")
+
+
+class TinyESM(nn.Module):
+    def __init__(self, img_size=518, patch_size=14, embed_dim=1024):
+        super().__init__()
+        self.patch_embed = nn.Conv2d(3, embed_dim, patch_size, patch_size)
+        self.special_tokens = nn.Parameter(torch.zeros(1, 5, embed_dim))
+        self.frame_block = nn.Linear(embed_dim, embed_dim)
+        self.global_block = nn.Linear(embed_dim, embed_dim)
+
+    def forward(self, images, extrinsics=None, intrinsics=None, depth=None, mask=None,
+                query_points=None):
+        return self.inference(images, extrinsics, intrinsics, depth, mask, 0.0, 0.0)[0]
+
+    def inference(self, images, extrinsics=None, intrinsics=None, depth=None, mask=None,
+                  query_points=None, camera_gt_pt=None, depth_gt_pt=None):
+        with open(LOG, "a") as f:
+            f.write(json.dumps({"shape": list(images.shape), "min": float(images.min()),
+                                "max": float(images.max()), "camera_gt_pt": camera_gt_pt,
+                                "depth_gt_pt": depth_gt_pt, "depth": depth is not None}) + "\\n")
+        b, s = images.shape[:2]
+        x = self.patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        x = torch.cat([self.special_tokens.expand(x.shape[0], -1, -1), x], 1)
+        frame = self.frame_block(x)
+        tokens = torch.cat([frame, self.global_block(frame)], -1).reshape(b, s, x.shape[1], -1)
+        return {"pose_enc": tokens[:, :, 0, :9]}, [tokens]
+"""
+
+
+@pytest.mark.slow
+def test_bench_torch_peer_tiny_with_a_stand_in_esm(tmp_path):
+    """The PyTorch peer end to end on CPU against a stand-in ESM module: bench_policy's JSON schema,
+    positive timings, and the ESM called as the official FC head calls it."""
+    (tmp_path / "tiny_esm.py").write_text(STAND_IN_ESM)
+    out = tmp_path / "peer.json"
+    common_args = ("--official_src", str(tmp_path), "--size", "tiny", "--out", str(out))
+    proc = run_script(
+        "bench_torch_peer.py",
+        *common_args,
+        "--esm_module",
+        "tiny_esm:TinyESM",
+        "--batches",
+        "1,2",
+        "--modes",
+        "eager,compile",
+        "--compile_backend",
+        "eager",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+    )
+    assert "official PyTorch FC policy step" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "torch_peer" and data["size"] == "tiny" and not data["dry_run"]
+    assert data["env"]["backend"] == "cpu" and data["env"]["torch"]
+    assert data["peer"]["esm_module"] == "tiny_esm:TinyESM"
+    assert data["peer"]["spatial_tokens"] == [1, 1, 5 + 4, 64]  # 28² / 14² patches, 2 x 32 wide
+    assert set(data["variants"]) == {
+        "fc_rgb_eager",
+        "fc_rgb_b2_eager",
+        "fc_rgb_compile",
+        "fc_rgb_b2_compile",
+    }
+    for name, r in data["variants"].items():
+        assert_timing(r["latency"], f"{name}.latency")
+        assert_timing(r["latency_end_to_end"], f"{name}.latency_end_to_end")
+        assert r["latency"]["n"] == 1
+        assert_positive(
+            r, "hz", "samples_per_s", "ratio_to_floor", "first_call_s", "params", where=name
+        )
+        assert r["hz"] == pytest.approx(1e3 / r["latency"]["median_ms"])
+        assert r["samples_per_s"] == pytest.approx(r["batch"] * r["hz"])
+        assert r["ratio_to_floor"] == pytest.approx(
+            r["latency"]["median_ms"] / r["analytic"]["floor_ms"]
+        )
+        assert_positive(r["analytic"], "flops", "weight_bytes", "floor_ms", where=name)
+        assert r["policy_variant"] == ("fc_rgb" if r["batch"] == 1 else "fc_rgb_b2")
+        assert r["window"] == 1 and r["views"] == 1 and r["dtype"] == "bfloat16"
+        assert ("compile_s" in r) == (r["mode"] == "compile"), name
+    v = data["variants"]
+    assert v["fc_rgb_b2_eager"]["analytic"]["flops"] == pytest.approx(
+        2 * v["fc_rgb_eager"]["analytic"]["flops"], rel=1e-9
+    )
+    # The ESM got the official FC head's call: one [0, 1] frame per sample, RGB only.
+    calls = [json.loads(line) for line in (tmp_path / "esm_calls.jsonl").read_text().splitlines()]
+    assert {tuple(c["shape"]) for c in calls} == {(1, 1, 3, 28, 28), (2, 1, 3, 28, 28)}
+    assert all(c["camera_gt_pt"] == 0.0 and c["depth_gt_pt"] == 0.0 for c in calls)
+    assert not any(c["depth"] for c in calls)
+    assert all(0.0 <= c["min"] <= c["max"] <= 1.0 for c in calls)
+
+    proc = run_script(
+        "bench_torch_peer.py", *common_args, "--esm_module", "tiny_esm:Nope", expect_ok=False
+    )
+    assert proc.returncode != 0 and "defines no 'Nope'" in proc.stderr
+    proc = run_script("bench_torch_peer.py", *common_args, "--modes", "eager,jit", expect_ok=False)
+    assert proc.returncode != 0 and "--modes: unknown ['jit']" in proc.stderr
+
+
 def test_bench_data_quick(tmp_path):
     out = tmp_path / "data.json"
     run_script("bench_data.py", "--quick", "--json", str(out))
