@@ -325,7 +325,13 @@ def _run_config(args, **common) -> dict[str, dict[str, dict]]:
     return convert_config(_load_config_file(args.config), args.data_dir, out=args.out, **common)
 
 
-_SUBCOMMANDS = (_add_rlds, _add_calvin, _add_config)
+def _add_lerobot(sub, common: argparse.ArgumentParser) -> None:
+    from falcon_jax.data.lerobot import add_subcommand
+
+    add_subcommand(sub, common)
+
+
+_SUBCOMMANDS = (_add_rlds, _add_calvin, _add_config, _add_lerobot)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
