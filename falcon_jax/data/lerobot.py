@@ -64,10 +64,6 @@ RESUME_SUFFIX = ".lerobot-resume"
 _INFO_KEYS = ("codebase_version", "fps", "features", "data_path")
 
 
-def _at(dataset: str, episode: Any = None, key: str | None = None, file: str | None = None) -> str:
-    return where(dataset, episode, key, file=file)
-
-
 # --------------------------------------------------------------------------- layout
 @dataclasses.dataclass(frozen=True)
 class LeRobotLayout:
@@ -94,7 +90,7 @@ class LeRobotLayout:
         shape, names = list(ft.get("shape") or []), list(ft.get("names") or [])
         if len(shape) != 3:
             raise DataValidationError(
-                f"{_at(self.name, key=key, file=self.path('meta/info.json'))}: image feature "
+                f"{where(self.name, key=key, file=self.path('meta/info.json'))}: image feature "
                 f"shape {shape}, expected 3 dims (height, width, channels)"
             )
         if names and names[0] in ("channel", "channels"):
@@ -104,17 +100,17 @@ class LeRobotLayout:
 
 def _read_json(path: str, dataset: str) -> Any:
     if not os.path.exists(path):
-        raise DataCorruptionError(f"{_at(dataset, file=path)}: missing")
+        raise DataCorruptionError(f"{where(dataset, file=path)}: missing")
     try:
         with open(path, "rb") as f:
             return json.loads(f.read())
     except ValueError as e:
-        raise DataValidationError(f"{_at(dataset, file=path)}: not valid JSON: {e}") from e
+        raise DataValidationError(f"{where(dataset, file=path)}: not valid JSON: {e}") from e
 
 
 def _read_jsonl(path: str, dataset: str) -> list[dict]:
     if not os.path.exists(path):
-        raise DataCorruptionError(f"{_at(dataset, file=path)}: missing")
+        raise DataCorruptionError(f"{where(dataset, file=path)}: missing")
     rows = []
     with open(path) as f:
         for line_no, line in enumerate(f, 1):
@@ -123,7 +119,7 @@ def _read_jsonl(path: str, dataset: str) -> list[dict]:
                     rows.append(json.loads(line))
                 except ValueError as e:
                     raise DataValidationError(
-                        f"{_at(dataset, file=path)}: line {line_no} is not valid JSON: {e}"
+                        f"{where(dataset, file=path)}: line {line_no} is not valid JSON: {e}"
                     ) from e
     return rows
 
@@ -133,20 +129,20 @@ def open_layout(root: str | os.PathLike, name: str) -> LeRobotLayout:
     root = os.fspath(root)
     info_path = os.path.join(root, "meta", "info.json")
     if not os.path.isdir(root):
-        raise DataValidationError(f"{_at(name, file=root)}: LeRobot dataset root does not exist")
+        raise DataValidationError(f"{where(name, file=root)}: LeRobot dataset root does not exist")
     info = _read_json(info_path, name)
     missing = [k for k in _INFO_KEYS if k not in info]
     if missing:
-        raise DataValidationError(f"{_at(name, file=info_path)}: lacks the keys {missing}")
+        raise DataValidationError(f"{where(name, file=info_path)}: lacks the keys {missing}")
     version = str(info["codebase_version"])
     if version not in SUPPORTED_VERSIONS:
         raise DataValidationError(
-            f"{_at(name, file=info_path)}: codebase_version {version!r}; this reader supports "
+            f"{where(name, file=info_path)}: codebase_version {version!r}; this reader supports "
             f"{SUPPORTED_VERSIONS} (LeRobot's convert_dataset_v21_to_v30 upgrades older ones)"
         )
     splits = info.get("splits") or {}
     if not splits:
-        raise DataValidationError(f"{_at(name, file=info_path)}: 'splits' is empty or missing")
+        raise DataValidationError(f"{where(name, file=info_path)}: 'splits' is empty or missing")
     with open(info_path, "rb") as f:
         sha = hashlib.sha256(f.read()).hexdigest()
     return LeRobotLayout(
@@ -182,7 +178,7 @@ def _v21_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[Epis
     for row in _read_jsonl(path, layout.name):
         for k in ("episode_index", "length"):
             if k not in row:
-                raise DataValidationError(f"{_at(layout.name, file=path)}: a row lacks {k!r}")
+                raise DataValidationError(f"{where(layout.name, file=path)}: a row lacks {k!r}")
         e = int(row["episode_index"])
         fields = dict(episode_index=e, episode_chunk=e // layout.chunks_size)
         videos = {}
@@ -195,7 +191,7 @@ def _v21_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[Epis
 def _video_path(layout: LeRobotLayout, key: str, fields: Mapping[str, int]) -> str:
     if not layout.video_path:
         raise DataValidationError(
-            f"{_at(layout.name, key=key, file=layout.path('meta/info.json'))}: the feature is a "
+            f"{where(layout.name, key=key, file=layout.path('meta/info.json'))}: the feature is a "
             f"video but info.json has no video_path"
         )
     return layout.video_path.format(video_key=key, **fields)
@@ -207,7 +203,7 @@ def _v30_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[Epis
     files = sorted(glob.glob(layout.path("meta/episodes/**/*.parquet"), recursive=True))
     if not files:
         raise DataValidationError(
-            f"{_at(layout.name, file=layout.path('meta/episodes'))}: no episode metadata "
+            f"{where(layout.name, file=layout.path('meta/episodes'))}: no episode metadata "
             f"Parquet files (meta/episodes/chunk-*/file-*.parquet)"
         )
     need = [
@@ -229,14 +225,16 @@ def _v30_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[Epis
         names = pq.read_schema(path).names
         missing = [c for c in need if c not in names]
         if missing:
-            raise DataValidationError(f"{_at(layout.name, file=path)}: lacks the columns {missing}")
+            raise DataValidationError(
+                f"{where(layout.name, file=path)}: lacks the columns {missing}"
+            )
         cols = pq.read_table(path, columns=need).to_pydict()
         for i, e in enumerate(cols["episode_index"]):
             length = int(cols["length"][i])
             span = int(cols["dataset_to_index"][i]) - int(cols["dataset_from_index"][i])
             if span != length:
                 raise DataValidationError(
-                    f"{_at(layout.name, int(e), file=path)}: length {length} but "
+                    f"{where(layout.name, int(e), file=path)}: length {length} but "
                     f"dataset_to_index − dataset_from_index = {span}"
                 )
             data = layout.data_path.format(
@@ -263,10 +261,10 @@ def list_episodes(layout: LeRobotLayout, video_keys: Sequence[str] = ()) -> list
     refs = sorted(reader(layout, video_keys), key=lambda r: r.index)
     indices = [r.index for r in refs]
     if len(set(indices)) != len(indices):
-        raise DataValidationError(f"{_at(layout.name)}: duplicate episode_index in the metadata")
+        raise DataValidationError(f"{where(layout.name)}: duplicate episode_index in the metadata")
     if layout.total_episodes >= 0 and len(refs) != layout.total_episodes:
         raise DataValidationError(
-            f"{_at(layout.name, file=layout.path('meta/info.json'))}: total_episodes "
+            f"{where(layout.name, file=layout.path('meta/info.json'))}: total_episodes "
             f"{layout.total_episodes}, the episode metadata lists {len(refs)}"
         )
     return refs
@@ -282,12 +280,12 @@ def load_tasks(layout: LeRobotLayout) -> dict[int, str]:
 
     path = layout.path("meta/tasks.parquet")
     if not os.path.exists(path):
-        raise DataCorruptionError(f"{_at(layout.name, file=path)}: missing")
+        raise DataCorruptionError(f"{where(layout.name, file=path)}: missing")
     table = pq.read_table(path)
     text = "task" if "task" in table.column_names else "__index_level_0__"
     if "task_index" not in table.column_names or text not in table.column_names:
         raise DataValidationError(
-            f"{_at(layout.name, file=path)}: expected columns 'task_index' and 'task', found "
+            f"{where(layout.name, file=path)}: expected columns 'task_index' and 'task', found "
             f"{table.column_names}"
         )
     cols = table.to_pydict()
@@ -298,14 +296,14 @@ def split_range(layout: LeRobotLayout, split: str) -> range:
     """``splits[split]`` ("first:end") as a range of episode indices."""
     if split not in layout.splits:
         raise DataValidationError(
-            f"{_at(layout.name, file=layout.path('meta/info.json'))}: no split {split!r}; "
+            f"{where(layout.name, file=layout.path('meta/info.json'))}: no split {split!r}; "
             f"splits: {sorted(layout.splits)}"
         )
     try:
         lo, hi = (int(x) for x in layout.splits[split].split(":"))
     except ValueError:
         raise DataValidationError(
-            f"{_at(layout.name, file=layout.path('meta/info.json'))}: split {split!r} is "
+            f"{where(layout.name, file=layout.path('meta/info.json'))}: split {split!r} is "
             f"{layout.splits[split]!r}, expected 'first:end'"
         ) from None
     return range(lo, hi)
@@ -320,7 +318,7 @@ def default_mapping(layout: LeRobotLayout) -> dict[str, Any]:
     cams = sorted(k for k, ft in layout.features.items() if ft.get("dtype") in IMAGE_DTYPES)
     wrist = [k for k in cams if "wrist" in k.lower()]
     third = [k for k in cams if k not in wrist]
-    loc = f"{_at(layout.name, file=layout.path('meta/info.json'))}: no --mapping given and"
+    loc = f"{where(layout.name, file=layout.path('meta/info.json'))}: no --mapping given and"
     if len(third) != 1 or len(wrist) > 1:
         raise DataValidationError(
             f"{loc} the cameras {cams} do not name one third-person and at most one wrist view; "
@@ -493,6 +491,7 @@ class _DataFiles:
         self._path, self._table = None, None
 
     def rows(self, ref: EpisodeRef):
+        import pyarrow as pa
         import pyarrow.compute as pc
         import pyarrow.parquet as pq
 
@@ -500,23 +499,26 @@ class _DataFiles:
         if path != self._path:
             if not os.path.exists(path):
                 raise DataCorruptionError(
-                    f"{_at(self.layout.name, ref.index, file=path)}: Parquet data file missing"
+                    f"{where(self.layout.name, ref.index, file=path)}: Parquet data file missing"
                 )
-            names = pq.read_schema(path).names
-            absent = [c for c in self.columns if c not in names]
-            if absent:
-                raise DataValidationError(
-                    f"{_at(self.layout.name, ref.index, file=path)}: features {absent} absent "
-                    f"from the Parquet columns {names}"
-                )
+            loc = where(self.layout.name, ref.index, file=path)
             self._path, self._table = None, None  # a failed read keeps nothing stale
-            self._table, self._path = pq.read_table(path, columns=self.columns), path
+            try:
+                names = pq.read_schema(path).names
+                absent = [c for c in self.columns if c not in names]
+                if absent:
+                    raise DataValidationError(
+                        f"{loc}: features {absent} absent from the Parquet columns {names}"
+                    )
+                self._table, self._path = pq.read_table(path, columns=self.columns), path
+            except (OSError, pa.ArrowException) as e:
+                raise DataCorruptionError(f"{loc}: unreadable Parquet file: {e}") from e
         table = self._table
         if self.layout.version == "v3.0":
             table = table.filter(pc.equal(table["episode_index"], ref.index))
         if table.num_rows != ref.length:
             raise DataValidationError(
-                f"{_at(self.layout.name, ref.index, file=path)}: {table.num_rows} Parquet rows, "
+                f"{where(self.layout.name, ref.index, file=path)}: {table.num_rows} Parquet rows, "
                 f"the episode metadata says length {ref.length}"
             )
         return table, path
@@ -591,15 +593,15 @@ def read_episode(
     table, path = data.rows(ref)
     n = table.num_rows
     if n == 0:
-        raise DataValidationError(f"{_at(name, ref.index, file=path)}: empty episode (0 rows)")
+        raise DataValidationError(f"{where(name, ref.index, file=path)}: empty episode (0 rows)")
     stamps = _column_array(
-        table["timestamp"], declared=(1,), at=_at(name, ref.index, "timestamp", path)
+        table["timestamp"], declared=(1,), at=where(name, ref.index, "timestamp", file=path)
     )[:, 0].astype(np.float64)
     gaps = np.flatnonzero(np.abs(np.diff(stamps) - 1.0 / layout.fps) > tolerance_s)
     if gaps.size:
         g = int(gaps[0])
         raise DataValidationError(
-            f"{_at(name, ref.index, 'timestamp', path)}: timestamp gap between rows {g} and "
+            f"{where(name, ref.index, 'timestamp', file=path)}: timestamp gap between rows {g} and "
             f"{g + 1}: {stamps[g]:.6f} s → {stamps[g + 1]:.6f} s, expected 1/fps = "
             f"{1.0 / layout.fps:.6f} s apart (± {tolerance_s} s)"
         )
@@ -608,16 +610,16 @@ def read_episode(
         steps[key] = _column_array(
             table[key],
             declared=layout.features[key].get("shape") or [1],
-            at=_at(name, ref.index, key, path),
+            at=where(name, ref.index, key, file=path),
         )
     if spec.language:
         task_index = _column_array(
-            table["task_index"], declared=(1,), at=_at(name, ref.index, "task_index", path)
+            table["task_index"], declared=(1,), at=where(name, ref.index, "task_index", file=path)
         )[:, 0]
         unknown = sorted(set(task_index.tolist()) - set(tasks))
         if unknown:
             raise DataValidationError(
-                f"{_at(name, ref.index, 'task_index', path)}: task indices {unknown[:5]} are "
+                f"{where(name, ref.index, 'task_index', file=path)}: task indices {unknown[:5]} are "
                 f"not in the tasks table ({len(tasks)} tasks)"
             )
         steps[TASK_FIELD] = np.asarray([tasks[int(i)] for i in task_index], dtype=object)
@@ -625,13 +627,13 @@ def read_episode(
     for view, key in spec.images.items():
         if layout.features[key]["dtype"] == "video":
             video, t0 = ref.videos[key]
-            loc = _at(name, ref.index, key, layout.path(video))
+            loc = where(name, ref.index, key, file=layout.path(video))
             check = _shape_checked(frame_encoder, layout.frame_shape(key), loc)
             frames = decode_video_frames(
                 layout.path(video), t0 + stamps, tolerance_s=tolerance_s, transform=check, at=loc
             )
         else:
-            loc = _at(name, ref.index, key, path)
+            loc = where(name, ref.index, key, file=path)
             check = _shape_checked(frame_encoder, layout.frame_shape(key), loc)
             frames = [check(a) for a in _image_column(table[key], loc)]
         formats[view] = frames[0][0]  # one encoder: every frame has the same format
@@ -799,7 +801,7 @@ def convert_lerobot(
         absent = [e for e in wanted if e not in refs]
         if absent:
             raise DataValidationError(
-                f"{_at(name, absent[0], file=layout.path('meta/info.json'))}: split {split!r} "
+                f"{where(name, absent[0], file=layout.path('meta/info.json'))}: split {split!r} "
                 f"({layout.splits[split]}) includes episodes {absent[:5]} that the episode "
                 f"metadata does not list"
             )
