@@ -218,3 +218,37 @@ def test_unfinished_store_directory_rejected(sources, tmp_path):
     with pytest.raises(DataValidationError, match=r"has no meta.json: an interrupted conversion"):
         EpisodeStore(store, dataset=NAME)
     assert available_splits(root, NAME) == []
+
+
+def test_failing_record_located_in_the_next_shard(tmp_path):
+    """Shards are read in order: after the last record of shard 0 the failure is in shard 1,
+    whose re-read gives the record index and the byte offset."""
+    from types import SimpleNamespace
+
+    from falcon_jax.data import rlds_reader
+
+    tf = rlds_reader._tf()
+    paths = [str(tmp_path / f"x-train.tfrecord-0000{k}-of-00002") for k in range(2)]
+    for path in paths:
+        with tf.io.TFRecordWriter(path) as w:
+            for r in range(3):
+                w.write(bytes([r]) * 50)
+    offsets = _tfrecord_offsets(paths[1])
+    with open(paths[1], "r+b") as f:
+        f.truncate(offsets[1] + 30)  # shard 1: record 0 reads, record 1 is cut
+    files = [SimpleNamespace(filename=p, skip=0, take=3) for p in paths]
+    builder = SimpleNamespace(
+        info=SimpleNamespace(
+            splits={"train": SimpleNamespace(file_instructions=files)}, file_format="tfrecord"
+        )
+    )
+    err = tf.errors.DataLossError(None, None, f"truncated record at {offsets[1]}")
+    got = rlds_reader._corrupt_shard_error(
+        builder, "train", "x", 4, "x-train.tfrecord-00000-of-00002__2", err
+    )
+    assert isinstance(got, DataCorruptionError)
+    assert str(got).startswith(
+        f"dataset 'x' split 'train' episode 4 file '{paths[1]}': the shard "
+        f"({offsets[1] + 30} bytes) is truncated or corrupt at record 1 of the shard, byte "
+        f"offset {offsets[1]} — DataLossError: truncated record at {offsets[1]}"
+    ), str(got)
