@@ -2,12 +2,19 @@
 
 Official ``BaseRoboVLM.forward_continuous`` (falcon_official.md §1.4) inserts each view's 64 image
 tokens right after BOS (the wrist view is inserted second, at the same index, so it ends up *before*
-the static view) and the action token(s) at ``padded_length - 1``. With right padding that index
-lies after ``</s>`` and the pads of every shorter sample (B9), so a padded training batch sees a
+the static view) and the action token(s) at ``seq_len - 1`` of the image-merged sequence
+(``eos_offset`` 1). The official tokenizer pads with ``padding="longest"``, so ``seq_len`` is
+``1 + M + L_max - 1`` with ``L_max`` the batch's longest prompt (BOS … EOS): ACT lands at index
+``M + L_max - 1`` — before the longest row's EOS, after ``</s>`` and the pads of every shorter row
+(B9) — and, with position ids counted over every slot (``create_position_ids_from_inputs_embeds``),
+gets position id ``padding_idx + 1 + M + L_max - 1``. A padded training batch therefore sees a
 different layout (and action position id) than the unpadded inference call. ``placement=
 "before_eos"`` (the default) inserts the action token(s) right before each sample's own EOS, so a
 padded batch reproduces the inference layout exactly; ``placement="official"`` reproduces the
-released code bit for bit (needed for training parity).
+released code (needed for training parity): ``L_max`` is the longest ``text_mask`` row of the
+batch, whatever fixed length L the text is padded to here (the slots past ``L_max`` are masked
+pads after ACT, invisible to it under the causal mask). The official "batch" is what one GPU's
+tokenizer call saw; here it is the rows passed in (the whole jitted batch).
 
 Everything is static-shaped and jittable: the output is a per-row gather from the concatenation of
 the token, image and action embeddings.
@@ -42,8 +49,8 @@ def build_falcon_sequence(
       image_embeds: image token blocks in sequence order, each (N, M_i, D) (FALCON: [wrist, static]
         when the wrist camera is used, else [static]). May be empty.
       action_embeds: (N, A, D) the action token(s), A >= 1.
-      placement: "before_eos" (ACT right before each row's EOS) or "official" (ACT at
-        ``L + sum(M) - 1`` of the image-merged sequence, B9).
+      placement: "before_eos" (ACT right before each row's EOS) or "official" (every row's ACT
+        at ``sum(M) + L_max - 1``, L_max = the longest row of ``text_mask``, B9).
 
     Returns:
       ``(inputs_embeds, attention_mask, action_positions)``: (N, L', D) with L' = L + sum(M_i) + A,
@@ -89,11 +96,13 @@ def build_falcon_sequence(
     )
     source_mask = jnp.concatenate([text_mask, jnp.ones((n, num_image + num_action), bool)], axis=1)
 
-    # `eos` = index (in the text) before which ACT goes: the row's EOS, or the last padded slot.
+    # `eos` = index (in the text) before which ACT goes: the row's EOS, or (official) the last
+    # slot of the batch-longest prompt.
+    text_lengths = jnp.sum(text_mask, axis=1).astype(jnp.int32)
     if placement == "before_eos":
-        eos = jnp.sum(text_mask, axis=1).astype(jnp.int32) - 1
+        eos = text_lengths - 1
     else:
-        eos = jnp.full((n,), length - 1, jnp.int32)
+        eos = jnp.full((n,), jnp.max(text_lengths) - 1, jnp.int32)
     eos = eos[:, None]
     p = jnp.arange(length + num_image + num_action, dtype=jnp.int32)[None, :]
     act_start = num_image + eos  # first ACT slot in the output
