@@ -355,6 +355,44 @@ def test_converted_store_trains_unchanged(v30, tmp_path):
     np.testing.assert_allclose(stats["max"], all_actions.max(0), rtol=1e-6)
 
 
+def test_splits_of_info_json_and_embedded_image_features(v21, tmp_path):
+    """splits {"train": "0:2", "val": "2:3"} → two stores; the wrist camera as an ``image``
+    feature (PNG bytes embedded in the Parquet rows, LeRobot's struct {bytes, path})."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    root = tmp_path / "ds"
+    shutil.copytree(v21[0], root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["splits"] = {"train": "0:2", "val": "2:3"}
+    info["features"][CAMS[1]]["dtype"] = "image"
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    shutil.rmtree(root / "videos" / "chunk-000" / CAMS[1])
+    for e, n in enumerate(LENGTHS):
+        data = _path(root, V21_DATA).replace("episode_000001", f"episode_{e:06d}")
+        table = pq.read_table(data)
+        cells = []
+        for t in range(n):
+            buf = io.BytesIO()
+            Image.fromarray(np.full((*HW, 3), level(e, t, CAMS[1]), np.uint8)).save(buf, "PNG")
+            cells.append({"bytes": buf.getvalue(), "path": None})
+        typ = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+        pq.write_table(table.append_column(CAMS[1], pa.array(cells, typ)), data)
+    metas = _convert(root, tmp_path / "out")
+    assert sorted(metas) == ["train", "val"]
+    assert available_splits(tmp_path / "out", "ds") == ["train", "val"]
+    train, val = (EpisodeStore(tmp_path / "out" / "ds" / s) for s in ("train", "val"))
+    assert train.num_episodes == 2 and val.num_episodes == 1
+    action, _, views = episode_of(val, 0)
+    np.testing.assert_array_equal(action, v21[1][2]["action"])
+    check_frames(views, 2, LENGTHS[2])
+    want = np.array([level(2, t, CAMS[1]) for t in range(LENGTHS[2])])
+    np.testing.assert_array_equal(views["wrist"][:, 0, 0, 0], want)  # PNG: exact
+
+
 # --------------------------------------------------------------------------- resume
 def _store_files(path):
     store = EpisodeStore(path)
@@ -452,7 +490,7 @@ def broken(v21, tmp_path):
 
 def _convert(root, out, **kw):
     return lerobot.convert_lerobot(
-        root, "bad", out, mapping=kw.pop("mapping", MAPPING), progress=False, **kw
+        root, "ds", out, mapping=kw.pop("mapping", MAPPING), progress=False, **kw
     )
 
 
@@ -467,7 +505,7 @@ def test_missing_video_file(broken, tmp_path):
     with pytest.raises(DataCorruptionError, match="video file missing") as e:
         _convert(root, tmp_path / "out")
     assert "episode 1" in str(e.value) and repr(video) in str(e.value)
-    assert available_splits(tmp_path / "out", "bad") == []
+    assert available_splits(tmp_path / "out", "ds") == []
 
 
 def test_missing_parquet_file(broken, tmp_path):

@@ -1,4 +1,4 @@
-"""One-off conversion of RLDS (TFDS) and CALVIN data into the random-access store.
+"""One-off conversion of RLDS (TFDS), CALVIN and LeRobot data into the random-access store.
 
 Usage::
 
@@ -12,6 +12,8 @@ Usage::
     python -m falcon_jax.data.convert config --config configs/oxe.py --data_dir /data/oxe --out /data/store
     # CALVIN (ABC→D: training = envs A, B, C; validation = env D)
     python -m falcon_jax.data.convert calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
+    # a LeRobot v2.1 / v3.0 dataset on local disk (mapping: docs/data.md, falcon_jax/data/lerobot.py)
+    python -m falcon_jax.data.convert lerobot --root /data/lerobot/my_arm --name my_arm --mapping m.json --out /data/store
 
 Images keep their source encoding by default (``--image_encoding source``: the JPEG bytes of OXE
 are copied, not re-encoded); ``--image_size H W`` stores them pre-resized (re-encoded), which

@@ -20,8 +20,9 @@ Conversion streams one episode at a time (memory: one episode's encoded frames p
 the mapped columns of one data file), checks everything it reads (a missing file, a video with
 fewer frames than the Parquet rows, a feature absent or of the wrong shape, a timestamp gap, each
 a :class:`DataValidationError` naming the file and episode) and resumes after a kill: every
-finished episode is kept in ``<out>/<name>/.<split>.lerobot-resume/`` until the store is
+finished episode is kept in ``<out>/<name>/.<split>.lerobot-resume/`` until the stores are
 published, and a rerun with the same inputs and settings decodes only the episodes not yet there.
+The splits' stores are published together once all are written (as the RLDS converter's).
 """
 
 from __future__ import annotations
@@ -138,7 +139,7 @@ def open_layout(root: str | os.PathLike, name: str) -> LeRobotLayout:
     if version not in SUPPORTED_VERSIONS:
         raise DataValidationError(
             f"{where(name, file=info_path)}: codebase_version {version!r}; this reader supports "
-            f"{SUPPORTED_VERSIONS} (LeRobot's convert_dataset_v21_to_v30 upgrades older ones)"
+            f"{SUPPORTED_VERSIONS} (upgrade older datasets with LeRobot's converters)"
         )
     splits = info.get("splits") or {}
     if not splits:
@@ -795,7 +796,7 @@ def convert_lerobot(
     def frame_encoder(arr: np.ndarray):
         return encode_image(arr, "raw", target, jpeg_quality, size)
 
-    metas = {}
+    done = []  # (split, episodes, cache, episodes taken from the cache)
     for split in splits or sorted(layout.splits):
         wanted = list(split_range(layout, split))[:max_episodes]
         absent = [e for e in wanted if e not in refs]
@@ -845,47 +846,47 @@ def convert_lerobot(
                 bar.update(1)
         if bar is not None:
             bar.close()
-        meta = _write_store(
-            cache, wanted, out, name, split, layout, spec, "raw" if target == "raw" else "source"
-        )
+        done.append((split, wanted, cache, resumed))
+    # every split is converted: write the stores (frames copied from the caches) and publish
+    # them only once all are written, as the RLDS converter does
+    writers, metas = [], {}
+    encoding = "raw" if target == "raw" else "source"
+    try:
+        for split, wanted, cache, resumed in done:
+            writer = StoreWriter(
+                out,
+                name,
+                split,
+                spec={
+                    **spec.to_dict(),
+                    "source_format": f"lerobot {layout.version}",
+                    "fps": layout.fps,
+                },
+                image_encoding=encoding,
+                source=os.path.abspath(layout.root),
+            )
+            writers.append(writer)
+            for e in wanted:
+                ep = cache.get(e)
+                if encoding == "raw":
+                    ep.images = {
+                        v: np.stack([np.frombuffer(b, np.uint8) for b in frames]).reshape(
+                            len(frames), *layout.frame_shape(spec.images[v])
+                        )
+                        for v, frames in ep.images.items()
+                    }
+                writer.add_episode(ep, episode=e)
+            meta = writer.close(publish=False)
+            metas[split] = {**meta, "resumed_episodes": resumed, "mapping": spec.to_dict()}
+    except BaseException:
+        for writer in writers:
+            writer.abort()
+        raise
+    for writer in writers:
+        writer.publish()
+    for _, _, cache, _ in done:
         cache.remove()
-        meta["resumed_episodes"] = resumed
-        meta["mapping"] = spec.to_dict()
-        metas[split] = meta
     return metas
-
-
-def _write_store(
-    cache: _ResumeCache,
-    episodes: Sequence[int],
-    out: str,
-    name: str,
-    split: str,
-    layout: LeRobotLayout,
-    spec: DatasetSpec,
-    writer_encoding: str,
-) -> dict:
-    """Publishes the store from the cached episodes (frames copied, not re-encoded)."""
-    writer = StoreWriter(
-        out,
-        name,
-        split,
-        spec={**spec.to_dict(), "source_format": f"lerobot {layout.version}", "fps": layout.fps},
-        image_encoding=writer_encoding,
-        source=os.path.abspath(layout.root),
-    )
-    with writer:  # an exception aborts: the unpublished partial directory is dropped
-        for e in episodes:
-            ep = cache.get(e)
-            if writer_encoding == "raw":
-                ep.images = {
-                    v: np.stack([np.frombuffer(b, np.uint8) for b in fr]).reshape(
-                        len(fr), *layout.frame_shape(spec.images[v])
-                    )
-                    for v, fr in ep.images.items()
-                }
-            writer.add_episode(ep, episode=e)
-        return writer.close()
 
 
 # --------------------------------------------------------------------------- CLI
