@@ -186,14 +186,18 @@ def iter_episodes(
             f"{where(spec.name, split=split)}: split unknown; the builder has "
             f"{sorted(builder.info.splits)}"
         )
-    ds = builder.as_dataset(
-        split=split,
-        shuffle_files=False,
-        decoders=_decoders(builder, spec),
-        # one shard at a time, in shard order: the episode order is the file order, and the
-        # tfds_id ('<shard>__<record>') of the last episode read locates a failing record
-        read_config=tfds.ReadConfig(add_tfds_id=True, interleave_cycle_length=1),
-    )
+    from tensorflow.python.util import deprecation
+
+    with deprecation.silence():  # TFDS's add_tfds_id uses the deprecated CounterV2
+        ds = builder.as_dataset(
+            split=split,
+            shuffle_files=False,
+            decoders=_decoders(builder, spec),
+            # one shard at a time, in shard order: the episode order is the file order, and
+            # the tfds_id ('<shard>__<record>') of the last episode read locates a failing
+            # record
+            read_config=tfds.ReadConfig(add_tfds_id=True, interleave_cycle_length=1),
+        )
     episodes = iter(ds)
     i, last_id = 0, None
     while max_episodes is None or i < max_episodes:
