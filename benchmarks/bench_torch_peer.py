@@ -36,6 +36,7 @@ FALCON-VLA/FALCON into a git-ignored folder (docs/benchmarks.md says how).
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib
 import os
 import sys
@@ -563,11 +564,23 @@ def main() -> int:
         f"built the official step: {n_params:,} parameters ({args.dtype}) on {device}", flush=True
     )
     payload["peer"]["spatial_tokens"] = check_spatial_tokens(step.esm, mc, device, dtype)
+    failed = {}
     for mode in modes:
         for batch in batches:
             name = f"{policy_variant(batch)}_{mode.replace('-', '_')}"
             print(f"[{name}] ...", flush=True)
-            r = run_variant(step, mode, batch, mc, args, text_len, iters, warmup, device, dtype)
+            try:
+                r = run_variant(step, mode, batch, mc, args, text_len, iters, warmup, device, dtype)
+            except Exception as e:  # one mode failing (e.g. a compiler error) leaves the others
+                failed[name] = f"{type(e).__name__}: {e}"[:2000]
+                print(f"[{name}] FAILED: {failed[name]}", file=sys.stderr, flush=True)
+                payload["failed"] = failed
+                common.write_json(args.out, payload)
+                continue
+            finally:
+                gc.collect()
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
             r["analytic"] = analytic(mc, batch, text_len, abstract, dtype.itemsize)
             r["ratio_to_floor"] = r["latency"]["median_ms"] / r["analytic"]["floor_ms"]
             r["params"] = n_params
@@ -575,8 +588,11 @@ def main() -> int:
             payload["variants"][name] = r
             common.write_json(args.out, payload)  # a run stopped later keeps this variant
             print(f"[{name}] {r['latency']['median_ms']:.3f} ms", flush=True)
-    print_report(payload)
+    if payload["variants"]:
+        print_report(payload)
     print(f"\nwrote {args.out}")
+    if failed:  # recorded under "failed" in the JSON; the exit status says so too
+        raise BenchmarkError(f"{len(failed)} variant(s) failed: {sorted(failed)}")
     return 0
 
 
