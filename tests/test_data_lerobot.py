@@ -393,6 +393,49 @@ def test_splits_of_info_json_and_embedded_image_features(v21, tmp_path):
     np.testing.assert_array_equal(views["wrist"][:, 0, 0, 0], want)  # PNG: exact
 
 
+@pytest.mark.parametrize(("encoding", "size", "tol"), [("jpeg", (16, 16), 3), ("raw", None, 2)])
+def test_image_encodings_and_resize(v30, tmp_path, encoding, size, tol):
+    root, _ = v30
+    meta = lerobot.convert_lerobot(
+        root,
+        "enc",
+        tmp_path,
+        mapping=MAPPING,
+        image_encoding=encoding,
+        image_size=size,
+        progress=False,
+    )["train"]
+    hw = size or HW
+    assert meta["image_formats"] == {"primary": encoding, "wrist": encoding}
+    assert meta["image_shapes"]["wrist"] == [*hw, 3]
+    store = EpisodeStore(tmp_path / "enc" / "train")
+    for e, n in enumerate(LENGTHS):
+        wrist = episode_of(store, e)[2]["wrist"].astype(int)
+        want = np.array([level(e, t, CAMS[1]) for t in range(n)])[:, None, None, None]
+        assert wrist.shape == (n, *hw, 3) and np.abs(wrist - want).max() <= tol
+
+
+def test_default_mapping_needs_an_unambiguous_dataset(broken, tmp_path):
+    root, _ = broken
+    info = json.loads((root / "meta" / "info.json").read_text())
+    layout = lerobot.open_layout(root, "ds")
+    assert lerobot.default_mapping(layout) == {
+        "images": {"primary": CAMS[0], "wrist": CAMS[1]},
+        "arm": ["action[:6]"],
+        "gripper": "action[6]",
+        "proprio": ["observation.state"],
+    }
+    info["features"]["observation.images.side"] = info["features"][CAMS[0]]
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DataValidationError, match="one third-person and at most one wrist"):
+        _convert(root, tmp_path / "out", mapping=None)
+    del info["features"]["observation.images.side"]
+    info["features"]["action"]["shape"] = [14]
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DataValidationError, match=r"'action' has shape \[14\]"):
+        _convert(root, tmp_path / "out", mapping=None)
+
+
 # --------------------------------------------------------------------------- resume
 def _store_files(path):
     store = EpisodeStore(path)
@@ -409,9 +452,8 @@ def _store_files(path):
     )
 
 
-@pytest.mark.parametrize("kill_at", [2])
-def test_resume_after_a_kill_decodes_only_the_missing_episodes(v30, tmp_path, monkeypatch, kill_at):
-    root = v30[0]
+def test_resume_after_a_kill_decodes_only_the_missing_episodes(v30, tmp_path, monkeypatch):
+    root, kill_at = v30[0], 2
     clean = lerobot.convert_lerobot(
         root, "arm", tmp_path / "clean", mapping=MAPPING, progress=False
     )
