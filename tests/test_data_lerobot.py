@@ -554,7 +554,7 @@ def test_missing_parquet_file(broken, tmp_path):
     root, _ = broken
     data = _path(root, V21_DATA)
     os.remove(data)
-    with pytest.raises(DataCorruptionError, match="Parquet data file missing") as e:
+    with pytest.raises(DataCorruptionError, match="Parquet file missing") as e:
         _convert(root, tmp_path / "out")
     assert "episode 1" in str(e.value) and repr(data) in str(e.value)
 
@@ -582,7 +582,7 @@ def test_feature_absent_from_the_parquet(broken, tmp_path):
     write_parquet(
         data, rows_of(1, LENGTHS[1], 5, values[1]), fixed=False, drop=("observation.state",)
     )
-    with pytest.raises(DataValidationError, match=r"features \['observation.state'\] absent") as e:
+    with pytest.raises(DataValidationError, match=r"columns \['observation.state'\] absent") as e:
         _convert(root, tmp_path / "out")
     assert "episode 1" in str(e.value) and repr(data) in str(e.value)
 

@@ -125,6 +125,25 @@ def _read_jsonl(path: str, dataset: str) -> list[dict]:
     return rows
 
 
+def _read_parquet(path: str, dataset: str, episode: Any = None, columns=None):
+    """The named columns of a Parquet file (all when ``None``); a missing one, or a file that is
+    missing or unreadable, raises naming the file."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    loc = where(dataset, episode, file=path)
+    if not os.path.exists(path):
+        raise DataCorruptionError(f"{loc}: Parquet file missing")
+    try:
+        names = pq.read_schema(path).names
+        absent = [c for c in columns or () if c not in names]
+        if absent:
+            raise DataValidationError(f"{loc}: columns {absent} absent (it has {names})")
+        return pq.read_table(path, columns=columns)
+    except (OSError, pa.ArrowException) as e:
+        raise DataCorruptionError(f"{loc}: unreadable Parquet file: {e}") from e
+
+
 def open_layout(root: str | os.PathLike, name: str) -> LeRobotLayout:
     """Reads and checks ``meta/info.json``."""
     root = os.fspath(root)
@@ -199,8 +218,6 @@ def _video_path(layout: LeRobotLayout, key: str, fields: Mapping[str, int]) -> s
 
 
 def _v30_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[EpisodeRef]:
-    import pyarrow.parquet as pq
-
     files = sorted(glob.glob(layout.path("meta/episodes/**/*.parquet"), recursive=True))
     if not files:
         raise DataValidationError(
@@ -223,13 +240,8 @@ def _v30_episodes(layout: LeRobotLayout, video_keys: Sequence[str]) -> list[Epis
         ]
     refs = []
     for path in files:
-        names = pq.read_schema(path).names
-        missing = [c for c in need if c not in names]
-        if missing:
-            raise DataValidationError(
-                f"{where(layout.name, file=path)}: lacks the columns {missing}"
-            )
-        cols = pq.read_table(path, columns=need).to_pydict()
+        table = _read_parquet(path, layout.name, columns=need)
+        cols = {c: table.column(c).to_numpy() for c in need}
         for i, e in enumerate(cols["episode_index"]):
             length = int(cols["length"][i])
             span = int(cols["dataset_to_index"][i]) - int(cols["dataset_from_index"][i])
@@ -276,13 +288,14 @@ def load_tasks(layout: LeRobotLayout) -> dict[int, str]:
     whose task string is the DataFrame index LeRobot writes as column ``task``)."""
     if layout.version == "v2.1":
         path = layout.path("meta/tasks.jsonl")
-        return {int(r["task_index"]): str(r["task"]) for r in _read_jsonl(path, layout.name)}
-    import pyarrow.parquet as pq
-
+        rows = _read_jsonl(path, layout.name)
+        if not all("task_index" in r and "task" in r for r in rows):
+            raise DataValidationError(
+                f"{where(layout.name, file=path)}: every row needs 'task_index' and 'task'"
+            )
+        return {int(r["task_index"]): str(r["task"]) for r in rows}
     path = layout.path("meta/tasks.parquet")
-    if not os.path.exists(path):
-        raise DataCorruptionError(f"{where(layout.name, file=path)}: missing")
-    table = pq.read_table(path)
+    table = _read_parquet(path, layout.name)
     text = "task" if "task" in table.column_names else "__index_level_0__"
     if "task_index" not in table.column_names or text not in table.column_names:
         raise DataValidationError(
@@ -492,28 +505,13 @@ class _DataFiles:
         self._path, self._table = None, None
 
     def rows(self, ref: EpisodeRef):
-        import pyarrow as pa
         import pyarrow.compute as pc
-        import pyarrow.parquet as pq
 
         path = self.layout.path(ref.data_file)
         if path != self._path:
-            if not os.path.exists(path):
-                raise DataCorruptionError(
-                    f"{where(self.layout.name, ref.index, file=path)}: Parquet data file missing"
-                )
-            loc = where(self.layout.name, ref.index, file=path)
             self._path, self._table = None, None  # a failed read keeps nothing stale
-            try:
-                names = pq.read_schema(path).names
-                absent = [c for c in self.columns if c not in names]
-                if absent:
-                    raise DataValidationError(
-                        f"{loc}: features {absent} absent from the Parquet columns {names}"
-                    )
-                self._table, self._path = pq.read_table(path, columns=self.columns), path
-            except (OSError, pa.ArrowException) as e:
-                raise DataCorruptionError(f"{loc}: unreadable Parquet file: {e}") from e
+            self._table = _read_parquet(path, self.layout.name, ref.index, self.columns)
+            self._path = path
         table = self._table
         if self.layout.version == "v3.0":
             table = table.filter(pc.equal(table["episode_index"], ref.index))
