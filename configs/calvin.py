@@ -7,6 +7,8 @@ views into the VLM, side view into the ESM (mean-pooled spatial tokens, as the o
         --config.tokenizer.path=/models/kosmos-2-patch14-224/sentencepiece.bpe.model \
         --config.esm_checkpoint=/ckpt/esm_1b_converted
 
+Augmentation is RoboVLMs' CALVIN recipe (``AugmentConfig.calvin()``: random shifts of 10 px for
+the static view and 4 px for the wrist view, edge-replicate padded), not the OXE crop + jitter.
 The released CALVIN checkpoints feed the ESM 0–255 pixels (behaviour B1): the converter sets
 ``model.esm_pixel_range="byte"`` for them; training from scratch uses [0, 1] by default.
 """
@@ -15,6 +17,7 @@ from ml_collections import ConfigDict
 
 from falcon_jax.configs_lib import model_section, stage
 from falcon_jax.data import DataConfig
+from falcon_jax.data.images import AugmentConfig
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
@@ -45,6 +48,7 @@ def get_config() -> ConfigDict:
         normalization="fixed",
         fixed_bounds=(-0.65, 0.65),
         text_length=64,
+        augment=AugmentConfig.calvin(),  # RandomShiftsAug: static 10 px, wrist 4 px; no crop/jitter
         num_workers=8,
     ).to_dict()
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)

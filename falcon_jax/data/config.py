@@ -16,6 +16,11 @@ from falcon_jax.data.stats import NORMALIZATIONS
 
 FALCON_PROMPT = "<grounding>An image of a robot {instruction}"
 VIEW_KEYS = {"primary": "image_primary", "secondary": "image_secondary", "wrist": "image_wrist"}
+# How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
+# kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
+# centred square, then resize), yielded as a separate batch key ESM_IMAGE_KEY.
+ESM_PREPROCESS = ("stretch", "pad_square")
+ESM_IMAGE_KEY = "esm_image_primary"
 
 
 def falcon_prompt(instruction: str, template: str = FALCON_PROMPT) -> str:
@@ -39,7 +44,7 @@ class DatasetEntry:
     normalization: str = ""  # "" → DataConfig.normalization
 
     @classmethod
-    def from_any(cls, d: Any) -> "DatasetEntry":
+    def from_any(cls, d: Any) -> DatasetEntry:
         if isinstance(d, DatasetEntry):
             return d
         if isinstance(d, str):
@@ -50,7 +55,8 @@ class DatasetEntry:
         unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise DataValidationError(
-                f"config.data.datasets entry {d.get('name', '?')!r}: unknown keys {unknown}")
+                f"config.data.datasets entry {d.get('name', '?')!r}: unknown keys {unknown}"
+            )
         if "name" not in d:
             raise DataValidationError(f"config.data.datasets entry {d}: missing key 'name'")
         return cls(**d)
@@ -90,6 +96,7 @@ class DataConfig:
     normalize_proprio: bool = True
     binarize_gripper: bool = True  # gripper label {0, 1} with threshold 0.5
     augment: AugmentConfig = AugmentConfig()
+    esm_preprocess: str = "stretch"  # one of ESM_PREPROCESS
     num_workers: int = 0  # grain worker processes (0 = in-process)
     worker_buffer_size: int = 2  # batches buffered per worker
     read_threads: int = 4  # threads reading + decoding inside each process
@@ -101,15 +108,15 @@ class DataConfig:
     verbose: bool = True  # print the per-dataset report
 
     def __post_init__(self):
-        object.__setattr__(self, "datasets",
-                           tuple(DatasetEntry.from_any(d) for d in self.datasets))
+        object.__setattr__(self, "datasets", tuple(DatasetEntry.from_any(d) for d in self.datasets))
         object.__setattr__(self, "views", tuple(self.views))
         object.__setattr__(self, "skip_idle", tuple(self.skip_idle))
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
         object.__setattr__(self, "fixed_bounds", tuple(float(s) for s in self.fixed_bounds))
         if isinstance(self.augment, Mapping):
-            object.__setattr__(self, "augment", _from_dict(AugmentConfig, self.augment,
-                                                           "config.data.augment"))
+            object.__setattr__(
+                self, "augment", _from_dict(AugmentConfig, self.augment, "config.data.augment")
+            )
         self.validate()
 
     def validate(self) -> None:
@@ -117,47 +124,83 @@ class DataConfig:
         if bad_views or not self.views:
             raise DataValidationError(
                 f"config.data.views {list(self.views)}: expected a non-empty subset of "
-                f"{list(VIEW_KEYS)}")
+                f"{list(VIEW_KEYS)}"
+            )
         if self.normalization not in NORMALIZATIONS + ("fixed",):
             raise DataValidationError(
                 f"config.data.normalization {self.normalization!r}: expected one of "
-                f"{NORMALIZATIONS + ('fixed',)}")
+                f"{NORMALIZATIONS + ('fixed',)}"
+            )
         for e in self.datasets:
             if e.normalization and e.normalization not in NORMALIZATIONS + ("fixed",):
                 raise DataValidationError(
                     f"config.data.datasets[{e.name!r}].normalization {e.normalization!r}: "
-                    f"expected one of {NORMALIZATIONS + ('fixed',)}")
+                    f"expected one of {NORMALIZATIONS + ('fixed',)}"
+                )
         for name in ("batch_size", "window", "chunk", "text_length"):
             if getattr(self, name) < 1:
-                raise DataValidationError(f"config.data.{name} must be ≥ 1, got "
-                                          f"{getattr(self, name)}")
+                raise DataValidationError(
+                    f"config.data.{name} must be ≥ 1, got {getattr(self, name)}"
+                )
         if any(s < 1 for s in self.image_size) or len(self.image_size) != 2:
             raise DataValidationError(f"config.data.image_size {self.image_size}: expected (H, W)")
         if "{instruction}" not in self.prompt_template:
             raise DataValidationError(
-                f"config.data.prompt_template {self.prompt_template!r} lacks '{{instruction}}'")
+                f"config.data.prompt_template {self.prompt_template!r} lacks '{{instruction}}'"
+            )
         if self.missing_view not in ("error", "zeros"):
             raise DataValidationError(
-                f"config.data.missing_view {self.missing_view!r}: expected 'error' or 'zeros'")
+                f"config.data.missing_view {self.missing_view!r}: expected 'error' or 'zeros'"
+            )
         if not 0.0 <= self.val_fraction < 1.0:
             raise DataValidationError(
-                f"config.data.val_fraction {self.val_fraction}: expected [0, 1)")
+                f"config.data.val_fraction {self.val_fraction}: expected [0, 1)"
+            )
+        if self.esm_preprocess not in ESM_PREPROCESS:
+            raise DataValidationError(
+                f"config.data.esm_preprocess {self.esm_preprocess!r}: expected one of "
+                f"{ESM_PREPROCESS}"
+            )
+        if self.esm_preprocess == "pad_square":
+            if "primary" not in self.views or self.image_size[0] != self.image_size[1]:
+                raise DataValidationError(
+                    f"config.data.esm_preprocess 'pad_square' needs the 'primary' view and a "
+                    f"square image_size; got views {list(self.views)}, image_size "
+                    f"{self.image_size}"
+                )
+            if self.load_depth or self.load_camera:
+                # depth and intrinsics are produced for the stretched frame
+                raise DataValidationError(
+                    "config.data.esm_preprocess 'pad_square' does not support load_depth / "
+                    f"load_camera (got {self.load_depth} / {self.load_camera}): depth and "
+                    "intrinsics are made for the stretched frame (the official SimplerEnv ESM "
+                    "input is RGB only)"
+                )
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_dict(cls, d: Any) -> "DataConfig":
+    def from_dict(cls, d: Any) -> DataConfig:
         return _from_dict(cls, d, "config.data")
 
     @classmethod
-    def full(cls, **kw) -> "DataConfig":
-        """Full-size training: 224² images, window 1, chunk 5, augmentation on (SimplerEnv)."""
-        return cls(**{"augment": AugmentConfig(enabled=True), **kw})
+    def full(cls, **kw) -> DataConfig:
+        """Full-size training: 224² images, window 1, chunk 5, the OXE augmentation (SimplerEnv)."""
+        return cls(**{"augment": AugmentConfig.oxe(), **kw})
 
     @classmethod
-    def tiny(cls, **kw) -> "DataConfig":
+    def tiny(cls, **kw) -> DataConfig:
         """CPU tests: 28² images, batch 2, window 2, chunk 3, 16 text tokens."""
-        return cls(**{"image_size": (28, 28), "batch_size": 2, "window": 2, "chunk": 3,
-                      "text_length": 16, "verbose": False, **kw})
+        return cls(
+            **{
+                "image_size": (28, 28),
+                "batch_size": 2,
+                "window": 2,
+                "chunk": 3,
+                "text_length": 16,
+                "verbose": False,
+                **kw,
+            }
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return _plain(dataclasses.asdict(self))
@@ -184,8 +227,17 @@ def _from_dict(cls, d: Any, where_: str):
     if unknown:
         raise DataValidationError(f"{where_}: unknown keys {unknown}; known keys: {sorted(names)}")
     kw = dict(d)
-    for k in ("crop_scale", "crop_ratio", "contrast", "saturation", "image_size", "views",
-              "fixed_bounds", "datasets", "skip_idle"):
+    for k in (
+        "crop_scale",
+        "crop_ratio",
+        "contrast",
+        "saturation",
+        "image_size",
+        "views",
+        "fixed_bounds",
+        "datasets",
+        "skip_idle",
+    ):
         if k in kw and isinstance(kw[k], list):
             kw[k] = tuple(kw[k])
     return cls(**kw)

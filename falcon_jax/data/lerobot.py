@@ -547,6 +547,8 @@ def decode_video_frames(
         out, last, j = [], None, 0
         try:
             with av.open(path) as container:
+                if not container.streams.video:
+                    raise DataCorruptionError(f"{at}: the file has no video stream")
                 stream = container.streams.video[0]
                 if seek:
                     target = max(times[0] - tolerance_s, 0.0)
