@@ -300,7 +300,9 @@ def build_step(esm_class, mc, device, dtype) -> OfficialPolicyStep:
                 img_size=mc.esm.img_size, patch_size=mc.esm.patch_size, embed_dim=mc.esm.embed_dim
             )
         step = OfficialPolicyStep(kosmos, esm, mc.head)
-    return step.to(dtype).eval()
+    # .to(device) too: the official aggregator makes its ImageNet-mean buffers with
+    # torch.FloatTensor, which ignores the torch.device context (CPU tensors).
+    return step.to(device=device, dtype=dtype).eval()
 
 
 # ----------------------------------------------------------------------------- timing
