@@ -4,6 +4,7 @@ SimplerEnv post-training configs (configs/simpler.py:bridge / :fractal)."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -97,7 +98,7 @@ def test_esm_preprocess_validation():
 def test_calvin_shifts_per_frame_move_image_depth_and_principal_point(wide_store):
     root, ep = wide_store
     pad = 2
-    aug = dict(I.AugmentConfig.calvin().__dict__, shift_pad=pad)  # tiny frames: a 2 px pad
+    aug = dataclasses.replace(I.AugmentConfig.calvin(), shift_pad=pad)  # 2 px for 28² frames
     cfg = DataConfig.tiny(
         data_dir=str(root),
         datasets=["wide"],
