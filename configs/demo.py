@@ -131,7 +131,8 @@ def get_config() -> ConfigDict:
         resolution=RESOLUTION,
         execution=dict(mode="receding", replan_every=2),
         baselines=["noop", "random"],
-        videos=3,
+        videos=1,  # per task and outcome: a success and a failure of each task, where one exists
         seed=1234,
+        force=False,  # True: evaluate again even if runs/demo/eval holds this very evaluation
     )
     return c

@@ -134,3 +134,120 @@ def test_logging_setup_shows_project_lines_and_hides_known_noise(capsys):
     finally:
         sys.stdout = stdout
         logging_setup.configure(verbose=True)
+
+
+# ----------------------------------------------------------------------------- videos
+
+
+def test_recorded_worlds_cover_every_task_that_still_needs_a_video():
+    from falcon_jax.policy.evaluate import keep_videos, pick_recorded_worlds, video_targets
+
+    needed = video_targets(["lift", "light_on"], per_outcome=1)
+    batch = ["lift"] * 3 + ["light_on"] * 3
+    # round-robin over the tasks of the batch: lift 0, light_on 3, lift 1, light_on 4
+    assert pick_recorded_worlds(batch, needed, limit=4) == [0, 1, 3, 4]
+    recorded = [
+        dict(task="lift", success=False, episode=0),
+        dict(task="lift", success=False, episode=1),  # a second failure of lift is not kept
+        dict(task="light_on", success=True, episode=3),
+        dict(task="light_on", success=False, episode=4),
+    ]
+    kept = keep_videos(recorded, needed)
+    assert [k["episode"] for k in kept] == [0, 3, 4]
+    assert needed == {
+        ("lift", "success"): 1,
+        ("lift", "failure"): 0,
+        ("light_on", "success"): 0,
+        ("light_on", "failure"): 0,
+    }
+    # light_on is covered: only lift's worlds are recorded now, all of them within the limit
+    assert pick_recorded_worlds(batch, needed, limit=16) == [0, 1, 2]
+    needed[("lift", "success")] = 0
+    assert pick_recorded_worlds(batch, needed, limit=16) == []
+
+
+def test_episode_views_end_at_done_and_find_the_success_step():
+    import numpy as np
+
+    from falcon_jax.policy.evaluate import _episode_views
+
+    t_all, r = 6, 2
+    done = np.zeros((t_all, r), bool)
+    success = np.zeros((t_all, r), bool)
+    done[2:, 0] = success[2:, 0] = True  # world 0 succeeds at step 3; world 1 never ends early
+    frames = dict(
+        image=np.arange(t_all * r).reshape(t_all, r, 1, 1, 1).repeat(3, -1).astype(np.uint8),
+        done=done,
+        success=success,
+    )
+    views, length, success_step = _episode_views(frames, 0)
+    assert (length, success_step) == (3, 3)
+    assert views["image"].shape == (3, 1, 1, 3) and set(views) == {"image"}
+    assert list(views["image"][:, 0, 0, 0]) == [0, 2, 4]
+    _, length, success_step = _episode_views(frames, 1)
+    assert (length, success_step) == (6, None)
+
+
+def test_captions_name_task_instruction_step_and_outcome():
+    import numpy as np
+
+    from falcon_jax.envs.video import CAPTION_LINE_PX, caption_frames, episode_caption
+
+    kw = dict(task="lift", variation="default", instruction="lift the red cube", time_limit=60)
+    assert episode_caption(step=2, length=5, success_step=4, **kw) == [
+        "lift (default): 'lift the red cube'",
+        "step 2/5  (succeeds at step 4)",
+    ]
+    assert episode_caption(step=4, length=5, success_step=4, **kw)[1] == (
+        "step 4/5  SUCCESS at step 4"
+    )
+    assert episode_caption(step=60, length=60, success_step=None, **kw)[1] == (
+        "step 60/60  FAILURE (no success in 60 steps)"
+    )
+    frames = np.full((2, 20, 60, 3), 100, np.uint8)
+    captions = [["a" * 20], ["b", "c"]]  # 60 px wide: 9 characters a line, so "a" * 20 wraps
+    out = caption_frames(frames, captions)
+    band = 3 * CAPTION_LINE_PX + 4
+    assert out.shape == (2, 20 + band, 60, 3)
+    assert (out[:, band:] == 100).all()  # the frames themselves are untouched
+    assert out[0, :band].max() > 0 and out[1, :band].max() > 0  # text is drawn
+    with pytest.raises(ValueError, match="1 captions for 2 frames"):
+        caption_frames(frames, captions[:1])
+
+
+# ----------------------------------------------------------------------------- rerun
+
+
+def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path):
+    from falcon_jax.policy.evaluate import (
+        EvalConfig,
+        evaluate_checkpoint,
+        evaluation_fingerprint,
+        finished_evaluation,
+        report,
+    )
+
+    ckpt = tmp_path / "stage2" / "checkpoints"
+    (ckpt / "400").mkdir(parents=True)
+    out = str(tmp_path / "eval")
+    config = EvalConfig(tasks=("lift",), episodes=2, batch_size=2, baselines=("noop",), videos=0)
+    rows = [dict(task="lift", variation="default", success=0.5, episodes=2)]
+    results = [
+        dict(name="falcon", rows=rows, success=0.5, episodes=2, seconds=1.0),
+        dict(name="noop", rows=[dict(rows[0], success=0.0)], success=0.0, episodes=2, seconds=1.0),
+    ]
+    fp = evaluation_fingerprint(str(ckpt), config, None)
+    text = report(results, out, fp)
+    assert "Overall success: **50.0 %**, no-op: 0.0 %" in text
+    # the fake checkpoint cannot be loaded: a result proves the stored evaluation was reused
+    assert evaluate_checkpoint(str(ckpt), config, out) == text
+    assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), config, None)) == text
+    other = EvalConfig(tasks=("lift",), episodes=4, batch_size=2, baselines=("noop",), videos=0)
+    assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), other, None)) is None
+    forced = EvalConfig(**{**config.__dict__, "force": True})
+    assert evaluation_fingerprint(str(ckpt), forced, None) == fp  # force is not a setting
+    with pytest.raises(Exception) as e:  # forced: it really loads the (fake) checkpoint
+        evaluate_checkpoint(str(ckpt), forced, out)
+    assert "reusing" not in str(e.value)
+    (ckpt / "800").mkdir()  # the stage trained on: a new checkpoint
+    assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), config, None)) is None

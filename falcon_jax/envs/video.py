@@ -115,3 +115,63 @@ def contact_sheet(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def episode_caption(
+    *,
+    task: str,
+    variation: str,
+    instruction: str,
+    step: int,
+    length: int,
+    time_limit: int,
+    success_step: int | None,
+) -> list[str]:
+    """The caption lines of one video frame: what is asked, where the episode is, how it ends.
+
+    Args:
+      step: 1-based control step of the frame; length: the episode's recorded steps.
+      success_step: 1-based control step of the success (``None``: the episode failed).
+    """
+    if success_step is None:
+        outcome = f"FAILURE (no success in {time_limit} steps)"
+    elif step >= success_step:
+        outcome = f"SUCCESS at step {success_step}"
+    else:
+        outcome = f"(succeeds at step {success_step})"
+    return [f"{task} ({variation}): {instruction!r}", f"step {step}/{length}  {outcome}"]
+
+
+CAPTION_LINE_PX = 12  # line height of PIL's built-in bitmap font (≈ 6 px per character)
+
+
+def caption_frames(frames: np.ndarray, captions: Sequence[Sequence[str]]) -> np.ndarray:
+    """(T, H, W, 3) uint8 frames with a black caption band on top: (T, H + band, W, 3).
+
+    ``captions[t]`` are the lines of frame ``t``; lines longer than the frame is wide are wrapped.
+    The band has the same height on every frame (the most lines any frame needs).
+    """
+    import textwrap
+
+    from PIL import Image, ImageDraw
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be (T, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+    if len(captions) != frames.shape[0]:
+        raise ValueError(f"{len(captions)} captions for {frames.shape[0]} frames")
+    width = frames.shape[2]
+    chars = max(8, (width - 4) // 6)
+    wrapped = [
+        [w for line in lines for w in textwrap.wrap(line, chars) or [""]] for lines in captions
+    ]
+    band = CAPTION_LINE_PX * max((len(w) for w in wrapped), default=0) + 4
+    out = np.zeros((frames.shape[0], frames.shape[1] + band) + frames.shape[2:], np.uint8)
+    out[:, band:] = frames
+    for t, lines in enumerate(wrapped):
+        img = Image.fromarray(out[t, :band])
+        draw = ImageDraw.Draw(img)
+        for j, line in enumerate(lines):
+            draw.text((2, 2 + CAPTION_LINE_PX * j), line, fill=(255, 255, 255))
+        out[t, :band] = np.asarray(img)
+    return out

@@ -14,6 +14,7 @@ videos ``<out>/videos/*.gif`` (side view | depth | wrist).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import time
@@ -29,9 +30,12 @@ from falcon_jax.policy.metrics import (
     chain_metrics,
     chain_table,
     plot_success,
+    policy_label,
     success_table,
     write_json,
 )
+
+log = logging.getLogger("falcon_jax.eval")
 
 BASELINES = ("noop", "random")
 
@@ -50,8 +54,11 @@ class EvalConfig:
       resolution: rendered image size (the policy resizes to its own input size otherwise).
       execution: chunk execution mode of the policy.
       baselines: subset of ("noop", "random") evaluated on the same grid for comparison.
-      videos: rollout videos to save (first worlds of the first batches).
+      videos: captioned rollout videos to save per task and outcome (a success and a failure of
+        every task, where the evaluation has one; 0 = none).
       seed: base seed of the episode initial states.
+      force: evaluate even if ``<out>/results.json`` holds a finished evaluation of the same
+        checkpoint and settings (otherwise that one is reused).
     """
 
     tasks: tuple = ()
@@ -63,8 +70,9 @@ class EvalConfig:
     resolution: int = 224
     execution: ExecutionConfig = ExecutionConfig()
     baselines: tuple = ("noop",)
-    videos: int = 2
+    videos: int = 1
     seed: int = 1234
+    force: bool = False
 
     def __post_init__(self):
         if isinstance(self.execution, Mapping):
@@ -151,18 +159,29 @@ def _num_calls(steps: int, k: int) -> int:
     return int(math.ceil(steps / k))
 
 
-def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int):
-    """A jittable ``(params, rng, task, variation) -> (success, error, frames)`` over a batch."""
+def make_episode_segments(env, actor, text_table, *, record: bool):
+    """An episode batch as ``start`` + repeated ``advance`` calls (both jittable), so the host can
+    report progress and stop once every world is done.
+
+    ``start(params, rng, task, variation) -> (carry, act_key)`` resets ``B`` worlds;
+    ``advance(params, carry, keys, record_idx) -> (carry, frames, (success, error, done))`` runs
+    one policy call per key in ``keys`` (n,) and returns, with ``record``, the frames of the
+    worlds ``record_idx`` (R,) int32: leaves (n, k, R, ...), with ``success`` / ``done`` (n, k, R)
+    per control step; ``None`` without ``record``.
+    """
     ids_table, mask_table = text_table
 
-    def rollout(params, rng, task, variation):
+    def start(params, rng, task, variation):
+        del params
         b = task.shape[0]
         k_reset, k_act = jax.random.split(rng)
         es = jax.vmap(env.reset)(
             jax.random.split(k_reset, b), task, variation, jnp.full((b,), -1, jnp.int32)
         )
         ps = actor.init_state(b)
+        return (es, ps), k_act
 
+    def advance(params, carry, keys, record_idx):
         def call(carry, key):
             es, ps = carry
             ids = ids_table[es.episode.instruction]
@@ -172,14 +191,31 @@ def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int)
             def env_step(es, a):
                 nxt = jax.vmap(env.step)(es, a)
                 nxt = _where_done(es.done, es, nxt)
-                frame = _frame(nxt.obs, record)
+                frame = _frame(nxt, record_idx) if record else None
                 return nxt, frame
 
             es, frames = jax.lax.scan(env_step, es, jnp.swapaxes(actions, 0, 1))
             return (es, ps), frames
 
-        (es, _), frames = jax.lax.scan(call, (es, ps), jax.random.split(k_act, num_calls))
-        return es.info["success"], es.info["error"], frames
+        carry, frames = jax.lax.scan(call, carry, keys)
+        es = carry[0]
+        return carry, frames, (es.info["success"], es.info["error"], es.done)
+
+    return start, advance
+
+
+def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int):
+    """A jittable ``(params, rng, task, variation) -> (success, error, frames)`` over a batch: the
+    whole episode in one call (``make_episode_segments`` run end to end); ``frames`` are those of
+    the first ``record`` worlds (``None`` for 0)."""
+    start, advance = make_episode_segments(env, actor, text_table, record=bool(record))
+
+    def rollout(params, rng, task, variation):
+        carry, k_act = start(params, rng, task, variation)
+        idx = jnp.arange(min(record, task.shape[0]), dtype=jnp.int32)
+        keys = jax.random.split(k_act, num_calls)
+        _, frames, (success, error, _) = advance(params, carry, keys, idx)
+        return success, error, frames
 
     return rollout
 
@@ -225,13 +261,16 @@ def make_chain_rollout(env, actor, text_table, *, calls_per_subtask: int, chain_
     return rollout
 
 
-def _frame(obs, record: int):
-    if not record or "image" not in obs:
+def _frame(state, record_idx):
+    """The recorded worlds' views after a control step (+ their success / done flags)."""
+    obs = state.obs
+    if "image" not in obs:
         return None
-    frame = {"image": obs["image"][:record]}
-    for key in ("depth", "depth_mask", "wrist_image"):
-        if key in obs:
-            frame[key] = obs[key][:record]
+    frame = {
+        k: obs[k][record_idx] for k in ("image", "depth", "depth_mask", "wrist_image") if k in obs
+    }
+    frame["success"] = state.info["success"][record_idx]
+    frame["done"] = state.done[record_idx]
     return frame
 
 
@@ -241,6 +280,82 @@ def _frame(obs, record: int):
 def _text_table(env, tokenize: Callable[[Sequence[str]], tuple]):
     ids, mask = tokenize(list(env.instructions))
     return jnp.asarray(ids), jnp.asarray(mask)
+
+
+# Worlds of a batch whose frames are brought back for videos (gathered on the device, so the
+# transfer stays small at 1024 worlds): enough to find a success and a failure of every task
+# in the batch.
+MAX_RECORDED_WORLDS = 16
+# Policy calls per jitted segment of an episode batch: the progress bar ticks (and a finished
+# batch stops) at this granularity, about 8 control steps.
+CONTROL_STEPS_PER_SEGMENT = 8
+
+
+def _compile(fn, *args, what: str):
+    """``jax.jit(fn)`` compiled ahead of time for ``args``, saying so (XLA takes minutes on a CPU)."""
+    log.info("compiling %s (first call) ...", what)
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    log.info("compiled %s in %.1f s", what, time.perf_counter() - t0)
+    return compiled
+
+
+def video_targets(tasks: Sequence[str], per_outcome: int) -> dict:
+    """``{(task, "success" | "failure"): per_outcome}``: how many videos each task and outcome
+    still needs."""
+    return {(t, o): per_outcome for t in tasks for o in ("success", "failure")}
+
+
+def pick_recorded_worlds(batch_tasks: Sequence[str], needed: Mapping, limit: int) -> list[int]:
+    """Worlds of a batch to record: round-robin over the tasks that still need a success or a
+    failure video, at most ``limit`` worlds (the outcome is known only at the end, so every task
+    that needs either gets worlds).
+
+    Args:
+      batch_tasks: (B,) task name of every world of the batch.
+      needed: from :func:`video_targets`, decremented as videos are kept.
+    """
+    by_task: dict[str, list[int]] = {}
+    for w, t in enumerate(batch_tasks):
+        if needed.get((t, "success"), 0) > 0 or needed.get((t, "failure"), 0) > 0:
+            by_task.setdefault(t, []).append(w)
+    picked: list[int] = []
+    queues = list(by_task.values())
+    while queues and len(picked) < limit:
+        for q in list(queues):
+            if len(picked) >= limit:
+                break
+            picked.append(q.pop(0))
+            if not q:
+                queues.remove(q)
+    return sorted(picked)
+
+
+def keep_videos(recorded: Sequence[Mapping], needed: dict) -> list[dict]:
+    """The recorded episodes (``{"task", "success", ...}``) that fill a still-needed
+    (task, outcome) slot, in order; decrements ``needed``."""
+    kept = []
+    for ep in recorded:
+        slot = (ep["task"], "success" if ep["success"] else "failure")
+        if needed.get(slot, 0) > 0:
+            needed[slot] -= 1
+            kept.append(ep)
+    return kept
+
+
+def _episode_views(frames: Mapping[str, np.ndarray], world: int) -> tuple[dict, int, int | None]:
+    """One recorded world's trajectory: views (T, ...) up to its end, its length and the control
+    step (1-based) of its success (``None`` for a failure). ``frames``: leaves (T_all, R, ...)."""
+    done = np.asarray(frames["done"][:, world])
+    success = np.asarray(frames["success"][:, world])
+    length = int(np.argmax(done)) + 1 if done.any() else done.shape[0]
+    success_step = int(np.argmax(success)) + 1 if success.any() else None
+    views = {
+        k: np.asarray(v[:length, world])
+        for k, v in frames.items()
+        if k in ("image", "depth", "depth_mask", "wrist_image")
+    }
+    return views, length, success_step
 
 
 def evaluate(
@@ -254,7 +369,11 @@ def evaluate(
     name: str = "policy",
     env=None,
 ) -> dict:
-    """Runs the (task × variation) grid (+ chains) for one actor; returns the result dict."""
+    """Runs the (task × variation) grid (+ chains) for one actor; returns the result dict.
+
+    With ``out_dir`` and ``config.videos`` it also writes up to ``config.videos`` captioned videos
+    per task and outcome (success / failure, where the evaluation has one).
+    """
     from falcon_jax.envs.env import EnvConfig, make_env
 
     env = env or make_env(EnvConfig(resolution=config.resolution))
@@ -269,16 +388,8 @@ def evaluate(
     limits = {t.name: t.time_limit for t in task_defs.TASKS}
     max_limit = max(limits[t] for t in tasks)
     k = actor.steps_per_call
-    record = config.videos if out_dir else 0
-    rollout = jax.jit(
-        make_episode_rollout(
-            env,
-            actor,
-            text,
-            num_calls=_num_calls(max_limit, k),
-            record=min(record, config.batch_size),
-        )
-    )
+    record = bool(out_dir and config.videos)
+    start, advance = make_episode_segments(env, actor, text, record=record)
 
     grid = [(t, v) for t in tasks for v in config.variations]
     flat_t = np.repeat([env.task_id(t) for t, _ in grid], config.episodes).astype(np.int32)
@@ -291,21 +402,94 @@ def evaluate(
     flat_v = np.concatenate([flat_v, flat_v[:pad]])
     success = np.zeros(n_batches * bs, bool)
     errors = np.zeros(n_batches * bs, np.int32)
-    videos = []
-    it = range(n_batches)
-    if progress:
-        from tqdm import tqdm
 
-        it = tqdm(it, desc=f"eval {name}", unit="batch", dynamic_ncols=True)
+    calls_per_segment = max(1, CONTROL_STEPS_PER_SEGMENT // k)
+    n_segments = int(math.ceil(_num_calls(max_limit, k) / calls_per_segment))
+    steps_per_batch = n_segments * calls_per_segment * k
+    n_record = min(MAX_RECORDED_WORLDS, bs)
+    needed = video_targets(tasks, config.videos) if record else {}
+    videos: list[dict] = []
+
+    task0, var0 = jnp.asarray(flat_t[:bs]), jnp.asarray(flat_v[:bs])
+    rng0 = jax.random.PRNGKey(config.seed)
+    start_c = _compile(start, params, rng0, task0, var0, what=f"evaluation reset of {name}")
+    carry0, k0 = jax.eval_shape(start, params, rng0, task0, var0)
+    seg_keys = jax.ShapeDtypeStruct((calls_per_segment,) + k0.shape, k0.dtype)
+    idx0 = jax.ShapeDtypeStruct((n_record,), jnp.int32)
+    advance_c = _compile(
+        advance, params, carry0, seg_keys, idx0, what=f"evaluation rollout of {name}"
+    )
+
+    pbar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        pbar = tqdm(
+            total=n_batches * steps_per_batch,
+            desc=f"eval {name}",
+            unit="step",
+            dynamic_ncols=True,
+        )
     t0 = time.time()
-    for i in it:
+    finished = 0
+    for i in range(n_batches):
         sl = slice(i * bs, (i + 1) * bs)
         rng = jax.random.PRNGKey(config.seed + i)  # identical initial states for every actor
-        s, e, frames = rollout(params, rng, jnp.asarray(flat_t[sl]), jnp.asarray(flat_v[sl]))
+        carry, k_act = start_c(params, rng, jnp.asarray(flat_t[sl]), jnp.asarray(flat_v[sl]))
+        keys = jax.random.split(k_act, n_segments * calls_per_segment).reshape(
+            (n_segments, calls_per_segment) + k_act.shape
+        )
+        batch_tasks = [env.task_names[int(t)] for t in flat_t[sl]]
+        recorded = pick_recorded_worlds(batch_tasks, needed, n_record) if record else []
+        idx = np.zeros(n_record, np.int32)
+        idx[: len(recorded)] = recorded
+        idx = jnp.asarray(idx)
+        chunks = []
+        for seg in range(n_segments):
+            carry, frames, (s, e, d) = advance_c(params, carry, keys[seg], idx)
+            if recorded:
+                # (calls, k, R, ...) -> (calls * k, R, ...)
+                chunks.append(
+                    {key: np.asarray(v).reshape((-1,) + v.shape[2:]) for key, v in frames.items()}
+                )
+            done = np.asarray(d)
+            if pbar is not None:
+                pbar.update(calls_per_segment * k)
+            if done.all():  # frozen worlds change nothing: skip the rest of the time limit
+                if pbar is not None:
+                    pbar.update((n_segments - seg - 1) * calls_per_segment * k)
+                break
         success[sl] = np.asarray(s)
         errors[sl] = np.asarray(e)
-        if frames is not None and len(videos) < record:
-            videos.append((i, jax.device_get(frames)))
+        finished = min(n, (i + 1) * bs)
+        if pbar is not None:
+            pbar.set_postfix(
+                episodes=f"{finished}/{n}", success=f"{100 * success[:finished].mean():.0f}%"
+            )
+        if recorded:
+            frames = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
+            instructions = np.asarray(jax.device_get(carry[0].episode.instruction))
+            episodes = []
+            for r, w in enumerate(recorded):
+                if i * bs + w >= n:
+                    continue  # a padding world repeats an episode already run
+                views, length, success_step = _episode_views(frames, r)
+                episodes.append(
+                    dict(
+                        task=batch_tasks[w],
+                        variation=env.variation_names[int(flat_v[i * bs + w])],
+                        instruction=env.instructions[int(instructions[w])],
+                        episode=i * bs + w,
+                        success=bool(success[i * bs + w]),
+                        success_step=success_step,
+                        length=length,
+                        time_limit=limits[batch_tasks[w]],
+                        views=views,
+                    )
+                )
+            videos += keep_videos(episodes, needed)
+    if pbar is not None:
+        pbar.close()
     seconds = time.time() - t0
     if errors[:n].any():
         bad = int(np.bitwise_or.reduce(errors[:n]))
@@ -327,14 +511,20 @@ def evaluate(
     }
     if config.chains:
         chain_limit = max(t.time_limit for t in task_defs.TASKS if t.chainable)
-        chain = jax.jit(
-            make_chain_rollout(
-                env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=5
-            )
+        chain_fn = make_chain_rollout(
+            env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=5
         )
         var = env.variation_id(config.chain_variation)
+        n_chain_batches = int(math.ceil(config.chains / bs))
+        args0 = (params, jax.random.PRNGKey(config.seed + 10_000), jnp.full((bs,), var, jnp.int32))
+        chain = _compile(chain_fn, *args0, what=f"chain rollout of {name}")
+        it = range(n_chain_batches)
+        if progress:
+            from tqdm.auto import tqdm
+
+            it = tqdm(it, desc=f"chains {name}", unit="batch", dynamic_ncols=True)
         done = []
-        for i in range(int(math.ceil(config.chains / bs))):
+        for i in it:
             c = chain(
                 params,
                 jax.random.PRNGKey(config.seed + 10_000 + i),
@@ -342,57 +532,61 @@ def evaluate(
             )
             done.append(np.asarray(c))
         result["chains"] = chain_metrics(np.concatenate(done)[: config.chains])
-    if out_dir and videos:
-        result["videos"] = _save_videos(
-            videos,
-            flat_t,
-            grid_names=env.task_names,
-            out_dir=out_dir,
-            name=name,
-            batch_size=bs,
-            limit=record,
-        )
+    if out_dir and record:
+        result["videos"] = _save_videos(videos, out_dir=out_dir, name=name)
     return result
 
 
-def _save_videos(videos, flat_t, *, grid_names, out_dir, name, batch_size, limit) -> list:
-    from falcon_jax.envs.video import save_video, side_by_side
+def _save_videos(videos: Sequence[Mapping], *, out_dir: str, name: str) -> list:
+    """Captioned GIFs ``<out>/videos/<name>_<task>_<outcome>_ep<i>.gif`` (side | depth | wrist);
+    earlier videos of ``name`` are removed first, so the folder shows this evaluation only."""
+    from falcon_jax.envs.video import caption_frames, episode_caption, save_video, side_by_side
 
+    folder = os.path.join(out_dir, "videos")
+    os.makedirs(folder, exist_ok=True)
+    for old in os.listdir(folder):
+        if old.startswith(f"{name}_") and old.endswith((".gif", ".mp4")):
+            os.remove(os.path.join(folder, old))
     paths = []
-    os.makedirs(os.path.join(out_dir, "videos"), exist_ok=True)
-    for i, frames in videos:
-        # frames: leaves (calls, k, record, ...) → per world a (T, ...) sequence
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), frames)
-        n_rec = flat["image"].shape[1]
-        for w in range(n_rec):
-            if len(paths) >= limit:
-                return paths
-            obs = {k: v[:, w] for k, v in flat.items()}
-            rgb = side_by_side(obs, upscale=2)
-            task = grid_names[int(flat_t[i * batch_size + w])]
-            paths.append(
-                save_video(rgb, os.path.join(out_dir, "videos", f"{name}_{task}_{i}_{w}.gif"))
+    for ep in videos:
+        rgb = side_by_side(ep["views"], upscale=2)
+        captions = [
+            episode_caption(
+                task=ep["task"],
+                variation=ep["variation"],
+                instruction=ep["instruction"],
+                step=t + 1,
+                length=ep["length"],
+                time_limit=ep["time_limit"],
+                success_step=ep["success_step"],
             )
+            for t in range(rgb.shape[0])
+        ]
+        outcome = "success" if ep["success"] else "failure"
+        path = os.path.join(folder, f"{name}_{ep['task']}_{outcome}_ep{ep['episode']}.gif")
+        paths.append(save_video(caption_frames(rgb, captions), path))
     return paths
 
 
-def report(results: Sequence[dict], out_dir: str) -> str:
+def report(results: Sequence[dict], out_dir: str, fingerprint: Mapping | None = None) -> str:
     """Writes results.json / results.md / success.png for a policy and its baselines; returns the
-    Markdown text (also printed by eval.py)."""
+    Markdown text (also printed by eval.py). ``fingerprint`` (:func:`evaluation_fingerprint`) is
+    stored in results.json, so a rerun can reuse the evaluation."""
     main = results[0]
     rows = []
     for r in main["rows"]:
         row = dict(r)
         for base in results[1:]:
-            match = next(
+            match = [
                 x
                 for x in base["rows"]
                 if x["task"] == r["task"] and x["variation"] == r["variation"]
-            )
-            row[f"baseline_{base['name']}"] = match["success"]
+            ]
+            if match:
+                row[f"baseline_{base['name']}"] = match[0]["success"]
         rows.append(row)
     md = [
-        f"## Closed-loop evaluation: {main['name']}",
+        f"## Closed-loop evaluation: {policy_label(main['name'])}",
         "",
         success_table(
             rows,
@@ -403,25 +597,71 @@ def report(results: Sequence[dict], out_dir: str) -> str:
     ]
     md.append(
         f"Overall success: **{100 * main['success']:.1f} %**"
-        + "".join(f", {b['name']}: {100 * b['success']:.1f} %" for b in results[1:])
+        + "".join(f", {policy_label(b['name'])}: {100 * b['success']:.1f} %" for b in results[1:])
     )
     if "chains" in main:
         md += ["", chain_table(main["chains"])]
     os.makedirs(out_dir, exist_ok=True)
-    plot_rows = [dict(r, variation=r["variation"]) for r in main["rows"]]
-    for b in results[1:]:
-        plot_rows += [dict(r, variation=f"{r['variation']} ({b['name']})") for r in b["rows"]]
     png = plot_success(
-        plot_rows, os.path.join(out_dir, "success.png"), title=f"{main['name']} vs baselines"
+        {r["name"]: r["rows"] for r in results},
+        os.path.join(out_dir, "success.png"),
+        title=f"{policy_label(main['name'])} vs baselines ({main['episodes']} episodes)",
     )
     md += ["", f"Plot: {png}"]
     if main.get("videos"):
         md += ["Videos: " + ", ".join(main["videos"])]
     text = "\n".join(md)
-    with open(os.path.join(out_dir, "results.md"), "w") as f:
+    md_path = os.path.join(out_dir, "results.md")
+    with open(md_path + ".tmp", "w") as f:
         f.write(text + "\n")
-    write_json({"results": list(results)}, os.path.join(out_dir, "results.json"))
+    os.replace(md_path + ".tmp", md_path)
+    # results.json last: its fingerprint marks the evaluation finished (see finished_evaluation).
+    doc = {"results": list(results)}
+    if fingerprint is not None:
+        doc["fingerprint"] = dict(fingerprint)
+    write_json(doc, os.path.join(out_dir, "results.json"))
     return text
+
+
+def evaluation_fingerprint(checkpoint: str, config: EvalConfig, dataset: str | None) -> dict:
+    """What an evaluation's result depends on: the checkpoint (path, its step directories and
+    their newest modification time, so a resumed or retrained stage counts as new) and every
+    setting of ``config`` but ``force``; JSON-normalised (tuples become lists)."""
+    import json
+
+    path = os.path.realpath(checkpoint)
+    entries = sorted(os.listdir(path)) if os.path.isdir(path) else []
+    mtime = max((os.stat(os.path.join(path, e)).st_mtime for e in entries), default=0.0)
+    settings = dataclasses.asdict(config)
+    settings.pop("force")
+    fp = dict(
+        checkpoint=path,
+        checkpoint_entries=entries,
+        checkpoint_mtime=mtime,
+        dataset=dataset,
+        eval=settings,
+    )
+    return json.loads(json.dumps(fp))
+
+
+def finished_evaluation(out_dir: str, fingerprint: Mapping) -> str | None:
+    """The results.md text of a finished evaluation in ``out_dir`` with this fingerprint, or
+    ``None`` (no results, an older format, another checkpoint or other settings)."""
+    import json
+
+    json_path, md_path = (os.path.join(out_dir, f) for f in ("results.json", "results.md"))
+    if not (os.path.isfile(json_path) and os.path.isfile(md_path)):
+        return None
+    try:
+        with open(json_path) as f:
+            stored = json.load(f).get("fingerprint")
+    except (OSError, ValueError):
+        return None
+    if stored != dict(fingerprint):
+        log.info("%s is from another checkpoint or other settings: evaluating again", json_path)
+        return None
+    with open(md_path) as f:
+        return f.read().rstrip("\n")
 
 
 def evaluate_checkpoint(
@@ -432,8 +672,21 @@ def evaluate_checkpoint(
     dataset: str | None = None,
     progress: bool = True,
 ) -> str:
-    """Evaluates a trained (or converted) checkpoint and its baselines; writes and returns the report."""
+    """Evaluates a trained (or converted) checkpoint and its baselines; writes and returns the
+    report. A finished evaluation of the same checkpoint and settings in ``out_dir`` is reused
+    unless ``config.force``."""
     from falcon_jax.policy.policy import FalconPolicy
+
+    fingerprint = evaluation_fingerprint(checkpoint, config, dataset)
+    if not config.force:
+        text = finished_evaluation(out_dir, fingerprint)
+        if text is not None:
+            log.info(
+                "reusing the finished evaluation in %s (same checkpoint and settings; "
+                "--config.eval.force=true evaluates again)",
+                out_dir,
+            )
+            return text
 
     policy = FalconPolicy.from_checkpoint(checkpoint, dataset=dataset, execution=config.execution)
     results = [
@@ -459,7 +712,7 @@ def evaluate_checkpoint(
                 name=b,
             )
         )
-    return report(results, out_dir)
+    return report(results, out_dir, fingerprint)
 
 
 def evaluate_from_config(config: Any, checkpoint: str, out_dir: str) -> str:
