@@ -7,8 +7,11 @@ settings is reused (``--config.eval.force=true`` redoes it). Override any field 
 line: ``--config.stages.stage2.lr=5e-5 --config.run_stages=stage2``.
 
 Flags:
-  --dry_run    build the model, the shardings and the optimizer with jax.eval_shape and print the
-               per-device memory plan; allocates nothing.
+  --dry_run    build the model, the shardings and the optimizer with jax.eval_shape and print
+               each stage's per-device memory plan (parameters, state, gradients, activations;
+               the per-array table with --verbose); allocates nothing. On a CPU the plan is for
+               --dry_run_devices devices (default 8, one GPU host), as the config's mesh lays
+               them out.
   --stages     comma-separated subset of stages to run (default: config.run_stages).
   --verbose    every library's log lines (default: only the project's own).
 """
@@ -21,6 +24,9 @@ from falcon_jax.configs_lib import cli_main
 
 flags.DEFINE_string("workdir", None, "run directory (checkpoints, TensorBoard, results)")
 flags.DEFINE_bool("dry_run", False, "print shardings / memory plan without allocating")
+flags.DEFINE_integer(
+    "dry_run_devices", 8, "devices a --dry_run on a CPU plans for (XLA host-platform devices)"
+)
 flags.DEFINE_string("stages", "", "comma-separated stages to run (default: config.run_stages)")
 flags.DEFINE_bool("eval", True, "evaluate the final stage when the config has an 'eval' section")
 flags.DEFINE_bool("allow_config_mismatch", False, "resume even if the stored config differs")
@@ -32,6 +38,13 @@ FLAGS = flags.FLAGS
 
 def main(config, argv):
     del argv
+    if FLAGS.dry_run and FLAGS.dry_run_devices > 1:
+        # Read when the CPU backend starts (nothing has asked JAX for a device yet); a GPU / TPU
+        # backend is unaffected and plans for its real devices.
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "")
+            + f" --xla_force_host_platform_device_count={FLAGS.dry_run_devices}"
+        )
     from falcon_jax.train.recipe import run_recipe
 
     workdir = (
@@ -46,7 +59,9 @@ def main(config, argv):
         allow_config_mismatch=FLAGS.allow_config_mismatch,
     )
     if FLAGS.dry_run:
-        return  # each stage's plan was printed as it was built
+        for name, res in results.items():
+            print_dry_run(config, name, res, table=FLAGS.verbose)
+        return
     if FLAGS.eval and config.get("eval") and not stages:
         from falcon_jax.policy.evaluate import evaluate_from_config
 
@@ -54,7 +69,38 @@ def main(config, argv):
         evaluate_from_config(
             config, os.path.join(workdir, final, "checkpoints"), os.path.join(workdir, "eval")
         )
-    del results
+
+
+def print_dry_run(config, name, result, *, table: bool) -> None:
+    """A stage's memory plan (summary), then its per-array shardings table when ``table``."""
+    from falcon_jax.models.example import batch_spec
+    from falcon_jax.train.falcon_task import build_task
+    from falcon_jax.train.memory_plan import stage_plan
+    from falcon_jax.train.recipe import stage_data_config
+
+    stage = config.stages[name]
+    task = build_task(config, name)
+    data = stage_data_config(config, stage, task.model_config)
+
+    def batch_fn(b):
+        return batch_spec(
+            task.model_config,
+            b,
+            window=data["window"],
+            text_len=int(data["text_length"]),
+            depth=data["load_depth"],
+            camera=data["load_camera"],
+        )
+
+    plan = stage_plan(
+        result.program,
+        global_batch=int(stage["batch_size"]),
+        loss_fn=task.loss_fn,
+        batch_fn=batch_fn,
+    )
+    print(f"\n=== {name} ===\n{plan.summary()}")
+    if table:
+        print(result.dry_run_report)
 
 
 if __name__ == "__main__":

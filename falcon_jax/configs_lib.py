@@ -305,4 +305,9 @@ def cli_main(main, *, doc: str, default_config: str, argv: Sequence[str] | None 
     except ConfigError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         sys.exit(1)
-    app.run(lambda remaining: main(config, remaining), argv=rest)
+    def run(remaining):
+        # app.run installed absl's own handler on the root logger before calling this: again.
+        logging_setup.configure(verbose=_flag_on(argv, "verbose"))
+        return main(config, remaining)
+
+    app.run(run, argv=rest)

@@ -251,3 +251,86 @@ def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path)
     assert "reusing" not in str(e.value)
     (ckpt / "800").mkdir()  # the stage trained on: a new checkpoint
     assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), config, None)) is None
+
+
+# ----------------------------------------------------------------------------- dry run
+
+
+def _stub_optimizer(mask):
+    import types
+
+    from falcon_jax.train import optim
+
+    return types.SimpleNamespace(partition=lambda p: optim.partition(p, mask), merge=optim.merge)
+
+
+def test_activation_estimate_counts_what_the_backward_pass_keeps():
+    import jax
+    import jax.numpy as jnp
+
+    from falcon_jax.train.memory_plan import saved_activation_bytes
+
+    d, h = 6, 5
+    params = {
+        "w1": jax.ShapeDtypeStruct((d, h), jnp.float32),
+        "w2": jax.ShapeDtypeStruct((h, 1), jnp.float32),
+    }
+
+    def batch(b):
+        return {"x": jax.ShapeDtypeStruct((b, d), jnp.float32)}
+
+    def linear(p, bt, rng):
+        return jnp.sum(bt["x"] @ p["w1"] @ p["w2"]), {}
+
+    def tanh(p, bt, rng):
+        return jnp.sum(jnp.tanh(bt["x"] @ p["w1"]) @ p["w2"]), {}
+
+    def per_sample_floats(loss, mask, b=3):
+        return saved_activation_bytes(loss, _stub_optimizer(mask), params, batch, b) / (4 * b)
+
+    both, w2_only, w1_only = (
+        {"w1": True, "w2": True},
+        {"w1": False, "w2": True},
+        {"w1": True, "w2": False},
+    )
+    # dW1 = xᵀ (g w2ᵀ) needs x (6 floats a sample); dW2 = hᵀ g needs h = x W1 (5 floats)
+    assert per_sample_floats(linear, both) == 11
+    assert per_sample_floats(linear, w2_only) == 5  # frozen W1: x is not kept
+    assert per_sample_floats(linear, w1_only) == 6  # frozen W2: h is not kept
+    assert per_sample_floats(tanh, w2_only) == 5  # tanh(x W1) only
+    assert per_sample_floats(linear, both, b=7) == 11  # per sample, whatever the batch
+
+
+def test_dry_run_summary_reports_params_state_and_activations_per_device():
+    import jax
+    import jax.numpy as jnp
+
+    from falcon_jax.train import build_program, make_mesh
+    from falcon_jax.train import testing as toy
+    from falcon_jax.train.memory_plan import stage_plan
+
+    mesh = make_mesh({"data": 1}, jax.devices()[:1])
+    program = build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_head_only(), mesh, toy.toy_sharding()
+    )
+
+    def batch_fn(b):
+        return {
+            "x": jax.ShapeDtypeStruct((b, toy.IN_DIM), jnp.float32),
+            "y": jax.ShapeDtypeStruct((b, toy.OUT_DIM), jnp.float32),
+        }
+
+    plan = stage_plan(program, global_batch=8, loss_fn=toy.toy_loss_fn, batch_fn=batch_fn)
+    head = toy.WIDTH * toy.OUT_DIM + toy.OUT_DIM
+    encoder = toy.IN_DIM * toy.WIDTH + toy.WIDTH
+    blocks = toy.DEPTH * (toy.WIDTH * toy.WIDTH + toy.WIDTH)
+    assert (plan.params_trained, plan.params_frozen) == (head, encoder + blocks)
+    assert plan.params == 4 * (head + encoder + blocks)  # float32, one device holds everything
+    assert plan.gradients == 4 * head
+    assert plan.batch_per_device == 8
+    # head only: the backward keeps the head's input h (WIDTH) and the error term (OUT_DIM)
+    assert plan.activations == 4 * 8 * (toy.WIDTH + toy.OUT_DIM)
+    text = plan.summary()
+    assert text.splitlines()[0].startswith("stage 'head_only': mesh {'data': 1, 'fsdp': 1, ")
+    assert f"parameters   {head + encoder + blocks:,} ({head:,} trained" in text
+    assert "activations 640 B  (saved for the backward pass, batch 8 per device" in text

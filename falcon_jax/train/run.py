@@ -126,7 +126,9 @@ def run_training(
         ),
     )
     if dry_run:
-        return RunResult(program=program, state=None, dry_run_report=program.describe())
+        return RunResult(
+            program=program, state=None, dry_run_report=program.describe(print_fn=None)
+        )
 
     loop_config = LoopConfig.from_dict(cfg["train"])
     checkpointer = Checkpointer(
