@@ -21,6 +21,9 @@ flags.DEFINE_string(
 flags.DEFINE_string("workdir", None, "run directory, used to find the default checkpoint")
 flags.DEFINE_string("out", None, "where results go (default: <checkpoint>/../../eval)")
 flags.DEFINE_bool("verbose", False, "show every library's log lines")
+flags.DEFINE_string(
+    "server", None, "ws://host:port of a policy server (docs/serving.md): evaluate it instead"
+)
 FLAGS = flags.FLAGS
 
 
@@ -30,6 +33,12 @@ def main(config, argv):
 
     if "eval" not in config:
         raise SystemExit(f"config has no 'eval' section (keys: {sorted(config)})")
+    if FLAGS.server:  # the policy runs behind a server: falcon_jax/serve/remote_eval.py
+        from falcon_jax.serve.remote_eval import evaluate_remote_from_config
+
+        name = config.get("name", "run")
+        evaluate_remote_from_config(config, FLAGS.server, FLAGS.out or f"runs/{name}/eval_remote")
+        return
     ckpt = FLAGS.checkpoint
     if ckpt is None:
         workdir = FLAGS.workdir or os.path.join("runs", config.get("name", "run"))
