@@ -306,6 +306,36 @@ def test_bench_rollouts_quick(tmp_path):
     assert 0.0 <= r["success_rate"] <= 1.0
 
 
+@pytest.mark.slow
+def test_bench_serve_quick(tmp_path):
+    """The policy server on loopback (tiny policy): in-process vs round-trip latency and throughput
+    for 1 and 2 clients, with the invariants of its JSON."""
+    out = tmp_path / "serve.json"
+    proc = run_script("bench_serve.py", "--quick", "--max_batch", "2", "--out", str(out))
+    assert "requests/s" in proc.stdout
+    data = json.loads(out.read_text())
+    assert data["benchmark"] == "serve" and data["size"] == "tiny" and data["quick"]
+    assert data["env"]["backend"] == "cpu"
+    assert data["server"]["buckets"] == [1, 2] and data["server"]["max_batch"] == 2
+    assert_timing(data["in_process"]["latency"], "in_process.latency")
+    loop = data["loopback"]
+    assert_timing(loop["latency"], "loopback.latency")
+    assert_timing(loop["server_infer"], "loopback.server_infer")
+    assert loop["overhead_ms"] == pytest.approx(
+        loop["latency"]["median_ms"] - data["in_process"]["latency"]["median_ms"]
+    )
+    # a round trip contains the server's own policy call
+    assert loop["latency"]["median_ms"] >= loop["server_infer"]["median_ms"]
+    assert [r["clients"] for r in data["throughput"]] == [1, 2]
+    for r in data["throughput"]:
+        where = f"throughput[{r['clients']}]"
+        assert_timing(r["latency"], where)
+        assert r["requests"] == r["clients"] * 5  # --quick: 5 timed requests per client
+        assert r["requests_per_s"] == pytest.approx(r["requests"] / r["seconds"])
+        assert 1.0 <= r["mean_batch"] <= r["clients"], where
+    assert data["throughput"][0]["mean_batch"] == 1.0  # one client never shares a call
+
+
 # A stand-in of the official ESM class's interface (VGGT_Camera_Replace_Depth: the constructor's
 # img_size / patch_size / embed_dim, forward, and inference returning (predictions, aggregated tokens
 # (B, S, 5 + patches, 2 * embed_dim))) for the PyTorch peer; it logs what each inference call gets.
