@@ -5,6 +5,7 @@ in-process ``FalconPolicy`` on the same checkpoint; 16 concurrent clients keep s
 inputs get named errors while the server keeps serving; disconnects and stalled clients leave no
 trace; SIGTERM shuts down gracefully. Loopback only, every wait bounded."""
 
+import asyncio
 import json
 import os
 import signal
@@ -33,7 +34,14 @@ from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import FalconPolicy
 from falcon_jax.serve import wire
-from falcon_jax.serve.batcher import PolicyEngine, RequestError, buckets
+from falcon_jax.serve.batcher import (
+    Batcher,
+    PolicyEngine,
+    Request,
+    RequestError,
+    ShuttingDown,
+    buckets,
+)
 from falcon_jax.serve.client import PolicyClient, ServerError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -282,6 +290,66 @@ def test_missing_cameras_are_named_by_the_engine():
             engine.parse(client, message)
     # nothing about the client changed on the rejected messages
     assert client.instruction == "open the drawer" and client.state is request.state
+
+
+class _StubEngine:
+    """PolicyEngine's batching interface without a model: a request's answer is its own number;
+    a request numbered < 0 makes any call it is part of fail."""
+
+    max_batch = 4
+    buckets = (1, 2, 4)
+
+    def __init__(self):
+        self.calls = []
+
+    def bucket(self, n):
+        return next(b for b in self.buckets if b >= n)
+
+    def run(self, requests):
+        ids = [r.state for r in requests]
+        self.calls.append(ids)
+        if any(i < 0 for i in ids):
+            raise ValueError(f"bad request {min(ids)}")
+        return [(i, np.full((1, 7), i, np.float32)) for i in ids]
+
+
+def _request(i, signature=("image",)):
+    return Request(
+        client=None, frame={}, text_ids=None, text_mask=None, state=i, signature=signature
+    )
+
+
+def test_batcher_groups_isolates_failures_skips_cancelled_and_drains():
+    async def scenario():
+        engine = _StubEngine()
+        batcher = Batcher(engine, batch_wait_s=0.05)
+        loop = asyncio.create_task(batcher.run())
+        # three of one layout share one call; one of another layout runs in its own call
+        futures = [batcher.submit(_request(i)) for i in (1, 2, 3)]
+        other = batcher.submit(_request(9, signature=("image", "depth")))
+        left = batcher.submit(_request(4))
+        left.cancel()  # its client disconnected before the batch started
+        results = await asyncio.wait_for(asyncio.gather(*futures, other), 10)
+        assert [float(r.actions[0, 0]) for r in results] == [1.0, 2.0, 3.0, 9.0]
+        assert [r.batch_size for r in results] == [3, 3, 3, 1]
+        assert sorted(map(sorted, engine.calls)) == [[1, 2, 3], [9]]
+        # a failing batch is re-run request by request: only the culprit fails
+        engine.calls.clear()
+        good, bad = batcher.submit(_request(5)), batcher.submit(_request(-1))
+        await asyncio.wait_for(asyncio.wait({good, bad}), 10)
+        assert float(good.result().actions[0, 0]) == 5.0
+        with pytest.raises(ValueError, match="bad request -1"):
+            bad.result()
+        assert engine.calls == [[5, -1], [5], [-1]]
+        assert batcher.stats["failures"] == 1 and batcher.stats["requests"] == 6
+        # shutdown: nothing new runs, a late request is refused by name
+        batcher.shutdown()
+        await asyncio.wait_for(loop, 10)
+        late = batcher.submit(_request(6))
+        with pytest.raises(ShuttingDown, match="the server is shutting down"):
+            await late
+
+    asyncio.run(scenario())
 
 
 # ----------------------------------------------------------------------------- the server

@@ -329,7 +329,7 @@ class Batcher:
         self._queue: collections.deque[Request] = collections.deque()
         self._arrived = asyncio.Event()
         self._stopping = False
-        self.stats = collections.Counter()  # requests, batches, padded_slots, failures
+        self.stats = collections.Counter(requests=0, batches=0, padded_slots=0, failures=0)
 
     def submit(self, request: Request) -> asyncio.Future:
         """Queues ``request``; the returned future resolves to a :class:`Result` (or raises).
