@@ -11,7 +11,9 @@ Pipeline (``python train.py --config configs/demo.py --workdir runs/demo``):
 3. ``vla_2d``: the tiny Kosmos-VLA-2D (VLM + action token + MLP head) learns the tasks.
 4. ``stage1`` (adapter only) and ``stage2`` (VLM + adapter): FALCON on top of the 2D model and ESM.
 5. ``eval``: FALCON against a no-op and a random policy in the same closed loop; prints the table,
-   writes runs/demo/eval/{results.md, results.json, success.png, videos/}.
+   writes runs/demo/eval/{results.md, results.json, success.png, videos/} (a captioned success and
+   failure of every task). A rerun reuses this evaluation while the stage-2 checkpoint and the
+   ``eval`` settings are unchanged (``--config.eval.force=true`` evaluates again).
 """
 
 from ml_collections import ConfigDict

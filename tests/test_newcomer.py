@@ -334,3 +334,32 @@ def test_dry_run_summary_reports_params_state_and_activations_per_device():
     assert text.splitlines()[0].startswith("stage 'head_only': mesh {'data': 1, 'fsdp': 1, ")
     assert f"parameters   {head + encoder + blocks:,} ({head:,} trained" in text
     assert "activations 640 B  (saved for the backward pass, batch 8 per device" in text
+
+
+def test_the_train_loop_says_when_it_compiles_and_logs_metrics_through_the_bar(caplog):
+    import jax
+
+    from falcon_jax.train import LoopConfig, build_program, make_mesh, train_loop
+    from falcon_jax.train import testing as toy
+    from falcon_jax.train.loop import NEGATIVE_LOSS_NOTE
+
+    mesh = make_mesh({"data": 1}, jax.devices()[:1])
+    program = build_program(
+        toy.toy_init_params, toy.toy_loss_fn, toy.toy_stage_all(), mesh, toy.toy_sharding()
+    )
+    state = program.init(jax.random.PRNGKey(0))
+    with caplog.at_level(logging.INFO, logger="falcon_jax"):
+        train_loop(
+            program,
+            state,
+            toy.ToyIterator(8),
+            LoopConfig(num_steps=2, log_every=1, progress_bar=False),
+        )
+    messages = [r.getMessage() for r in caplog.records if r.name.startswith("falcon_jax")]
+    assert messages[0] == "compiling all step (first call; XLA, once per stage) ..."
+    assert messages[1].startswith("compiled all step in ") and messages[1].endswith(" s")
+    assert [m.split(":")[0] for m in messages[2:]] == ["all step 1", "all step 2"]
+    assert NEGATIVE_LOSS_NOTE not in messages  # the toy's squared error is never negative
+    # the project's records reach the tqdm-aware handler (never a raw stream write over a bar)
+    logging_setup.configure()
+    assert any(isinstance(h, logging_setup._TqdmHandler) for h in logging.getLogger().handlers)

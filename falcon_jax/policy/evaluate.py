@@ -220,43 +220,66 @@ def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int)
     return rollout
 
 
-def make_chain_rollout(env, actor, text_table, *, calls_per_subtask: int, chain_len: int):
-    """A jittable ``(params, rng, variation) -> completed (B,)`` CALVIN-style chain evaluation."""
+def make_chain_segments(env, actor, text_table, *, calls_per_subtask: int, chain_len: int):
+    """CALVIN-style chains as ``start`` + one ``subtask`` call per instruction (both jittable), so
+    the host can report progress per sub-task.
+
+    ``start(params, rng, variation) -> (carry, keys)`` resets ``B`` chain scenes (``keys``:
+    (chain_len,) one per sub-task); ``subtask(params, carry, key) -> carry`` runs one sub-task;
+    ``completed(carry)`` (B,) counts the sub-tasks done in a row.
+    """
     ids_table, mask_table = text_table
 
-    def rollout(params, rng, variation):
+    def start(params, rng, variation):
+        del params
         b = variation.shape[0]
         k_reset, k_act = jax.random.split(rng)
         es = jax.vmap(env.reset_chain)(
             jax.random.split(k_reset, b), variation, jnp.full((b,), -1, jnp.int32)
         )
-
-        def subtask(carry, key):
-            es, completed, alive = carry
-            ps = actor.init_state(b)  # the official evaluator calls model.reset() per sub-task
-
-            def call(carry, key):
-                es, ps = carry
-                ids = ids_table[es.episode.instruction]
-                mask = mask_table[es.episode.instruction]
-                ps, actions = actor.step(params, ps, es.obs, ids, mask, key)
-
-                def env_step(es, a):
-                    return _where_done(es.done, es, jax.vmap(env.step)(es, a)), None
-
-                es, _ = jax.lax.scan(env_step, es, jnp.swapaxes(actions, 0, 1))
-                return (es, ps), None
-
-            (es, _), _ = jax.lax.scan(call, (es, ps), jax.random.split(key, calls_per_subtask))
-            ok = es.info["success"] & alive
-            completed = completed + ok.astype(jnp.int32)
-            alive = ok
-            es = jax.vmap(env.next_subtask)(es)
-            return (es, completed, alive), None
-
         carry = (es, jnp.zeros((b,), jnp.int32), jnp.ones((b,), bool))
-        (_, completed, _), _ = jax.lax.scan(subtask, carry, jax.random.split(k_act, chain_len))
-        return completed
+        return carry, jax.random.split(k_act, chain_len)
+
+    def subtask(params, carry, key):
+        es, completed, alive = carry
+        ps = actor.init_state(completed.shape[0])  # the official evaluator resets per sub-task
+
+        def call(carry, key):
+            es, ps = carry
+            ids = ids_table[es.episode.instruction]
+            mask = mask_table[es.episode.instruction]
+            ps, actions = actor.step(params, ps, es.obs, ids, mask, key)
+
+            def env_step(es, a):
+                return _where_done(es.done, es, jax.vmap(env.step)(es, a)), None
+
+            es, _ = jax.lax.scan(env_step, es, jnp.swapaxes(actions, 0, 1))
+            return (es, ps), None
+
+        (es, _), _ = jax.lax.scan(call, (es, ps), jax.random.split(key, calls_per_subtask))
+        ok = es.info["success"] & alive
+        completed = completed + ok.astype(jnp.int32)
+        alive = ok
+        es = jax.vmap(env.next_subtask)(es)
+        return es, completed, alive
+
+    def completed(carry):
+        return carry[1]
+
+    return start, subtask, completed
+
+
+def make_chain_rollout(env, actor, text_table, *, calls_per_subtask: int, chain_len: int):
+    """A jittable ``(params, rng, variation) -> completed (B,)`` CALVIN-style chain evaluation
+    (``make_chain_segments`` run end to end)."""
+    start, subtask, completed = make_chain_segments(
+        env, actor, text_table, calls_per_subtask=calls_per_subtask, chain_len=chain_len
+    )
+
+    def rollout(params, rng, variation):
+        carry, keys = start(params, rng, variation)
+        carry, _ = jax.lax.scan(lambda c, k: (subtask(params, c, k), None), carry, keys)
+        return completed(carry)
 
     return rollout
 
@@ -511,26 +534,38 @@ def evaluate(
     }
     if config.chains:
         chain_limit = max(t.time_limit for t in task_defs.TASKS if t.chainable)
-        chain_fn = make_chain_rollout(
-            env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=5
+        chain_len = 5
+        c_start, c_subtask, c_completed = make_chain_segments(
+            env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=chain_len
         )
         var = env.variation_id(config.chain_variation)
+        variation = jnp.full((bs,), var, jnp.int32)
         n_chain_batches = int(math.ceil(config.chains / bs))
-        args0 = (params, jax.random.PRNGKey(config.seed + 10_000), jnp.full((bs,), var, jnp.int32))
-        chain = _compile(chain_fn, *args0, what=f"chain rollout of {name}")
-        it = range(n_chain_batches)
+        rng0 = jax.random.PRNGKey(config.seed + 10_000)
+        start_c = _compile(c_start, params, rng0, variation, what=f"chain reset of {name}")
+        carry0, keys0 = jax.eval_shape(c_start, params, rng0, variation)
+        key0 = jax.ShapeDtypeStruct(keys0.shape[1:], keys0.dtype)
+        subtask_c = _compile(c_subtask, params, carry0, key0, what=f"chain sub-task of {name}")
+        cbar = None
         if progress:
             from tqdm.auto import tqdm
 
-            it = tqdm(it, desc=f"chains {name}", unit="batch", dynamic_ncols=True)
-        done = []
-        for i in it:
-            c = chain(
-                params,
-                jax.random.PRNGKey(config.seed + 10_000 + i),
-                jnp.full((bs,), var, jnp.int32),
+            cbar = tqdm(
+                total=n_chain_batches * chain_len,
+                desc=f"chains {name}",
+                unit="sub-task",
+                dynamic_ncols=True,
             )
-            done.append(np.asarray(c))
+        done = []
+        for i in range(n_chain_batches):
+            carry, keys = start_c(params, jax.random.PRNGKey(config.seed + 10_000 + i), variation)
+            for j in range(chain_len):
+                carry = subtask_c(params, carry, keys[j])
+                if cbar is not None:
+                    cbar.update(1)
+            done.append(np.asarray(c_completed(carry)))
+        if cbar is not None:
+            cbar.close()
         result["chains"] = chain_metrics(np.concatenate(done)[: config.chains])
     if out_dir and record:
         result["videos"] = _save_videos(videos, out_dir=out_dir, name=name)
@@ -631,6 +666,10 @@ def evaluation_fingerprint(checkpoint: str, config: EvalConfig, dataset: str | N
 
     path = os.path.realpath(checkpoint)
     entries = sorted(os.listdir(path)) if os.path.isdir(path) else []
+    # A stage's checkpoints/ holds one directory per saved step: only those count (a manager
+    # opened on a finished stage may touch its metadata without saving anything new).
+    steps = [e for e in entries if e.isdigit()]
+    entries = steps or entries
     mtime = max((os.stat(os.path.join(path, e)).st_mtime for e in entries), default=0.0)
     settings = dataclasses.asdict(config)
     settings.pop("force")
