@@ -21,6 +21,13 @@ from falcon_jax.envs.env import (  # noqa: E402 (after the version check)
     TabletopEnv,
     make_env,
 )
+from falcon_jax.envs.registry import (  # noqa: E402
+    ChainRule,
+    Placement,
+    Registry,
+    TaskDef,
+    default_registry,
+)
 from falcon_jax.envs.tasks import TASK_NAMES, VARIATION_NAMES, VARIATIONS, Variation  # noqa: E402
 
 __all__ = [
@@ -34,6 +41,11 @@ __all__ = [
     "State",
     "TabletopEnv",
     "make_env",
+    "ChainRule",
+    "Placement",
+    "Registry",
+    "TaskDef",
+    "default_registry",
     "TASK_NAMES",
     "VARIATION_NAMES",
     "VARIATIONS",

@@ -24,9 +24,12 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from falcon_jax.envs import chains as C
+from falcon_jax.envs import registry as G
 from falcon_jax.envs import render as R
 from falcon_jax.envs import scene as S
 from falcon_jax.envs import tasks as T
+from falcon_jax.envs.success import SceneView
 
 POS_SCALE = 0.025  # metres per unit action (0.25 m/s at 10 Hz)
 ROT_SCALE = 0.15  # radians per unit action
@@ -44,7 +47,7 @@ ERROR_NAMES = {
     ERR_NAN_STATE: "simulation state became non-finite",
 }
 
-CHAIN_LEN = 5
+CHAIN_LEN = C.CHAIN_LEN
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,25 +170,30 @@ def _small_rotation(axis_angle):
 class TabletopEnv:
     """The suite's environment. Construct with :func:`make_env` (cached per config).
 
-    Public attributes: ``task_names``, ``variation_names``, ``instructions`` (tuple of str),
-    ``held_out_instruction`` (bool numpy array over instruction ids), ``config``, ``mj_model``,
-    ``mjx_model``, ``index`` (scene ids), ``side_intrinsics`` (3, 3).
+    Public attributes: ``registry`` (the task families, ``registry.Registry``), ``task_names``,
+    ``variation_names``, ``instructions`` (tuple of str), ``held_out_instruction`` (bool numpy
+    array over instruction ids), ``config``, ``mj_model``, ``mjx_model``, ``index`` (scene ids),
+    ``side_intrinsics`` (3, 3).
+
+    Everything task-specific comes from ``registry`` (default: ``registry.default_registry()``),
+    as per-task arrays indexed by the traced task id, in registry order.
     """
 
-    def __init__(self, config: EnvConfig = EnvConfig()):
+    def __init__(self, config: EnvConfig = EnvConfig(), registry: G.Registry | None = None):
         self.config = config
+        self.registry = reg = registry if registry is not None else G.default_registry()
         self.index = S.build()
         m = self.index.model
         self.mj_model = m
         self.mjx_model = mjx.put_model(m, impl="jax")
         self._data0 = mjx.make_data(self.mjx_model)
-        self.task_names = T.TASK_NAMES
+        self.task_names = reg.names
         self.variation_names = T.VARIATION_NAMES
-        self.instructions, index, held = T.instruction_tables()
+        self.instructions, index, held = reg.instruction_tables
         self.held_out_instruction = held
         self._instr_index = jnp.asarray(index)
         self._variation_table = jnp.asarray(T.VARIATION_TABLE)
-        self._time_limits = jnp.asarray([t.time_limit for t in T.TASKS], jnp.int32)
+        self._time_limits = jnp.asarray(reg.table(lambda t: t.time_limit, np.int32))
         self._geoms = R.GeomTable.from_model(m)
         res = config.resolution
         self.side_camera = R.Camera(res, res, S.SIDE_CAM_FOVY, depth=True, shadows=config.shadows)
@@ -215,11 +223,23 @@ class TabletopEnv:
             jnp.float32,
         )
         self._kind_radius = jnp.array([0.0, S.CAN_RADIUS, 0.0, 0.021], jnp.float32)
-        self._a_kinds = jnp.array([(list(t.a_kinds) + [-1, -1])[:2] for t in T.TASKS], jnp.int32)
-        self._b_arg = jnp.array(
-            [{None: 0, "block": 1, "object": 2, "cloth": 3}[t.b_arg] for t in T.TASKS], jnp.int32
+        self._a_kinds = jnp.asarray(reg.table(lambda t: (list(t.a_kinds) + [-1, -1])[:2], np.int32))
+        self._b_arg = jnp.asarray(reg.table(lambda t: G.B_ARGS.index(t.b_arg), np.int32))
+        # Placement tables (registry.Placement), indexed by the traced task id in _reset.
+        self._uses_cloths = jnp.asarray(reg.table(lambda t: t.b_arg == "cloth", bool))
+        self._push_dir = jnp.asarray(reg.table(lambda t: t.placement.push_dir, np.float32))
+        self._a_y_range = jnp.asarray(reg.table(lambda t: t.placement.a_y_range, np.float32))
+        self._b_min_distance = jnp.asarray(
+            reg.table(lambda t: t.placement.b_min_distance, np.float32)
         )
-        self._tid = T.TASK_ID
+        self._drawer_random = jnp.asarray(
+            reg.table(lambda t: t.placement.drawer_opening is not None, bool)
+        )
+        self._drawer_range = jnp.asarray(
+            reg.table(lambda t: t.placement.drawer_opening or (0.0, 0.0), np.float32)
+        )
+        self._light_fixed = jnp.asarray(reg.table(lambda t: t.placement.light is not None, bool))
+        self._light_start = jnp.asarray(reg.table(lambda t: bool(t.placement.light), bool))
 
     # ------------------------------------------------------------------ public helpers
     @property
@@ -227,7 +247,7 @@ class TabletopEnv:
         return 7
 
     def task_id(self, task) -> int:
-        return T.task_id(task)
+        return self.registry.task_id(task)
 
     def variation_id(self, variation) -> int:
         return T.variation_id(variation)
@@ -274,8 +294,9 @@ class TabletopEnv:
         Returns:
           the first State (observation rendered when ``config.render``).
         """
+        n_tasks = self.registry.n
         if isinstance(task, str) or _is_concrete(task):
-            task = T.task_id(task)
+            task = self.registry.task_id(task)
         if isinstance(variation, str) or _is_concrete(variation):
             variation = T.variation_id(variation)
         if _is_concrete(paraphrase) and not -1 <= int(paraphrase) < T.N_PARAPHRASES:
@@ -285,12 +306,12 @@ class TabletopEnv:
         task = jnp.asarray(task, jnp.int32)
         variation = jnp.asarray(variation, jnp.int32)
         error = (
-            jnp.where((task < 0) | (task >= T.N_TASKS), ERR_BAD_TASK, 0)
+            jnp.where((task < 0) | (task >= n_tasks), ERR_BAD_TASK, 0)
             | jnp.where(
                 (variation < 0) | (variation >= len(T.VARIATION_NAMES)), ERR_BAD_VARIATION, 0
             )
         ).astype(jnp.int32)
-        task = jnp.clip(task, 0, T.N_TASKS - 1)
+        task = jnp.clip(task, 0, n_tasks - 1)
         variation = jnp.clip(variation, 0, len(T.VARIATION_NAMES) - 1)
         axes = self._variation_table[variation]
         return self._reset(
@@ -300,8 +321,6 @@ class TabletopEnv:
     def _reset(self, rng, task, variation, axes, paraphrase, error, chain: bool) -> State:
         idx = self.index
         keys = jax.random.split(rng, 16)
-        tid = self._tid
-        is_task = lambda name: task == tid[name]  # noqa: E731
         scale = axes[T.AX_SCALE]
         support = axes[T.AX_SUPPORT]
         unseen_colors = axes[T.AX_COLORS] > 0.5
@@ -365,7 +384,8 @@ class TabletopEnv:
         desc = color * T.N_KINDS + kind
         plate_perm = jax.random.permutation(keys[5], T.N_SEEN_COLORS)
         plate_color = plate_perm[: S.N_PLATES]
-        plate_active = jnp.broadcast_to(is_task("pick_place") | chain, (S.N_PLATES,))
+        uses_cloths = self._uses_cloths[task]
+        plate_active = jnp.broadcast_to(uses_cloths | chain, (S.N_PLATES,))
 
         # --- positions: sequential rejection sampling over fixed candidate sets ---------------------------
         n_cand = 64
@@ -376,11 +396,14 @@ class TabletopEnv:
         lo = jnp.array([S.WORK_X[0], S.WORK_Y[0]])
         hi = jnp.array([S.WORK_X[1], S.WORK_Y[1]])
         cand = jax.random.uniform(keys[6], (7, n_cand, 2), minval=lo, maxval=hi)
-        # Pushes need room on the pushing side.
-        a_lo_y = jnp.where(
-            is_task("push_left"), S.WORK_Y[0], jnp.where(is_task("push_right"), -0.06, S.WORK_Y[0])
-        )
-        a_hi_y = jnp.where(is_task("push_left"), 0.06, S.WORK_Y[1])
+        # Per-task placement (registry.Placement). The chain scene's task is a constant: behind
+        # the barrier XLA cannot fold these lookups, so A's y maps exactly as for a traced task id
+        # (folded, XLA cancels the ÷ 0.48 · 0.48 below and A moves by 1 ulp).
+        ptask = jax.lax.optimization_barrier(task) if chain else task
+        a_lo_y, a_hi_y = self._a_y_range[ptask, 0], self._a_y_range[ptask, 1]
+        push_dir = self._push_dir[ptask]
+        b_min_distance = self._b_min_distance[ptask]
+        # A's y range (pushes need room on the pushing side).
         cand_a = (
             cand[0]
             .at[:, 1]
@@ -390,7 +413,6 @@ class TabletopEnv:
             )
         )
         cand = cand.at[0].set(cand_a)
-        push_dir = jnp.where(is_task("push_left"), 1.0, jnp.where(is_task("push_right"), -1.0, 0.0))
         placed = jnp.zeros((7, 2))
         for i in range(7):
             c = cand[i]
@@ -413,9 +435,9 @@ class TabletopEnv:
                 )
                 ok &= ~((push_dir != 0) & in_corridor)
             if i == 1:
-                # move_near starts with A and B apart.
-                far = jnp.linalg.norm(c - placed[0], axis=-1) > 0.17
-                ok &= ~is_task("move_near") | far
+                # Some tasks (move_near) start with A and B apart.
+                far = jnp.linalg.norm(c - placed[0], axis=-1) > b_min_distance
+                ok &= ~(b_min_distance > 0) | far
             # The first candidate that keeps every clearance (uniform over the free area); in a crowded
             # scene where none does, the one with the largest clearance.
             free = ok & (slack > 0)
@@ -443,13 +465,12 @@ class TabletopEnv:
         obj_yaw = jnp.where(active, yaw, 0.0)
 
         # --- articulated state --------------------------------------------------------------------
+        lo, hi = self._drawer_range[task, 0], self._drawer_range[task, 1]
         opening0 = jnp.where(
-            is_task("close_drawer"), jax.random.uniform(keys[8], (), minval=0.12, maxval=0.15), 0.0
+            self._drawer_random[task], jax.random.uniform(keys[8], (), minval=lo, maxval=hi), 0.0
         )
         light_rand = jax.random.bernoulli(keys[9])
-        light0 = jnp.where(
-            is_task("light_on"), False, jnp.where(is_task("light_off"), True, light_rand)
-        )
+        light0 = jnp.where(self._light_fixed[task], self._light_start[task], light_rand)
         if chain:
             opening0 = jnp.where(jax.random.bernoulli(keys[8], 0.3), 0.14, 0.0)
         grip_noise = jax.random.uniform(keys[10], (3,), minval=-1.0, maxval=1.0) * jnp.array(
@@ -536,7 +557,7 @@ class TabletopEnv:
             paraphrase=para,
             obj_a=slot_a,
             obj_b=slot_b,
-            plate=jnp.where(is_task("pick_place"), 0, -1),
+            plate=jnp.where(uses_cloths, 0, -1),
             desc=desc,
             active=active,
             obj_half=obj_half,
@@ -715,65 +736,41 @@ class TabletopEnv:
         gripping = (opening < 2 * jnp.maximum(half[0], half[1]) + 0.008) & (opening > lo)
         return (slot >= 0) & near & gripping
 
-    def predicates(self, state: State) -> jax.Array:
-        """Success of every task family judged on ``state`` (N_TASKS,) bool, relative to the
-        subtask's start references in ``state.info``."""
+    def scene_view(self, state: State) -> SceneView:
+        """What the success predicates read (success.SceneView) for one world."""
         ep = state.episode
         info = state.info
         pos, _ = self.object_poses(state)
         a = jnp.maximum(ep.obj_a, 0)
         b = jnp.maximum(ep.obj_b, 0)
-        pa, ha = pos[a], ep.obj_half[a]
-        pb, hb = pos[b], ep.obj_half[b]
-        start_a = info["start_obj_pos"][a]
-        bottom_a = pa[2] - ha[2]
         held_a = self._held(state, ep.obj_a)
-        released = ~held_a
-        opening = self._drawer_opening(state.data)
         plate_xy = state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][
             jnp.maximum(ep.plate, 0), :2
         ]
-        m_plate = S.PLATE_HALF[0] - 0.008
-        on_plate = jnp.all(jnp.abs(pa[:2] - plate_xy) < m_plate) & (bottom_a < 0.03)
-        stack_xy = jnp.all(jnp.abs(pa[:2] - pb[:2]) < 0.8 * jnp.minimum(hb[0], hb[1]) + 0.004)
-        stacked = stack_xy & (jnp.abs(bottom_a - (pb[2] + hb[2])) < 0.015)
-        ix, iy = S.DRAWER_INNER_HALF
-        inner_cx = S.DRAWER_FRONT_X + 0.005 + ix - opening
-        in_drawer = (
-            (jnp.abs(pa[0] - inner_cx) < ix)
-            & (jnp.abs(pa[1] - S.CABINET_CENTER[1]) < iy)
-            & (bottom_a < S.DRAWER_BOTTOM_Z + 0.02)
+        return SceneView(
+            pos=pos,
+            pa=pos[a],
+            ha=ep.obj_half[a],
+            pb=pos[b],
+            hb=ep.obj_half[b],
+            start_a=info["start_obj_pos"][a],
+            bottom_a=pos[a][2] - ep.obj_half[a][2],
+            held_a=held_a,
+            released=~held_a,
+            drawer_opening=self._drawer_opening(state.data),
+            start_drawer=info["start_drawer"],
+            plate_xy=plate_xy,
+            light=info["light_on"],
+            start_light=info["start_light"],
+            tcp=self.tcp(state),
+            state=state,
         )
 
-        def on_tier(tier):
-            x0, x1 = tier["x"]
-            return (
-                (pa[0] > x0 + 0.005)
-                & (pa[0] < x1 - 0.005)
-                & (jnp.abs(pa[1] - S.SHELF_Y) < S.SHELF_HALF_Y - 0.005)
-                & (jnp.abs(bottom_a - tier["top"]) < 0.015)
-            )
-
-        dy = pa[1] - start_a[1]
-        pushed = (jnp.abs(pa[0] - start_a[0]) < 0.08) & (pa[2] < start_a[2] + 0.02)
-        light = info["light_on"]
-        near = (jnp.linalg.norm(pa[:2] - pb[:2]) < 0.10) & (bottom_a < 0.03)
-        preds = {
-            "lift": (pa[2] - start_a[2] > 0.05) & held_a,
-            "pick_place": on_plate & released,
-            "stack": stacked & released,
-            "open_drawer": (opening > 0.10) & (opening - info["start_drawer"] > 0.05),
-            "close_drawer": (opening < 0.025) & (info["start_drawer"] - opening > 0.05),
-            "drawer_place": in_drawer & released,
-            "shelf_top": on_tier(S.SHELF_HIGH) & released,
-            "shelf_bottom": on_tier(S.SHELF_LOW) & released,
-            "push_left": (dy > 0.08) & pushed & released,
-            "push_right": (dy < -0.08) & pushed & released,
-            "light_on": light & ~info["start_light"],
-            "light_off": ~light & info["start_light"],
-            "move_near": near & released,
-        }
-        return jnp.stack([preds[n] for n in T.TASK_NAMES])
+    def predicates(self, state: State) -> jax.Array:
+        """Success of every task family judged on ``state`` (n_tasks,) bool in registry order,
+        relative to the subtask's start references in ``state.info``."""
+        view = self.scene_view(state)
+        return jnp.stack([t.success(view) for t in self.registry.tasks])
 
     def _evaluate(self, state: State, pressed) -> State:
         ep = state.episode
@@ -865,7 +862,7 @@ class TabletopEnv:
         Success of the new subtask is judged relative to the current state (CALVIN's task oracle).
         """
         if isinstance(task, str) or _is_concrete(task):
-            task = T.task_id(task)
+            task = self.registry.task_id(task)
         ep = state.episode.replace(
             task=jnp.asarray(task, jnp.int32),
             obj_a=jnp.asarray(obj_a, jnp.int32),
@@ -893,7 +890,9 @@ class TabletopEnv:
         axes = self._variation_table[variation]
         state = self._reset(
             k_scene,
-            jnp.int32(T.TASK_ID["stack"]),
+            # Any task whose placement adds nothing: the chain scene overrides A, B and the
+            # distractors, and the first subtask replaces the task.
+            jnp.int32(self.registry.task_id("stack")),
             variation,
             axes,
             jnp.asarray(paraphrase, jnp.int32),
@@ -919,143 +918,28 @@ class TabletopEnv:
 
     def chain_candidates(self) -> np.ndarray:
         """(K, 4) every (task, obj_a, obj_b, plate) a chain may contain, over the chain scene's
-        objects (box slots 0–2, can slot 4) and cloths 0–1."""
-        blocks = [0, 1, 2]
-        objects = blocks + [S.N_BLOCKS]
-        rows = []
-        tid = T.TASK_ID
-        rows += [
-            (tid["open_drawer"], -1, -1, -1),
-            (tid["close_drawer"], -1, -1, -1),
-            (tid["light_on"], -1, -1, -1),
-            (tid["light_off"], -1, -1, -1),
-        ]
-        rows += [(tid["pick_place"], o, -1, p) for o in objects for p in range(S.N_PLATES)]
-        rows += [(tid["stack"], x, y, -1) for x in blocks for y in blocks if x != y]
-        rows += [(tid[n], o, -1, -1) for n in ("shelf_top", "shelf_bottom") for o in objects]
-        rows += [(tid["drawer_place"], x, -1, -1) for x in blocks]
-        rows += [(tid[n], x, -1, -1) for n in ("push_left", "push_right") for x in blocks]
-        rows += [(tid["move_near"], x, y, -1) for x in objects for y in objects if x != y]
-        return np.array(rows, np.int32)
+        objects (box slots 0–2, can slot 4) and cloths 0–1 (registry.Registry.chain_candidates)."""
+        return self.registry.chain_candidates(C.CHAIN_OBJECTS)
 
     def sample_chain(self, rng: jax.Array, state: State) -> jax.Array:
         """Samples CHAIN_LEN subtasks that are feasible in sequence from ``state`` (jittable).
 
-        An abstract scene state is rolled forward: drawer open/closed, light on/off, and for each
-        object whether it is still free on the table (not placed, stacked, shelved or in the drawer)
-        and its approximate position; each step picks uniformly among the feasible candidates,
-        never repeating the previous task family.
+        An abstract scene state is rolled forward (chains.sample_chain): drawer open/closed, light
+        on/off, and for each object whether it is still free on the table (not placed, stacked,
+        shelved or in the drawer) and its approximate position; each step picks uniformly among
+        the feasible candidates, never repeating the previous task family.
         """
-        cand = jnp.asarray(self.chain_candidates())
-        tid = T.TASK_ID
         pos, _ = self.object_poses(state)
-        xy = pos[:, :2]
-        free = state.episode.active
-        plate_free = state.episode.plate_active
-        plate_xy = state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][:, :2]
-        drawer_open = self._drawer_opening(state.data) > 0.05
-        light = state.info["light_on"]
-        keys = jax.random.split(rng, CHAIN_LEN)
-        rows = []
-        prev_task = jnp.int32(-1)
-        for i in range(CHAIN_LEN):
-            t, oa, ob, pl = cand[:, 0], cand[:, 1], cand[:, 2], cand[:, 3]
-            a = jnp.maximum(oa, 0)
-            b = jnp.maximum(ob, 0)
-            fa = free[a] | (oa < 0)
-            fb = free[b] | (ob < 0)
-
-            # push corridors: no other free object within 9 cm in x and 22 cm along the push
-            def corridor_clear(sign):
-                rel = xy[None, :, :] - xy[a][:, None, :]  # (K, N_OBJ, 2)
-                block = (
-                    (jnp.abs(rel[..., 0]) < 0.09)
-                    & (rel[..., 1] * sign > -0.02)
-                    & (rel[..., 1] * sign < 0.22)
-                    & free[None]
-                    & (jnp.arange(N_OBJ)[None] != a[:, None])
-                )
-                in_ws = xy[a, 1] * sign < S.WORK_Y[1] - 0.13
-                return ~jnp.any(block, axis=1) & in_ws
-
-            far_ab = jnp.linalg.norm(xy[a] - xy[b], axis=-1) > 0.17
-            feasible = jnp.select(
-                [
-                    t == tid["open_drawer"],
-                    t == tid["close_drawer"],
-                    t == tid["light_on"],
-                    t == tid["light_off"],
-                    t == tid["pick_place"],
-                    t == tid["stack"],
-                    (t == tid["shelf_top"]) | (t == tid["shelf_bottom"]),
-                    t == tid["drawer_place"],
-                    t == tid["push_left"],
-                    t == tid["push_right"],
-                    t == tid["move_near"],
-                ],
-                [
-                    ~drawer_open,
-                    drawer_open,
-                    ~light,
-                    light,
-                    fa & plate_free[jnp.maximum(pl, 0)],
-                    fa & fb,
-                    fa,
-                    fa & ~drawer_open,
-                    fa & corridor_clear(1.0),
-                    fa & corridor_clear(-1.0),
-                    fa & fb & far_ab,
-                ],
-                False,
-            )
-            feasible &= t != prev_task
-            logits = jnp.where(feasible, 0.0, -jnp.inf)
-            k = jax.random.categorical(keys[i], logits)
-            row = cand[k]
-            rows.append(row)
-            ti, ai, bi, pi = (
-                row[0],
-                jnp.maximum(row[1], 0),
-                jnp.maximum(row[2], 0),
-                jnp.maximum(row[3], 0),
-            )
-            prev_task = ti
-            drawer_open = jnp.where(
-                ti == tid["open_drawer"],
-                True,
-                jnp.where(
-                    (ti == tid["close_drawer"]),
-                    False,
-                    jnp.where(ti == tid["drawer_place"], True, drawer_open),
-                ),
-            )
-            light = jnp.where(
-                ti == tid["light_on"], True, jnp.where(ti == tid["light_off"], False, light)
-            )
-            consumed = (
-                (ti == tid["pick_place"])
-                | (ti == tid["stack"])
-                | (ti == tid["shelf_top"])
-                | (ti == tid["shelf_bottom"])
-                | (ti == tid["drawer_place"])
-            )
-            free = free.at[ai].set(jnp.where(consumed & (row[1] >= 0), False, free[ai]))
-            free = free.at[bi].set(jnp.where((ti == tid["stack"]) & (row[2] >= 0), False, free[bi]))
-            plate_free = plate_free.at[pi].set(
-                jnp.where(ti == tid["pick_place"], False, plate_free[pi])
-            )
-            new_a = jnp.select(
-                [ti == tid["push_left"], ti == tid["push_right"], ti == tid["move_near"]],
-                [
-                    xy[ai] + jnp.array([0.0, 0.12]),
-                    xy[ai] - jnp.array([0.0, 0.12]),
-                    xy[bi] + 0.075 * (xy[ai] - xy[bi]) / (jnp.linalg.norm(xy[ai] - xy[bi]) + 1e-6),
-                ],
-                xy[ai],
-            )
-            new_a = jnp.where(ti == tid["pick_place"], plate_xy[pi], new_a)
-            xy = xy.at[ai].set(jnp.where(row[1] >= 0, new_a, xy[ai]))
-        return jnp.stack(rows)
+        return C.sample_chain(
+            self.registry,
+            rng,
+            free=state.episode.active,
+            plate_free=state.episode.plate_active,
+            xy=pos[:, :2],
+            plate_xy=state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][:, :2],
+            drawer_open=self._drawer_opening(state.data) > 0.05,
+            light=state.info["light_on"],
+        )
 
 
 @functools.lru_cache(maxsize=8)
