@@ -22,13 +22,20 @@ import numpy as np
 from falcon_jax.train import sharding as sharding_lib
 
 
+def _itemsize(dtype) -> int:
+    try:
+        return np.dtype(dtype).itemsize
+    except TypeError:  # an extended dtype, e.g. a typed PRNG key saved for dropout's backward
+        return int(getattr(dtype, "itemsize", 0))
+
+
 def _bytes(tree: Any) -> int:
-    return sum(math.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
+    return sum(math.prod(x.shape) * _itemsize(x.dtype) for x in jax.tree.leaves(tree))
 
 
 def _device_bytes(tree: Any, shardings: Any) -> int:
     return sum(
-        math.prod(s.shard_shape(tuple(x.shape))) * np.dtype(x.dtype).itemsize
+        math.prod(s.shard_shape(tuple(x.shape))) * _itemsize(x.dtype)
         for x, s in zip(jax.tree.leaves(tree), jax.tree.leaves(shardings))
     )
 
