@@ -239,6 +239,8 @@ def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path)
     fp = evaluation_fingerprint(str(ckpt), config, None)
     text = report(results, out, fp)
     assert "Overall success: **50.0 %**, no-op: 0.0 %" in text
+    # 1 of 2: Wilson [9.5, 90.5] %
+    assert "| lift | default | 50.0 % | 2 | 9–91 % | 0.0 % |" in text
     # the fake checkpoint cannot be loaded: a result proves the stored evaluation was reused
     assert evaluate_checkpoint(str(ckpt), config, out) == text
     assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), config, None)) == text
@@ -268,7 +270,7 @@ def test_activation_estimate_counts_what_the_backward_pass_keeps():
     import jax
     import jax.numpy as jnp
 
-    from falcon_jax.train.memory_plan import saved_activation_bytes
+    from falcon_jax.train.memory_plan import _itemsize, saved_activation_bytes
 
     d, h = 6, 5
     params = {
@@ -299,6 +301,8 @@ def test_activation_estimate_counts_what_the_backward_pass_keeps():
     assert per_sample_floats(linear, w1_only) == 6  # frozen W2: h is not kept
     assert per_sample_floats(tanh, w2_only) == 5  # tanh(x W1) only
     assert per_sample_floats(linear, both, b=7) == 11  # per sample, whatever the batch
+    key = jax.eval_shape(lambda: jax.random.key(0))  # a typed key (dropout) is a residual too
+    assert _itemsize(key.dtype) == 8 and _itemsize(jnp.bfloat16) == 2
 
 
 def test_dry_run_summary_reports_params_state_and_activations_per_device():

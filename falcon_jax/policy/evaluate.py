@@ -32,6 +32,7 @@ from falcon_jax.policy.metrics import (
     plot_success,
     policy_label,
     success_table,
+    wilson_interval,
     write_json,
 )
 
@@ -611,6 +612,8 @@ def report(results: Sequence[dict], out_dir: str, fingerprint: Mapping | None = 
     rows = []
     for r in main["rows"]:
         row = dict(r)
+        lo, hi = wilson_interval(round(r["success"] * r["episodes"]), r["episodes"])
+        row["95 % CI"] = f"{100 * float(lo):.0f}–{100 * float(hi):.0f} %"
         for base in results[1:]:
             match = [
                 x
