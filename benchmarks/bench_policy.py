@@ -48,6 +48,7 @@ import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.configs_lib import model_config_from  # noqa: E402
+from falcon_jax.data.inputs import ModelInputs  # noqa: E402
 from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
 from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
@@ -149,9 +150,8 @@ def run_variant(
         mc,
         params if params is not None else abstract_params,
         None,
-        STATS,
+        ModelInputs.for_model(mc, {"bench": STATS}, text_length=text_len),
         ExecutionConfig(mode="chunk"),
-        text_length=text_len,
         unroll_scans=auto_on_off[args.unroll],
         fuse_qkv=auto_on_off[args.fuse_qkv],
         forward_attention=args.attention == "serve",

@@ -39,6 +39,7 @@ import common  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.configs_lib import model_config_from  # noqa: E402
+from falcon_jax.data.inputs import ModelInputs  # noqa: E402
 from falcon_jax.models.example import example_batch  # noqa: E402
 from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
@@ -86,9 +87,8 @@ def build_policy(size: str, resolution: int, seed: int):
         mc,
         params,
         None,
-        STATS,
+        ModelInputs.for_model(mc, {"bench": STATS}, text_length=text_len),
         ExecutionConfig(mode="chunk"),
-        text_length=text_len,
         unroll_scans=False,
     )
     return policy, text_len, mc

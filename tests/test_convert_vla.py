@@ -19,6 +19,7 @@ from falcon_jax.convert.vla import (
     falcon_config_from_official,
     official_statistics,
 )
+from falcon_jax.data.inputs import ModelInputs
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
@@ -140,6 +141,15 @@ def test_cli_round_trip_gives_identical_outputs(official, tmp_path, highest_prec
         and mc.head.hidden_size == 24
     )
     assert assets["benchmark"] == "simpler"
+    # the inputs asset: the official conventions the policy serves with
+    inputs = ModelInputs.from_dict(assets["inputs"])
+    inputs.check_model(mc)
+    assert inputs.prompt_template == "<grounding>An image of a robot {instruction}"
+    assert inputs.views == ("primary",) and inputs.image_sizes == {"primary": (56, 56)}
+    assert (inputs.window, inputs.chunk, inputs.pad_history) == (1, 3, False)
+    assert inputs.use_depth and not inputs.use_camera and inputs.esm_pixel_range == "unit"
+    assert inputs.statistics == assets["statistics"]
+    assert inputs.normalization == {"bridge_orig": "bounds"}
     direct, _ = convert_vla_state_dict(sd, mc)
     model = FALCON(mc)
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 2, text_len=12, seed=3).items()}

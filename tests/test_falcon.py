@@ -29,27 +29,38 @@ def _loss(model, params, batch):
 
 FUSIONS = ("add", "film", "cross_attention", "vlm_tokens")
 CONDITIONING = ((False, False), (True, False), (True, True))  # RGB, RGB-D, RGB-D + pose
-# Every (fusion, conditioning) pair once, with the predictor alternating so that every
-# (fusion, predictor) and (predictor, conditioning) pair occurs as well: all pairwise
-# interactions of the three axes in 12 compiles instead of 24 (the head-level tests cover
-# fusion × predictor exhaustively and cheaply).
+# Every (fusion, conditioning) pair once; the LSTM head conditions its ESM on RGB only (B4, a
+# config error otherwise), so RGB variants use the LSTM and conditioned ones the MLP, plus one
+# RGB MLP: every (fusion, predictor) and every allowed (predictor, conditioning) pair occurs, in
+# 13 compiles instead of 24 (the head-level tests cover fusion × predictor exhaustively).
 VARIANTS = [
-    dict(predictor=("mlp", "lstm")[(i + j) % 2], fusion=f, depth=d, camera=c)
-    for i, f in enumerate(FUSIONS)
-    for j, (d, c) in enumerate(CONDITIONING)
-]
+    dict(predictor="lstm" if (d, c) == (False, False) else "mlp", fusion=f, depth=d, camera=c)
+    for f in FUSIONS
+    for d, c in CONDITIONING
+] + [dict(predictor="mlp", fusion="add", depth=False, camera=False)]
 
 
 def test_variant_design_covers_every_pair():
     pairs = lambda a, b: {(v[a], v[b]) for v in VARIANTS}  # noqa: E731
-    cond = [dict(zip(("depth", "camera"), dc)) for dc in CONDITIONING]
     assert pairs("fusion", "predictor") == {(f, p) for f in FUSIONS for p in ("mlp", "lstm")}
     assert {(v["fusion"], (v["depth"], v["camera"])) for v in VARIANTS} == {
         (f, dc) for f in FUSIONS for dc in CONDITIONING
     }
     assert {(v["predictor"], (v["depth"], v["camera"])) for v in VARIANTS} == {
-        (p, (c["depth"], c["camera"])) for p in ("mlp", "lstm") for c in cond
-    }
+        ("mlp", dc) for dc in CONDITIONING
+    } | {("lstm", (False, False))}
+
+
+@pytest.mark.parametrize("depth,camera", [(True, False), (False, True), (True, True)])
+def test_lstm_with_depth_or_camera_fails_at_config_build_time(depth, camera):
+    named = [n for n, on in (("esm_depth", depth), ("esm_camera", camera)) if on]
+    with pytest.raises(ValueError) as err:
+        micro_config(predictor="lstm", depth=depth, camera=camera)
+    msg = str(err.value)
+    assert "head.predictor='lstm'" in msg and all(f"{n}=True" in msg for n in named), msg
+    # the same options with the MLP head, or the LSTM on RGB, build
+    micro_config(predictor="mlp", depth=depth, camera=camera)
+    micro_config(predictor="lstm")
 
 
 @pytest.mark.slow

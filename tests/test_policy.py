@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from model_helpers import init_params, micro_config
 
+from falcon_jax.data.inputs import ModelInputs
 from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
@@ -50,7 +51,8 @@ def _policy(mc, execution, seed=0):
     batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
     params = init_params(model, batch, seed)
     tok = WordTokenizer.from_instructions(["pick up the red block", "open the drawer"])
-    return FalconPolicy(mc, params, tok, STATS, execution, text_length=16)
+    inputs = ModelInputs.for_model(mc, {"sim": STATS}, text_length=16)
+    return FalconPolicy(mc, params, tok, inputs, execution)
 
 
 def _obs(rng, b, s=28):
@@ -149,7 +151,7 @@ def test_bad_observations_are_rejected():
         policy({k: v for k, v in good.items() if k != "extrinsics"}, ["open the drawer"])
     with pytest.raises(ValueError, match=r"observations\['extrinsics'\]: expected \(B, 3, 4\)"):
         policy(dict(good, extrinsics=np.eye(4, dtype=np.float32)[None]), ["open the drawer"])
-    with pytest.raises(ValueError, match="instruction 0 is empty"):
+    with pytest.raises(ValueError, match=r"instructions\[0\]: is empty"):
         policy(good, ["   "])
     with pytest.raises(ValueError, match="got 2 instructions for 1 environments"):
         policy(good, ["a", "b"])

@@ -102,6 +102,7 @@ def cmd_vla(args) -> dict:
         falcon_config_from_official,
         guess_benchmark,
         normalize_keys,
+        official_inputs,
         official_statistics,
     )
     from falcon_jax.models.esm import ESMConfig
@@ -157,6 +158,12 @@ def cmd_vla(args) -> dict:
     }
     if stats is not None:
         assets["statistics"] = {args.dataset or benchmark: stats}
+        # what FalconPolicy.from_checkpoint builds its preprocessing from
+        assets["inputs"] = official_inputs(
+            config, assets["statistics"], text_length=args.text_length
+        )
+    else:
+        print("no --statistics: the checkpoint gets no 'inputs' asset and cannot be served")
     return write_checkpoint(args.out, params, assets)
 
 
@@ -206,6 +213,9 @@ def main(argv=None) -> int:
     )
     p.add_argument(
         "--dataset", help="name under which the statistics are stored (default: the benchmark)"
+    )
+    p.add_argument(
+        "--text_length", type=int, default=64, help="prompt token budget stored in the inputs asset"
     )
     p.add_argument("--out", required=True)
     args = parser.parse_args(argv)

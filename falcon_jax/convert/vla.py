@@ -249,3 +249,30 @@ def calvin_statistics(norm_min: float = -0.65, norm_max: float = 0.65) -> dict:
         },
         "source": "official CALVIN norm_action",
     }
+
+
+def official_inputs(
+    config: FalconConfig,
+    statistics: Mapping[str, Any],
+    *,
+    text_length: int = 64,
+) -> dict:
+    """The ``inputs`` asset of a converted official checkpoint (``statistics``: dataset → the
+    falcon_jax statistics of :func:`official_statistics` / :func:`calvin_statistics`).
+
+    Official conventions: the Kosmos prompt ``"<grounding>An image of a robot {instruction}"``;
+    the third view (+ the wrist view with ``use_hand_rgb``) at the VLM's image size; windows with
+    no left padding (official CALVIN sampling, ``pad_history=False``); the ESM pixel range of the
+    benchmark (B1). ``text_length`` is falcon_jax's token budget (the official tokenizer pads to
+    the longest prompt; with the "before_eos" action token the budget does not change the
+    prediction). The official SimplerEnv ESM input is black-padded to a square; it is recorded as
+    ``"stretch"`` until serving gains the ``"pad_square"`` ESM image (``DataConfig.esm_preprocess``)
+    — identical for the square CALVIN frames.
+    """
+    from falcon_jax.data.inputs import ModelInputs
+
+    inputs = ModelInputs.for_model(
+        config, statistics, text_length=text_length, pad_history=False, esm_preprocess="stretch"
+    )
+    inputs.check_model(config)
+    return inputs.to_dict()

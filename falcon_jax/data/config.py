@@ -14,18 +14,15 @@ from falcon_jax.data.errors import DataValidationError
 from falcon_jax.data.images import AugmentConfig
 from falcon_jax.data.stats import NORMALIZATIONS
 
-FALCON_PROMPT = "<grounding>An image of a robot {instruction}"
+# The one prompt builder (re-exported here for the data pipeline and ``falcon_jax.data``).
+from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, falcon_prompt  # noqa: F401
+
 VIEW_KEYS = {"primary": "image_primary", "secondary": "image_secondary", "wrist": "image_wrist"}
 # How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
 # kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
 # centred square, then resize), yielded as a separate batch key ESM_IMAGE_KEY.
 ESM_PREPROCESS = ("stretch", "pad_square")
 ESM_IMAGE_KEY = "esm_image_primary"
-
-
-def falcon_prompt(instruction: str, template: str = FALCON_PROMPT) -> str:
-    """The official Kosmos prompt: ``"<grounding>An image of a robot " + instruction.strip()``."""
-    return template.format(instruction=instruction.strip())
 
 
 @dataclasses.dataclass(frozen=True)

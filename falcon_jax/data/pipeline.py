@@ -32,6 +32,7 @@ import numpy as np
 from falcon_jax.data import images as img_lib
 from falcon_jax.data.config import ESM_IMAGE_KEY, VIEW_KEYS, DataConfig, falcon_prompt
 from falcon_jax.data.errors import DataValidationError, where
+from falcon_jax.data.inputs import view_pixels
 from falcon_jax.data.mixes import resolve_mix
 from falcon_jax.data.registry import OXE_DATASETS
 from falcon_jax.data.stats import (
@@ -511,7 +512,7 @@ class LoadSample:
             for rec in records[: len(unique_rows)]:
                 fmt, payload, shape = rec[f"image/{view}"]
                 im = img_lib.to_pil(fmt, payload, shape)
-                frames.append(img_lib.resize_frame(im, size, box, jitter=jitter))
+                frames.append(view_pixels(im, size, box, jitter))  # as the policy decodes
                 if esm_view:
                     esm_frames.append(img_lib.esm_square_frame(im, size[0], box, jitter))
             stack = np.stack(frames)[inverse]

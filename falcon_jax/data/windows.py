@@ -18,6 +18,37 @@ from __future__ import annotations
 import numpy as np
 
 
+def history_steps(t, history: int, pad_history: bool = True, xp=np):
+    """The history rule, one declaration for training windows and for serving.
+
+    The T slots of the window whose newest observed frame is episode step ``t`` show steps
+    ``t − T + 1 … t``. Before the episode start: with ``pad_history`` the first frame is repeated
+    on the left (what training saw); without it (training sampled only full windows) the window
+    holds the steps observed so far left-aligned, ``0 … t``, followed by copies of step ``t``,
+    and is read at slot ``t`` — the causal LSTM's output there is its zero-state run over the
+    real frames only. Both rules agree for ``t ≥ T − 1``.
+
+    Args:
+      t: (...) int anchor / current steps. xp: ``numpy`` or ``jax.numpy``.
+
+    Returns:
+      steps (..., T) episode step of each slot, valid (..., T) bool (slot shows its own step),
+      read (...) the slot whose prediction belongs to step ``t``.
+    """
+    t = xp.asarray(t)[..., None]
+    j = xp.arange(history)
+    first = t - (history - 1)
+    if pad_history:
+        steps = xp.maximum(first + j, 0)
+        valid = first + j >= 0
+        read = xp.full(t.shape[:-1], history - 1)
+    else:
+        steps = xp.minimum(xp.maximum(first, 0) + j, t)
+        valid = xp.maximum(first, 0) + j <= t
+        read = xp.minimum(t[..., 0], history - 1)
+    return steps, valid, read
+
+
 def window_rows(start: int, length: int, t: int, history: int, chunk: int):
     """Frame rows and masks of the window anchored at step ``t`` of an episode.
 
@@ -31,9 +62,8 @@ def window_rows(start: int, length: int, t: int, history: int, chunk: int):
     """
     if not 0 <= t < length:
         raise IndexError(f"anchor step {t} outside an episode of {length} steps")
-    hist = t - (history - 1) + np.arange(history)
-    frame_mask = hist >= 0
-    hist = np.maximum(hist, 0)
+    # Anchors of pad_history=False samplers have a full history, where both rules agree.
+    hist, frame_mask, _ = history_steps(t, history)
     steps = hist[:, None] + np.arange(chunk)[None, :]
     action_mask = (steps < length) & frame_mask[:, None]
     steps = np.minimum(steps, length - 1)

@@ -162,10 +162,8 @@ def falcon_forward_cost(
     att = n_img * 4.0 * q * (tv + q) * d
     out["connector"] = Cost(lin, att, params["connector"])
 
-    extra_tokens = 0
-    if mc.esm is not None and mc.head.fusion == "vlm_tokens":
-        extra_tokens = mc.head.vlm_tokens
-    seq = text_len + q * views + extra_tokens + 1  # [BOS .. text .. EOS] + image blocks + ACT
+    # [BOS .. text .. EOS] + image blocks + injected spatial tokens + ACT
+    seq = text_len + q * views + mc.extra_vlm_tokens + 1
     lin, att = _transformer(n_seq, seq, d, t.ffn_dim, t.layers)
     # Only the looked-up rows of the embedding table are read.
     rows = min(t.vocab_size, n_seq * text_len)

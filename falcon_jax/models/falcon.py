@@ -22,6 +22,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -96,6 +97,16 @@ class FalconConfig:
         for name in ("esm_depth_fraction", "esm_camera_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        conditioned = [n for n in ("esm_depth", "esm_camera") if getattr(self, n)]
+        if self.esm is not None and self.head.predictor == "lstm" and conditioned:
+            # The official LSTM head never conditions its ESM (B4): no released checkpoint, no
+            # parity target, and no serving path was ever tested for it.
+            raise ValueError(
+                f"head.predictor='lstm' cannot be combined with "
+                f"{' and '.join(n + '=True' for n in conditioned)}: "
+                "the LSTM head conditions its ESM on RGB only (official behaviour B4); set "
+                "esm_depth=False and esm_camera=False, or use head.predictor='mlp'"
+            )
 
     @property
     def is_2d(self) -> bool:
@@ -108,6 +119,13 @@ class FalconConfig:
     @property
     def window(self) -> int:
         return self.head.window
+
+    @property
+    def extra_vlm_tokens(self) -> int:
+        """Spatial tokens injected into each VLM sequence ("vlm_tokens" fusion), else 0."""
+        return (
+            self.head.vlm_tokens if self.esm is not None and self.head.fusion == "vlm_tokens" else 0
+        )
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FalconConfig:
@@ -282,36 +300,109 @@ class FALCON(nn.Module):
         deterministic: bool = True,
         lstm_state: tuple | None = None,
         esm_heads: tuple = (),
+        cache: WindowCache | None = None,
     ) -> dict:
-        """Full policy forward.
+        """Full policy forward: the one path of training's loss and of the policy
+        (through :func:`falcon_forward`).
 
         Args:
-          batch: the training-batch dict of docs/design.md (``image_primary``, ``text_ids``,
-            ``text_mask``, optional ``image_wrist``, depth / camera keys).
+          batch: the model inputs of docs/design.md (``image_primary`` (B, T, S, S, 3) uint8,
+            ``text_ids`` / ``text_mask`` (B, L), optional ``image_wrist``, depth / camera keys).
           deterministic: disable dropout (inference); training passes False with a 'dropout' rng.
-          lstm_state: optional carried LSTM state (inference).
+          lstm_state: optional carried LSTM state (official incremental path).
           esm_heads: ESM heads to run as well (none on the policy path; ``init`` creates every
             head's parameters regardless).
+          cache: serving only — what earlier calls computed for the frames of this window; the
+            frame observed now (``cache.newest``) is the only one the VLM / DINOv2 run on. Same
+            outputs as without it.
 
         Returns:
           dict with ``arm`` (B, T, C, 6), ``gripper`` (B, T, C, 1), ``action_feature`` (B, T, D),
-          ``fused`` and, for FALCON, ``spatial_tokens`` (B, T, P, Ds) and the head intermediates.
+          ``fused`` and, for FALCON, ``spatial_tokens`` (B, T, P, Ds), ``dino_tokens``
+          (B, T, P, C) when ``cache`` carries them, and the head intermediates.
         """
         c = self.config
-        self._check_batch(batch)
+        b, t = self._check_batch(batch)
         spatial = None
         out: dict = {}
         if c.esm is not None:
-            esm_out = self.spatial_tokens(batch, heads=tuple(esm_heads))
+            dino = None
+            if cache is not None and cache.dino_tokens is not None:
+                newest = _take_slot(batch["image_primary"], cache.newest)  # (B, 1, S, S, 3)
+                new = self.esm_patch_tokens(newest)
+                # cached values are float32 copies of the model's own dtype: the cast is exact
+                dino = jnp.where(
+                    cache.fresh[:, :, None, None], new, cache.dino_tokens.astype(new.dtype)
+                )
+                out["dino_tokens"] = dino
+            esm_out = self.spatial_tokens(batch, heads=tuple(esm_heads), dino_tokens=dino)
             spatial = esm_out["spatial_tokens"]
             out.update(
                 {k: v for k, v in esm_out.items() if k != "spatial_tokens" and k != "tokens_last"}
             )
             out["spatial_tokens"] = spatial
-        extra = None
-        if c.esm is not None and c.head.fusion == "vlm_tokens":
-            extra = self.head.vlm_tokens(spatial)
-        feat = self.action_features(batch, extra, deterministic=deterministic)
+        extra = self.head.vlm_tokens(spatial) if c.extra_vlm_tokens else None
+        if cache is not None and cache.features is not None:
+            if c.extra_vlm_tokens and t > 1:  # a frame's tokens depend on the window it is in
+                raise ValueError(
+                    "cache.features: a 'vlm_tokens' model with a window recomputes every frame"
+                )
+            views = {"image_primary"} | ({"image_wrist"} if c.use_wrist else set())
+            newest = {
+                k: (_take_slot(v, cache.newest) if k in views else v) for k, v in batch.items()
+            }
+            new = self.action_features(
+                newest,
+                None if extra is None else _take_slot(extra, cache.newest),
+                deterministic=deterministic,
+            )
+            feat = jnp.where(cache.fresh[:, :, None], new, cache.features.astype(new.dtype))
+        else:
+            feat = self.action_features(batch, extra, deterministic=deterministic)
         out["action_feature"] = feat
         out.update(self.head(feat, spatial, lstm_state))
         return out
+
+
+@flax.struct.dataclass
+class WindowCache:
+    """What a serving call already knows about the frames of its window (B envs, T slots).
+
+    Attributes:
+      newest: (B,) int32 slot showing the frame observed now.
+      fresh: (B, T) bool, slots showing that frame (the padding rule may repeat it).
+      features: (B, T, D) action features of the other slots (computed when each was newest), or
+        ``None`` (the VLM runs on every slot).
+      dino_tokens: (B, T, P, C) DINOv2 patch tokens of the other slots, or ``None``.
+    """
+
+    newest: jax.Array
+    fresh: jax.Array
+    features: jax.Array | None = None
+    dino_tokens: jax.Array | None = None
+
+
+def _take_slot(x: jax.Array, slot: jax.Array) -> jax.Array:
+    """(B, T, ...) → (B, 1, ...): row ``slot[b]`` of each sample."""
+    idx = slot.reshape((-1, 1) + (1,) * (x.ndim - 2)).astype(jnp.int32)
+    return jnp.take_along_axis(x, idx, axis=1)
+
+
+def falcon_forward(
+    model: FALCON,
+    params: Any,
+    inputs: Mapping[str, jax.Array],
+    *,
+    dropout_rng: jax.Array | None = None,
+    cache: WindowCache | None = None,
+) -> dict:
+    """The model step that training's loss and the policy both call: ``inputs`` (model input keys,
+    see :meth:`FALCON.__call__`) → outputs. ``dropout_rng`` turns dropout on (training);
+    ``cache`` is the serving window cache (policy)."""
+    return model.apply(
+        {"params": params},
+        inputs,
+        deterministic=dropout_rng is None,
+        rngs=None if dropout_rng is None else {"dropout": dropout_rng},
+        cache=cache,
+    )

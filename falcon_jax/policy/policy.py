@@ -1,23 +1,32 @@
 """The FALCON policy: checkpoint → executable 7-D actions for a batch of environments.
 
-``FalconPolicy`` bundles what serving needs (model config, parameters, tokenizer, normalisation
-statistics, execution mode) and exposes two levels:
+``FalconPolicy`` bundles what serving needs (model config, parameters, tokenizer, the
+checkpoint's ``inputs`` asset, execution mode) and exposes two levels:
 
 - pure, jittable functions (``init_state``, ``step``) used by the batched closed-loop evaluator,
   where policy and simulator run in one ``lax.scan``;
 - an eager ``__call__(observations, instructions)`` that validates raw inputs (shapes, dtypes,
-  cameras, empty instructions) and keeps the state for you — the API for a real robot.
+  cameras, empty instructions), resizes them as the data pipeline does and keeps the state for
+  you — the API for a real robot.
 
-Observations use the simulator's keys: ``image`` (B, H, W, 3) uint8 (third view), optional
-``wrist_image``, ``depth`` (B, H, W) float32 metres, ``depth_mask`` (B, H, W), ``intrinsics``
-(B, 3, 3), ``extrinsics`` (B, 3, 4) world→camera. Images of another size are resized (bicubic).
+Everything that shapes the model's inputs comes from the ``inputs`` asset
+(:class:`falcon_jax.data.inputs.ModelInputs`): the prompt template and text length, the views
+and their sizes, the history rule, the normalisation statistics and mode. Observations use the
+simulator's keys (:data:`falcon_jax.data.inputs.OBSERVATION_KEYS`): ``image`` (B, H, W, 3)
+uint8 (third view), ``wrist_image``, ``depth`` (B, H, W) float32 metres, ``depth_mask``
+(B, H, W), ``intrinsics`` (B, 3, 3), ``extrinsics`` (B, 3, 4) world→camera;
+:func:`falcon_jax.data.inputs.observation_frame` maps them to the model's input keys.
 
-History (LSTM heads): the policy caches the VLM action feature of the last H frames (the VLM sees
-each frame independently, so a feature never changes once computed), re-runs the ESM on the last
-H images jointly and the LSTM over the window from a zero state, and decodes the newest step. Frames
-before the episode start are copies of the first frame, exactly how the data pipeline pads
-training windows. (The official carried-state incremental path, behaviour 14, is available for
-parity in ``falcon_jax.convert.official``.)
+The model runs through :func:`falcon_jax.models.falcon.falcon_forward`, the function training's
+loss calls; the policy adds only what serving needs. History (window T > 1): the policy keeps the
+last T frames' inputs, arranges them into the window by the training rule
+(:func:`falcon_jax.data.windows.history_steps` with the asset's ``pad_history``) and reads the
+prediction of the slot showing the current frame. The VLM action features and the ESM's DINOv2
+tokens of earlier frames are cached (:class:`falcon_jax.models.falcon.WindowCache`; a frame's
+feature never changes once computed), so each call runs the VLM / DINOv2 on the newest frame
+only, and the ESM jointly and the LSTM from a zero state over the window — the same outputs as
+the model on the whole window. (The official carried-state incremental path, behaviour 14, is
+available for parity in ``falcon_jax.convert.official``.)
 """
 
 from __future__ import annotations
@@ -31,9 +40,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from falcon_jax.data.inputs import (
+    INPUTS_ASSET,
+    OBSERVATION_KEYS,
+    InputsAssetError,
+    ModelInputs,
+    observation_frame,
+)
 from falcon_jax.data.stats import unnormalize_actions
-from falcon_jax.models.falcon import FALCON, FalconConfig
+from falcon_jax.data.windows import history_steps
+from falcon_jax.models.falcon import FALCON, FalconConfig, WindowCache, falcon_forward
 from falcon_jax.models.vlm.fuse import fuse_qkv_params
+from falcon_jax.models.vlm.tokenizer import tokenize_instructions
 from falcon_jax.policy.executor import (
     EnsembleState,
     ExecutionConfig,
@@ -46,22 +64,22 @@ from falcon_jax.policy.executor import (
 
 @flax.struct.dataclass
 class PolicyState:
-    """Per-environment policy memory.
+    """Per-environment policy memory (buffers hold the last T frames, oldest first).
 
     Attributes:
       t: (B,) policy calls since the episode (or sub-task) started.
-      features: (B, H, D) cached VLM action features of the last H frames (oldest first).
-      images: (B, H, S, S, 3) uint8 last H third-view frames for the ESM (oldest first).
-      ensemble: last chunks for temporal ensembling.
-      esm_tokens: (B, H, P, C) float32 DINOv2 patch tokens of those frames when the policy caches
+      frames: model input key → (B, T, ...) per-frame inputs of the last T frames.
+      features: (B, T, D) float32 cached VLM action features of those frames (T > 1), else (B, 0).
+      esm_tokens: (B, T, P, C) float32 DINOv2 patch tokens of those frames when the policy caches
         them (``cache_esm_tokens``), else (B, 0).
+      ensemble: last chunks for temporal ensembling.
     """
 
     t: jax.Array
+    frames: dict
     features: jax.Array
-    images: jax.Array
-    ensemble: EnsembleState
     esm_tokens: jax.Array
+    ensemble: EnsembleState
 
 
 def serving_config(
@@ -97,18 +115,18 @@ class FalconPolicy:
       model_config: the trained model's :class:`FalconConfig`.
       params: its parameters.
       tokenizer: the run's tokenizer (``batch(texts, max_length)``).
-      statistics: the action statistics the data pipeline normalised with (``{"action": {...}}``).
+      inputs: the checkpoint's ``inputs`` asset (checked against ``model_config``).
       execution: chunk execution mode.
-      text_length: token budget of the instruction (as in training).
+      dataset: whose statistics un-normalise the actions (required when the asset has several).
       unroll_scans: serve with the layer stacks unrolled (default: on GPUs); same parameters.
       fuse_qkv: serve Kosmos-2's self-attention with one fused q/k/v projection (default: on
         GPUs); ``params`` are given in the trained (HF) layout and ``self.params`` holds the
         fused tree that :meth:`step` takes.
       forward_attention: "auto" attention in its forward-only form (default on): no padding of
         odd sequence lengths for cuDNN (the policy is never differentiated).
-      cache_esm_tokens: keep the DINOv2 patch tokens of the last H frames in the state, so a call
+      cache_esm_tokens: keep the DINOv2 patch tokens of the last T frames in the state, so a call
         runs the ESM's per-frame patch embed on the newest frame only (default: on when the ESM
-        sees a history, H > 1; same outputs; P·C·4 bytes per frame and environment, 16 MB per
+        sees a history, T > 1; same outputs; P·C·4 bytes per frame and environment, 16 MB per
         environment for the full-size CALVIN window).
     """
 
@@ -117,14 +135,39 @@ class FalconPolicy:
         model_config: FalconConfig,
         params: Any,
         tokenizer,
-        statistics: Mapping[str, Any],
+        inputs: ModelInputs,
         execution: ExecutionConfig = ExecutionConfig(),
-        text_length: int = 64,
+        *,
+        dataset: str | None = None,
         unroll_scans: bool | None = None,
         fuse_qkv: bool | None = None,
         forward_attention: bool = True,
         cache_esm_tokens: bool | None = None,
     ):
+        if not isinstance(inputs, ModelInputs):
+            raise TypeError(f"inputs: expected a ModelInputs, got {type(inputs).__name__}")
+        inputs.check_model(model_config)
+        if inputs.esm_preprocess != "stretch":
+            # Hook: serving a "pad_square" ESM input needs its own image key through the model.
+            raise InputsAssetError(
+                f"inputs.esm_preprocess {inputs.esm_preprocess!r}: the policy serves 'stretch' "
+                "ESM inputs only (the ESM sees the model's resized frame)"
+            )
+        if dataset is None:
+            if len(inputs.statistics) != 1:
+                raise InputsAssetError(
+                    f"inputs.statistics has datasets {sorted(inputs.statistics)}: pass dataset="
+                )
+            dataset = next(iter(inputs.statistics))
+        if dataset not in inputs.statistics:
+            raise InputsAssetError(
+                f"no statistics for dataset {dataset!r}; inputs.statistics has {sorted(inputs.statistics)}"
+            )
+        self.normalization = inputs.normalization[dataset]
+        if self.normalization == "normal":
+            raise ValueError(
+                "z-score ('normal') action statistics cannot invert bounded tanh outputs"
+            )
         on_gpu = jax.default_backend() == "gpu"
         if unroll_scans is None:  # loops over layers cost a launch + sync per layer on GPUs
             unroll_scans = on_gpu
@@ -141,24 +184,26 @@ class FalconPolicy:
         self.model_config = model_config
         self.params = params
         self.tokenizer = tokenizer
-        self.statistics = statistics
+        self.inputs = inputs
+        self.dataset = dataset
+        self.statistics = inputs.statistics[dataset]
         self.execution = execution
-        self.text_length = int(text_length)
         self.model = FALCON(model_config)
-        block = statistics.get("action", statistics)
-        if block.get("normalization") == "normal":
-            raise ValueError(
-                "z-score ('normal') action statistics cannot invert bounded tanh outputs"
-            )
         self.chunk = model_config.head.chunk
         self.window = model_config.window
         if cache_esm_tokens is None:  # a single-frame ESM has no history to reuse
             cache_esm_tokens = self.window > 1
         self.cache_esm_tokens = bool(cache_esm_tokens) and model_config.esm is not None
+        # A "vlm_tokens" frame's feature depends on the window's spatial tokens: recompute them.
+        self.cache_features = self.window > 1 and not model_config.extra_vlm_tokens
         self.steps_per_call = execution.steps_per_call(self.chunk)
-        self._jit_step = jax.jit(self.step)
+        self._jit_step_inputs = jax.jit(self.step_inputs)
         self._state: PolicyState | None = None
         self._text: tuple | None = None
+
+    @property
+    def text_length(self) -> int:
+        return self.inputs.text_length
 
     # ------------------------------------------------------------------ loading
 
@@ -170,11 +215,19 @@ class FalconPolicy:
         step: int | None = None,
         dataset: str | None = None,
         execution: ExecutionConfig = ExecutionConfig(),
+        **serving,
     ) -> FalconPolicy:
-        """Loads params + model config + tokenizer + statistics from a stage's ``checkpoints/`` dir.
+        """Loads params, model config, tokenizer and the ``inputs`` asset from a stage's
+        ``checkpoints/`` dir (or a converted checkpoint); the preprocessing comes from the asset
+        only. ``serving``: the layout switches of the constructor.
 
         Args:
-          dataset: which dataset's statistics to un-normalise with (default: the only / first one).
+          dataset: which dataset's statistics to un-normalise with (required when the asset
+            holds several).
+
+        Raises:
+          InputsAssetError: the asset is missing, lacks a field or contradicts the model config
+            or the checkpoint's ``statistics`` asset (named in the message).
         """
         from falcon_jax.models.vlm.tokenizer import tokenizer_from_dict
         from falcon_jax.summary import abstract_params
@@ -186,159 +239,170 @@ class FalconPolicy:
             raise FileNotFoundError(f"no finalised checkpoint in {checkpoint_dir!r}")
         assets = ckpt.restore_assets(latest)
         ckpt.close()
-        for key in ("model_config", "tokenizer", "statistics"):
+        where = f"checkpoint {checkpoint_dir!r} step {latest}"
+        for key in ("model_config", "tokenizer"):
             if key not in assets:
-                raise ValueError(
-                    f"checkpoint {checkpoint_dir!r} step {latest} has no {key!r} asset"
-                )
+                raise InputsAssetError(f"{where} has no {key!r} asset")
+        inputs = ModelInputs.from_dict(assets.get(INPUTS_ASSET), where)
+        if "statistics" in assets and assets["statistics"] != dict(inputs.statistics):
+            raise InputsAssetError(
+                f"{where}: inputs.statistics differs from the 'statistics' asset "
+                f"(datasets {sorted(inputs.statistics)} vs {sorted(assets['statistics'])})"
+            )
         mc = FalconConfig.from_dict(assets["model_config"])
         abstract = abstract_params(mc)
         target = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), abstract)
         params, _ = load_params(
             target, [ParamSource(subtrees={"": ""}, checkpoint=checkpoint_dir, step=latest)]
         )
-        stats_all = assets["statistics"]
-        name = dataset or next(iter(stats_all))
-        if name not in stats_all:
-            raise ValueError(
-                f"no statistics for dataset {name!r}; the checkpoint has {sorted(stats_all)}"
-            )
-        text_length = int(assets.get("config", {}).get("data", {}).get("text_length", 64))
         return cls(
             mc,
             params,
             tokenizer_from_dict(assets["tokenizer"]),
-            stats_all[name],
+            inputs,
             execution,
-            text_length,
+            dataset=dataset,
+            **serving,
         )
 
     # ------------------------------------------------------------------ text
 
     def tokenize(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-        """Instructions → (ids (N, L), mask (N, L)) with the FALCON prompt; empty ones are rejected."""
-        from falcon_jax.data.config import falcon_prompt
-
-        prompts = []
-        for i, text in enumerate(instructions):
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError(f"instruction {i} is empty ({text!r})")
-            prompts.append(falcon_prompt(text))
-        ids, mask = self.tokenizer.batch(prompts, self.text_length)
-        return np.asarray(ids, np.int32), np.asarray(mask, bool)
+        """Instructions → (ids (N, L), mask (N, L)) with the checkpoint's prompt template and
+        text length; empty ones are rejected."""
+        return tokenize_instructions(
+            self.tokenizer, instructions, self.inputs.text_length, self.inputs.prompt_template
+        )
 
     # ------------------------------------------------------------------ pure core
 
+    def _frame_spec(self) -> dict:
+        """Model input key → (per-frame shape, dtype) of what the policy buffers."""
+        mc = self.model_config
+        s = mc.image_size
+        spec = {"image_primary": ((s, s, 3), jnp.uint8)}
+        if mc.use_wrist:
+            spec["image_wrist"] = ((s, s, 3), jnp.uint8)
+        if mc.esm is not None and mc.esm_depth:
+            spec["depth_primary"] = ((s, s), jnp.float32)
+            spec["depth_mask_primary"] = ((s, s), jnp.bool_)
+        if mc.esm is not None and mc.esm_camera:
+            spec["intrinsics_primary"] = ((3, 3), jnp.float32)
+            spec["extrinsics_primary"] = ((3, 4), jnp.float32)
+        return spec
+
     def init_state(self, batch: int) -> PolicyState:
-        s = self.model_config.image_size
-        d = self.model_config.vlm.embed_dim
+        mc = self.model_config
+        h = self.window
         e = self.execution.ensemble_size if self.execution.mode == "ensemble" else 1
+        frames = {
+            k: jnp.zeros((batch, h, *shape), dtype)
+            for k, (shape, dtype) in self._frame_spec().items()
+        }
         if self.cache_esm_tokens:
-            esm = self.model_config.esm
-            tokens = jnp.zeros(
-                (batch, self.window, (s // esm.patch_size) ** 2, esm.embed_dim), jnp.float32
-            )
+            esm = mc.esm
+            p = (mc.image_size // esm.patch_size) ** 2
+            tokens = jnp.zeros((batch, h, p, esm.embed_dim), jnp.float32)
         else:
             tokens = jnp.zeros((batch, 0), jnp.float32)
+        features = (
+            jnp.zeros((batch, h, mc.vlm.embed_dim), jnp.float32)
+            if self.cache_features
+            else jnp.zeros((batch, 0), jnp.float32)
+        )
         return PolicyState(
             t=jnp.zeros((batch,), jnp.int32),
-            features=jnp.zeros((batch, self.window, d), jnp.float32),
-            images=jnp.zeros((batch, self.window, s, s, 3), jnp.uint8),
-            ensemble=init_ensemble(batch, e, self.chunk),
+            frames=frames,
+            features=features,
             esm_tokens=tokens,
+            ensemble=init_ensemble(batch, e, self.chunk),
         )
 
     def reset(self, state: PolicyState, done: jax.Array) -> PolicyState:
         """Forgets the history of environments where ``done`` (B,) is True (episode or sub-task change)."""
         keep = ~done
-        # t = 0 makes the next call overwrite every history buffer with its frame.
+        # t = 0: the history rule then reads only the frames of the new episode.
         return state.replace(
             t=jnp.where(keep, state.t, 0), ensemble=reset_where(state.ensemble, done)
         )
 
-    def _resize(self, images: jax.Array) -> jax.Array:
-        s = self.model_config.image_size
-        if images.shape[-3:-1] == (s, s):
-            return images
-        out = jax.image.resize(images.astype(jnp.float32), images.shape[:-3] + (s, s, 3), "bicubic")
-        return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
-
-    def _push_history(self, buf: jax.Array, new: jax.Array, t: jax.Array) -> jax.Array:
-        """Appends ``new`` (B, ...) to a (B, H, ...) buffer; at t == 0 the whole buffer becomes ``new``
-        (pre-episode frames are copies of the first frame, as in training)."""
-        rolled = jnp.concatenate([buf[:, 1:], new[:, None]], axis=1)
-        first = jnp.broadcast_to(new[:, None], buf.shape)
-        sel = (t == 0).reshape((-1,) + (1,) * (buf.ndim - 1))
-        return jnp.where(sel, first, rolled)
+    def model_frame(self, obs: Mapping[str, Any]) -> dict:
+        """Raw observations (B, ...) → the per-frame model inputs the policy buffers
+        (:func:`observation_frame`; jittable when the images already have the model's size)."""
+        obs = dict(obs)
+        for view in self.inputs.views:
+            key, size = OBSERVATION_KEYS[view], self.inputs.image_sizes[view]
+            x = obs.get(key)
+            if x is not None and not isinstance(x, np.ndarray) and tuple(x.shape[1:3]) != size:
+                # Device arrays (jitted rollouts rendered at another resolution): bicubic on the
+                # device, which is not the pipeline's PIL resize — render at the model's size (or
+                # call the policy eagerly) for an exact replay of training.
+                out = jax.image.resize(x.astype(jnp.float32), (x.shape[0], *size, 3), "bicubic")
+                obs[key] = jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+        frame = observation_frame(obs, self.inputs)
+        return {k: frame[k] for k in self._frame_spec()}
 
     def predict_chunk(
-        self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask
+        self, params, state: PolicyState, frame: Mapping[str, jax.Array], text_ids, text_mask
     ):
-        """One model call → (new state, chunk (B, C, 7) in environment units with gripper open votes)."""
-        mc = self.model_config
-        image = self._resize(obs["image"])
-        batch = {"image_primary": image[:, None], "text_ids": text_ids, "text_mask": text_mask}
-        if mc.use_wrist:
-            batch["image_wrist"] = self._resize(obs["wrist_image"])[:, None]
-        for key, ours in (
-            ("depth", "depth_primary"),
-            ("depth_mask", "depth_mask_primary"),
-            ("intrinsics", "intrinsics_primary"),
-            ("extrinsics", "extrinsics_primary"),
-        ):
-            if key in obs:
-                batch[ours] = obs[key][:, None]
-        variables = {"params": params}
-        spatial = None
-        if mc.esm is not None:
-            images = self._push_history(state.images, image, state.t)
-            esm_batch = dict(batch, image_primary=images)
-            if self.window > 1:  # the LSTM head conditions its ESM on RGB only (B4)
-                esm_batch = {
-                    k: v
-                    for k, v in esm_batch.items()
-                    if not k.startswith(("depth", "intrinsics", "extrinsics"))
-                }
-            tokens = state.esm_tokens
-            if (
-                self.cache_esm_tokens
-            ):  # per-frame DINOv2 on the newest frame only, the rest from the cache
-                newest = self.model.apply(
-                    variables, image[:, None], method=FALCON.esm_patch_tokens
-                )[:, 0]
-                tokens = self._push_history(tokens, newest, state.t)
-            spatial = self.model.apply(
-                variables,
-                esm_batch,
-                method=FALCON.spatial_tokens,
-                dino_tokens=tokens if self.cache_esm_tokens else None,
-            )["spatial_tokens"]
-        else:
-            images, tokens = state.images, state.esm_tokens
-        extra = None
-        if mc.esm is not None and mc.head.fusion == "vlm_tokens":
-            extra = self.model.apply(
-                variables, spatial[:, -1:], method=lambda m, s: m.head.vlm_tokens(s)
+        """One model call on per-frame model inputs ``frame`` (B, ...) → (new state, chunk
+        (B, C, 7) in environment units with gripper open votes)."""
+        h = self.window
+        t = state.t
+
+        def push(buf, new):  # (B, T, ...) ← newest at slot T − 1
+            return jnp.concatenate([buf[:, 1:], new[:, None].astype(buf.dtype)], axis=1)
+
+        def window_of(buf):  # buffer (oldest first) → the window's slots
+            return jnp.take_along_axis(
+                buf, index.reshape(index.shape + (1,) * (buf.ndim - 2)), axis=1
             )
-        feat = self.model.apply(variables, batch, extra, method=FALCON.action_features)  # (B, 1, D)
-        features = self._push_history(state.features, feat[:, 0].astype(jnp.float32), state.t)
-        out = self.model.apply(variables, features, spatial, method=lambda m, f, s: m.head(f, s))
-        arm = out["arm"][:, -1].astype(
-            jnp.float32
-        )  # (B, C, 6) normalised, newest step of the window
-        open_prob = jax.nn.sigmoid(out["gripper"][:, -1].astype(jnp.float32))  # (B, C, 1)
+
+        steps, _, read = history_steps(t, h, self.inputs.pad_history, xp=jnp)
+        index = (h - 1 - (t[:, None] - steps)).astype(jnp.int32)  # (B, T) into the buffers
+        frames = {k: push(state.frames[k], jnp.asarray(frame[k])) for k in state.frames}
+        window = {k: window_of(v) for k, v in frames.items()}
+        window.update(text_ids=text_ids, text_mask=text_mask)
+        # The caches as the buffers will be after this call; the newest slot is a placeholder
+        # (fresh slots are computed by the model).
+        features, tokens = state.features, state.esm_tokens
+        if self.cache_features:
+            features = push(features, jnp.zeros_like(features[:, 0]))
+        if self.cache_esm_tokens:
+            tokens = push(tokens, jnp.zeros_like(tokens[:, 0]))
+        cache = None
+        if h > 1:
+            fresh = steps == t[:, None]
+            cache = WindowCache(
+                newest=read.astype(jnp.int32),
+                fresh=fresh,
+                features=window_of(features) if self.cache_features else None,
+                dino_tokens=window_of(tokens) if self.cache_esm_tokens else None,
+            )
+        out = falcon_forward(self.model, params, window, cache=cache)
+
+        def newest(x):  # (B, T, ...) → (B, ...) at the read slot
+            return jnp.take_along_axis(
+                x, read.astype(jnp.int32).reshape((-1, 1) + (1,) * (x.ndim - 2)), axis=1
+            )[:, 0]
+
+        if self.cache_features:
+            features = features.at[:, -1].set(newest(out["action_feature"]).astype(jnp.float32))
+        if self.cache_esm_tokens:
+            tokens = tokens.at[:, -1].set(newest(out["dino_tokens"]).astype(jnp.float32))
+        arm = newest(out["arm"]).astype(jnp.float32)  # (B, C, 6) normalised
+        open_prob = jax.nn.sigmoid(newest(out["gripper"]).astype(jnp.float32))  # (B, C, 1)
         vote = (open_prob > 0.5).astype(jnp.float32)
-        # Un-normalise with the training statistics; the gripper dim is masked out there.
-        chunk = unnormalize_actions(jnp.concatenate([arm, vote], axis=-1), self.statistics)
-        new_state = state.replace(features=features, images=images, esm_tokens=tokens)
+        # Un-normalise with the training statistics and mode; the gripper dim is masked out there.
+        chunk = unnormalize_actions(
+            jnp.concatenate([arm, vote], axis=-1), self.statistics, mode=self.normalization
+        )
+        new_state = state.replace(frames=frames, features=features, esm_tokens=tokens)
         return new_state, chunk
 
-    def step(self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask):
-        """One policy call → (state, actions (B, k, 7)) for the next k = ``steps_per_call`` env steps.
-
-        The gripper column is the environment command (+1 open / −1 close).
-        """
-        state, chunk = self.predict_chunk(params, state, obs, text_ids, text_mask)
+    def step_inputs(self, params, state: PolicyState, frame, text_ids, text_mask):
+        """:meth:`step` on per-frame model inputs (:meth:`model_frame` of raw observations)."""
+        state, chunk = self.predict_chunk(params, state, frame, text_ids, text_mask)
         thr = self.execution.gripper_threshold
         if self.execution.mode == "ensemble":
             ens, action = ensemble_push(state.ensemble, chunk)
@@ -351,11 +415,19 @@ class FalconPolicy:
         )
         return state.replace(t=state.t + 1), actions
 
+    def step(self, params, state: PolicyState, obs: Mapping[str, jax.Array], text_ids, text_mask):
+        """One policy call on raw observations at the model's image size → (state, actions
+        (B, k, 7)) for the next k = ``steps_per_call`` env steps.
+
+        The gripper column is the environment command (+1 open / −1 close).
+        """
+        return self.step_inputs(params, state, self.model_frame(obs), text_ids, text_mask)
+
     # ------------------------------------------------------------------ eager API
 
     def validate_observations(self, obs: Mapping[str, Any], batch: int | None = None) -> int:
         """Checks raw observations; returns the batch size. Raises ValueError naming the problem."""
-        mc = self.model_config
+        inputs = self.inputs
         if "image" not in obs:
             raise ValueError(
                 f"observations need 'image' (B, H, W, 3) uint8; got keys {sorted(obs)}"
@@ -368,17 +440,15 @@ class FalconPolicy:
         b = img.shape[0]
         if batch is not None and b != batch:
             raise ValueError(f"observations['image'] has batch {b}, expected {batch}")
-        needs = []
-        if mc.use_wrist:
-            needs.append(("wrist_image", 4, np.uint8))
-        if mc.esm is not None and mc.esm_depth:
+        needs = [(OBSERVATION_KEYS[v], 4, np.uint8) for v in inputs.views if v != "primary"]
+        if inputs.use_depth:
             needs += [("depth", 3, np.float32), ("depth_mask", 3, None)]
-        if mc.esm is not None and mc.esm_camera:
+        if inputs.use_camera:
             needs += [("intrinsics", 3, np.float32), ("extrinsics", 3, np.float32)]
         for key, ndim, dtype in needs:
             if key not in obs:
                 raise ValueError(
-                    f"this policy needs observations[{key!r}] (model config), but it is missing"
+                    f"this policy needs observations[{key!r}] (the checkpoint's inputs asset), but it is missing"
                 )
             x = np.asarray(obs[key])
             if x.ndim != ndim or x.shape[0] != b:
@@ -412,7 +482,8 @@ class FalconPolicy:
         """Raw observations of B environments + their instructions → actions (B, k, 7) to execute.
 
         k = 1 for temporal ensembling, the chunk length for open-loop chunks, ``replan_every`` for
-        receding horizon. A changed instruction list starts new episodes.
+        receding horizon. A changed instruction list starts new episodes. Frames of another size
+        are resized on the host exactly as the data pipeline resizes stored frames.
         """
         b = self.validate_observations(observations)
         if len(instructions) != b:
@@ -422,12 +493,9 @@ class FalconPolicy:
             ids, mask = self.tokenize(instructions)
             self._text = (key, ids, mask)
             self._state = self.init_state(b)
-        obs = {
-            k: jnp.asarray(v)
-            for k, v in observations.items()
-            if k in ("image", "wrist_image", "depth", "depth_mask", "intrinsics", "extrinsics")
-        }
-        self._state, actions = self._jit_step(
-            self.params, self._state, obs, self._text[1], self._text[2]
+        obs = {k: np.asarray(v) for k, v in observations.items()}
+        frame = {k: jnp.asarray(v) for k, v in self.model_frame(obs).items()}
+        self._state, actions = self._jit_step_inputs(
+            self.params, self._state, frame, self._text[1], self._text[2]
         )
         return np.asarray(actions)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from falcon_jax.configs_lib import model_config_from, to_jsonable
 from falcon_jax.models.example import example_batch
-from falcon_jax.models.falcon import FALCON, FalconConfig
+from falcon_jax.models.falcon import FALCON, FalconConfig, falcon_forward
 from falcon_jax.models.losses import action_loss
 
 ADAPTER = r"head/(spatial_injector|cross_attn)/.*"
@@ -147,9 +147,7 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     use_dropout = bool(loss_cfg.get("dropout", True))
 
     def loss_fn(params, batch, rng):
-        out = model.apply(
-            {"params": params}, batch, deterministic=not use_dropout, rngs={"dropout": rng}
-        )
+        out = falcon_forward(model, params, batch, dropout_rng=rng if use_dropout else None)
         mask = batch["action_mask"] & batch["frame_mask"][..., None]
         labels = batch["action"]
         losses = action_loss(

@@ -3,7 +3,8 @@
     <workdir>/
         tokenizer.json            one tokenizer for every stage (and for evaluation)
         <stage>/checkpoints/      orbax checkpoints of that stage (params, optimizer, data position,
-                                  assets: config, normalisation statistics, tokenizer, model config)
+                                  assets: config, normalisation statistics, tokenizer, model config,
+                                  inputs — what serving replays)
         <stage>/tensorboard/      event files
 
 A stage resumes from its latest checkpoint when there is one (a finished stage returns at once),
@@ -63,7 +64,13 @@ def make_tokenizer(config: Any, workdir: str):
         tok = Kosmos2Tokenizer.from_file(tc["path"])
     elif kind == "word":
         corpus = list(tc.get("corpus", ())) + training_instructions(config)
-        tok = WordTokenizer.from_instructions(corpus)
+        # The prompt's own words must be in the vocabulary: build it from the trained template.
+        template = to_jsonable(config.data).get("prompt_template")
+        tok = (
+            WordTokenizer.from_instructions(corpus, template=template)
+            if template
+            else WordTokenizer.from_instructions(corpus)
+        )
     else:
         raise ValueError(f"config.tokenizer.kind must be 'kosmos2' or 'word', got {kind!r}")
     vocab = int(config.model.vlm.text.vocab_size)
@@ -210,6 +217,7 @@ def run_stage(
 ):
     """Trains one stage of ``config`` under ``<workdir>/<name>``; returns the trainer's RunResult."""
     from falcon_jax.data import make_dataset
+    from falcon_jax.data.inputs import INPUTS_ASSET, inputs_from_data_config
     from falcon_jax.train import run_training
     from falcon_jax.train.falcon_task import build_task
 
@@ -251,6 +259,10 @@ def run_stage(
         info = info_box["info"]
         assets["statistics"] = info.statistics
         assets["data_info"] = {"names": info.names, "weights": info.weights, "report": info.report}
+        if stage["kind"] != "esm_pretrain":  # what serving replays (FalconPolicy.from_checkpoint)
+            assets[INPUTS_ASSET] = inputs_from_data_config(
+                data_cfg, task.model_config, info.statistics
+            ).to_dict()
         return it
 
     return run_training(

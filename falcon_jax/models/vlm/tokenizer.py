@@ -30,6 +30,9 @@ import numpy as np
 BOS, PAD, EOS, UNK = "<s>", "<pad>", "</s>", "<unk>"
 GROUNDING = "<grounding>"
 FALCON_PROMPT_PREFIX = GROUNDING + "An image of a robot "
+# The official Kosmos prompt (§1.3). ``config.data.prompt_template`` defaults to it; the template a
+# model was trained with is stored in its checkpoint's ``inputs`` asset and served from there.
+FALCON_PROMPT = FALCON_PROMPT_PREFIX + "{instruction}"
 
 # Kosmos2Processor's added tokens, in the order (hence with the ids) HF assigns them.
 KOSMOS2_TAG_TOKENS = (
@@ -302,9 +305,12 @@ class WordTokenizer(Tokenizer):
         return cls(words, lowercase)
 
     @classmethod
-    def from_instructions(cls, instructions: Iterable[str], **kwargs) -> WordTokenizer:
-        """Built from ``falcon_prompt(i)`` of every instruction (so the prompt words are known)."""
-        return cls.build([falcon_prompt(i) for i in instructions], **kwargs)
+    def from_instructions(
+        cls, instructions: Iterable[str], *, template: str = FALCON_PROMPT, **kwargs
+    ) -> WordTokenizer:
+        """Built from ``falcon_prompt(i, template)`` of every instruction (so the prompt's own
+        words are in the vocabulary)."""
+        return cls.build([falcon_prompt(i, template) for i in instructions], **kwargs)
 
     @classmethod
     def _pieces(cls, text: str, lowercase: bool) -> list:
@@ -353,23 +359,37 @@ class WordTokenizer(Tokenizer):
 # ----------------------------------------------------------------------------- FALCON prompt
 
 
-def falcon_prompt(instruction: str) -> str:
-    """The official template (§1.3): ``"<grounding>An image of a robot " + instruction.strip()``."""
-    _check_text(instruction, "instruction")
-    return FALCON_PROMPT_PREFIX + instruction.strip()
+def falcon_prompt(instruction: str, template: str = FALCON_PROMPT) -> str:
+    """``template`` with ``{instruction}`` replaced by the stripped instruction.
+
+    The only prompt builder: the data pipeline (``config.data.prompt_template``), the word
+    tokenizer's vocabulary and the policy (the checkpoint's ``inputs.prompt_template``) call it.
+    The default is the official template (§1.3): ``"<grounding>An image of a robot " + text``.
+    """
+    if not isinstance(instruction, str):
+        raise ValueError(f"instruction: expected a string, got {type(instruction).__name__}")
+    if "{instruction}" not in template:
+        raise ValueError(f"prompt template {template!r} lacks '{{instruction}}'")
+    return template.format(instruction=instruction.strip())
 
 
 def tokenize_instructions(
-    tokenizer: Tokenizer, instructions: Sequence[str], max_length: int
+    tokenizer: Tokenizer,
+    instructions: Sequence[str],
+    max_length: int,
+    template: str = FALCON_PROMPT,
 ) -> tuple:
-    """``tokenizer.batch`` of the FALCON prompts -> ((N, L) int32 ids, (N, L) bool mask)."""
+    """``tokenizer.batch`` of the prompts -> ((N, L) int32 ids, (N, L) bool mask).
+
+    Raises ValueError for a single string instead of a sequence and for an empty instruction."""
     if isinstance(instructions, str):
         raise ValueError("instructions: expected a sequence of strings, got a single string")
     prompts = []
     for i, instruction in enumerate(instructions):
         _check_text(instruction, f"instructions[{i}]")
-        prompts.append(falcon_prompt(instruction))
-    return tokenizer.batch(prompts, max_length)
+        prompts.append(falcon_prompt(instruction, template))
+    ids, mask = tokenizer.batch(prompts, max_length)
+    return np.asarray(ids, np.int32), np.asarray(mask, bool)
 
 
 _TYPES = {"kosmos2_sentencepiece": Kosmos2Tokenizer, "word": WordTokenizer}
