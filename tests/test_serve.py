@@ -529,12 +529,13 @@ def test_disconnects_and_stalled_clients_leave_nothing_behind(server, reference)
 
 
 def test_remote_evaluation_runs_the_in_process_episodes(server, reference):
-    """eval.py --server: the host-side loop over the simulator with the policy behind the server
-    reproduces the in-process jitted rollout of the same episodes (same initial states, actions,
-    final frames and outcomes)."""
+    """eval.py --server: the episodes are the in-process evaluator's (its own ``start`` gives the
+    same initial states), and with the policy behind the server every episode ends exactly where
+    the in-process actor (``FalconPolicy.step`` on every world's observation, as
+    ``PolicyActor``) takes it."""
     from falcon_jax.envs import tasks as task_defs
     from falcon_jax.envs.env import EnvConfig, make_env
-    from falcon_jax.policy.evaluate import EvalConfig, PolicyActor, make_episode_rollout
+    from falcon_jax.policy.evaluate import EvalConfig, PolicyActor, make_episode_segments
     from falcon_jax.serve.remote_eval import evaluate_remote
 
     env = make_env(EnvConfig(resolution=28, shadows=False))
@@ -542,32 +543,48 @@ def test_remote_evaluation_runs_the_in_process_episodes(server, reference):
     config = EvalConfig(
         tasks=(task.name,), episodes=2, batch_size=2, resolution=28, baselines=(), videos=0
     )
-    remote = evaluate_remote(server.uri, config, env=env, keep_final_states=True)
+    remote = evaluate_remote(server.uri, config, env=env, keep_states=True)
     policy = reference.policy
-    ids, mask = policy.tokenize(list(env.instructions))
-    calls = -(-task.time_limit // policy.steps_per_call)
-    rollout = jax.jit(
-        make_episode_rollout(
-            env,
-            PolicyActor(policy),
-            (jnp.asarray(ids), jnp.asarray(mask)),
-            num_calls=calls,
-            record=2,
-        )
-    )
+
+    class InProcessWorlds:
+        steps_per_call = policy.steps_per_call
+        execution_mode = policy.execution.mode
+
+        def __init__(self):
+            self.calls, self.state = 0, None
+            self.step = jax.jit(policy.step)
+
+        def act(self, es, live, new_episode):
+            if new_episode:
+                self.state = policy.init_state(2)
+            ids, mask = policy.tokenize(
+                [env.instructions[int(i)] for i in np.asarray(es.episode.instruction)]
+            )
+            self.state, actions = self.step(policy.params, self.state, es.obs, ids, mask)
+            self.calls += 1
+            return np.asarray(actions)
+
+        def close(self):
+            pass
+
+    local = evaluate_remote(None, config, env=env, keep_states=True, worlds=InProcessWorlds())
+    start, _ = make_episode_segments(env, PolicyActor(policy), (None, None), record=False)
     tid = jnp.full((2,), env.task_id(task.name), jnp.int32)
     vid = jnp.full((2,), env.variation_id("default"), jnp.int32)
-    success, _, frames = rollout(policy.params, jax.random.PRNGKey(config.seed), tid, vid)
-    final = remote["final_states"][0]
-    np.testing.assert_array_equal(final.info["success"], np.asarray(success))
-    np.testing.assert_array_equal(final.done, np.asarray(frames["done"][-1, -1]))
-    image = np.asarray(frames["image"][-1, -1]).astype(np.float32)
-    # a few ulps between the batched server call and the fused in-process program may move a pixel
-    assert np.abs(final.obs["image"].astype(np.float32) - image).mean() < 1.0
-    assert remote["rows"] == [
-        dict(task=task.name, variation="default", success=float(np.mean(success)), episodes=2)
-    ]
-    assert remote["policy_calls"] > 0 and remote["episodes"] == 2
+    (es0, _), _ = jax.jit(start)(None, jax.random.PRNGKey(config.seed), tid, vid)
+    (r_first, r_final), (l_first, l_final) = remote["states"][0], local["states"][0]
+    for first in (r_first, l_first):
+        np.testing.assert_array_equal(first.obs["image"], np.asarray(es0.obs["image"]))
+        np.testing.assert_array_equal(first.obs["state"], np.asarray(es0.obs["state"]))
+    np.testing.assert_array_equal(r_final.info["success"], l_final.info["success"])
+    np.testing.assert_array_equal(r_final.done, l_final.done)
+    np.testing.assert_array_equal(r_final.info["step"], l_final.info["step"])
+    # a few ulps between the batched server call and the in-process one may move a pixel
+    np.testing.assert_allclose(r_final.obs["state"], l_final.obs["state"], rtol=1e-4, atol=1e-4)
+    image_diff = np.abs(r_final.obs["image"].astype(np.float32) - l_final.obs["image"])
+    assert image_diff.mean() < 1.0
+    assert remote["rows"] == local["rows"] and remote["rows"][0]["episodes"] == 2
+    assert remote["policy_calls"] > 0
 
 
 def test_sigterm_answers_the_batch_in_flight_and_closes_every_connection(server):

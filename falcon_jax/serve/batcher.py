@@ -5,16 +5,16 @@
 ``model_frame``, the host-side resize, and ``step_inputs``, the jittable step): every client owns
 a batch-1 ``PolicyState`` (history window, ensembling buffers), and one jitted call runs the
 clients of a batch together — their states concatenated along the batch axis inside the jitted
-function and split again on the way out, so a batch costs one dispatch.
-Batches are padded (repeating their first request) to the next power of two ≤ ``max_batch``, so at
-most ``log2(max_batch) + 1`` programs are compiled per observation layout.
+function and split again on the way out, so a batch costs one dispatch. Batches are padded
+(repeating their first request) to the next of 1, 2, 4, … and ``max_batch``, so at most
+``ceil(log2(max_batch)) + 1`` programs are compiled per model-input layout.
 
 :class:`Batcher` is the asyncio side: requests queue up; the first one waits at most
-``batch_wait_s`` for others with the same observation layout (keys, shapes, dtypes), up to
+``batch_wait_s`` for others with the same model-input layout (keys, shapes, dtypes), up to
 ``max_batch``. Frames are resized to the model's input on arrival (as ``__call__`` does), so
-clients with different camera resolutions share batches. The batch runs in a worker thread while the event loop keeps receiving, so the next
-batch forms during the current one. A failing batch is re-run one request at a time, so one bad
-request fails alone.
+clients with different camera resolutions share batches. The batch runs in a worker thread while
+the event loop keeps receiving, so the next batch forms during the current one. A failing batch is
+re-run one request at a time, so one bad request fails alone.
 """
 
 from __future__ import annotations

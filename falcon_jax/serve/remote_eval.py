@@ -8,8 +8,9 @@ websocket round trip per control call, in a host-side loop over *the same episod
 done, CALVIN-style chains with the policy's memory cleared at every sub-task. One
 :class:`~falcon_jax.serve.client.PolicyClient` per world (the server keeps one state per
 connection); every call sends all live worlds' observations before reading any answer, so the
-server batches them. Given the same checkpoint the success table equals the in-process one
-(tests/test_serve.py). Baselines and videos are in-process only.
+server batches them. Given the same checkpoint the episodes end as in-process
+(tests/test_serve.py). Baselines and videos are in-process only; ``worlds=`` takes another policy
+side with :class:`RemoteWorlds`' interface (the tests pass the in-process policy).
 """
 
 from __future__ import annotations
@@ -35,16 +36,37 @@ def _freeze_done(done, old, new):
     return jax.tree.map(sel, old, new)
 
 
-class _RemoteWorlds:
-    """B worlds, each driven by its own server connection."""
+_PROGRAMS: dict = {}
 
-    def __init__(self, uri: str, batch: int, env, timeout_s: float):
+
+def env_programs(env) -> dict:
+    """The jitted vmapped simulator functions of ``env`` (compiled once per env object):
+    ``reset(keys, task, variation, minus_one)``, ``reset_chain(keys, variation, minus_one)``,
+    ``step(state, actions (B, 7))`` (finished worlds frozen), ``next_subtask(state)``."""
+    key = id(env)
+    if key not in _PROGRAMS or _PROGRAMS[key][0] is not env:
+        programs = {
+            "reset": jax.jit(jax.vmap(env.reset)),
+            "reset_chain": jax.jit(jax.vmap(env.reset_chain)),
+            "step": jax.jit(lambda es, a: _freeze_done(es.done, es, jax.vmap(env.step)(es, a))),
+            "next_subtask": jax.jit(jax.vmap(env.next_subtask)),
+        }
+        _PROGRAMS[key] = (env, programs)
+    return _PROGRAMS[key][1]
+
+
+class RemoteWorlds:
+    """B worlds, each driven by its own server connection: the policy side of
+    :func:`evaluate_remote` (``steps_per_call``, ``execution_mode``, ``act``, ``close``)."""
+
+    def __init__(self, uri: str, batch: int, env, timeout_s: float = 600.0):
         self.clients = [PolicyClient(uri, timeout_s=timeout_s) for _ in range(batch)]
         meta = self.clients[0].metadata
         self.steps_per_call = int(meta["actions_per_call"])
+        self.execution_mode = meta["execution_mode"]
         self.keys = list(meta["required_keys"])
         self.env = env
-        self.step = jax.jit(lambda es, a: _freeze_done(es.done, es, jax.vmap(env.step)(es, a)))
+        self.uri = uri
         self.calls = 0
 
     def act(self, es, live: np.ndarray, new_episode: bool) -> np.ndarray:
@@ -66,12 +88,6 @@ class _RemoteWorlds:
         self.calls += len(worlds)
         return actions
 
-    def run_call(self, es, live: np.ndarray, new_episode: bool):
-        actions = jnp.asarray(self.act(es, live, new_episode))
-        for j in range(self.steps_per_call):
-            es = self.step(es, actions[:, j])
-        return es
-
     def close(self):
         for c in self.clients:
             c.close()
@@ -85,13 +101,15 @@ def evaluate_remote(
     name: str = "falcon (remote)",
     timeout_s: float = 600.0,
     progress: bool = False,
-    keep_final_states: bool = False,
+    keep_states: bool = False,
+    worlds=None,
 ) -> dict:
     """Runs ``config`` (an :class:`~falcon_jax.policy.evaluate.EvalConfig`) against the server at
     ``uri``; returns the in-process evaluator's result dict (``rows``, ``success``, ``episodes``,
     ``seconds``, ``env_steps_per_s``, ``chains``) plus ``policy_calls``, and with
-    ``keep_final_states`` the simulator state of every episode batch at its end
-    (``final_states``, host arrays; not JSON)."""
+    ``keep_states`` the simulator state of every episode batch at its start and end
+    (``states``: [(initial, final)], host arrays; not JSON). ``worlds``: another policy side with
+    :class:`RemoteWorlds`' interface (default: ``RemoteWorlds(uri, batch_size, env)``)."""
     from falcon_jax.envs import tasks as task_defs
     from falcon_jax.envs.env import EnvConfig, make_env
     from falcon_jax.policy.metrics import chain_metrics
@@ -116,10 +134,10 @@ def evaluate_remote(
     success = np.zeros(n_batches * bs, bool)
     errors = np.zeros(n_batches * bs, np.int32)
     minus_one = jnp.full((bs,), -1, jnp.int32)
-    reset = jax.jit(lambda keys, t, v: jax.vmap(env.reset)(keys, t, v, minus_one))
+    programs = env_programs(env)
 
-    worlds = _RemoteWorlds(uri, bs, env, timeout_s)
-    served = worlds.clients[0].metadata["execution_mode"]
+    worlds = worlds or RemoteWorlds(uri, bs, env, timeout_s)
+    served = worlds.execution_mode
     if served != config.execution.mode:
         worlds.close()
         raise ValueError(
@@ -128,22 +146,26 @@ def evaluate_remote(
         )
     k = worlds.steps_per_call
     max_calls = int(math.ceil(max_limit / k))
-    final_states = []
+    states = []
     t0 = time.time()
     try:
         for i in range(n_batches):
             sl = slice(i * bs, (i + 1) * bs)
             k_reset, _ = jax.random.split(jax.random.PRNGKey(config.seed + i))
-            es = reset(
-                jax.random.split(k_reset, bs), jnp.asarray(flat_t[sl]), jnp.asarray(flat_v[sl])
+            es = programs["reset"](
+                jax.random.split(k_reset, bs),
+                jnp.asarray(flat_t[sl]),
+                jnp.asarray(flat_v[sl]),
+                minus_one,
             )
+            initial = jax.device_get(es) if keep_states else None
             for call in range(max_calls):
                 live = ~np.asarray(es.done)
                 if not live.any():
                     break
-                es = worlds.run_call(es, live, new_episode=call == 0)
-            if keep_final_states:
-                final_states.append(jax.device_get(es))
+                es = _run_call(programs, worlds, es, live, new_episode=call == 0)
+            if keep_states:
+                states.append((initial, jax.device_get(es)))
             success[sl] = np.asarray(es.info["success"])
             errors[sl] = np.asarray(es.info["error"])
             if progress:
@@ -171,14 +193,22 @@ def evaluate_remote(
         if config.chains:
             result["chains"] = chain_metrics(_chains(env, worlds, config, bs)[: config.chains])
         result["policy_calls"] = worlds.calls
-        if keep_final_states:
-            result["final_states"] = final_states
+        if keep_states:
+            result["states"] = states
         return result
     finally:
         worlds.close()
 
 
-def _chains(env, worlds: _RemoteWorlds, config, bs: int) -> np.ndarray:
+def _run_call(programs, worlds, es, live: np.ndarray, new_episode: bool):
+    """One policy call of the live worlds, then its k actions through the simulator."""
+    actions = jnp.asarray(worlds.act(es, live, new_episode))
+    for j in range(worlds.steps_per_call):
+        es = programs["step"](es, actions[:, j])
+    return es
+
+
+def _chains(env, worlds, config, bs: int) -> np.ndarray:
     """Completed sub-tasks (N,) of CALVIN-style 5-instruction chains, as in-process."""
     from falcon_jax.envs import tasks as task_defs
 
@@ -186,12 +216,11 @@ def _chains(env, worlds: _RemoteWorlds, config, bs: int) -> np.ndarray:
     calls = int(math.ceil(chain_limit / worlds.steps_per_call))
     var = jnp.full((bs,), env.variation_id(config.chain_variation), jnp.int32)
     minus_one = jnp.full((bs,), -1, jnp.int32)
-    reset = jax.jit(lambda keys: jax.vmap(env.reset_chain)(keys, var, minus_one))
-    next_subtask = jax.jit(jax.vmap(env.next_subtask))
+    programs = env_programs(env)
     done = []
     for i in range(int(math.ceil(config.chains / bs))):
         k_reset, _ = jax.random.split(jax.random.PRNGKey(config.seed + 10_000 + i))
-        es = reset(jax.random.split(k_reset, bs))
+        es = programs["reset_chain"](jax.random.split(k_reset, bs), var, minus_one)
         completed = np.zeros(bs, np.int32)
         alive = np.ones(bs, bool)
         for _ in range(5):
@@ -199,11 +228,11 @@ def _chains(env, worlds: _RemoteWorlds, config, bs: int) -> np.ndarray:
                 live = alive & ~np.asarray(es.done)
                 if not live.any():
                     break
-                es = worlds.run_call(es, live, new_episode=call == 0)
+                es = _run_call(programs, worlds, es, live, new_episode=call == 0)
             ok = np.asarray(es.info["success"]) & alive
             completed += ok
             alive = ok
-            es = next_subtask(es)
+            es = programs["next_subtask"](es)
         done.append(completed)
     return np.concatenate(done)
 
