@@ -101,6 +101,7 @@ def test_tables_append_touch_last(envs):
         env.reset(jax.random.PRNGKey(0), 14, 0)
 
 
+@pytest.mark.slow
 def test_mixed_batch_touch_succeeds_and_existing_tasks_unchanged(envs):
     base, env = envs
     n = base.registry.n
@@ -113,7 +114,7 @@ def test_mixed_batch_touch_succeeds_and_existing_tasks_unchanged(envs):
     touch_ids = set(env.registry.instruction_tables[1][n].ravel().tolist()) - {-1}
     assert set(state.episode.instruction[touch].tolist()) <= touch_ids
     assert not state.info["success"].any()
-    assert success[-1, touch].all() and not success[0, touch].any()
+    assert success[touch, -1].all() and not success[touch, 0].any()  # (B, T) trajectories
     # the existing tasks' worlds give exactly what the default env gives
     # (same batch size: the touch worlds run lift in the default env and are not compared)
     keep = np.nonzero(~touch)[0]
@@ -122,11 +123,12 @@ def test_mixed_batch_touch_succeeds_and_existing_tasks_unchanged(envs):
         _expert_rollout(base)(keys, base_tasks)
     )
     for got, want in ((action, ref_action), (success, ref_success), (qpos, ref_qpos)):
-        np.testing.assert_array_equal(got[:, keep], want[:, keep])
+        np.testing.assert_array_equal(got[keep], want[keep])
     for got, want in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(ref_state)):
         np.testing.assert_array_equal(np.asarray(got)[keep], np.asarray(want)[keep])
 
 
+@pytest.mark.slow
 def test_chain_sampler_draws_touch(envs):
     _, env = envs
     n = env.registry.n - 1
