@@ -256,7 +256,7 @@ def sp_tokenizer(tmp_path_factory):
     spm.SentencePieceTrainer.train(
         input=str(d / "corpus.txt"),
         model_prefix=str(d / "sp"),
-        vocab_size=40,
+        vocab_size=32,  # the corpus has 39 distinct pieces at most
         model_type="unigram",
         character_coverage=1.0,
         minloglevel=2,
