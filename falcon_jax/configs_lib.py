@@ -305,6 +305,7 @@ def cli_main(main, *, doc: str, default_config: str, argv: Sequence[str] | None 
     except ConfigError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         sys.exit(1)
+
     def run(remaining):
         # app.run installed absl's own handler on the root logger before calling this: again.
         logging_setup.configure(verbose=_flag_on(argv, "verbose"))

@@ -31,11 +31,13 @@ _FRAME_KEYS = ("rel_actions", "robot_obs", "rgb_static", "rgb_gripper")
 def calvin_split_dir(task_dir: str, split: str) -> str:
     if split not in CALVIN_SPLITS:
         raise DataValidationError(
-            f"CALVIN split {split!r} unknown; expected one of {sorted(CALVIN_SPLITS)}")
+            f"CALVIN split {split!r} unknown; expected one of {sorted(CALVIN_SPLITS)}"
+        )
     path = os.path.join(os.fspath(task_dir), CALVIN_SPLITS[split])
     if not os.path.isdir(path):
         raise DataValidationError(
-            f"dataset 'calvin' split {split!r}: directory {path!r} does not exist")
+            f"dataset 'calvin' split {split!r}: directory {path!r} does not exist"
+        )
     return path
 
 
@@ -44,7 +46,8 @@ def load_annotations(split_dir: str, *, dataset: str = "calvin") -> list[tuple[i
     path = os.path.join(split_dir, "lang_annotations", "auto_lang_ann.npy")
     if not os.path.exists(path):
         raise DataValidationError(
-            f"{where(dataset, key='lang_annotations/auto_lang_ann.npy')}: missing file {path!r}")
+            f"{where(dataset, key='lang_annotations/auto_lang_ann.npy')}: missing file {path!r}"
+        )
     ann = np.load(path, allow_pickle=True).item()
     try:
         spans = ann["info"]["indx"]
@@ -52,25 +55,27 @@ def load_annotations(split_dir: str, *, dataset: str = "calvin") -> list[tuple[i
     except (KeyError, TypeError):
         raise DataValidationError(
             f"{where(dataset, key='auto_lang_ann.npy')}: expected a dict with "
-            f"['info']['indx'] and ['language']['ann'] in {path!r}") from None
+            f"['info']['indx'] and ['language']['ann'] in {path!r}"
+        ) from None
     if len(spans) != len(texts):
         raise DataValidationError(
             f"{where(dataset, key='auto_lang_ann.npy')}: {len(spans)} spans but {len(texts)} "
-            f"instructions in {path!r}")
+            f"instructions in {path!r}"
+        )
     return [(int(s), int(e), str(t)) for (s, e), t in zip(spans, texts)]
 
 
 def _load_frame(split_dir: str, idx: int, dataset: str, episode: int) -> dict[str, np.ndarray]:
     path = os.path.join(split_dir, f"episode_{idx:07d}.npz")
     if not os.path.exists(path):
-        raise DataValidationError(
-            f"{where(dataset, episode)}: missing frame file {path!r}")
+        raise DataValidationError(f"{where(dataset, episode)}: missing frame file {path!r}")
     with np.load(path) as f:
         missing = [k for k in _FRAME_KEYS if k not in f.files]
         if missing:
             raise DataValidationError(
                 f"{where(dataset, episode, missing[0])}: {path!r} lacks keys {missing}; "
-                f"has {sorted(f.files)}")
+                f"has {sorted(f.files)}"
+            )
         return {k: f[k] for k in f.files if k in _FRAME_KEYS + ("depth_static",)}
 
 
@@ -85,9 +90,13 @@ def merged_ranges(segments: list[tuple[int, int, str]]) -> list[tuple[int, int]]
     return [(s, e) for s, e in out]
 
 
-def iter_calvin_chunks(split_dir: str, *, dataset: str = "calvin", with_depth: bool = True,
-                       max_segments: int | None = None
-                       ) -> Iterator[tuple[int, StandardEpisode, list[tuple[int, int, str]]]]:
+def iter_calvin_chunks(
+    split_dir: str,
+    *,
+    dataset: str = "calvin",
+    with_depth: bool = True,
+    max_segments: int | None = None,
+) -> Iterator[tuple[int, StandardEpisode, list[tuple[int, int, str]]]]:
     """Yields ``(first_frame_index, frames_as_episode, segments_inside)`` per merged range."""
     segments = load_annotations(split_dir, dataset=dataset)
     if max_segments is not None:
@@ -97,7 +106,8 @@ def iter_calvin_chunks(split_dir: str, *, dataset: str = "calvin", with_depth: b
     for k, (s, e, text) in enumerate(segments):
         if e < s:
             raise DataValidationError(
-                f"{where(dataset, k)}: annotation span ({s}, {e}) ends before it starts")
+                f"{where(dataset, k)}: annotation span ({s}, {e}) ends before it starts"
+            )
         if not text.strip():
             raise DataValidationError(f"{where(dataset, k, 'language')}: empty instruction")
     for s, e in merged_ranges(segments):
@@ -107,11 +117,14 @@ def iter_calvin_chunks(split_dir: str, *, dataset: str = "calvin", with_depth: b
         if bad.any():
             t, d = np.argwhere(bad)[0]
             raise DataValidationError(
-                f"{where(dataset, s + int(t), 'rel_actions')}: non-finite value at dim {int(d)}")
+                f"{where(dataset, s + int(t), 'rel_actions')}: non-finite value at dim {int(d)}"
+            )
         actions[:, 6] = (actions[:, 6] + 1.0) / 2.0  # −1 close / +1 open → {0, 1}
         ep = StandardEpisode(
-            images={"primary": np.stack([f["rgb_static"] for f in frames]).astype(np.uint8),
-                    "wrist": np.stack([f["rgb_gripper"] for f in frames]).astype(np.uint8)},
+            images={
+                "primary": np.stack([f["rgb_static"] for f in frames]).astype(np.uint8),
+                "wrist": np.stack([f["rgb_gripper"] for f in frames]).astype(np.uint8),
+            },
             image_formats={"primary": "raw", "wrist": "raw"},
             action=actions,
             proprio=np.stack([f["robot_obs"] for f in frames]).astype(np.float32),

@@ -55,14 +55,19 @@ NAMED_MIXES: dict[str, list[tuple[str, float]]] = {
         ("toto", 1.0),
     ],
     "oxe_magic_soup": _MAGIC_SOUP,
-    "oxe_magic_soup_plus": _MAGIC_SOUP + [
+    "oxe_magic_soup_plus": _MAGIC_SOUP
+    + [
         ("bc_z", 0.2),
         ("fmb_dataset", 1.0),
         ("dobbe", 0.2),
         ("droid", 0.06),
     ],
-    "oxe_magic_soup_plus_minus": [(n, 1.0 if n == "fractal20220817_data" else w)
-                                  for n, w in _MAGIC_SOUP if n != "language_table"] + [
+    "oxe_magic_soup_plus_minus": [
+        (n, 1.0 if n == "fractal20220817_data" else w)
+        for n, w in _MAGIC_SOUP
+        if n != "language_table"
+    ]
+    + [
         ("bc_z", 0.2),
         ("fmb_dataset", 1.0),
         ("dobbe", 0.2),
@@ -70,7 +75,9 @@ NAMED_MIXES: dict[str, list[tuple[str, float]]] = {
 }
 
 
-def resolve_mix(mix: str | Sequence[tuple[str, float]] | Sequence[Mapping]) -> list[tuple[str, float]]:
+def resolve_mix(
+    mix: str | Sequence[tuple[str, float]] | Sequence[Mapping],
+) -> list[tuple[str, float]]:
     """A mix name or an explicit ``[(name, weight)]`` list → a de-duplicated list.
 
     Duplicate names are an error (OpenVLA silently keeps the first; a duplicate is always a
@@ -79,19 +86,23 @@ def resolve_mix(mix: str | Sequence[tuple[str, float]] | Sequence[Mapping]) -> l
     if isinstance(mix, str):
         if mix not in NAMED_MIXES:
             raise DataValidationError(
-                f"data mix {mix!r} unknown; known mixes: {sorted(NAMED_MIXES)}")
+                f"data mix {mix!r} unknown; known mixes: {sorted(NAMED_MIXES)}"
+            )
         entries = NAMED_MIXES[mix]
     else:
-        entries = [(e["name"], float(e.get("weight", 1.0))) if isinstance(e, Mapping)
-                   else (e[0], float(e[1])) for e in mix]
+        entries = [
+            (e["name"], float(e.get("weight", 1.0)))
+            if isinstance(e, Mapping)
+            else (e[0], float(e[1]))
+            for e in mix
+        ]
     seen: set[str] = set()
     out = []
     for name, weight in entries:
         if name in seen:
             raise DataValidationError(f"data mix lists dataset {name!r} twice")
         if not weight > 0:
-            raise DataValidationError(
-                f"data mix weight of {name!r} must be > 0, got {weight}")
+            raise DataValidationError(f"data mix weight of {name!r} must be > 0, got {weight}")
         seen.add(name)
         out.append((name, float(weight)))
     return out

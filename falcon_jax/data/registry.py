@@ -67,7 +67,7 @@ class Field:
     size: int = 0  # for constants
 
     @staticmethod
-    def parse(expr: str) -> "Field":
+    def parse(expr: str) -> Field:
         if not isinstance(expr, str) or not expr:
             raise DataValidationError(f"field expression must be a non-empty string, got {expr!r}")
         for const in ("zeros", "ones"):
@@ -75,8 +75,7 @@ class Field:
                 try:
                     size = int(expr.split(":", 1)[1])
                 except ValueError:
-                    raise DataValidationError(
-                        f"field {expr!r}: expected '{const}:<int>'") from None
+                    raise DataValidationError(f"field {expr!r}: expected '{const}:<int>'") from None
                 return Field(expr, const, size=size)
         if expr.startswith("quat2euler:"):
             inner = Field.parse(expr.split(":", 1)[1])
@@ -84,7 +83,8 @@ class Field:
         m = _FIELD_RE.match(expr)
         if m is None:
             raise DataValidationError(
-                f"field {expr!r}: expected 'path/to/key', 'path/to/key[a:b]' or 'path[i]'")
+                f"field {expr!r}: expected 'path/to/key', 'path/to/key[a:b]' or 'path[i]'"
+            )
         index: slice | int | None = None
         if m.group("index") is not None:
             text = m.group("index")
@@ -157,17 +157,20 @@ class DatasetSpec:
             bad = sorted(set(table) - set(VIEWS))
             if bad:
                 raise DataValidationError(
-                    f"{loc}: {table_name} has unknown views {bad}; expected a subset of {VIEWS}")
+                    f"{loc}: {table_name} has unknown views {bad}; expected a subset of {VIEWS}"
+                )
         if not self.images:
             raise DataValidationError(f"{loc}: at least one camera view is required")
         if self.gripper_rule not in GRIPPER_RULES:
             raise DataValidationError(
                 f"{loc}: gripper_rule {self.gripper_rule!r} unknown; expected one of "
-                f"{sorted(GRIPPER_RULES)}")
+                f"{sorted(GRIPPER_RULES)}"
+            )
         if self.language_encoding not in LANGUAGE_ENCODINGS:
             raise DataValidationError(
                 f"{loc}: language_encoding {self.language_encoding!r} unknown; expected one of "
-                f"{LANGUAGE_ENCODINGS}")
+                f"{LANGUAGE_ENCODINGS}"
+            )
         if not self.arm:
             raise DataValidationError(f"{loc}: arm needs at least one field expression")
         for expr in self.arm + self.proprio:
@@ -179,7 +182,8 @@ class DatasetSpec:
                 float(self.gripper.split(":", 1)[1])
             except ValueError:
                 raise DataValidationError(
-                    f"{loc}: gripper {self.gripper!r}: expected 'const:<float>'") from None
+                    f"{loc}: gripper {self.gripper!r}: expected 'const:<float>'"
+                ) from None
         if self.language:
             Field.parse(self.language)
         if self.relabel_arm_from_state:
@@ -187,12 +191,14 @@ class DatasetSpec:
 
     # ------------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: (dict(v) if isinstance(v, Mapping) else list(v) if isinstance(v, tuple)
-                         else v)
-                for f in dataclasses.fields(self) for v in [getattr(self, f.name)]}
+        return {
+            f.name: (dict(v) if isinstance(v, Mapping) else list(v) if isinstance(v, tuple) else v)
+            for f in dataclasses.fields(self)
+            for v in [getattr(self, f.name)]
+        }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "DatasetSpec":
+    def from_dict(cls, d: Mapping[str, Any]) -> DatasetSpec:
         """Builds a spec from a plain dict (e.g. a config), rejecting unknown keys."""
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
@@ -200,11 +206,13 @@ class DatasetSpec:
         if unknown:
             raise DataValidationError(
                 f"dataset spec {d.get('name', '?')!r}: unknown keys {unknown}; "
-                f"expected a subset of {sorted(known)}")
+                f"expected a subset of {sorted(known)}"
+            )
         missing = [k for k in ("name", "images", "arm", "gripper") if k not in d]
         if missing:
             raise DataValidationError(
-                f"dataset spec {d.get('name', '?')!r}: missing required keys {missing}")
+                f"dataset spec {d.get('name', '?')!r}: missing required keys {missing}"
+            )
         for k in ("arm", "proprio"):
             if k in d:
                 d[k] = tuple(d[k])
@@ -221,8 +229,9 @@ class DatasetSpec:
 
 
 def _spec(name, images, arm, gripper, rule="none", **kw) -> DatasetSpec:
-    return DatasetSpec(name=name, images=images, arm=tuple(arm), gripper=gripper,
-                       gripper_rule=rule, **kw)
+    return DatasetSpec(
+        name=name, images=images, arm=tuple(arm), gripper=gripper, gripper_rule=rule, **kw
+    )
 
 
 _ARM_WV_RD = ("action/world_vector", "action/rotation_delta")
@@ -238,139 +247,299 @@ _BRIDGE = dict(
     drop_first_step=True,
     relabel_arm_from_state="observation/state[:6]",
     notes="Bridge V2 (project-website copy): first all-zero step dropped, arm relabelled from "
-          "reached EEF state deltas (last step dropped), gripper binarised.",
+    "reached EEF state deltas (last step dropped), gripper binarised.",
 )
 
 _SPECS: list[DatasetSpec] = [
     _spec("bridge_orig", **_BRIDGE),
     _spec("bridge_dataset", **_BRIDGE),
-    _spec("bridge_oxe", images={"primary": "image"}, arm=_ARM_WV_RD,
-          gripper="action/open_gripper", rule="bool",
-          proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
-          language=_NL, drop_first_step=True, relabel_arm_from_state="observation/state[:6]",
-          notes="Bridge V2 as stored in the OXE bucket ('bridge' builder)."),
-    _spec("fractal20220817_data", images={"primary": "image"}, arm=_ARM_WV_RD,
-          gripper="action/gripper_closedness_action[0]", rule="rel2abs",
-          proprio=("observation/base_pose_tool_reached", "observation/gripper_closed"),
-          language=_NL),
-    _spec("kuka", images={"primary": "image"}, arm=_ARM_WV_RD,
-          gripper="action/gripper_closedness_action[0]", rule="rel2abs", language=_NL,
-          notes="proprio is ZLIB-compressed upstream and not decoded here."),
-    _spec("taco_play", images={"primary": "rgb_static", "wrist": "rgb_gripper"},
-          depth={"primary": "depth_static", "wrist": "depth_gripper"},
-          arm=("action/rel_actions_world[:6]",), gripper="action/rel_actions_world[6]",
-          rule="clip01",
-          proprio=("observation/robot_obs[:6]", "zeros:1", "observation/robot_obs[6:7]"),
-          language=_NL,
-          notes="proprio gripper = robot_obs[6] (gripper width, as the TFDS feature doc says); "
-                "Octo/OpenVLA read robot_obs[7:8], which is the first joint angle."),
-    _spec("jaco_play", images={"primary": "image", "wrist": "image_wrist"},
-          arm=("action/world_vector", "zeros:3"),
-          gripper="action/gripper_closedness_action[0]", rule="rel2abs",
-          proprio=("observation/end_effector_cartesian_pos[:6]", "zeros:1",
-                   "observation/end_effector_cartesian_pos[-1:]"),
-          language=_NL),
-    _spec("berkeley_cable_routing",
-          images={"primary": "image", "secondary": "top_image", "wrist": "wrist45_image"},
-          arm=_ARM_WV_RD, gripper="const:0", proprio=("observation/robot_state", "zeros:1"),
-          language=_NL, notes="no gripper action stored; constant 0 as upstream."),
-    _spec("roboturk", images={"primary": "front_rgb"}, arm=_ARM_WV_RD,
-          gripper="action/gripper_closedness_action[0]", rule="clip01_invert", language=_NL),
-    _spec("nyu_door_opening_surprising_effectiveness", images={"wrist": "image"},
-          arm=_ARM_WV_RD, gripper="action/gripper_closedness_action[0]", rule="rel2abs",
-          language=_NL),
-    _spec("viola", images={"primary": "agentview_rgb", "wrist": "eye_in_hand_rgb"},
-          arm=_ARM_WV_RD, gripper="action/gripper_closedness_action", rule="clip01_invert",
-          proprio=("observation/joint_states", "observation/gripper_states"), language=_NL),
-    _spec("berkeley_autolab_ur5", images={"primary": "image", "wrist": "hand_image"},
-          depth={"primary": "image_with_depth"}, arm=_ARM_WV_RD,
-          gripper="action/gripper_closedness_action", rule="rel2abs",
-          proprio=("observation/robot_state[6:14]",), language=_NL),
-    _spec("toto", images={"primary": "image"}, arm=_ARM_WV_RD, gripper="action/open_gripper",
-          rule="bool", proprio=("observation/state", "zeros:1"), language=_NL),
-    _spec("language_table", images={"primary": "rgb"}, arm=("action[:2]", "zeros:4"),
-          gripper="const:1", proprio=("observation/effector_translation", "zeros:6"),
-          language="observation/instruction", language_encoding="unicode_codepoints",
-          notes="2-D planar pushing; gripper constant open."),
-    _spec("stanford_hydra_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
-          gripper="action[6]", rule="invert",
-          proprio=("observation/state[:3]", "observation/state[7:10]", "zeros:1",
-                   "observation/state[-3:-2]")),
-    _spec("austin_buds_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
-          gripper="action[6]", rule="clip01_invert", proprio=("observation/state[:8]",)),
-    _spec("nyu_franka_play_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "secondary": "image_additional_view"},
-          depth={"primary": "depth", "secondary": "depth_additional_view"},
-          arm=("action[-8:-2]",), gripper="action[-2]", rule="clip01",
-          proprio=("observation/state[-6:]", "zeros:2")),
-    _spec("furniture_bench_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"},
-          arm=("action[:3]", "quat2euler:action[3:7]"), gripper="action[-1]",
-          rule="clip01_invert", proprio=("observation/state[:7]", "observation/state[-1:]")),
-    _spec("ucsd_kitchen_dataset_converted_externally_to_rlds", images={"primary": "image"},
-          arm=("action[:6]",), gripper="action[6]", proprio=("observation/state[:7]", "zeros:1")),
-    _spec("austin_sailor_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
-          gripper="action[-1]", rule="clip01_invert", proprio=("observation/state",)),
-    _spec("austin_sirius_dataset_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"}, arm=("action[:6]",),
-          gripper="action[-1]", rule="clip01_invert", proprio=("observation/state",)),
-    _spec("dlr_edan_shared_control_converted_externally_to_rlds", images={"primary": "image"},
-          arm=("action[:6]",), gripper="action[-1]", rule="invert",
-          proprio=("observation/state", "zeros:1")),
-    _spec("iamlab_cmu_pickup_insert_converted_externally_to_rlds",
-          images={"primary": "image", "wrist": "wrist_image"},
-          arm=("action[:3]", "quat2euler:action[3:7]"), gripper="action[7]",
-          proprio=("observation/state[:7]", "observation/state[7:8]")),
-    _spec("utaustin_mutex", images={"primary": "image", "wrist": "wrist_image"},
-          arm=("action[:6]",), gripper="action[-1]", rule="clip01_invert",
-          proprio=("observation/state[:8]",)),
-    _spec("berkeley_fanuc_manipulation", images={"primary": "image", "wrist": "wrist_image"},
-          arm=("action[:6]",), gripper="observation/state[6]", rule="invert",
-          proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
-          notes="no gripper action stored; the gripper state (1 = closed) is inverted."),
-    _spec("cmu_stretch", images={"primary": "image"}, arm=("action[:6]",), gripper="action[6]",
-          proprio=("observation/state[:3]", "zeros:3", "zeros:1", "observation/state[-1:]")),
-    _spec("bc_z", images={"primary": "image"},
-          arm=("action/future/xyz_residual[:3]", "action/future/axis_angle_residual[:3]"),
-          gripper="action/future/target_close[0]", rule="invert",
-          proprio=("observation/present/xyz", "observation/present/axis_angle", "zeros:1",
-                   "observation/present/sensed_close"),
-          language=_NL, notes="use version 0.1.0 (later versions are broken upstream)."),
-    _spec("fmb_dataset",
-          images={"primary": "image_side_1", "secondary": "image_side_2",
-                  "wrist": "image_wrist_1"},
-          depth={"primary": "image_side_1_depth", "secondary": "image_side_2_depth",
-                 "wrist": "image_wrist_1_depth"},
-          arm=("action[:6]",), gripper="action[6]",
-          proprio=("observation/eef_pose", "observation/state_gripper_pose")),
-    _spec("dobbe", images={"primary": "wrist_image"}, arm=("action[:6]",), gripper="action[6]",
-          proprio=("observation/state",),
-          notes="only a wrist camera exists; OpenVLA feeds it as the primary view."),
-    _spec("droid",
-          images={"primary": "exterior_image_1_left", "secondary": "exterior_image_2_left",
-                  "wrist": "wrist_image_left"},
-          arm=("action_dict/cartesian_velocity[:6]",), gripper="action_dict/gripper_position[0]",
-          rule="invert",
-          proprio=("observation/cartesian_position", "observation/gripper_position"),
-          notes="base-frame velocity actions; OpenVLA's random swap of the two exterior "
-                "cameras is not applied (choose the view in the spec instead)."),
+    _spec(
+        "bridge_oxe",
+        images={"primary": "image"},
+        arm=_ARM_WV_RD,
+        gripper="action/open_gripper",
+        rule="bool",
+        proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
+        language=_NL,
+        drop_first_step=True,
+        relabel_arm_from_state="observation/state[:6]",
+        notes="Bridge V2 as stored in the OXE bucket ('bridge' builder).",
+    ),
+    _spec(
+        "fractal20220817_data",
+        images={"primary": "image"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action[0]",
+        rule="rel2abs",
+        proprio=("observation/base_pose_tool_reached", "observation/gripper_closed"),
+        language=_NL,
+    ),
+    _spec(
+        "kuka",
+        images={"primary": "image"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action[0]",
+        rule="rel2abs",
+        language=_NL,
+        notes="proprio is ZLIB-compressed upstream and not decoded here.",
+    ),
+    _spec(
+        "taco_play",
+        images={"primary": "rgb_static", "wrist": "rgb_gripper"},
+        depth={"primary": "depth_static", "wrist": "depth_gripper"},
+        arm=("action/rel_actions_world[:6]",),
+        gripper="action/rel_actions_world[6]",
+        rule="clip01",
+        proprio=("observation/robot_obs[:6]", "zeros:1", "observation/robot_obs[6:7]"),
+        language=_NL,
+        notes="proprio gripper = robot_obs[6] (gripper width, as the TFDS feature doc says); "
+        "Octo/OpenVLA read robot_obs[7:8], which is the first joint angle.",
+    ),
+    _spec(
+        "jaco_play",
+        images={"primary": "image", "wrist": "image_wrist"},
+        arm=("action/world_vector", "zeros:3"),
+        gripper="action/gripper_closedness_action[0]",
+        rule="rel2abs",
+        proprio=(
+            "observation/end_effector_cartesian_pos[:6]",
+            "zeros:1",
+            "observation/end_effector_cartesian_pos[-1:]",
+        ),
+        language=_NL,
+    ),
+    _spec(
+        "berkeley_cable_routing",
+        images={"primary": "image", "secondary": "top_image", "wrist": "wrist45_image"},
+        arm=_ARM_WV_RD,
+        gripper="const:0",
+        proprio=("observation/robot_state", "zeros:1"),
+        language=_NL,
+        notes="no gripper action stored; constant 0 as upstream.",
+    ),
+    _spec(
+        "roboturk",
+        images={"primary": "front_rgb"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action[0]",
+        rule="clip01_invert",
+        language=_NL,
+    ),
+    _spec(
+        "nyu_door_opening_surprising_effectiveness",
+        images={"wrist": "image"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action[0]",
+        rule="rel2abs",
+        language=_NL,
+    ),
+    _spec(
+        "viola",
+        images={"primary": "agentview_rgb", "wrist": "eye_in_hand_rgb"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action",
+        rule="clip01_invert",
+        proprio=("observation/joint_states", "observation/gripper_states"),
+        language=_NL,
+    ),
+    _spec(
+        "berkeley_autolab_ur5",
+        images={"primary": "image", "wrist": "hand_image"},
+        depth={"primary": "image_with_depth"},
+        arm=_ARM_WV_RD,
+        gripper="action/gripper_closedness_action",
+        rule="rel2abs",
+        proprio=("observation/robot_state[6:14]",),
+        language=_NL,
+    ),
+    _spec(
+        "toto",
+        images={"primary": "image"},
+        arm=_ARM_WV_RD,
+        gripper="action/open_gripper",
+        rule="bool",
+        proprio=("observation/state", "zeros:1"),
+        language=_NL,
+    ),
+    _spec(
+        "language_table",
+        images={"primary": "rgb"},
+        arm=("action[:2]", "zeros:4"),
+        gripper="const:1",
+        proprio=("observation/effector_translation", "zeros:6"),
+        language="observation/instruction",
+        language_encoding="unicode_codepoints",
+        notes="2-D planar pushing; gripper constant open.",
+    ),
+    _spec(
+        "stanford_hydra_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        rule="invert",
+        proprio=(
+            "observation/state[:3]",
+            "observation/state[7:10]",
+            "zeros:1",
+            "observation/state[-3:-2]",
+        ),
+    ),
+    _spec(
+        "austin_buds_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        rule="clip01_invert",
+        proprio=("observation/state[:8]",),
+    ),
+    _spec(
+        "nyu_franka_play_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "secondary": "image_additional_view"},
+        depth={"primary": "depth", "secondary": "depth_additional_view"},
+        arm=("action[-8:-2]",),
+        gripper="action[-2]",
+        rule="clip01",
+        proprio=("observation/state[-6:]", "zeros:2"),
+    ),
+    _spec(
+        "furniture_bench_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:3]", "quat2euler:action[3:7]"),
+        gripper="action[-1]",
+        rule="clip01_invert",
+        proprio=("observation/state[:7]", "observation/state[-1:]"),
+    ),
+    _spec(
+        "ucsd_kitchen_dataset_converted_externally_to_rlds",
+        images={"primary": "image"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        proprio=("observation/state[:7]", "zeros:1"),
+    ),
+    _spec(
+        "austin_sailor_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[-1]",
+        rule="clip01_invert",
+        proprio=("observation/state",),
+    ),
+    _spec(
+        "austin_sirius_dataset_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[-1]",
+        rule="clip01_invert",
+        proprio=("observation/state",),
+    ),
+    _spec(
+        "dlr_edan_shared_control_converted_externally_to_rlds",
+        images={"primary": "image"},
+        arm=("action[:6]",),
+        gripper="action[-1]",
+        rule="invert",
+        proprio=("observation/state", "zeros:1"),
+    ),
+    _spec(
+        "iamlab_cmu_pickup_insert_converted_externally_to_rlds",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:3]", "quat2euler:action[3:7]"),
+        gripper="action[7]",
+        proprio=("observation/state[:7]", "observation/state[7:8]"),
+    ),
+    _spec(
+        "utaustin_mutex",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[-1]",
+        rule="clip01_invert",
+        proprio=("observation/state[:8]",),
+    ),
+    _spec(
+        "berkeley_fanuc_manipulation",
+        images={"primary": "image", "wrist": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="observation/state[6]",
+        rule="invert",
+        proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
+        notes="no gripper action stored; the gripper state (1 = closed) is inverted.",
+    ),
+    _spec(
+        "cmu_stretch",
+        images={"primary": "image"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        proprio=("observation/state[:3]", "zeros:3", "zeros:1", "observation/state[-1:]"),
+    ),
+    _spec(
+        "bc_z",
+        images={"primary": "image"},
+        arm=("action/future/xyz_residual[:3]", "action/future/axis_angle_residual[:3]"),
+        gripper="action/future/target_close[0]",
+        rule="invert",
+        proprio=(
+            "observation/present/xyz",
+            "observation/present/axis_angle",
+            "zeros:1",
+            "observation/present/sensed_close",
+        ),
+        language=_NL,
+        notes="use version 0.1.0 (later versions are broken upstream).",
+    ),
+    _spec(
+        "fmb_dataset",
+        images={"primary": "image_side_1", "secondary": "image_side_2", "wrist": "image_wrist_1"},
+        depth={
+            "primary": "image_side_1_depth",
+            "secondary": "image_side_2_depth",
+            "wrist": "image_wrist_1_depth",
+        },
+        arm=("action[:6]",),
+        gripper="action[6]",
+        proprio=("observation/eef_pose", "observation/state_gripper_pose"),
+    ),
+    _spec(
+        "dobbe",
+        images={"primary": "wrist_image"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        proprio=("observation/state",),
+        notes="only a wrist camera exists; OpenVLA feeds it as the primary view.",
+    ),
+    _spec(
+        "droid",
+        images={
+            "primary": "exterior_image_1_left",
+            "secondary": "exterior_image_2_left",
+            "wrist": "wrist_image_left",
+        },
+        arm=("action_dict/cartesian_velocity[:6]",),
+        gripper="action_dict/gripper_position[0]",
+        rule="invert",
+        proprio=("observation/cartesian_position", "observation/gripper_position"),
+        notes="base-frame velocity actions; OpenVLA's random swap of the two exterior "
+        "cameras is not applied (choose the view in the spec instead).",
+    ),
     # The project's own simulated datasets (falcon_jax.envs.collect, docs/design.md schema).
-    _spec("falcon_sim", images={"primary": "image", "wrist": "wrist_image"},
-          depth={"primary": "depth"}, depth_mask={"primary": "depth_mask"},
-          intrinsics={"primary": "intrinsics"}, extrinsics={"primary": "extrinsics"},
-          arm=("action[:6]",), gripper="action[6]", rule="pm1_to_01",
-          proprio=("observation/state",),
-          notes="falcon_jax.envs.collect schema; gripper −1 close / +1 open."),
+    _spec(
+        "falcon_sim",
+        images={"primary": "image", "wrist": "wrist_image"},
+        depth={"primary": "depth"},
+        depth_mask={"primary": "depth_mask"},
+        intrinsics={"primary": "intrinsics"},
+        extrinsics={"primary": "extrinsics"},
+        arm=("action[:6]",),
+        gripper="action[6]",
+        rule="pm1_to_01",
+        proprio=("observation/state",),
+        notes="falcon_jax.envs.collect schema; gripper −1 close / +1 open.",
+    ),
 ]
 
 OXE_DATASETS: dict[str, DatasetSpec] = {s.name: s for s in _SPECS}
 
 
-def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | str | None = None
-             ) -> DatasetSpec:
+def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | str | None = None) -> DatasetSpec:
     """The spec of a registered dataset, or a custom one declared in a config.
 
     ``custom`` may be a full spec dict, a :class:`DatasetSpec`, or the name of a registered spec
@@ -388,7 +557,8 @@ def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | str | None = N
     if name not in OXE_DATASETS:
         raise DataValidationError(
             f"dataset {name!r} is not in the registry and no custom 'spec' was given; known: "
-            f"{sorted(OXE_DATASETS)}")
+            f"{sorted(OXE_DATASETS)}"
+        )
     return OXE_DATASETS[name]
 
 
@@ -399,9 +569,11 @@ def spec_for_sim(name: str) -> DatasetSpec:
 
 def required_keys(spec: DatasetSpec) -> list[str]:
     """Every step key the spec reads (for construction-time schema validation)."""
-    keys = [f"observation/{k}" for table in (spec.images, spec.depth, spec.intrinsics,
-                                             spec.extrinsics, spec.depth_mask)
-            for k in table.values()]
+    keys = [
+        f"observation/{k}"
+        for table in (spec.images, spec.depth, spec.intrinsics, spec.extrinsics, spec.depth_mask)
+        for k in table.values()
+    ]
     exprs: Sequence[str] = list(spec.arm) + list(spec.proprio)
     if not spec.gripper.startswith("const:"):
         exprs = list(exprs) + [spec.gripper]

@@ -67,7 +67,7 @@ class RunningStats:
         tot = self.count + n
         delta = b_mean - self.mean
         self.mean = self.mean + delta * (n / tot)
-        self.m2 = self.m2 + b_m2 + delta ** 2 * (self.count * n / tot)
+        self.m2 = self.m2 + b_m2 + delta**2 * (self.count * n / tot)
         self.count = tot
         self.min = np.minimum(self.min, x.min(0))
         self.max = np.maximum(self.max, x.max(0))
@@ -150,22 +150,35 @@ def default_action_mask(dim: int = 7) -> list[bool]:
     return [True] * (dim - 1) + [False]
 
 
-def compute_statistics(store, rows: np.ndarray | None = None, *, num_trajectories: int,
-                       spec_fingerprint: str = "", cache_dir: str | None = None,
-                       exact_limit: int = 1_000_000, bins: int = 16384,
-                       chunk: int = 65536, verbose: bool = False) -> dict[str, Any]:
+def compute_statistics(
+    store,
+    rows: np.ndarray | None = None,
+    *,
+    num_trajectories: int,
+    spec_fingerprint: str = "",
+    cache_dir: str | None = None,
+    exact_limit: int = 1_000_000,
+    bins: int = 16384,
+    chunk: int = 65536,
+    verbose: bool = False,
+) -> dict[str, Any]:
     """Action / proprio statistics of ``store`` restricted to frame ``rows`` (default: all).
 
     Cached as ``stats_<hash>.json`` next to the store (or in ``cache_dir``; falls back to
     ``~/.cache/falcon_jax/stats`` when the store directory is read-only).
     """
-    rows_key = hashlib.sha256(np.ascontiguousarray(rows).tobytes()).hexdigest()[:16] \
-        if rows is not None else "all"
-    key_src = json.dumps([STATS_VERSION, store.meta["content_hash"], rows_key, spec_fingerprint,
-                          exact_limit, bins])
+    rows_key = (
+        hashlib.sha256(np.ascontiguousarray(rows).tobytes()).hexdigest()[:16]
+        if rows is not None
+        else "all"
+    )
+    key_src = json.dumps(
+        [STATS_VERSION, store.meta["content_hash"], rows_key, spec_fingerprint, exact_limit, bins]
+    )
     key = hashlib.sha256(key_src.encode()).hexdigest()[:20]
-    candidates = [cache_dir] if cache_dir else [store.path, os.path.expanduser(
-        "~/.cache/falcon_jax/stats")]
+    candidates = (
+        [cache_dir] if cache_dir else [store.path, os.path.expanduser("~/.cache/falcon_jax/stats")]
+    )
     for d in candidates:
         p = os.path.join(d, f"stats_{key}.json")
         if os.path.exists(p):
@@ -177,7 +190,7 @@ def compute_statistics(store, rows: np.ndarray | None = None, *, num_trajectorie
     p_stats = RunningStats(proprio.shape[1], exact_limit=exact_limit, bins=bins)
     idx = np.arange(actions.shape[0]) if rows is None else np.asarray(rows)
     for i in range(0, idx.size, chunk):
-        sel = idx[i:i + chunk]
+        sel = idx[i : i + chunk]
         a_stats.update(actions[sel])
         p_stats.update(proprio[sel])
     if a_stats.count == 0:
@@ -204,16 +217,36 @@ def compute_statistics(store, rows: np.ndarray | None = None, *, num_trajectorie
     return result
 
 
-def fixed_bounds_statistics(low: float | Sequence[float], high: float | Sequence[float],
-                            dim: int = 7, *, name: str = "fixed") -> dict[str, Any]:
+def fixed_bounds_statistics(
+    low: float | Sequence[float],
+    high: float | Sequence[float],
+    dim: int = 7,
+    *,
+    name: str = "fixed",
+) -> dict[str, Any]:
     """Statistics that make ``bounds_q99`` a fixed [low, high] → [−1, 1] map of the arm dims
     (CALVIN / RoboVLMs ``norm_action`` with ±0.65)."""
     lo = np.broadcast_to(np.asarray(low, np.float64), (dim - 1,)).tolist() + [0.0]
     hi = np.broadcast_to(np.asarray(high, np.float64), (dim - 1,)).tolist() + [1.0]
-    block = {"mean": [0.0] * dim, "std": [1.0] * dim, "min": lo, "max": hi, "q01": lo,
-             "q99": hi, "count": 0, "exact_quantiles": True, "mask": default_action_mask(dim)}
-    return {"stats_version": STATS_VERSION, "dataset": name, "hash": "fixed",
-            "num_transitions": 0, "num_trajectories": 0, "action": block}
+    block = {
+        "mean": [0.0] * dim,
+        "std": [1.0] * dim,
+        "min": lo,
+        "max": hi,
+        "q01": lo,
+        "q99": hi,
+        "count": 0,
+        "exact_quantiles": True,
+        "mask": default_action_mask(dim),
+    }
+    return {
+        "stats_version": STATS_VERSION,
+        "dataset": name,
+        "hash": "fixed",
+        "num_transitions": 0,
+        "num_trajectories": 0,
+        "action": block,
+    }
 
 
 # --------------------------------------------------------------------------- (un)normalise
@@ -256,8 +289,14 @@ def _normalization_setup(actions, stats, mask, mode, key):
     return _xp(actions), block, mode, m
 
 
-def normalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | None = None, *,
-                      mode: str | None = None, key: str = "action"):
+def normalize_actions(
+    actions,
+    stats: Mapping[str, Any],
+    mask: Sequence[bool] | None = None,
+    *,
+    mode: str | None = None,
+    key: str = "action",
+):
     """Raw actions (…, D) → normalised (see the module docstring). numpy- and jnp-friendly.
 
     Args:
@@ -285,8 +324,14 @@ def normalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | 
     return xp.where(m, y, x)
 
 
-def unnormalize_actions(actions, stats: Mapping[str, Any], mask: Sequence[bool] | None = None, *,
-                        mode: str | None = None, key: str = "action"):
+def unnormalize_actions(
+    actions,
+    stats: Mapping[str, Any],
+    mask: Sequence[bool] | None = None,
+    *,
+    mode: str | None = None,
+    key: str = "action",
+):
     """Inverse of :func:`normalize_actions` (inside the clipping range)."""
     xp, block, mode, m = _normalization_setup(actions, stats, mask, mode, key)
     if mode == "none":

@@ -117,8 +117,9 @@ def quat_to_euler(quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- field access
-def lookup(tree: Mapping[str, Any], path: tuple[str, ...] | str, *, dataset: str,
-           episode: Any) -> Any:
+def lookup(
+    tree: Mapping[str, Any], path: tuple[str, ...] | str, *, dataset: str, episode: Any
+) -> Any:
     """``tree['a']['b']`` for path ``a/b``, or a clear error naming the missing key."""
     if isinstance(path, str):
         path = tuple(path.split("/"))
@@ -128,7 +129,8 @@ def lookup(tree: Mapping[str, Any], path: tuple[str, ...] | str, *, dataset: str
             have = sorted(node) if isinstance(node, Mapping) else type(node).__name__
             raise DataValidationError(
                 f"{where(dataset, episode, '/'.join(path))}: missing key "
-                f"{'/'.join(path[:i + 1])!r}; available here: {have}")
+                f"{'/'.join(path[: i + 1])!r}; available here: {have}"
+            )
         node = node[part]
     return node
 
@@ -144,26 +146,30 @@ def select(tree: Mapping[str, Any], expr: str, n: int, *, dataset: str, episode:
     arr = np.asarray(raw)
     if arr.dtype.kind not in "biuf":
         raise DataValidationError(
-            f"{where(dataset, episode, f.key)}: expected a numeric array, got dtype {arr.dtype}")
+            f"{where(dataset, episode, f.key)}: expected a numeric array, got dtype {arr.dtype}"
+        )
     if arr.shape[:1] != (n,):
         raise DataValidationError(
             f"{where(dataset, episode, f.key)}: expected {n} steps on the leading axis, got "
-            f"shape {arr.shape}")
+            f"shape {arr.shape}"
+        )
     arr = arr.astype(np.float32).reshape(n, -1)
     if f.index is not None:
         if isinstance(f.index, int):
             if not -arr.shape[1] <= f.index < arr.shape[1]:
                 raise DataValidationError(
                     f"{where(dataset, episode, f.key)}: index [{f.index}] out of range for "
-                    f"per-step shape ({arr.shape[1]},)")
-            arr = arr[:, f.index:f.index + 1] if f.index != -1 else arr[:, -1:]
+                    f"per-step shape ({arr.shape[1]},)"
+                )
+            arr = arr[:, f.index : f.index + 1] if f.index != -1 else arr[:, -1:]
         else:
             arr = arr[:, f.index]
     if f.kind == "quat2euler":
         if arr.shape[1] != 4:
             raise DataValidationError(
                 f"{where(dataset, episode, f.key)}: quat2euler expects 4 values (x, y, z, w), "
-                f"got {arr.shape[1]}")
+                f"got {arr.shape[1]}"
+            )
         arr = quat_to_euler(arr)
     return arr
 
@@ -194,8 +200,13 @@ def decode_depth_frame(frame: Any) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- episode transform
-def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode: Any,
-                        image_formats: Mapping[str, str] | None = None) -> StandardEpisode:
+def standardize_episode(
+    steps: Mapping[str, Any],
+    spec: DatasetSpec,
+    *,
+    episode: Any,
+    image_formats: Mapping[str, str] | None = None,
+) -> StandardEpisode:
     """One RLDS episode (batched steps) → :class:`StandardEpisode`.
 
     Args:
@@ -214,12 +225,14 @@ def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode:
     if n == 0:
         raise DataValidationError(f"{where(name, episode)}: empty episode (0 steps)")
 
-    arm = np.concatenate([select(steps, e, n, dataset=name, episode=episode) for e in spec.arm],
-                         axis=1)
+    arm = np.concatenate(
+        [select(steps, e, n, dataset=name, episode=episode) for e in spec.arm], axis=1
+    )
     if arm.shape[1] != 6:
         raise DataValidationError(
             f"{where(name, episode, 'action')}: arm fields {list(spec.arm)} give {arm.shape[1]} "
-            f"dims, expected 6 (delta xyz + delta roll-pitch-yaw)")
+            f"dims, expected 6 (delta xyz + delta roll-pitch-yaw)"
+        )
     if spec.gripper.startswith("const:"):
         grip = np.full((n,), float(spec.gripper.split(":", 1)[1]), np.float32)
     else:
@@ -227,11 +240,13 @@ def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode:
         if g.shape[1] != 1:
             raise DataValidationError(
                 f"{where(name, episode, Field.parse(spec.gripper).key)}: gripper field "
-                f"{spec.gripper!r} gives {g.shape[1]} values per step, expected 1")
+                f"{spec.gripper!r} gives {g.shape[1]} values per step, expected 1"
+            )
         grip = g[:, 0]
     if spec.proprio:
         proprio = np.concatenate(
-            [select(steps, e, n, dataset=name, episode=episode) for e in spec.proprio], axis=1)
+            [select(steps, e, n, dataset=name, episode=episode) for e in spec.proprio], axis=1
+        )
     else:
         proprio = np.zeros((n, 1), np.float32)
 
@@ -242,12 +257,12 @@ def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode:
         arm = arm[1:]
     grip = apply_gripper_rule(grip, spec.gripper_rule)
     if spec.relabel_arm_from_state:
-        state = select(steps, spec.relabel_arm_from_state, n, dataset=name,
-                       episode=episode)[keep]
+        state = select(steps, spec.relabel_arm_from_state, n, dataset=name, episode=episode)[keep]
         if state.shape[1] != 6:
             raise DataValidationError(
                 f"{where(name, episode, Field.parse(spec.relabel_arm_from_state).key)}: "
-                f"relabelling needs a 6-D EEF state, got {state.shape[1]}")
+                f"relabelling needs a 6-D EEF state, got {state.shape[1]}"
+            )
         arm = state[1:] - state[:-1]
         grip = grip[:-1]
         keep = keep[:-1]
@@ -255,38 +270,50 @@ def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode:
         raise DataValidationError(
             f"{where(name, episode)}: episode has {n} steps, none left after the spec's "
             f"step drops (drop_first_step={spec.drop_first_step}, "
-            f"relabel={bool(spec.relabel_arm_from_state)})")
+            f"relabel={bool(spec.relabel_arm_from_state)})"
+        )
     action = np.concatenate([arm, grip[:, None]], axis=1).astype(np.float32)
     bad = ~np.isfinite(action)
     if bad.any():
         t, d = np.argwhere(bad)[0]
         raise DataValidationError(
             f"{where(name, episode, 'action')}: non-finite value {action[t, d]} at step "
-            f"{int(keep[t])}, dim {int(d)}")
+            f"{int(keep[t])}, dim {int(d)}"
+        )
     proprio = proprio[keep]
     if not np.isfinite(proprio).all():
         t, d = np.argwhere(~np.isfinite(proprio))[0]
         raise DataValidationError(
             f"{where(name, episode, 'proprio')}: non-finite value at step {int(keep[t])}, "
-            f"dim {int(d)}")
+            f"dim {int(d)}"
+        )
 
     language = ""
     if spec.language:
         lang_raw = lookup(steps, Field.parse(spec.language).path, dataset=name, episode=episode)
-        lang_arr = np.asarray(lang_raw, dtype=object) if spec.language_encoding == "text" \
+        lang_arr = (
+            np.asarray(lang_raw, dtype=object)
+            if spec.language_encoding == "text"
             else np.asarray(lang_raw)
+        )
         if lang_arr.shape[:1] != (n,):
             raise DataValidationError(
                 f"{where(name, episode, spec.language)}: expected one instruction per step "
-                f"({n}), got shape {lang_arr.shape}")
+                f"({n}), got shape {lang_arr.shape}"
+            )
         language = _decode_language(lang_arr[keep[0]], spec.language_encoding)
 
     images: dict[str, Any] = {}
     formats: dict[str, str] = {}
     obs = lookup(steps, ("observation",), dataset=name, episode=episode)
     for view, key in spec.images.items():
-        raw = _images_of(lookup(obs, (key,), dataset=name, episode=episode), n, name, episode,
-                         f"observation/{key}")
+        raw = _images_of(
+            lookup(obs, (key,), dataset=name, episode=episode),
+            n,
+            name,
+            episode,
+            f"observation/{key}",
+        )
         if isinstance(raw, np.ndarray):
             images[view] = raw[keep]
             formats[view] = "raw"
@@ -294,23 +321,32 @@ def standardize_episode(steps: Mapping[str, Any], spec: DatasetSpec, *, episode:
             images[view] = [raw[i] for i in keep]
             fmt = (image_formats or {}).get(view) or _sniff(images[view][0])
             formats[view] = fmt
-    ep = StandardEpisode(images=images, image_formats=formats, action=action,
-                         proprio=proprio.astype(np.float32), language=language)
+    ep = StandardEpisode(
+        images=images,
+        image_formats=formats,
+        action=action,
+        proprio=proprio.astype(np.float32),
+        language=language,
+    )
     for view, key in spec.depth.items():
         raw = lookup(obs, (key,), dataset=name, episode=episode)
         frames = [decode_depth_frame(raw[i]) for i in keep]
         ep.depth[view] = np.stack(frames)
     for view, key in spec.depth_mask.items():
-        ep.depth_mask[view] = np.asarray(lookup(obs, (key,), dataset=name, episode=episode),
-                                         bool)[keep]
-    for table, out, shape in ((spec.intrinsics, ep.intrinsics, (3, 3)),
-                              (spec.extrinsics, ep.extrinsics, (3, 4))):
+        ep.depth_mask[view] = np.asarray(lookup(obs, (key,), dataset=name, episode=episode), bool)[
+            keep
+        ]
+    for table, out, shape in (
+        (spec.intrinsics, ep.intrinsics, (3, 3)),
+        (spec.extrinsics, ep.extrinsics, (3, 4)),
+    ):
         for view, key in table.items():
             arr = np.asarray(lookup(obs, (key,), dataset=name, episode=episode), np.float32)
             if arr.shape[1:] != shape:
                 raise DataValidationError(
                     f"{where(name, episode, 'observation/' + key)}: expected per-step shape "
-                    f"{shape}, got {arr.shape[1:]}")
+                    f"{shape}, got {arr.shape[1:]}"
+                )
             out[view] = arr[keep]
     return ep
 
@@ -320,16 +356,19 @@ def _images_of(raw: Any, n: int, dataset: str, episode: Any, key: str):
         if raw.ndim != 4 or raw.shape[0] != n or raw.shape[-1] != 3:
             raise DataValidationError(
                 f"{where(dataset, episode, key)}: expected uint8 images of shape ({n}, H, W, 3), "
-                f"got {raw.shape}")
+                f"got {raw.shape}"
+            )
         return raw
     if isinstance(raw, np.ndarray) and raw.dtype != object and raw.dtype.kind != "S":
         raise DataValidationError(
             f"{where(dataset, episode, key)}: expected uint8 images or encoded bytes, got dtype "
-            f"{raw.dtype} with shape {raw.shape}")
+            f"{raw.dtype} with shape {raw.shape}"
+        )
     frames = list(raw)
     if len(frames) != n:
         raise DataValidationError(
-            f"{where(dataset, episode, key)}: expected {n} frames, got {len(frames)}")
+            f"{where(dataset, episode, key)}: expected {n} frames, got {len(frames)}"
+        )
     return frames
 
 

@@ -80,8 +80,15 @@ class SampleIndex:
 
     _BLOCK = 4096
 
-    def __init__(self, lengths: np.ndarray, episode_ids: np.ndarray, *, history: int,
-                 pad_history: bool = True, keep: np.ndarray | None = None):
+    def __init__(
+        self,
+        lengths: np.ndarray,
+        episode_ids: np.ndarray,
+        *,
+        history: int,
+        pad_history: bool = True,
+        keep: np.ndarray | None = None,
+    ):
         lengths = np.asarray(lengths, np.int64)
         first = 0 if pad_history else history - 1
         self.first_anchor = int(first)
@@ -107,7 +114,7 @@ class SampleIndex:
         """Flat anchor position of the k-th kept anchor (rank/select on the bitmap)."""
         b = int(np.searchsorted(self._block_cum, k, side="right") - 1)
         lo = b * self._BLOCK // 8
-        bits = np.unpackbits(self._bits[lo:lo + self._BLOCK // 8])
+        bits = np.unpackbits(self._bits[lo : lo + self._BLOCK // 8])
         return b * self._BLOCK + int(np.flatnonzero(bits)[k - self._block_cum[b]])
 
     def locate(self, k: int) -> tuple[int, int]:
@@ -120,14 +127,15 @@ class SampleIndex:
         return int(self.episode_ids[pos]), int(k - self.cum[pos] + self.first_anchor)
 
 
-def active_anchors(actions: np.ndarray, episodes: np.ndarray, *, first_anchor: int, chunk: int,
-                   eps: float = 1e-5) -> np.ndarray:
+def active_anchors(
+    actions: np.ndarray, episodes: np.ndarray, *, first_anchor: int, chunk: int, eps: float = 1e-5
+) -> np.ndarray:
     """Bool over the flat anchors of ``episodes`` ((start, length) rows): True where the
     anchor's action chunk has at least one step with a non-zero arm action (|a| > eps on any of
     the 6 arm dims). The chunk stops at the episode end."""
     out = []
     for start, length in np.asarray(episodes, np.int64):
-        arm = np.asarray(actions[start:start + length, :6])
+        arm = np.asarray(actions[start : start + length, :6])
         moving = np.any(np.abs(arm) > eps, axis=1)
         cs = np.concatenate([[0], np.cumsum(moving)])
         t = np.arange(first_anchor, length)
