@@ -155,7 +155,16 @@ def test_policy_replays_the_training_forward_bit_exactly(store, lstm):
     root, episodes = store
     cfg, workdir, result = _train(root, store=root / "store", name=f"run_{lstm}", lstm=lstm)
     ckpt_dir = str(workdir / "stage2" / "checkpoints")
-    policy = FalconPolicy.from_checkpoint(ckpt_dir, execution=ExecutionConfig(mode="chunk"))
+    # The serving caches (VLM features / DINOv2 tokens of earlier frames) run the newest frame
+    # at (B, 1) instead of training's (B, T): equal up to float32 summation order. Off, the
+    # policy computes exactly training's shapes, so the replay is bit-exact; the cached policy is
+    # checked to agree within rounding below.
+    policy = FalconPolicy.from_checkpoint(
+        ckpt_dir,
+        execution=ExecutionConfig(mode="chunk"),
+        cache_features=False,
+        cache_esm_tokens=False,
+    )
     # the asset carries what training used, and only it
     inputs = policy.inputs
     assert (inputs.prompt_template, inputs.text_length) == (TEMPLATE, TEXT_LENGTH)
@@ -192,6 +201,11 @@ def test_policy_replays_the_training_forward_bit_exactly(store, lstm):
     np.testing.assert_array_equal(actions[..., :6], want[..., :6])
     np.testing.assert_array_equal(actions[..., 6], np.where(want[..., 6] > 0.5, 1.0, -1.0))
     assert np.abs(actions[..., :6]).max() > 0  # a real prediction, not zeros
+    if lstm:  # the default (cached) serving layout: the same chunks up to float32 rounding
+        cached = FalconPolicy.from_checkpoint(ckpt_dir, execution=ExecutionConfig(mode="chunk"))
+        assert cached.cache_features and cached.cache_esm_tokens
+        cached_actions, _ = _replay(cached, episodes, anchors)
+        np.testing.assert_allclose(cached_actions[..., :6], want[..., :6], rtol=1e-5, atol=1e-6)
 
     # the eager API (one environment, its own episode) gives the training forward's chunk on
     # that sample as a batch of one (XLA's float32 sums may differ by an ulp between batch sizes)

@@ -128,6 +128,11 @@ class FalconPolicy:
         runs the ESM's per-frame patch embed on the newest frame only (default: on when the ESM
         sees a history, T > 1; same outputs; P·C·4 bytes per frame and environment, 16 MB per
         environment for the full-size CALVIN window).
+      cache_features: keep the VLM action features of the last T frames, so a call runs the VLM
+        on the newest frame only (default: on for T > 1 unless the fusion feeds the VLM). The
+        values equal the window's recomputation up to float32 rounding: XLA sums a (B, 1) call in
+        another order than the (B, T) training forward, so a few outputs may differ by an ulp.
+        Off, the policy runs training's exact shapes (bit-exact replay).
     """
 
     def __init__(
@@ -143,6 +148,7 @@ class FalconPolicy:
         fuse_qkv: bool | None = None,
         forward_attention: bool = True,
         cache_esm_tokens: bool | None = None,
+        cache_features: bool | None = None,
     ):
         if not isinstance(inputs, ModelInputs):
             raise TypeError(f"inputs: expected a ModelInputs, got {type(inputs).__name__}")
@@ -195,7 +201,14 @@ class FalconPolicy:
             cache_esm_tokens = self.window > 1
         self.cache_esm_tokens = bool(cache_esm_tokens) and model_config.esm is not None
         # A "vlm_tokens" frame's feature depends on the window's spatial tokens: recompute them.
-        self.cache_features = self.window > 1 and not model_config.extra_vlm_tokens
+        can_cache_features = self.window > 1 and not model_config.extra_vlm_tokens
+        if cache_features is None:
+            cache_features = can_cache_features
+        elif cache_features and not can_cache_features:
+            raise ValueError(
+                "cache_features=True needs a window > 1 and a fusion that does not feed the VLM"
+            )
+        self.cache_features = bool(cache_features)
         self.steps_per_call = execution.steps_per_call(self.chunk)
         self._jit_step_inputs = jax.jit(self.step_inputs)
         self._state: PolicyState | None = None
