@@ -17,6 +17,7 @@ successful episode, ``reward`` is 1 on steps whose action reached success.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import time
@@ -31,6 +32,9 @@ from falcon_jax.envs import experts as X
 from falcon_jax.envs import tasks as T
 
 DATASET_VERSION = "1.0.0"
+
+
+log = logging.getLogger(__name__)
 
 
 def _episode_seed(seed: int, index: int) -> int:
@@ -254,13 +258,21 @@ def collect(
         chunk = jobs[start : start + batch_size]
         pad = chunk + [chunk[-1]] * (batch_size - len(chunk))
         arr = np.array(pad)
-        traj = jax.device_get(
-            rollout(
-                jnp.asarray(arr[:, 2], jnp.int32),
-                jnp.asarray(arr[:, 0], jnp.int32),
-                jnp.asarray(arr[:, 1], jnp.int32),
-            )
+        args = (
+            jnp.asarray(arr[:, 2], jnp.int32),
+            jnp.asarray(arr[:, 0], jnp.int32),
+            jnp.asarray(arr[:, 1], jnp.int32),
         )
+        if start == 0:  # XLA compiles the batch rollout once; minutes on a CPU, so say so
+            log.info(
+                "compiling the expert rollout (%d worlds, %d steps; first call) ...",
+                batch_size,
+                n_steps,
+            )
+            t_compile = time.perf_counter()
+            rollout = rollout.lower(*args).compile()
+            log.info("compiled the expert rollout in %.1f s", time.perf_counter() - t_compile)
+        traj = jax.device_get(rollout(*args))
         if np.any(traj["error"]):
             raise RuntimeError(
                 f"collect: the simulator flagged errors "
