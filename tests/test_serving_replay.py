@@ -399,7 +399,9 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
         jnp.concatenate([out_ref["arm"][:, 0], jnp.zeros_like(out_ref["arm"][:, 0, :, :1])], -1),
         stats,
     )
-    np.testing.assert_array_equal(actions[..., :6], np.asarray(folded)[..., :6])
+    # the folded one-step form is the same arithmetic up to float32 rounding: XLA contracts the
+    # policy's jitted (x + 1) / 2 · range + low into fused multiply-adds, this eager call does not
+    np.testing.assert_allclose(actions[..., :6], np.asarray(folded)[..., :6], rtol=1e-6, atol=1e-8)
     opens = np.asarray(jax.nn.sigmoid(out_ref["gripper"][:, 0, :, 0])) > 0.5
     np.testing.assert_array_equal(actions[..., 6], np.where(opens, 1.0, -1.0))
     assert INPUTS_ASSET in Checkpointer(str(out), read_only=True).restore_assets(0)
