@@ -40,8 +40,6 @@ from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.configs_lib import model_config_from  # noqa: E402
 from falcon_jax.data.inputs import ModelInputs  # noqa: E402
-from falcon_jax.models.example import example_batch  # noqa: E402
-from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 from falcon_jax.policy.evaluate import BaselineActor, PolicyActor, make_episode_rollout  # noqa: E402
 
@@ -68,19 +66,7 @@ def build_policy(size: str, resolution: int, seed: int):
             f"(pass --resolution {mc.image_size}, or --runs sim for the simulator alone)"
         )
     text_len = int(cfg.data.text_length)
-    if size == "tiny":
-        batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
-        params = jax.jit(FALCON(mc).init)(
-            {"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)}, batch
-        )["params"]
-    else:  # never materialise float32 weights of 3 B parameters: random bf16 leaves on the device
-        from bench_policy import inference_param_shapes
-
-        abstract = inference_param_shapes(mc, text_len, jnp.bfloat16)
-        device = jax.local_devices()[0]
-        params = common.random_params_on_device(
-            abstract, jax.sharding.SingleDeviceSharding(device), seed
-        )
+    params = common.random_policy_params(mc, size, text_len, seed)
     # Throughput at B = 1024 is bound by matmul work, not per-layer launches: keep the stacks scanned
     # (unrolling the full model costs minutes of compile time for nothing here).
     policy = FalconPolicy(

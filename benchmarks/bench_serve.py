@@ -34,8 +34,6 @@ import sys
 import threading
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -44,8 +42,6 @@ from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.configs_lib import model_config_from  # noqa: E402
 from falcon_jax.data.inputs import ModelInputs  # noqa: E402
-from falcon_jax.models.example import example_batch  # noqa: E402
-from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.models.vlm.tokenizer import WordTokenizer  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 from falcon_jax.serve.client import PolicyClient  # noqa: E402
@@ -68,19 +64,7 @@ def build_policy(size: str, seed: int) -> FalconPolicy:
     cfg = common.load_config("tiny" if size == "tiny" else "oxe")
     mc = model_config_from(cfg)
     text_len = int(cfg.data.text_length)
-    if size == "tiny":
-        batch = example_batch(mc, 1, seed=seed, window=mc.window, text_len=text_len)
-        params = jax.jit(FALCON(mc).init)(
-            {"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(seed)}, batch
-        )["params"]
-    else:  # never materialise float32 weights of 3 B parameters: random bf16 leaves on the device
-        from bench_policy import inference_param_shapes
-
-        abstract = inference_param_shapes(mc, text_len, jnp.bfloat16)
-        device = jax.local_devices()[0]
-        params = common.random_params_on_device(
-            abstract, jax.sharding.SingleDeviceSharding(device), seed
-        )
+    params = common.random_policy_params(mc, size, text_len, seed)
     return FalconPolicy(
         mc,
         params,

@@ -267,6 +267,25 @@ def random_params(abstract: Any, seed: jax.Array, dtype: Any = None) -> Any:
 _RANDOM_INITS: dict = {}
 
 
+def random_policy_params(model_config: Any, size: str, text_len: int, seed: int) -> Any:
+    """Random FALCON weights for a benchmark policy: a float32 ``init`` at tiny size; at full size
+    random bf16 leaves made on the device (never materialising 3 B float32 weights)."""
+    if size == "tiny":
+        from falcon_jax.models.example import example_batch
+        from falcon_jax.models.falcon import FALCON
+
+        batch = example_batch(
+            model_config, 1, seed=seed, window=model_config.window, text_len=text_len
+        )
+        key = jax.random.PRNGKey(seed)
+        return jax.jit(FALCON(model_config).init)({"params": key, "dropout": key}, batch)["params"]
+    from bench_policy import inference_param_shapes
+
+    abstract = inference_param_shapes(model_config, text_len, jnp.bfloat16)
+    device = jax.local_devices()[0]
+    return random_params_on_device(abstract, jax.sharding.SingleDeviceSharding(device), seed)
+
+
 def random_params_on_device(abstract: Any, shardings: Any, seed: int = 0, dtype: Any = None) -> Any:
     """:func:`random_params` jitted with ``out_shardings``, born on the devices; the compiled
     generator is reused for every later tree of the same shapes, dtypes and shardings."""
