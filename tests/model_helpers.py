@@ -71,3 +71,27 @@ def init_params(model, batch, seed: int = 0):
     """
     key = jax.random.key(seed, impl="rbg")
     return jax.jit(lambda k: model.init({"params": k}, batch))(key)["params"]
+
+
+# The official release's config.json of a tiny SimplerEnv FC checkpoint (FCDecoder_ESM head,
+# window 1, chunk 3, actions normalised to ±0.65): what the converter tests write beside last.pt.
+OFFICIAL_CONFIG = {
+    "window_size": 1,
+    "fwd_pred_next_n": 3,
+    "use_hand_rgb": False,
+    "norm_action": True,
+    "norm_min": -0.65,
+    "norm_max": 0.65,
+    "task_name": "simpler_bridge",
+    "act_head": {
+        "type": "FCDecoder_ESM",
+        "hidden_size": 24,
+        "in_features": 32,
+        "fwd_pred_next_n": 3,
+        "window_size": 1,
+        "latent": 1,
+        "down_sample": "none",
+        "camera_gt_pt": 0.0,
+        "depth_gt_pt": 1.0,
+    },
+}

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_helpers import OFFICIAL_CONFIG
 from safetensors.numpy import load_file
 
 from falcon_jax.convert.__main__ import main as convert_main
@@ -37,26 +38,6 @@ VLM = Kosmos2Config(
     text=Kosmos2TextConfig(vocab_size=100, width=32, layers=1, heads=4, ffn_dim=64),
     latent_query_num=4,
 )
-OFFICIAL_CONFIG = {
-    "window_size": 1,
-    "fwd_pred_next_n": 3,
-    "use_hand_rgb": False,
-    "norm_action": True,
-    "norm_min": -0.65,
-    "norm_max": 0.65,
-    "task_name": "simpler_bridge",
-    "act_head": {
-        "type": "FCDecoder_ESM",
-        "hidden_size": 24,
-        "in_features": 32,
-        "fwd_pred_next_n": 3,
-        "window_size": 1,
-        "latent": 1,
-        "down_sample": "none",
-        "camera_gt_pt": 0.0,
-        "depth_gt_pt": 1.0,
-    },
-}
 
 
 @pytest.fixture(scope="module")

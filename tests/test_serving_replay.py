@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from model_helpers import OFFICIAL_CONFIG
 from PIL import Image
 
 from falcon_jax.convert.common import flatten_tree
@@ -302,26 +303,7 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
         text=Kosmos2TextConfig(vocab_size=tok.vocab_size, width=32, layers=1, heads=4, ffn_dim=64),
         latent_query_num=4,
     )
-    official = {
-        "window_size": 1,
-        "fwd_pred_next_n": 3,
-        "use_hand_rgb": False,
-        "norm_action": True,
-        "norm_min": -0.65,
-        "norm_max": 0.65,
-        "task_name": "simpler_bridge",
-        "act_head": {
-            "type": "FCDecoder_ESM",
-            "hidden_size": 24,
-            "in_features": 32,
-            "fwd_pred_next_n": 3,
-            "window_size": 1,
-            "latent": 1,
-            "down_sample": "none",
-            "camera_gt_pt": 0.0,
-            "depth_gt_pt": 1.0,
-        },
-    }
+    official = OFFICIAL_CONFIG
     torch.manual_seed(0)
     hf = transformers.Kosmos2ForConditionalGeneration(
         transformers.Kosmos2Config(**vlm.to_hf())
