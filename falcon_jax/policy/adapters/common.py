@@ -1,0 +1,154 @@
+"""What the SimplerEnv and CALVIN adapters share: errors, input checks, the lazy simulator
+import, and :class:`AdaptedPolicy` (adapter + injected policy = one benchmark agent)."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import numpy as np
+
+from falcon_jax.data.inputs import INPUTS_ASSET, ModelInputs
+
+
+class AdapterError(ValueError):
+    """A benchmark observation, a policy output or a checkpoint does not fit the adapter (the
+    message names the key, the shape or the field, expected vs got)."""
+
+
+class SimulatorNotInstalled(ImportError):
+    """The benchmark's simulator package is not importable (the message names it)."""
+
+
+def import_simulator(module: str, *, benchmark: str, install: str):
+    """``importlib.import_module(module)``, or :class:`SimulatorNotInstalled` naming the missing
+    package and how to get it (the adapters' CLIs import their simulator only through this)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise SimulatorNotInstalled(
+            f"{benchmark} is not installed: `import {module}` failed ({err}). {install}"
+        ) from err
+
+
+def check_frame(x: Any, key: str, *, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """``x`` as an (H, W, 3) uint8 frame (of ``shape`` (H, W) when given), else AdapterError."""
+    a = np.asarray(x)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise AdapterError(
+            f"{key}: expected an (H, W, 3) uint8 RGB frame of one environment, got shape {a.shape}"
+        )
+    if a.dtype != np.uint8:
+        raise AdapterError(f"{key}: expected dtype uint8, got {a.dtype}")
+    if shape is not None and a.shape[:2] != tuple(shape):
+        raise AdapterError(f"{key}: expected {tuple(shape)} pixels (H, W), got {a.shape[:2]}")
+    return a
+
+
+def check_instruction(raw: Mapping[str, Any]) -> str:
+    if "instruction" not in raw:
+        raise AdapterError(f"observation has no 'instruction'; got keys {sorted(raw)}")
+    text = raw["instruction"]
+    if not isinstance(text, str):
+        raise AdapterError(
+            f"observation['instruction'] must be a string, got {type(text).__name__}"
+        )
+    if not text.strip():
+        raise AdapterError(f"observation['instruction'] is empty ({text!r})")
+    return text
+
+
+def action_rows(output: Any, *, rows: int, where: str) -> np.ndarray:
+    """A policy output for one environment — (1, k, 7) from ``FalconPolicy.__call__`` or (k, 7)
+    from the server — as (k, 7) float64 with k == ``rows`` and a ±1 gripper column."""
+    a = np.asarray(output, np.float64)
+    if a.ndim == 3 and a.shape[0] == 1:
+        a = a[0]
+    if a.ndim != 2 or a.shape != (rows, 7):
+        raise AdapterError(
+            f"{where}: expected the policy's actions for one environment, (1, {rows}, 7) or "
+            f"({rows}, 7), got shape {np.shape(output)}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise AdapterError(f"{where}: the policy's actions have non-finite values")
+    bad = ~np.isin(a[:, 6], (-1.0, 1.0))
+    if bad.any():
+        raise AdapterError(
+            f"{where}: the gripper column must be the policy's command +1 (open) / -1 (close), "
+            f"got {a[bad, 6].tolist()}"
+        )
+    return a
+
+
+def load_inputs(checkpoint: str, step: int | None = None) -> ModelInputs:
+    """The ``inputs`` asset of a checkpoint, without loading its parameters (an adapter derives
+    the policy's execution settings from it before the policy is built)."""
+    from falcon_jax.train.checkpoints import Checkpointer
+
+    ckpt = Checkpointer(checkpoint, read_only=True)
+    try:
+        latest = ckpt.latest_step() if step is None else step
+        if latest is None:
+            raise FileNotFoundError(f"no finalised checkpoint in {checkpoint!r}")
+        assets = ckpt.restore_assets(latest)
+    finally:
+        ckpt.close()
+    return ModelInputs.from_dict(
+        assets.get(INPUTS_ASSET), f"checkpoint {checkpoint!r} step {latest}"
+    )
+
+
+class Policy(Protocol):
+    """What an adapter drives: ``FalconPolicy`` (or any object with its eager API)."""
+
+    def __call__(self, observations: Mapping[str, Any], instructions: list[str]) -> np.ndarray: ...
+
+    def reset_all(self) -> None: ...
+
+
+class Adapter(Protocol):
+    new_episode: bool
+
+    def observation(self, raw: Mapping[str, Any]) -> tuple[dict, str]: ...
+
+    def action(self, policy_output: Any) -> Any: ...
+
+    def reset(self) -> None: ...
+
+    def check_policy(self, policy: Any) -> None: ...
+
+
+class AdaptedPolicy:
+    """One benchmark agent: ``step(raw observation) → benchmark action``.
+
+    The adapter turns the observation into the policy's inputs and the policy's output into the
+    benchmark's action; the policy (``FalconPolicy`` or a stand-in with ``__call__`` and
+    ``reset_all``) is injected. The policy's memory (history, ensembling buffer) is cleared
+    whenever the adapter starts an episode: after :meth:`reset` and on a changed instruction.
+    """
+
+    def __init__(self, adapter: Adapter, policy: Policy):
+        adapter.check_policy(policy)
+        self.adapter = adapter
+        self.policy = policy
+
+    def reset(self) -> None:
+        self.adapter.reset()
+        self.policy.reset_all()
+
+    def step(self, raw: Mapping[str, Any]):
+        obs, instruction = self.adapter.observation(raw)
+        if self.adapter.new_episode:
+            self.policy.reset_all()
+        return self.adapter.action(self.policy(obs, [instruction]))
+
+
+def check_execution(policy: Any, expected, benchmark: str) -> None:
+    """AdapterError when ``policy.execution`` is not the one the official wrapper implies."""
+    got = getattr(policy, "execution", None)
+    if got is not None and got != expected:
+        raise AdapterError(
+            f"the policy executes {got}, but the official {benchmark} wrapper needs {expected}: "
+            "build the policy with execution=adapter.execution_config()"
+        )
