@@ -24,7 +24,8 @@ from model_helpers import micro_config
 
 from falcon_jax.convert.vla import calvin_statistics, official_statistics
 from falcon_jax.data import images as img_lib
-from falcon_jax.data.inputs import ModelInputs
+from falcon_jax.data.config import ESM_IMAGE_KEY
+from falcon_jax.data.inputs import InputsAssetError, ModelInputs
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, WordTokenizer, falcon_prompt
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
 from falcon_jax.policy import policy as policy_module
@@ -187,6 +188,35 @@ def test_simpler_esm_frame_is_the_official_square_pad(robot):
         _assert_frame(esm, digest["esm"], arrays["esm_subsample"][k], f"{robot} ESM frame {k}")
         stretched = img_lib.resize_frame(img_lib.Image.fromarray(frames[k]), (224, 224))
         assert _sha(stretched) != digest["esm"]["sha256"]  # the stretch is not it
+
+
+@pytest.mark.parametrize("robot", ["google_robot", "widowx_bridge"])
+def test_simpler_policy_feeds_the_esm_the_official_square_pad(monkeypatch, robot):
+    """With the official SimplerEnv asset (``esm_preprocess='pad_square'``) the ESM frame the
+    policy builds from the adapter's raw frame is the official one."""
+    meta, arrays = _fixture(f"simpler_{robot}")
+    frames = _unplanar(arrays["raw_frames_planar"])
+    mc, inputs = _micro(_simpler_statistics(meta), chunk=meta["config"]["fwd_pred_next_n"])
+    adapter = simpler.SimplerAdapter(
+        robot, dataclasses.replace(inputs, esm_preprocess="pad_square")
+    )
+    stub = StubModel(arrays["chunk_arm"], arrays["chunk_gripper_logits"])
+    try:
+        agent = _agent(monkeypatch, stub, mc, adapter, [meta["steps"][0]["instruction"]])
+    except InputsAssetError as err:
+        if "serves 'stretch' ESM inputs only" not in str(err):
+            raise
+        pytest.skip("FalconPolicy does not serve the 'pad_square' ESM input yet")
+    with jax.disable_jit():
+        for k in range(2):
+            agent.step({"image": frames[k], "instruction": meta["steps"][0]["instruction"]})
+    for k, digest in enumerate(meta["frames"]):
+        _assert_frame(
+            stub.frames[k][ESM_IMAGE_KEY], digest["esm"], arrays["esm_subsample"][k], f"ESM {k}"
+        )
+        _assert_frame(
+            stub.frames[k]["image_primary"], digest["vlm"], arrays["vlm_subsample"][k], "VLM"
+        )
 
 
 def test_simpler_threshold_b15_is_exercised(monkeypatch):

@@ -133,11 +133,8 @@ class CalvinAdapter:
             frame = check_frame(rgb[key], f"observation['rgb_obs'][{key!r}]")
             obs[OBSERVATION_KEYS[view]] = view_pixels(frame, self.inputs.image_sizes[view])[None]
         if self.inputs.use_depth:
-            depth = (
-                raw.get("depth_obs", {}).get("depth_static")
-                if isinstance(raw.get("depth_obs"), Mapping)
-                else None
-            )
+            depth_obs = raw.get("depth_obs")
+            depth = depth_obs.get("depth_static") if isinstance(depth_obs, Mapping) else None
             if depth is None:
                 raise AdapterError(
                     "this checkpoint's ESM is conditioned on depth: observation['depth_obs'] "
