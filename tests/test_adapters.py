@@ -25,7 +25,7 @@ from model_helpers import micro_config
 from falcon_jax.convert.vla import calvin_statistics, official_statistics
 from falcon_jax.data import images as img_lib
 from falcon_jax.data.config import ESM_IMAGE_KEY
-from falcon_jax.data.inputs import InputsAssetError, ModelInputs
+from falcon_jax.data.inputs import ModelInputs
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, WordTokenizer, falcon_prompt
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
 from falcon_jax.policy import policy as policy_module
@@ -201,12 +201,7 @@ def test_simpler_policy_feeds_the_esm_the_official_square_pad(monkeypatch, robot
         robot, dataclasses.replace(inputs, esm_preprocess="pad_square")
     )
     stub = StubModel(arrays["chunk_arm"], arrays["chunk_gripper_logits"])
-    try:
-        agent = _agent(monkeypatch, stub, mc, adapter, [meta["steps"][0]["instruction"]])
-    except InputsAssetError as err:
-        if "serves 'stretch' ESM inputs only" not in str(err):
-            raise
-        pytest.skip("FalconPolicy does not serve the 'pad_square' ESM input yet")
+    agent = _agent(monkeypatch, stub, mc, adapter, [meta["steps"][0]["instruction"]])
     with jax.disable_jit():
         for k in range(2):
             agent.step({"image": frames[k], "instruction": meta["steps"][0]["instruction"]})

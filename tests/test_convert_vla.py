@@ -128,7 +128,9 @@ def test_cli_round_trip_gives_identical_outputs(official, tmp_path, highest_prec
     assert inputs.prompt_template == "<grounding>An image of a robot {instruction}"
     assert inputs.views == ("primary",) and inputs.image_sizes == {"primary": (56, 56)}
     assert (inputs.window, inputs.chunk, inputs.pad_history) == (1, 3, False)
-    assert inputs.use_depth and not inputs.use_camera and inputs.esm_pixel_range == "unit"
+    # the official SimplerEnv ESM input: the padded square, RGB only (model depth unused)
+    assert inputs.esm_preprocess == "pad_square" and inputs.esm_pixel_range == "unit"
+    assert not inputs.use_depth and not inputs.use_camera
     assert inputs.statistics == assets["statistics"]
     assert inputs.normalization == {"bridge_orig": "bounds"}
     direct, _ = convert_vla_state_dict(sd, mc)
@@ -224,3 +226,26 @@ def test_official_statistics_without_norm_action():
     assert st["min"] == [0.0] * 7 and st["max"] == [2.0] * 7 and st["mask"][-1] is False
     with pytest.raises(ValueError, match="expected 7-d q01/q99"):
         official_statistics({"action": {"q01": [0.0] * 6, "q99": [1.0] * 6}})
+
+
+@pytest.mark.parametrize(
+    "esm, pixel_range, depth, want",
+    [
+        (True, "unit", True, ("pad_square", False)),  # SimplerEnv: padded square, RGB only
+        (True, "byte", True, ("stretch", True)),  # CALVIN (B1 range): square frames, depth fed
+        (True, "byte", False, ("stretch", False)),
+        (False, "unit", False, ("stretch", False)),  # Kosmos-VLA-2D: no ESM
+    ],
+)
+def test_official_inputs_follow_the_official_wrappers(esm, pixel_range, depth, want):
+    import dataclasses
+
+    from model_helpers import micro_config
+
+    from falcon_jax.convert.vla import calvin_statistics, official_inputs
+
+    mc = dataclasses.replace(micro_config(esm=esm, depth=depth), esm_pixel_range=pixel_range)
+    inputs = ModelInputs.from_dict(official_inputs(mc, {"d": calvin_statistics()}))
+    assert (inputs.esm_preprocess, inputs.use_depth) == want
+    assert not inputs.use_camera  # neither official wrapper passes the camera
+    inputs.check_model(mc)

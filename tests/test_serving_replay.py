@@ -45,7 +45,7 @@ def _tiny_config():
     return mod.get_config()
 
 
-def _make_store(root, n_episodes=3, n=5):
+def _make_store(root, n_episodes=3, n=5, raw_hw=RAW_HW):
     rng = np.random.default_rng(0)
     eps = []
     for e in range(n_episodes):
@@ -54,7 +54,7 @@ def _make_store(root, n_episodes=3, n=5):
         eps.append(
             StandardEpisode(
                 images={
-                    v: rng.integers(0, 256, (n, *RAW_HW, 3), dtype=np.uint8)
+                    v: rng.integers(0, 256, (n, *raw_hw, 3), dtype=np.uint8)
                     for v in ("primary", "wrist")
                 },
                 image_formats={"primary": "raw", "wrist": "raw"},
@@ -67,8 +67,9 @@ def _make_store(root, n_episodes=3, n=5):
     return eps
 
 
-def _train(root, store, name, lstm):
+def _train(root, store, name, lstm, esm_preprocess="stretch"):
     cfg = _tiny_config()
+    cfg.data.esm_preprocess = esm_preprocess
     cfg.data.data_dir = str(store)
     cfg.data.datasets = ["sim_replay"]
     cfg.data.prompt_template = TEMPLATE
@@ -94,6 +95,15 @@ def _train(root, store, name, lstm):
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("replay")
     episodes = _make_store(root / "store")
+    return root, episodes
+
+
+@pytest.fixture(scope="module")
+def wide_store(tmp_path_factory):
+    """Stored frames of a 5:4 camera (as 640×512): the ESM's pad-to-square input differs from
+    the VLM's stretched frame."""
+    root = tmp_path_factory.mktemp("replay_wide")
+    episodes = _make_store(root / "store", raw_hw=(32, 40))
     return root, episodes
 
 
@@ -150,6 +160,20 @@ def _replay(policy, episodes, anchors):
     return np.asarray(actions), (ids, mask)
 
 
+def _training_prediction(model, stats):
+    """The training forward's un-normalised prediction of each sample's own step, jitted as the
+    policy's step is (so XLA contracts the un-normalisation alike)."""
+
+    @jax.jit
+    def predict(params, batch):
+        out = falcon_forward(model, params, batch)  # what the loss calls (dropout off in tiny)
+        arm = out["arm"][:, -1]  # the anchor's own step
+        vote = (jax.nn.sigmoid(out["gripper"][:, -1]) > 0.5).astype(jnp.float32)
+        return unnormalize_actions(jnp.concatenate([arm, vote], -1), stats, mode="bounds")
+
+    return predict
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("lstm", [False, True], ids=["fc", "lstm"])
 def test_policy_replays_the_training_forward_bit_exactly(store, lstm):
@@ -187,15 +211,9 @@ def test_policy_replays_the_training_forward_bit_exactly(store, lstm):
     np.testing.assert_array_equal(ids, batch["text_ids"])
     np.testing.assert_array_equal(mask, batch["text_mask"])
 
-    model = FALCON(task.model_config)
-    stats = info.statistics["sim_replay"]
-
-    @jax.jit
-    def training_prediction(params, batch):
-        out = falcon_forward(model, params, batch)  # what the loss calls (dropout off in tiny)
-        arm = out["arm"][:, -1]  # the anchor's own step
-        vote = (jax.nn.sigmoid(out["gripper"][:, -1]) > 0.5).astype(jnp.float32)
-        return unnormalize_actions(jnp.concatenate([arm, vote], -1), stats, mode="bounds")
+    training_prediction = _training_prediction(
+        FALCON(task.model_config), info.statistics["sim_replay"]
+    )
 
     want = np.asarray(training_prediction(result.state.params, jax.tree.map(jnp.asarray, batch)))
     assert actions.shape == want.shape == (4, 3, 7)
@@ -224,6 +242,34 @@ def test_policy_replays_the_training_forward_bit_exactly(store, lstm):
     np.testing.assert_array_equal(eager[0, :, :6], want_one[0, :, :6])
 
 
+@pytest.mark.slow
+def test_pad_square_esm_input_replays_training_bit_exactly(wide_store):
+    """``esm_preprocess="pad_square"`` (the official SimplerEnv ESM input): the pipeline yields
+    the ESM its own padded frames, and the policy makes the same from raw observations."""
+    root, episodes = wide_store
+    cfg, workdir, result = _train(
+        root, store=root / "store", name="run_pad", lstm=False, esm_preprocess="pad_square"
+    )
+    policy = FalconPolicy.from_checkpoint(
+        str(workdir / "stage2" / "checkpoints"), execution=ExecutionConfig(mode="chunk")
+    )
+    assert policy.inputs.esm_preprocess == "pad_square"
+    task, batch, info = _first_batch(cfg, workdir)
+    assert batch["esm_image_primary"].shape == batch["image_primary"].shape
+    anchors = _anchors(batch, episodes)
+    # the batch's ESM frames are the padded squares of the stored frames: rows 4..35 of 40²
+    e, t = anchors[0]
+    square = np.zeros((40, 40, 3), np.uint8)
+    square[4:36] = episodes[e].images["primary"][t]
+    np.testing.assert_array_equal(batch["esm_image_primary"][0, -1], view_pixels(square, (28, 28)))
+    actions, _ = _replay(policy, episodes, anchors)
+
+    predict = _training_prediction(FALCON(task.model_config), info.statistics["sim_replay"])
+    want = np.asarray(predict(result.state.params, jax.tree.map(jnp.asarray, batch)))
+    np.testing.assert_array_equal(actions[..., :6], want[..., :6])
+    assert np.abs(actions[..., :6]).max() > 0
+
+
 # ----------------------------------------------------------------------------- the asset
 
 
@@ -248,12 +294,19 @@ def test_missing_or_inconsistent_inputs_asset_is_an_error_naming_the_field():
             r"inputs.views has 'wrist' is False but the model config gives True",
         ),
         ("esm_pixel_range", "byte", r"inputs.esm_pixel_range is 'byte'"),
+        ("use_depth", True, r"inputs.use_depth is True but the model config gives False"),
     ):
         bad = dict(good, **{field: value})
         if field == "views":
             bad["image_sizes"] = {"primary": [28, 28]}
         with pytest.raises(InputsAssetError, match=msg):
             ModelInputs.from_dict(bad).check_model(mc)
+    # the padded-square ESM input is RGB only
+    with pytest.raises(InputsAssetError, match=r"'pad_square' is RGB only, but inputs.use_depth"):
+        ModelInputs.from_dict(dict(good, esm_preprocess="pad_square", use_depth=True))
+    # inputs may leave out a conditioning the model has (the official SimplerEnv evaluation)
+    depth_model = micro_config(esm=True, wrist=True, depth=True)
+    ModelInputs.from_dict(dict(good, esm_preprocess="pad_square")).check_model(depth_model)
 
 
 # ----------------------------------------------------------------------------- converted
@@ -342,28 +395,33 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
 
     policy = FalconPolicy.from_checkpoint(str(out), execution=ExecutionConfig(mode="chunk"))
     assert policy.inputs.prompt_template == "<grounding>An image of a robot {instruction}"
-    assert policy.inputs.use_depth and not policy.inputs.use_camera
+    # the official SimplerEnv wrapper: the ESM gets the black-padded square, RGB only (the
+    # checkpoint's depth conditioning stays unused)
+    assert policy.model_config.esm_depth
+    assert policy.inputs.esm_preprocess == "pad_square"
+    assert not policy.inputs.use_depth and not policy.inputs.use_camera
     rng = np.random.default_rng(3)
-    raw = {  # a camera at another resolution than the VLM's 56²
-        "image": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
-        "depth": rng.uniform(0.5, 2.0, (2, 64, 64)).astype(np.float32),
-        "depth_mask": rng.random((2, 64, 64)) > 0.1,
+    raw = {  # a 5:4 camera (as 640×512) at another resolution than the VLM's 56²
+        "image": rng.integers(0, 256, (2, 64, 80, 3), dtype=np.uint8),
     }
     instructions = ["pick up the red block", "open the drawer"]
     actions = policy(raw, instructions)
 
-    # the official conventions, by hand: PIL bicubic resize, nearest depth, the Kosmos prompt
+    # the official conventions, by hand: PIL bicubic resize (aspect not kept) for the VLM; for the
+    # ESM the frame pasted at rows 8..71 of a black 80² square, then resized; the Kosmos prompt
     image = np.stack(
         [np.asarray(Image.fromarray(x).resize((56, 56), Image.BICUBIC)) for x in raw["image"]]
     )
-    centres = ((np.arange(56) + 0.5) * 64 / 56).astype(int)
-    depth = raw["depth"][:, centres][:, :, centres]
-    depth_mask = raw["depth_mask"][:, centres][:, :, centres]
+    square = np.zeros((2, 80, 80, 3), np.uint8)
+    square[:, 8:72] = raw["image"]
+    esm_image = np.stack(
+        [np.asarray(Image.fromarray(x).resize((56, 56), Image.BICUBIC)) for x in square]
+    )
+    assert not np.array_equal(esm_image, image)
     ids, mask = tok.batch(["<grounding>An image of a robot " + t for t in instructions], 64)
     batch = {
         "image_primary": image[:, None],
-        "depth_primary": depth[:, None],
-        "depth_mask_primary": depth_mask[:, None],
+        "esm_image_primary": esm_image[:, None],
         "text_ids": np.asarray(ids, np.int32),
         "text_mask": np.asarray(mask, bool),
     }
@@ -371,6 +429,21 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
     out_ref = jax.jit(lambda p, b: falcon_forward(FALCON(mc), p, b))(
         policy.params, jax.tree.map(jnp.asarray, batch)
     )
+    # the ESM saw the padded square: its tokens are those of the ESM run on it directly, and they
+    # change the prediction (the stretched frame would give other actions)
+    direct = FALCON(mc).apply(
+        {"params": policy.params},
+        jnp.asarray(esm_image[:, None]),
+        method=lambda m, x: m.esm(m.esm_pixels(x))["spatial_tokens"],
+    )
+    # (jitted vs eager float32: a few 1e-6)
+    np.testing.assert_allclose(out_ref["spatial_tokens"], direct, rtol=1e-4, atol=1e-5)
+    stretched = falcon_forward(
+        FALCON(mc),
+        policy.params,
+        jax.tree.map(jnp.asarray, {k: v for k, v in batch.items() if k != "esm_image_primary"}),
+    )
+    assert np.abs(np.asarray(stretched["arm"]) - np.asarray(out_ref["arm"])).max() > 1e-4
     arm = np.asarray(out_ref["arm"][:, 0], np.float64)
     # the official two-step un-normalisation: ±0.65 (norm_action), then q01 / q99 (BOUNDS_Q99)
     a = (arm + 1) / 2 * 1.3 - 0.65
@@ -383,7 +456,8 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
     )
     # the folded one-step form is the same arithmetic up to float32 rounding: XLA contracts the
     # policy's jitted (x + 1) / 2 · range + low into fused multiply-adds, this eager call does not
-    np.testing.assert_allclose(actions[..., :6], np.asarray(folded)[..., :6], rtol=1e-6, atol=1e-8)
+    # (atol: one float32 ulp of the ±0.4 range, for values that cancel to near 0)
+    np.testing.assert_allclose(actions[..., :6], np.asarray(folded)[..., :6], rtol=1e-6, atol=1e-7)
     opens = np.asarray(jax.nn.sigmoid(out_ref["gripper"][:, 0, :, 0])) > 0.5
     np.testing.assert_array_equal(actions[..., 6], np.where(opens, 1.0, -1.0))
     assert INPUTS_ASSET in Checkpointer(str(out), read_only=True).restore_assets(0)

@@ -265,14 +265,24 @@ def official_inputs(
     no left padding (official CALVIN sampling, ``pad_history=False``); the ESM pixel range of the
     benchmark (B1). ``text_length`` is falcon_jax's token budget (the official tokenizer pads to
     the longest prompt; with the "before_eos" action token the budget does not change the
-    prediction). The official SimplerEnv ESM input is black-padded to a square; it is recorded as
-    ``"stretch"`` until serving gains the ``"pad_square"`` ESM image (``DataConfig.esm_preprocess``)
-    — identical for the square CALVIN frames.
+    prediction). The ESM input: the official SimplerEnv path black-pads the third view to a
+    square before its resize (``"pad_square"``, falcon_official.md §1.2); the CALVIN path (the
+    0–255 ``"byte"`` ESM range, B1) resizes its square 200×200 frames (``"stretch"``). A
+    Kosmos-VLA-2D model has no ESM (``"stretch"``). The official SimplerEnv wrapper feeds the
+    ESM RGB only, whatever the checkpoint's depth / camera conditioning; the CALVIN wrapper feeds
+    depth when the model was trained with it, and never the camera (falcon_official.md §9).
     """
     from falcon_jax.data.inputs import ModelInputs
 
+    square = config.esm is not None and config.esm_pixel_range != "byte"
     inputs = ModelInputs.for_model(
-        config, statistics, text_length=text_length, pad_history=False, esm_preprocess="stretch"
+        config,
+        statistics,
+        text_length=text_length,
+        pad_history=False,
+        esm_preprocess="pad_square" if square else "stretch",
+        use_depth=(config.esm is not None and config.esm_depth) and not square,
+        use_camera=False,
     )
     inputs.check_model(config)
     return inputs.to_dict()

@@ -10,6 +10,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from falcon_jax.batch_keys import ESM_IMAGE_KEY, VIEW_KEYS  # noqa: F401 (re-exported)
 from falcon_jax.data.errors import DataValidationError
 from falcon_jax.data.images import AugmentConfig
 from falcon_jax.data.stats import NORMALIZATIONS
@@ -17,12 +18,10 @@ from falcon_jax.data.stats import NORMALIZATIONS
 # The one prompt builder (re-exported here for the data pipeline and ``falcon_jax.data``).
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, falcon_prompt  # noqa: F401
 
-VIEW_KEYS = {"primary": "image_primary", "secondary": "image_secondary", "wrist": "image_wrist"}
 # How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
 # kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
 # centred square, then resize), yielded as a separate batch key ESM_IMAGE_KEY.
 ESM_PREPROCESS = ("stretch", "pad_square")
-ESM_IMAGE_KEY = "esm_image_primary"
 
 
 @dataclasses.dataclass(frozen=True)

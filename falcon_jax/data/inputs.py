@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from falcon_jax.batch_keys import ESM_IMAGE_KEY, VIEW_KEYS
 from falcon_jax.data import images as img_lib
-from falcon_jax.data.config import ESM_PREPROCESS, FALCON_PROMPT, VIEW_KEYS, DataConfig
+from falcon_jax.data.config import ESM_PREPROCESS, FALCON_PROMPT, DataConfig
 
 INPUTS_ASSET = "inputs"
 # raw observation key of each view (falcon_jax.envs and the eager policy API)
@@ -45,7 +46,9 @@ class ModelInputs:
     chunk: C actions per prediction.
     normalization: dataset → the action normalisation mode its statistics were applied with.
     statistics: dataset → the statistics the pipeline normalised with (``{"action": {...}}``).
-    use_depth / use_camera: the ESM is conditioned on depth / camera pose.
+    use_depth / use_camera: the policy feeds the ESM depth / camera pose (the model must have
+      that conditioning; a model with it also runs without, e.g. under the official SimplerEnv
+      evaluation, which passes RGB only).
     """
 
     prompt_template: str
@@ -85,6 +88,12 @@ class ModelInputs:
         if self.esm_preprocess not in ESM_PREPROCESS:
             raise InputsAssetError(
                 f"inputs.esm_preprocess {self.esm_preprocess!r}: expected one of {ESM_PREPROCESS}"
+            )
+        if self.esm_preprocess == "pad_square" and (self.use_depth or self.use_camera):
+            # depth and intrinsics are made for the stretched frame, not the padded square
+            raise InputsAssetError(
+                f"inputs.esm_preprocess 'pad_square' is RGB only, but inputs.use_depth / "
+                f"use_camera are {self.use_depth} / {self.use_camera}"
             )
         if sorted(self.normalization) != sorted(self.statistics):
             raise InputsAssetError(
@@ -138,9 +147,12 @@ class ModelInputs:
         prompt_template: str = FALCON_PROMPT,
         pad_history: bool = True,
         esm_preprocess: str = "stretch",
+        use_depth: bool | None = None,
+        use_camera: bool | None = None,
     ) -> ModelInputs:
         """The asset of a model trained at its own image size with ``statistics`` (dataset →
-        statistics) — for benchmarks and models built outside the trainer."""
+        statistics) — for benchmarks and models built outside the trainer. ``use_depth`` /
+        ``use_camera``: default the model's conditioning."""
         s = (mc.image_size, mc.image_size)
         views = ("primary", "wrist") if mc.use_wrist else ("primary",)
         return cls(
@@ -155,8 +167,10 @@ class ModelInputs:
             chunk=mc.head.chunk,
             normalization={n: st["action"]["normalization"] for n, st in statistics.items()},
             statistics=dict(statistics),
-            use_depth=mc.esm is not None and mc.esm_depth,
-            use_camera=mc.esm is not None and mc.esm_camera,
+            use_depth=(mc.esm is not None and mc.esm_depth) if use_depth is None else use_depth,
+            use_camera=(
+                (mc.esm is not None and mc.esm_camera) if use_camera is None else use_camera
+            ),
         )
 
     # ------------------------------------------------------------------ consistency
@@ -174,11 +188,15 @@ class ModelInputs:
         if mc.use_wrist and "wrist" in self.views:
             checks.append(("image_sizes['wrist']", self.image_sizes["wrist"], (s, s)))
         if mc.esm is not None:
-            checks += [
-                ("esm_pixel_range", self.esm_pixel_range, mc.esm_pixel_range),
-                ("use_depth", self.use_depth, bool(mc.esm_depth)),
-                ("use_camera", self.use_camera, bool(mc.esm_camera)),
-            ]
+            checks.append(("esm_pixel_range", self.esm_pixel_range, mc.esm_pixel_range))
+        # the inputs may leave out a conditioning the model has, never feed one it lacks
+        has_esm = mc.esm is not None
+        if self.use_depth:
+            checks.append(("use_depth", True, has_esm and bool(mc.esm_depth)))
+        if self.use_camera:
+            checks.append(("use_camera", True, has_esm and bool(mc.esm_camera)))
+        if self.esm_preprocess == "pad_square":
+            checks.append(("esm_preprocess 'pad_square' has an ESM", True, has_esm))
         for field, stored, model in checks:
             if stored != model:
                 raise InputsAssetError(
@@ -238,7 +256,10 @@ def observation_frame(obs: Mapping[str, Any], inputs: ModelInputs) -> dict[str, 
     ``depth_mask`` (B, H, W); with ``inputs.use_camera`` ``intrinsics`` (B, 3, 3) and
     ``extrinsics`` (B, 3, 4) world→camera. Returns ``image_<view>`` (B, H', W', 3) uint8 and
     ``depth_primary`` / ``depth_mask_primary`` / ``intrinsics_primary`` / ``extrinsics_primary``
-    resized exactly as the data pipeline resizes stored frames (intrinsics rescaled with them).
+    resized exactly as the data pipeline resizes stored frames (intrinsics rescaled with them),
+    and with ``inputs.esm_preprocess == "pad_square"`` the ESM's own ``esm_image_primary``
+    (B, S, S, 3) (:func:`~falcon_jax.data.images.esm_square_frame` of the raw frame, as the
+    pipeline makes it).
     """
     out: dict[str, Any] = {}
     for view in inputs.views:
@@ -258,6 +279,16 @@ def observation_frame(obs: Mapping[str, Any], inputs: ModelInputs) -> dict[str, 
     src_hw = tuple(obs["image"].shape[1:3])
     size = inputs.image_sizes["primary"]
     resized = src_hw != size
+    if inputs.esm_preprocess == "pad_square":
+        if not resized:  # a square frame at the model's size pads to itself
+            out[ESM_IMAGE_KEY] = obs["image"]
+        else:
+            out[ESM_IMAGE_KEY] = np.stack(
+                [
+                    img_lib.esm_square_frame(Image.fromarray(f), size[0])
+                    for f in _host(obs["image"], "image", size)
+                ]
+            )
     if inputs.use_depth:
         depth, mask = obs["depth"], obs["depth_mask"]
         if resized:

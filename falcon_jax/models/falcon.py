@@ -8,6 +8,7 @@ Data flow per sample (B batch, T history frames):
     action_token (D,) ─────────────────────────────────────────────────────────────────────────────────┤
                        [BOS][wrist 64][static 64][text][ACT][EOS] ─ Kosmos-2 text decoder ─ ACT state (B,T,D)
     image_primary ─ [0,1] ─ ESM (+ depth, pose) ─ spatial tokens (B,T,P,Ds) ─ pool ─ adapter ─(+)─ predictor
+    (or esm_image_primary: the ESM's own pad-to-square frames, official SimplerEnv input)
                                                                                                  ─ arm (B,T,C,6), gripper (B,T,C,1)
 
 The VLM sees every history frame as an independent sequence (official ``history_type="post"``);
@@ -26,6 +27,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from falcon_jax.batch_keys import ESM_IMAGE_KEY
 from falcon_jax.models.esm import EmbodiedSpatialModel, ESMConfig
 from falcon_jax.models.head import HeadConfig, SpatialActionHead
 from falcon_jax.models.vlm.config import Kosmos2Config
@@ -187,6 +189,11 @@ class FALCON(nn.Module):
                 raise ValueError(
                     f"image_wrist: expected {img.shape}, got {batch['image_wrist'].shape}"
                 )
+        if ESM_IMAGE_KEY in batch and batch[ESM_IMAGE_KEY].shape != img.shape:
+            raise ValueError(
+                f"{ESM_IMAGE_KEY}: expected {img.shape} (as image_primary), got "
+                f"{batch[ESM_IMAGE_KEY].shape}"
+            )
         if batch["text_ids"].ndim != 2 or batch["text_ids"].shape[0] != b:
             raise ValueError(f"text_ids: expected (B={b}, L), got {batch['text_ids'].shape}")
         if batch["text_mask"].shape != batch["text_ids"].shape:
@@ -208,6 +215,12 @@ class FALCON(nn.Module):
 
     # ------------------------------------------------------------------ branches
 
+    @staticmethod
+    def esm_images(batch: Mapping[str, jax.Array]) -> jax.Array:
+        """The ESM's third-view frames (B, T, H, W, 3) uint8: ``esm_image_primary`` when the
+        batch has it (pad-to-square preprocessing), else ``image_primary``."""
+        return batch[ESM_IMAGE_KEY] if ESM_IMAGE_KEY in batch else batch["image_primary"]
+
     def esm_patch_tokens(self, images: jax.Array) -> jax.Array:
         """uint8 (B, T, H, W, 3) third-view frames → (B, T, P, C) DINOv2 patch tokens of the ESM
         (per frame; what :meth:`spatial_tokens` takes as ``dino_tokens``)."""
@@ -225,7 +238,7 @@ class FALCON(nn.Module):
 
         ``dino_tokens`` (B, T, P, C): the frames' :meth:`esm_patch_tokens`, computed earlier."""
         c = self.config
-        img = batch["image_primary"]
+        img = self.esm_images(batch)
         b, t = img.shape[:2]
         kwargs: dict = {}
         if c.esm_depth and "depth_primary" in batch:
@@ -328,7 +341,7 @@ class FALCON(nn.Module):
         if c.esm is not None:
             dino = None
             if cache is not None and cache.dino_tokens is not None:
-                newest = _take_slot(batch["image_primary"], cache.newest)  # (B, 1, S, S, 3)
+                newest = _take_slot(self.esm_images(batch), cache.newest)  # (B, 1, S, S, 3)
                 new = self.esm_patch_tokens(newest)
                 # cached values are float32 copies of the model's own dtype: the cast is exact
                 dino = jnp.where(

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from falcon_jax.batch_keys import ESM_IMAGE_KEY
 from falcon_jax.data.inputs import (
     INPUTS_ASSET,
     OBSERVATION_KEYS,
@@ -108,6 +109,21 @@ def serving_config(
     return dataclasses.replace(mc, vlm=vlm, esm=esm)
 
 
+def _device_resize(x: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """(B, H, W, 3) uint8 → (B, *size, 3) uint8, bicubic on the device."""
+    out = jax.image.resize(x.astype(jnp.float32), (x.shape[0], *size, 3), "bicubic")
+    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+
+
+def _device_square_pad(x: jax.Array) -> jax.Array:
+    """(B, H, W, 3) → (B, M, M, 3), M = max(H, W): black-padded, centred with the odd remainder
+    right / bottom (:func:`falcon_jax.data.images.esm_square_pad`)."""
+    h, w = x.shape[1:3]
+    side = max(h, w)
+    top, left = (side - h) // 2, (side - w) // 2
+    return jnp.pad(x, ((0, 0), (top, side - h - top), (left, side - w - left), (0, 0)))
+
+
 class FalconPolicy:
     """See module docstring.
 
@@ -153,12 +169,6 @@ class FalconPolicy:
         if not isinstance(inputs, ModelInputs):
             raise TypeError(f"inputs: expected a ModelInputs, got {type(inputs).__name__}")
         inputs.check_model(model_config)
-        if inputs.esm_preprocess != "stretch":
-            # Hook: serving a "pad_square" ESM input needs its own image key through the model.
-            raise InputsAssetError(
-                f"inputs.esm_preprocess {inputs.esm_preprocess!r}: the policy serves 'stretch' "
-                "ESM inputs only (the ESM sees the model's resized frame)"
-            )
         if dataset is None:
             if len(inputs.statistics) != 1:
                 raise InputsAssetError(
@@ -296,10 +306,12 @@ class FalconPolicy:
         spec = {"image_primary": ((s, s, 3), jnp.uint8)}
         if mc.use_wrist:
             spec["image_wrist"] = ((s, s, 3), jnp.uint8)
-        if mc.esm is not None and mc.esm_depth:
+        if mc.esm is not None and self.inputs.esm_preprocess == "pad_square":
+            spec[ESM_IMAGE_KEY] = ((s, s, 3), jnp.uint8)
+        if self.inputs.use_depth:  # check_model: only for a model with depth conditioning
             spec["depth_primary"] = ((s, s), jnp.float32)
             spec["depth_mask_primary"] = ((s, s), jnp.bool_)
-        if mc.esm is not None and mc.esm_camera:
+        if self.inputs.use_camera:
             spec["intrinsics_primary"] = ((3, 3), jnp.float32)
             spec["extrinsics_primary"] = ((3, 4), jnp.float32)
         return spec
@@ -343,6 +355,7 @@ class FalconPolicy:
         """Raw observations (B, ...) → the per-frame model inputs the policy buffers
         (:func:`observation_frame`; jittable when the images already have the model's size)."""
         obs = dict(obs)
+        raw = obs.get("image")
         for view in self.inputs.views:
             key, size = OBSERVATION_KEYS[view], self.inputs.image_sizes[view]
             x = obs.get(key)
@@ -350,10 +363,16 @@ class FalconPolicy:
                 # Device arrays (jitted rollouts rendered at another resolution): bicubic on the
                 # device, which is not the pipeline's PIL resize — render at the model's size (or
                 # call the policy eagerly) for an exact replay of training.
-                out = jax.image.resize(x.astype(jnp.float32), (x.shape[0], *size, 3), "bicubic")
-                obs[key] = jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+                obs[key] = _device_resize(x, size)
         frame = observation_frame(obs, self.inputs)
-        return {k: frame[k] for k in self._frame_spec()}
+        spec = self._frame_spec()
+        if ESM_IMAGE_KEY in spec and raw is not None and not isinstance(raw, np.ndarray):
+            if tuple(raw.shape[1:3]) != self.inputs.image_sizes["primary"]:
+                # the official pad-to-square on the device (same caveat as the resize above)
+                frame[ESM_IMAGE_KEY] = _device_resize(
+                    _device_square_pad(raw), self.inputs.image_sizes["primary"]
+                )
+        return {k: frame[k] for k in spec}
 
     def predict_chunk(
         self, params, state: PolicyState, frame: Mapping[str, jax.Array], text_ids, text_mask
