@@ -17,6 +17,9 @@ from typing import Any
 
 import numpy as np
 
+# the tree helpers live in the leaf falcon_jax.tree; re-exported for the converters
+from falcon_jax.tree import count_params, flatten_tree, unflatten_tree  # noqa: F401
+
 
 class ConversionError(ValueError):
     """A state dict does not match the architecture it is converted into."""
@@ -195,32 +198,6 @@ def stack_trees(trees: Sequence[Any]) -> Any:
 # ----------------------------------------------------------------------------- trees
 
 
-def flatten_tree(tree: Any, sep: str = "/") -> dict[str, Any]:
-    """Nested mappings → {'a/b/c': leaf}."""
-    flat: dict[str, Any] = {}
-
-    def rec(node, path):
-        if isinstance(node, Mapping):
-            for k, v in node.items():
-                rec(v, path + (str(k),))
-        else:
-            flat[sep.join(path)] = node
-
-    rec(tree, ())
-    return flat
-
-
-def unflatten_tree(flat: Mapping[str, Any], sep: str = "/") -> dict:
-    tree: dict = {}
-    for path, leaf in flat.items():
-        node = tree
-        parts = path.split(sep)
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = leaf
-    return tree
-
-
 def check_tree_shapes(params: Any, reference: Any, what: str = "converted parameters") -> None:
     """Fails unless ``params`` has exactly the paths and shapes of ``reference``.
 
@@ -250,10 +227,6 @@ def check_tree_shapes(params: Any, reference: Any, what: str = "converted parame
         )
     if problems:
         raise ConversionError(f"{what} do not match the model: " + "; ".join(problems))
-
-
-def count_params(tree: Any) -> int:
-    return int(sum(int(np.prod(v.shape)) for v in flatten_tree(tree).values()))
 
 
 # ----------------------------------------------------------------------------- files

@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from falcon_jax.convert.common import count_params
 from falcon_jax.models.vlm.config import Kosmos2Config
 from falcon_jax.models.vlm.connector import ImageToTextProjection
 from falcon_jax.models.vlm.text import TextDecoder
 from falcon_jax.models.vlm.vision import VisionTower
+from falcon_jax.tree import count_params
 
 
 def concrete_value(x: Any) -> np.ndarray | None:
