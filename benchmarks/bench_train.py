@@ -274,11 +274,7 @@ def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
             camera=mc.esm_camera,
         )
         f = common.train_step_flops(
-            costs,
-            st["kind"],
-            remat=remat,
-            train_vision=st.get("train_vision", True),
-            train_action_token=st.get("train_action_token", True),
+            costs, st, remat=remat, spatial_into_vlm=mc.extra_vlm_tokens > 0
         )
         f["components"] = {
             k: {"forward_flops": c.flops, "params": c.params} for k, c in costs.items()

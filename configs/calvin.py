@@ -18,11 +18,10 @@ from ml_collections import ConfigDict
 from falcon_jax.configs_lib import model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.data.images import AugmentConfig
+from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
-
-PREDICTOR = ["vlm", "action_token", "head/rnn", "head/actions", "head/gripper"]
 
 
 def get_config() -> ConfigDict:
@@ -73,7 +72,7 @@ def get_config() -> ConfigDict:
             lr=1e-4,
             frozen_dtype="bfloat16",
             init_from=[
-                dict(source="$vla_init|stage:vla_2d", paths=PREDICTOR),
+                dict(source="$vla_init|stage:vla_2d", components=VLA_2D),
                 dict(source="$esm_checkpoint", paths=["esm"]),
             ],
         ),

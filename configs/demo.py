@@ -20,13 +20,13 @@ from ml_collections import ConfigDict
 
 from falcon_jax.configs_lib import model_section, stage
 from falcon_jax.data import DataConfig
+from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
 
 RESOLUTION = 56
 TASKS = ("lift", "light_on", "open_drawer")
-PREDICTOR = ["vlm", "action_token", "head/mlp", "head/actions", "head/gripper"]
 
 
 def get_config() -> ConfigDict:
@@ -102,7 +102,12 @@ def get_config() -> ConfigDict:
     c.progress_bar = True
     c.stages = dict(
         esm_pretrain=stage(
-            "esm_pretrain", steps=200, batch_size=16, lr=3e-4, heads_lr=1e-3, grad_clip=1.0
+            "esm_pretrain",
+            steps=200,
+            batch_size=16,
+            lr=3e-4,
+            component_lr=dict(esm_heads=1e-3),
+            grad_clip=1.0,
         ),
         vla_2d=stage("vla_2d", steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
         stage1=stage(
@@ -111,7 +116,7 @@ def get_config() -> ConfigDict:
             batch_size=32,
             lr=1e-3,
             init_from=[
-                dict(source="stage:vla_2d", paths=PREDICTOR),
+                dict(source="stage:vla_2d", components=VLA_2D),
                 dict(source="stage:esm_pretrain", paths=["esm"]),
             ],
         ),

@@ -7,6 +7,7 @@ from ml_collections import ConfigDict
 
 from falcon_jax.configs_lib import model_section, stage
 from falcon_jax.data import DataConfig
+from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
@@ -54,7 +55,9 @@ def get_config() -> ConfigDict:
     c.log_every = 5
     c.progress_bar = False
     c.stages = dict(
-        esm_pretrain=stage("esm_pretrain", steps=4, batch_size=4, lr=1e-4, heads_lr=1e-3),
+        esm_pretrain=stage(
+            "esm_pretrain", steps=4, batch_size=4, lr=1e-4, component_lr=dict(esm_heads=1e-3)
+        ),
         vla_2d=stage("vla_2d", steps=4, batch_size=4, lr=1e-3),
         stage1=stage(
             "stage1",
@@ -62,10 +65,7 @@ def get_config() -> ConfigDict:
             batch_size=4,
             lr=1e-3,
             init_from=[
-                dict(
-                    source="stage:vla_2d",
-                    paths=["vlm", "action_token", "head/mlp", "head/actions", "head/gripper"],
-                ),
+                dict(source="stage:vla_2d", components=VLA_2D),
             ],
         ),
         stage2=stage(

@@ -16,12 +16,11 @@ from typing import Any
 
 import ml_collections
 
+from falcon_jax.models import components
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.falcon import FalconConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
-
-STAGE_KINDS = ("esm_pretrain", "vla_2d", "stage1", "stage2")
 
 
 def _plain(value: Any) -> Any:
@@ -77,18 +76,22 @@ def stage(
     accumulate: int = 1,
     ema_decay: float = 0.0,
     init_from: tuple = (),
+    trains: Sequence[str] | None = None,
     **extra,
 ) -> dict:
     """One training stage.
 
     Args:
-      kind: one of ``STAGE_KINDS``; selects the trainable-parameter rules (falcon_jax.train.falcon_task).
+      kind: one of ``components.STAGE_KINDS``: the model and loss (falcon_jax.train.falcon_task).
+      trains: the components (``falcon_jax.models.components``) the stage trains; everything else
+        is frozen. Default: the kind's preset (``components.STAGE_PRESETS``).
       init_from: where parameters come from before training starts: a tuple of
-        ``{"source": "stage:<name>" | "<checkpoint dir>", "paths": "<regex over param paths>"}``;
-        parameters not covered keep their fresh initialisation (e.g. the zero-initialised adapter).
+        ``{"source": "stage:<name>" | "<checkpoint dir>", "components": [...]}`` (or
+        ``"paths": [<subtree prefix>, ...]``, ``""`` = the whole tree); parameters not covered
+        keep their fresh initialisation (e.g. the zero-initialised adapter).
     """
-    if kind not in STAGE_KINDS:
-        raise ValueError(f"stage kind must be one of {STAGE_KINDS}, got {kind!r}")
+    default = components.preset(kind).trains
+    trains = components.check_names(default if trains is None else trains, f"stage {kind!r}")
     d = dict(
         kind=kind,
         steps=steps,
@@ -101,6 +104,7 @@ def stage(
         accumulate=accumulate,
         ema_decay=ema_decay,
         init_from=[dict(x) for x in init_from],
+        trains=list(trains),
     )
     d.update(extra)
     return d

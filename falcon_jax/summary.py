@@ -1,55 +1,25 @@
-"""Parameter counts per component, computed with ``jax.eval_shape`` (nothing is allocated).
+"""Parameter counts per component (``falcon_jax.models.components``), computed with
+``jax.eval_shape`` (nothing is allocated).
 
 python -m falcon_jax.summary --config configs/oxe.py          # table
-python -m falcon_jax.summary --config configs/oxe.py --json   # {"vlm": ..., "esm": ..., ...}
+python -m falcon_jax.summary --config configs/oxe.py --json   # {"vision": ..., "vlm": ..., ...}
 """
 
 from __future__ import annotations
 
 import json
-import math
 import sys
 
-import jax
-import numpy as np
+from falcon_jax.models.components import abstract_params, count_by_component
 
-
-def _count(tree) -> int:
-    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
-
-
-def abstract_params(model_config, batch_size: int = 1):
-    """Parameter ShapeDtypeStructs of the FALCON model described by ``model_config``."""
-    from falcon_jax.models.example import batch_spec
-    from falcon_jax.models.falcon import FALCON
-
-    model = FALCON(model_config)
-    spec = batch_spec(model_config, batch_size)
-    variables = jax.eval_shape(
-        lambda: model.init(
-            jax.random.PRNGKey(0), {k: np.zeros(v.shape, v.dtype) for k, v in spec.items()}
-        )
-    )
-    return variables["params"]
+__all__ = ["abstract_params", "format_table", "param_counts"]
 
 
 def param_counts(model_config) -> dict:
-    """{'vlm', 'esm' (without the optional point head), 'esm_point_head', 'adapter',
-    'action_head' (predictor + action/gripper MLPs), 'action_token', 'total'} as integers."""
-    params = abstract_params(model_config)
-    head = dict(params["head"])
-    adapter = {k: head.pop(k) for k in ("spatial_injector", "cross_attn") if k in head}
-    esm = dict(params.get("esm", {}))
-    point = esm.pop("point_head", {})
-    counts = {
-        "vlm": _count(params["vlm"]),
-        "esm": _count(esm),
-        "esm_point_head": _count(point),
-        "adapter": _count(adapter),
-        "action_head": _count(head),
-        "action_token": _count(params["action_token"]),
-    }
-    counts["total"] = _count(params)
+    """{component: parameters} for every component of ``falcon_jax.models.components`` (0 where
+    the model has none) and ``total``; a parameter of no component is an error naming it."""
+    counts = count_by_component(abstract_params(model_config))
+    counts["total"] = sum(counts.values())
     return counts
 
 

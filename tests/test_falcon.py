@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from model_helpers import init_params, micro_config
 
+from falcon_jax.models.components import COMPONENT_NAMES
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
 from falcon_jax.models.losses import action_loss
@@ -160,17 +161,17 @@ def test_full_size_parameter_counts_match_the_official_model():
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     counts = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(counts) >= {"vlm", "esm", "adapter", "action_head", "total"}
-    assert counts["vlm"] == 1_664_485_376
-    assert abs(counts["esm"] - 1_158_356_212) / 1_158_356_212 < 1e-3
+    assert set(counts) == set(COMPONENT_NAMES) | {"total"}
+    assert counts["vision"] + counts["connector"] + counts["vlm"] == 1_664_485_376  # HF Kosmos-2
+    esm = counts["esm"] + counts["esm_heads"]
+    assert abs(esm - 1_158_356_212) / 1_158_356_212 < 1e-3
     # adapter 2048→512→1024→1024→2048 with two LayerNorms
     assert counts["adapter"] == (2048 * 512 + 512) + 2 * 512 + (512 * 1024 + 1024) + 2 * 1024 + (
         1024 * 1024 + 1024
     ) + (1024 * 2048 + 2048)
     assert 2.8e9 < counts["total"] < 2.95e9  # the paper rounds to "2.9 B"
-    assert counts["total"] == sum(
-        v for k, v in counts.items() if k not in ("total", "esm_point_head")
-    )
+    assert counts["fusion"] == 0 and counts["action_token"] == 2048
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
 
 
 @pytest.mark.slow

@@ -91,9 +91,9 @@ def test_entry_points_help_exits_zero_and_config_errors_are_one_line():
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines() == [
         "train.py: error: unknown config key config.stages.stage2.learning_rate; closest: "
-        "config.stages.stage2.lr (section config.stages.stage2 has 11 keys: accumulate, "
-        "batch_size, ema_decay, grad_clip, init_from, kind, lr, schedule, steps, warmup_steps, "
-        "weight_decay)"
+        "config.stages.stage2.lr (section config.stages.stage2 has 12 keys: accumulate, "
+        "batch_size, ema_decay, grad_clip, init_from, kind, lr, schedule, steps, trains, "
+        "warmup_steps, weight_decay)"
     ]
     proc = _run("eval.py", "--config=configs/missing.py")
     assert proc.returncode == 1

@@ -122,15 +122,22 @@ def test_stage_resumes_bit_exactly(trained, tmp_path):
 
 
 def test_stage_rules_cover_the_falcon_tree_exactly_once():
+    """The derived rules put every leaf in one group; the trained leaves are exactly the paper's
+    (stage 1: adapter + action token; stage 2: VLM + adapter + action token)."""
     cfg = load_config()
     task = build_task(cfg, "stage2")
     params = jax.eval_shape(task.init_params, jax.random.PRNGKey(0))
+    paths = set(flatten_tree(params))
+    expected = {
+        "stage1": {p for p in paths if p.startswith(("head/spatial_injector/", "action_token"))},
+        "stage2": {
+            p for p in paths if p.startswith(("vlm/", "head/spatial_injector/", "action_token"))
+        },
+    }
     for name in ("stage1", "stage2"):
         opt = make_optimizer(StageConfig.from_dict(stage_config(name, cfg.stages[name])), params)
-        trainable = [k for k, m in flatten_tree(opt.mask).items() if m]
-        assert trainable and all(
-            k.startswith(("vlm/", "head/spatial_injector", "action_token")) for k in trainable
-        )
+        trainable = {k for k, m in flatten_tree(opt.mask).items() if m}
+        assert trainable == expected[name], sorted(trainable ^ expected[name])
     rules = stage_config("stage1", cfg.stages.stage1)
     missing = dict(
         rules,

@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
+
+from falcon_jax.models import components
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,39 +73,38 @@ def _remat_share(width: int, mlp: int) -> float:
     return (4 * width * width + width * mlp) / (4 * width * width + 2 * width * mlp)
 
 
-# Parameter path prefixes → cost-model component, first match wins (more specific prefixes first).
-COMPONENT_PREFIXES = (
-    ("vlm/vision_model/", "clip_vision"),
-    ("vlm/image_to_text_projection/", "connector"),
-    ("vlm/text_model/embed_tokens/", "embedding_table"),
-    ("vlm/text_model/", "text_decoder"),
-    ("esm/aggregator/patch_embed/", "dino"),
-    ("esm/aggregator/depth_patch_embed/", "depth_embed"),
-    ("esm/aggregator/pose_embedding/", "pose_embed"),
-    ("esm/aggregator/", "aggregator"),
-    ("esm/", "esm_heads"),  # camera / depth / point heads: never on the policy / stage 1–2 path
-    ("head/spatial_injector/", "adapter"),
-    ("head/cross_attn/", "adapter"),
-    ("head/", "predictor"),
-    ("action_token", "predictor"),
-)
+# Cost-model part -> the components (falcon_jax.models.components) whose weights its FLOPs multiply:
+# a part takes weight gradients when one of them trains, input gradients when one of them is on the
+# gradient path. The action token and the ESM heads have no FLOPs of their own here.
+PART_COMPONENTS = {
+    "clip_vision": ("vision",),
+    "connector": ("connector",),
+    "text_decoder": ("vlm",),
+    "dino": ("esm",),
+    "aggregator": ("esm",),
+    "adapter": ("adapter", "fusion"),
+    "predictor": ("predictor", "arm_head", "gripper_head"),
+}
 
 
 def param_groups(abstract_params: Any) -> dict[str, int]:
-    """Parameter counts of the components the cost model knows, from the real parameter tree."""
-    from falcon_jax.train.paths import leaves_with_paths
-
-    def component(path: str) -> str:
-        for prefix, name in COMPONENT_PREFIXES:  # "x/" matches the subtree, "x" the leaf itself
-            if path == prefix or (prefix.endswith("/") and path.startswith(prefix)):
-                return name
-        raise ValueError(f"cost model: parameter {path!r} belongs to no known component")
-
-    groups: dict[str, int] = {}
-    for path, leaf in leaves_with_paths(abstract_params):
-        name = component(path)
-        groups[name] = groups.get(name, 0) + math.prod(leaf.shape)
-    return groups
+    """Parameter counts of the cost model's parts, from the real parameter tree (every leaf must
+    belong to a component: ``components.UncoveredParameterError`` otherwise)."""
+    by_part = components.count_by_part(abstract_params)
+    get = lambda *names: sum(by_part.get(n, 0) for n in names)
+    return {
+        "clip_vision": get("vision"),
+        "connector": get("connector"),
+        "embedding_table": get("embedding_table"),
+        "text_decoder": get("vlm", "action_token"),  # the decoder reads the [ACT] embedding
+        "dino": get("dino"),
+        "depth_embed": get("depth_embed"),
+        "pose_embed": get("pose_embed"),
+        "aggregator": get("esm"),
+        "esm_heads": get("esm_heads"),  # never on the policy / stage 1–2 path
+        "adapter": get("adapter", "fusion"),
+        "predictor": get("predictor", "arm_head", "gripper_head"),
+    }
 
 
 def falcon_forward_cost(
@@ -133,14 +133,13 @@ def falcon_forward_cost(
       dino_frames: frames per sample the ESM's DINOv2 patch embed runs on (a policy caching the
         per-frame tokens: 1). Default T.
       depth / camera: the ESM gets depth / pose conditioning.
-      abstract_params: the parameter tree (``falcon_jax.summary.abstract_params(mc)``); computed
-        when omitted.
+      abstract_params: the parameter tree (``components.abstract_params(mc)``); computed when
+        omitted.
       with_params: count parameters at all (False: FLOPs only, no parameter tree traced).
     """
-    from falcon_jax.summary import abstract_params as _abstract
-
     if with_params:
-        params = param_groups(abstract_params if abstract_params is not None else _abstract(mc))
+        tree = abstract_params if abstract_params is not None else components.abstract_params(mc)
+        params = param_groups(tree)
     else:
         params = collections.defaultdict(int)
     vf = window if vlm_frames is None else vlm_frames
@@ -241,49 +240,43 @@ def total(costs: Mapping[str, Cost]) -> Cost:
     return acc
 
 
-# Which components a stage trains ("trainable") and which only pass gradients back ("grad").
-def stage_gradient_paths(
-    kind: str, *, train_vision: bool = True, train_action_token: bool = True
-) -> dict:
-    """{'trainable': set, 'grad': set} of components for a FALCON stage kind.
+def stage_gradient_paths(stage: Mapping[str, Any] | str, *, spatial_into_vlm: bool = False) -> dict:
+    """{'trainable': set, 'grad': set} of cost-model parts for a FALCON stage.
 
-    stage2 trains the VLM and the adapter; the loss reaches them through the frozen predictor.
-    stage1 trains the adapter and the action token; the action token's gradient flows back through
-    the whole (frozen) text decoder. The ESM is frozen (and stop-gradient) in both.
+    Args:
+      stage: ``config.stages.<name>`` (its ``trains``, else its kind's preset) or a stage kind.
+      spatial_into_vlm: the adapter's output enters the VLM ("vlm_tokens" fusion).
+
+    Derived from :func:`components.gradient_path` (the ESM is under stop-gradient): stage 2 trains
+    the VLM and the adapter and the loss reaches them through the frozen predictor; stage 1 trains
+    the adapter and the action token, whose gradient flows back through the whole (frozen) text
+    decoder.
     """
-    if kind == "stage2":
-        trainable = {"connector", "text_decoder", "adapter"} | (
-            {"clip_vision"} if train_vision else set()
-        )
-        return {"trainable": trainable, "grad": trainable | {"predictor"}}
-    if kind == "stage1":
-        grad = {"adapter", "predictor"} | ({"text_decoder"} if train_action_token else set())
-        return {"trainable": {"adapter"}, "grad": grad}
-    if kind == "vla_2d":
-        trainable = {"clip_vision", "connector", "text_decoder", "predictor"}
-        return {"trainable": trainable, "grad": trainable}
-    raise ValueError(f"stage kind must be 'stage1', 'stage2' or 'vla_2d', got {kind!r}")
+    trains = set(components.stage_trains(stage))
+    path = components.gradient_path(trains, spatial_into_vlm=spatial_into_vlm)
+    return {
+        "trainable": {p for p, cs in PART_COMPONENTS.items() if trains & set(cs)},
+        "grad": {p for p, cs in PART_COMPONENTS.items() if path & set(cs)},
+    }
 
 
 def train_step_flops(
     costs: Mapping[str, Cost],
-    kind: str,
+    stage: Mapping[str, Any] | str,
     *,
     remat: bool,
-    train_vision: bool = True,
-    train_action_token: bool = True,
+    spatial_into_vlm: bool = False,
 ) -> dict:
     """FLOPs of one training step from the forward costs.
 
+    ``stage``: ``config.stages.<name>`` or a stage kind (:func:`stage_gradient_paths`).
     ``model_flops``: forward of every component + backward where the gradient flows: input
     gradients (1× the forward's linear FLOPs) everywhere on the gradient path, weight gradients
     (another 1×) on trainable components, 2× the attention products for their input gradients.
     ``hardware_flops`` adds what rematerialisation recomputes (:attr:`Cost.recompute` of the
     scanned VLM blocks on the gradient path). MFU uses ``model_flops``.
     """
-    paths = stage_gradient_paths(
-        kind, train_vision=train_vision, train_action_token=train_action_token
-    )
+    paths = stage_gradient_paths(stage, spatial_into_vlm=spatial_into_vlm)
     fwd = sum(c.flops for c in costs.values())
     bwd = 0.0
     recompute = 0.0
@@ -298,8 +291,8 @@ def train_step_flops(
         "backward_flops": bwd,
         "model_flops": fwd + bwd,
         "hardware_flops": fwd + bwd + recompute,
-        "trainable": sorted(paths["trainable"]),
-        "gradient_path": sorted(paths["grad"]),
+        "trainable": sorted(paths["trainable"] & set(costs)),
+        "gradient_path": sorted(paths["grad"] & set(costs)),
     }
 
 
@@ -309,7 +302,7 @@ def stage_model_flops(
     """Model FLOPs of one optimiser step of a FALCON stage (``config.stages.<name>``) on a global
     batch of ``batch`` samples; None for stages the model does not cover (ESM pre-training)."""
     kind = stage["kind"]
-    if kind not in ("stage1", "stage2", "vla_2d"):
+    if kind == "esm_pretrain":
         return None
     mc = model_config
     if kind == "vla_2d":  # the 2D VLA has no ESM
@@ -323,10 +316,6 @@ def stage_model_flops(
         camera=mc.esm_camera,
         with_params=False,
     )
-    return train_step_flops(
-        costs,
-        kind,
-        remat=False,
-        train_vision=stage.get("train_vision", True),
-        train_action_token=stage.get("train_action_token", True),
-    )["model_flops"]
+    return train_step_flops(costs, stage, remat=False, spatial_into_vlm=mc.extra_vlm_tokens > 0)[
+        "model_flops"
+    ]

@@ -1,20 +1,21 @@
-"""FALCON on the generic trainer: stage presets, parameter initialisation and loss functions.
+"""FALCON on the generic trainer: stages as data, parameter initialisation and loss functions.
 
-Stages (``config.stages.<name>.kind``) and what they train (paper App. A, official B11):
+A stage (``config.stages.<name>``) declares its ``kind`` — the model and loss it runs — and
+``trains``, the components of ``falcon_jax.models.components`` it trains (default: the kind's
+``STAGE_PRESETS`` entry, the paper's recipe):
 
-============  ======================================================  =========================
-kind          trainable                                               frozen
-============  ======================================================  =========================
-esm_pretrain  ESM backbone (DINOv2 + aggregator, lr 1e-6) and heads   —  (the tree is the ESM)
-              (camera / depth / point, lr 1e-5)
-vla_2d        everything of Kosmos-VLA-2D (VLM, action token, head)   —
-stage1        adapter (+ action token, as the official code trains    VLM, ESM, predictor
-              it always)
-stage2        VLM + adapter (+ action token)                          ESM, predictor
-============  ======================================================  =========================
+============  ======================================================
+kind          model and loss
+============  ======================================================
+esm_pretrain  the ESM alone, VGGT camera / depth / point losses
+vla_2d        Kosmos-VLA-2D (no ESM, no adapter), action loss
+stage1        FALCON, action loss
+stage2        FALCON, action loss
+============  ======================================================
 
-Every parameter is matched by exactly one rule (``falcon_jax.train.optim``), so a renamed module
-fails loudly instead of silently training or freezing.
+Every other component is frozen (stored in the stage's ``frozen_dtype``, no optimizer state, bit
+for bit unchanged). :func:`stage_config` derives the trainer's rules and groups from ``trains``:
+one group per component, so the trainer's log lists every component's size as trained / frozen.
 """
 
 from __future__ import annotations
@@ -26,87 +27,130 @@ from typing import Any
 import jax.numpy as jnp
 
 from falcon_jax.configs_lib import model_config_from, to_jsonable
+from falcon_jax.models import components as C
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig, falcon_forward
 from falcon_jax.models.losses import action_loss
 
-ADAPTER = r"head/(spatial_injector|cross_attn)/.*"
-PREDICTOR = r"head/(mlp|rnn|actions|gripper)/.*"
-ESM_BACKBONE = r"esm/aggregator/.*"
-ESM_HEADS = r"esm/(camera_head|depth_head|point_head)/.*"
-# Parameters stacked on a leading layer axis by nn.scan: FSDP never shards that axis.
-SCANNED_PARAMS = (
-    r"esm/aggregator/aa_layers/.*",
-    r"esm/aggregator/patch_embed/blocks/.*",
-    r"esm/camera_head/trunk/.*",
-    r"vlm/text_model/layers/.*",
-    r"vlm/vision_model/layers/.*",
+# The keys of ``config.stages.<name>`` (``falcon_jax.configs_lib.stage`` writes them).
+STAGE_KEYS = (
+    "kind",
+    "steps",
+    "batch_size",
+    "lr",
+    "warmup_steps",
+    "schedule",
+    "weight_decay",
+    "grad_clip",
+    "accumulate",
+    "ema_decay",
+    "init_from",
+    "frozen_dtype",
+    "trains",
+    "component_lr",
+    "condition_scheme",
+    "condition_p",
 )
+# Keys stages had before ``trains``: what replaces each.
+_REPLACED_KEYS = {
+    "heads_lr": "component_lr={'esm_heads': <lr>}",
+    "train_vision": "trains (leave 'vision' out to freeze the vision tower)",
+    "train_action_token": "trains (leave 'action_token' out to freeze it)",
+}
 
 
-def stage_rules(
-    kind: str, *, train_action_token: bool = True, train_vision: bool = True
-) -> tuple[list, list]:
-    """(rules, trainable group names) of a stage kind over the FALCON / ESM parameter tree."""
-    token_group = "adapter" if kind == "stage1" else "vlm"
-    token = ("action_token", token_group if train_action_token else "frozen")
-    if kind == "esm_pretrain":
-        return [(ESM_BACKBONE, "backbone"), (ESM_HEADS, "heads")], ["backbone", "heads"]
-    if kind == "vla_2d":
-        return [(r"vlm/.*", "vlm"), ("action_token", "vlm"), (PREDICTOR, "vlm")], ["vlm"]
-    if kind == "stage1":
-        return [
-            (ADAPTER, "adapter"),
-            token,
-            (r"vlm/.*", "frozen"),
-            (r"esm/.*", "frozen"),
-            (PREDICTOR, "frozen"),
-        ], ["adapter"]
-    if kind == "stage2":
-        vision = [
-            (r"vlm/vision_model/.*", "vlm" if train_vision else "frozen"),
-            (r"vlm/(?!vision_model/).*", "vlm"),
-        ]
-        return [(ADAPTER, "vlm"), token, *vision, (r"esm/.*", "frozen"), (PREDICTOR, "frozen")], [
-            "vlm"
-        ]
-    raise ValueError(f"unknown stage kind {kind!r}")
+def check_stage_keys(name: str, stage: Mapping[str, Any]) -> None:
+    """Raises ValueError for a key of ``config.stages.<name>`` the recipe does not read."""
+    for key in stage:
+        if key in _REPLACED_KEYS:
+            raise ValueError(f"stages.{name}.{key} is gone; use {_REPLACED_KEYS[key]}")
+        if key not in STAGE_KEYS:
+            raise ValueError(
+                f"stages.{name}: unknown key {key!r}; stage keys are {', '.join(STAGE_KEYS)}"
+            )
+
+
+def component_lrs(name: str, stage: Mapping[str, Any]) -> dict[str, float]:
+    """{trained component: learning rate}: ``component_lr`` where set, else the stage's ``lr``
+    times the kind's preset multiple."""
+    trains = C.stage_trains(stage, name)
+    scale = C.preset(stage["kind"]).lr_scale
+    given = dict(stage.get("component_lr") or {})
+    C.check_names(given, f"stages.{name}.component_lr")
+    not_trained = sorted(set(given) - set(trains))
+    if not_trained:
+        raise ValueError(
+            f"stages.{name}.component_lr sets {not_trained}, which stages.{name}.trains "
+            f"({', '.join(trains)}) does not train"
+        )
+    lr = float(stage["lr"])
+    return {c: float(given[c]) if c in given else lr * scale.get(c, 1.0) for c in trains}
 
 
 def stage_config(name: str, stage: Mapping[str, Any]) -> dict:
-    """``config.stages.<name>`` → the trainer's ``StageConfig`` dict."""
-    kind = stage["kind"]
-    rules, groups = stage_rules(
-        kind,
-        train_action_token=stage.get("train_action_token", True),
-        train_vision=stage.get("train_vision", True),
-    )
-    group = dict(
-        lr=float(stage["lr"]),
+    """``config.stages.<name>`` → the trainer's ``StageConfig`` dict: one rule and one group per
+    component, frozen (``None``) unless the stage trains it."""
+    check_stage_keys(name, stage)
+    lrs = component_lrs(name, stage)
+    base = dict(
         schedule=stage.get("schedule", "constant"),
         warmup_steps=int(stage.get("warmup_steps", 0)),
         weight_decay=float(stage.get("weight_decay", 0.0)),
     )
-    if group["schedule"] == "cosine":
-        group["decay_steps"] = int(stage["steps"])
-    out_groups: dict = {"frozen": None}
-    for g in groups:
-        cfg = dict(group)
-        if kind == "esm_pretrain" and g == "heads":
-            cfg["lr"] = float(stage.get("heads_lr", 10 * group["lr"]))
-        out_groups[g] = cfg
+    if base["schedule"] == "cosine":
+        base["decay_steps"] = int(stage["steps"])
+    rules = [[C.prefix_regex(prefix), c.name] for c in C.COMPONENTS for prefix in c.prefixes]
+    groups = {c: (dict(base, lr=lrs[c]) if c in lrs else None) for c in C.COMPONENT_NAMES}
     clip = float(stage.get("grad_clip", 0.0))
     ema = float(stage.get("ema_decay", 0.0))
     return dict(
         name=name,
-        rules=[list(r) for r in rules],
-        groups=out_groups,
+        rules=rules,
+        groups=groups,
         clip_grad_norm=clip if clip > 0 else None,
         grad_accum_steps=int(stage.get("accumulate", 1)),
         ema_decay=ema if ema > 0 else None,
         frozen_dtype=stage.get("frozen_dtype", "float32"),
-        allow_unused_rules=True,  # one preset serves 2D/3D models and every fusion variant
+        # A component absent from a model (the ESM of Kosmos-VLA-2D, the fusion of "add") matches
+        # nothing; the coverage of every leaf is checked by build_task's init_params.
+        allow_unused_rules=True,
     )
+
+
+def _check_gradients_reach(name: str, stage: Mapping[str, Any], mc: FalconConfig | None) -> None:
+    """Every trained component must receive a gradient of the stage's loss."""
+    trains = C.stage_trains(stage, name)
+    if stage["kind"] == "esm_pretrain":
+        missing = C.unreached(trains, loss=C.ESM_LOSS, stop_gradient=())
+        loss = "the ESM pre-training loss (it reads esm_heads)"
+    else:
+        if mc.esm is not None and mc.esm_frozen and "esm" in trains:
+            raise ValueError(
+                f"stages.{name}.trains has 'esm' but model.esm_frozen=True stops the ESM's "
+                "gradients; set model.esm_frozen=False to train it"
+            )
+        missing = C.unreached(
+            trains,
+            spatial_into_vlm=mc.extra_vlm_tokens > 0,
+            stop_gradient=("esm",) if mc.esm_frozen else (),
+        )
+        loss = "the action loss (it reads arm_head and gripper_head)"
+    if missing:
+        raise ValueError(
+            f"stages.{name}.trains has {', '.join(map(repr, missing))}, which {loss} never "
+            "reaches: it would only decay"
+        )
+
+
+def _covered(init_params: Callable) -> Callable:
+    """``init_params`` whose tree is checked leaf by leaf against the component map."""
+
+    def init(rng):
+        params = init_params(rng)
+        C.label_components(params)  # static: the tree's paths, also under jit / eval_shape
+        return params
+
+    return init
 
 
 @dataclasses.dataclass
@@ -130,10 +174,13 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     """The task of stage ``stage_name`` of ``config`` (an ml_collections config of configs/)."""
     stage = config.stages[stage_name]
     kind = stage["kind"]
+    check_stage_keys(stage_name, stage)
     loss_cfg = dict(to_jsonable(config.get("loss", {})))
     if kind == "esm_pretrain":
+        _check_gradients_reach(stage_name, stage, None)
         return _esm_task(config, stage)
     mc = model_config_from(config, two_d=(kind == "vla_2d"))
+    _check_gradients_reach(stage_name, stage, mc)
     model = FALCON(mc)
     window = int(config.data.window)
     text_len = int(config.data.text_length)
@@ -164,7 +211,9 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
         metrics["loss_weight"] = jnp.sum(mask.astype(jnp.float32))
         return losses["loss"], metrics
 
-    return FalconTask(kind=kind, model_config=mc, init_params=init_params, loss_fn=loss_fn)
+    return FalconTask(
+        kind=kind, model_config=mc, init_params=_covered(init_params), loss_fn=loss_fn
+    )
 
 
 def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
@@ -216,5 +265,5 @@ def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
         return losses["objective"], metrics
 
     return FalconTask(
-        kind="esm_pretrain", model_config=mc, init_params=init_params, loss_fn=loss_fn
+        kind="esm_pretrain", model_config=mc, init_params=_covered(init_params), loss_fn=loss_fn
     )

@@ -105,14 +105,27 @@ def _resolve_source(spec: str, config: Any) -> str:
     )
 
 
-def _param_sources(config: Any, name: str, workdir: str) -> list:
+def _param_sources(config: Any, name: str, workdir: str, init_params=None) -> list:
+    """The stage's ``init_from`` entries as ParamSources. An entry names what it copies either by
+    ``components`` (``falcon_jax.models.components``: the subtrees they have in this stage's model,
+    whose ``init_params`` resolves them) or by ``paths`` (subtree prefixes; ``""`` = everything)."""
+    import jax
+
+    from falcon_jax.models import components
     from falcon_jax.train.checkpoints import ParamSource
 
     stage = config.stages[name]
-
+    abstract = None
     sources = []
     for i, entry in enumerate(stage.get("init_from", ())):
         entry = to_jsonable(entry)
+        where = f"stages.{name}.init_from[{i}]"
+        unknown = sorted(set(entry) - {"source", "paths", "components", "subtrees"})
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown key(s) {unknown}; expected source and one of "
+                "components / paths / subtrees"
+            )
         src = _resolve_source(entry["source"], config)
         if src.startswith("stage:"):
             ckpt = os.path.join(workdir, src[len("stage:") :], "checkpoints")
@@ -122,7 +135,13 @@ def _param_sources(config: Any, name: str, workdir: str) -> list:
             raise FileNotFoundError(
                 f"stage {name!r} init_from[{i}]: no checkpoint directory {ckpt!r} (source {entry['source']!r})"
             )
-        subtrees = entry.get("subtrees") or {p: p for p in entry.get("paths", ("",))}
+        if "components" in entry:
+            if abstract is None:
+                abstract = jax.eval_shape(init_params, jax.random.PRNGKey(0))
+            prefixes = components.subtree_prefixes(entry["components"], abstract, where)
+            subtrees = {p: p for p in prefixes}
+        else:
+            subtrees = entry.get("subtrees") or {p: p for p in entry.get("paths", ("",))}
         sources.append(ParamSource(subtrees=subtrees, checkpoint=ckpt, name=src))
     return sources
 
@@ -154,10 +173,10 @@ def stage_data_config(config: Any, stage: Any, model_config) -> dict:
 
 
 def _sharding(config: Any) -> dict:
-    from falcon_jax.train.falcon_task import SCANNED_PARAMS
+    from falcon_jax.models.components import SCANNED_STACKS, prefix_regex
 
     sharding = dict(to_jsonable(config.get("sharding", {})))
-    sharding.setdefault("scanned", list(SCANNED_PARAMS))
+    sharding.setdefault("scanned", [prefix_regex(p) for p in SCANNED_STACKS])
     return sharding
 
 
@@ -237,7 +256,7 @@ def run_stage(
         return it
 
     stage_dir = os.path.join(workdir, name)
-    sources = None if dry_run else _param_sources(config, name, workdir)
+    sources = None if dry_run else _param_sources(config, name, workdir, task.init_params)
     if dry_run:
         return run_training(
             tcfg,
