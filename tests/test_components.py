@@ -284,3 +284,18 @@ def test_train_step_flops_by_hand():
     s3 = cost.train_step_flops(costs, frozen_vision, remat=False)
     assert s3["backward_flops"] == 2 * 10 + (2 * 100 + 2 * 200) + 2 * 1e5 + 1e6
     assert s3["trainable"] == ["adapter", "connector", "text_decoder"]
+
+
+def test_frozen_components_are_stored_in_the_frozen_dtype():
+    """Stage 1 with frozen_dtype bfloat16: every leaf outside adapter / action token in bfloat16,
+    the trained ones in float32 (abstract: nothing is allocated)."""
+    cfg, _ = _tiny_config()
+    cfg.stages.stage1.frozen_dtype = "bfloat16"
+    task = build_task(cfg, "stage1")
+    params = jax.eval_shape(task.init_params, jax.random.PRNGKey(0))
+    opt = make_optimizer(StageConfig.from_dict(stage_config("stage1", cfg.stages.stage1)), params)
+    cast = jax.eval_shape(opt.cast_frozen, params)
+    dtypes = {p: x.dtype for p, x in C.leaf_paths(cast)}
+    trained = {p for p in dtypes if p.startswith(TRAINED["stage1"])}
+    assert trained and {dtypes[p] for p in trained} == {np.dtype("float32")}
+    assert {d for p, d in dtypes.items() if p not in trained} == {np.dtype(jnp.bfloat16)}

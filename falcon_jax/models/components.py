@@ -167,18 +167,20 @@ def prefix_regex(prefix: str) -> str:
     return re.escape(prefix) + (".*" if prefix.endswith("/") else "")
 
 
+def _path(key_path: tuple) -> str:
+    names = []
+    for k in key_path:
+        if not isinstance(k, jax.tree_util.DictKey):
+            raise TypeError(f"parameter trees are nested dicts; got the key {k!r} in {key_path!r}")
+        names.append(str(k.key))
+    return "/".join(names)
+
+
 def leaf_paths(params: Any) -> Iterator[tuple[str, Any]]:
     """``(path, leaf)`` of a parameter tree (nested dicts), '/'-joined, in tree-flatten order."""
     flat, _ = jax.tree_util.tree_flatten_with_path(params)
     for key_path, leaf in flat:
-        names = []
-        for k in key_path:
-            if not isinstance(k, jax.tree_util.DictKey):
-                raise TypeError(
-                    f"parameter trees are nested dicts; got the key {k!r} in {key_path!r}"
-                )
-            names.append(str(k.key))
-        yield "/".join(names), leaf
+        yield _path(key_path), leaf
 
 
 def _known() -> str:
@@ -218,7 +220,7 @@ def label_components(params: Any) -> Any:
     uncovered = []
 
     def label(key_path, _):
-        path = "/".join(str(k.key) for k in key_path)
+        path = _path(key_path)
         try:
             return component_of(path)
         except UncoveredParameterError:
