@@ -3,8 +3,10 @@
 Runs the stages listed in ``config.run_stages`` (ESM pre-training, Kosmos-VLA-2D, FALCON stage 1,
 stage 2), each resuming from its own checkpoints, then (if the config has an ``eval`` section and
 ``--eval`` is on) evaluates the final policy; a finished evaluation of the same checkpoint and
-settings is reused (``--config.eval.force=true`` redoes it). Override any field from the command
-line: ``--config.stages.stage2.lr=5e-5 --config.run_stages=stage2``.
+settings is reused (``--config.eval.force=true`` redoes it). With a ``holdout`` section
+(configs/finetune.py) it evaluates the final checkpoint on the data's held-out split
+(falcon_jax.policy.holdout) and prints the command that serves it. Override any field from the
+command line: ``--config.stages.stage2.lr=5e-5 --config.run_stages=stage2``.
 
 Flags:
   --dry_run    build the model, the shardings and the optimizer with jax.eval_shape and print
@@ -69,6 +71,10 @@ def main(config, argv):
         evaluate_from_config(
             config, os.path.join(workdir, final, "checkpoints"), os.path.join(workdir, "eval")
         )
+    if FLAGS.eval and config.get("holdout") and not stages:
+        from falcon_jax.policy.holdout import holdout_from_config
+
+        holdout_from_config(config, workdir)  # held-out split; prints the serve command
 
 
 def print_dry_run(config, name, result, *, table: bool) -> None:

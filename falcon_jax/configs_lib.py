@@ -118,17 +118,23 @@ class ConfigError(ValueError):
 
 
 def load_config_file(path: str) -> ml_collections.ConfigDict:
-    """``get_config()`` of the Python file ``path`` as a ConfigDict (one-line error if missing)."""
+    """``get_config()`` of the Python file ``path`` as a ConfigDict (one-line error if missing);
+    ``file.py:arg`` calls ``get_config(arg)`` (the ml_collections convention:
+    ``configs/simpler.py:bridge``, ``configs/finetune.py:/ckpt/falcon_bridge``)."""
     import importlib.util
 
-    if not os.path.isfile(path):
-        raise ConfigError(f"config file not found: {path} (cwd {os.getcwd()})")
-    spec = importlib.util.spec_from_file_location(f"_falcon_config_{abs(hash(path))}", path)
+    file, arg = path, None
+    if not os.path.isfile(path) and ".py:" in path:
+        head, _, arg = path.partition(".py:")
+        file = head + ".py"
+    if not os.path.isfile(file):
+        raise ConfigError(f"config file not found: {file} (cwd {os.getcwd()})")
+    spec = importlib.util.spec_from_file_location(f"_falcon_config_{abs(hash(file))}", file)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
-        raise ConfigError(f"config file {path} defines no get_config()")
-    config = module.get_config()
+        raise ConfigError(f"config file {file} defines no get_config()")
+    config = module.get_config() if arg is None else module.get_config(arg)
     if not isinstance(config, ml_collections.ConfigDict):
         config = ml_collections.ConfigDict(config)
     return config
@@ -266,7 +272,8 @@ def config_from_argv(argv: Sequence[str], default: str) -> tuple[ml_collections.
 HELP_ARGS = ("-h", "--help", "--helpshort", "--helpfull", "-?")
 
 CONFIG_HELP = """Config:
-  --config=<file>          ml_collections config file (default: {default})
+  --config=<file>[:<arg>]  ml_collections config file; :<arg> is get_config's argument
+                           (default: {default})
   --config.<path>=<value>  override one field, typed like its current value; an unknown path
                            fails naming the closest valid keys. Lists / tuples take a,b,c or a
                            Python literal: --config.eval.baselines=noop,random

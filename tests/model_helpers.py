@@ -95,3 +95,109 @@ OFFICIAL_CONFIG = {
         "depth_gt_pt": 1.0,
     },
 }
+
+
+def train_sentencepiece(directory, words, vocab_size: int = 32):
+    """A unigram sentencepiece model over random sentences of ``words`` (``<dir>/sp.model``): the
+    Kosmos-2 tokenizer of the tiny official-layout checkpoints."""
+    import numpy as np
+    import sentencepiece as spm
+
+    rng = np.random.default_rng(0)
+    lines = [" ".join(rng.choice(words, 8)) for _ in range(300)]
+    (directory / "corpus.txt").write_text("\n".join(lines))
+    spm.SentencePieceTrainer.train(
+        input=str(directory / "corpus.txt"),
+        model_prefix=str(directory / "sp"),
+        vocab_size=vocab_size,
+        model_type="unigram",
+        character_coverage=1.0,
+        minloglevel=2,
+    )
+    return directory / "sp.model"
+
+
+def micro_esm_hyperparameters(fixture_hp: dict) -> dict:
+    """The golden fixtures' official ESM constructor arguments shrunk to width 32, one
+    aggregator, DINO and camera-trunk layer and an 8-channel DPT head (official names, for
+    ``--esm_hyperparameters``)."""
+    import copy
+
+    hp = copy.deepcopy(fixture_hp)
+    for key, section in hp.items():
+        if not isinstance(section, dict):
+            continue
+        if "embed_dim" in section:
+            section["embed_dim"] = 32
+        if key.startswith("ReplaceAggregator_Depth") or key.startswith("aggregator.patch_embed"):
+            section["depth"] = 1
+        elif key.startswith("CameraHead") and "trunk_depth" in section:
+            section.update(trunk_depth=1, dim_in=64)
+        elif key.startswith("DPTHead") and "features" in section:
+            section.update(
+                dim_in=64, features=8, out_channels=[8, 8, 8, 8], intermediate_layer_idx=[0] * 4
+            )
+    hp.pop("builder_config", None)
+    return hp
+
+
+def write_official_checkpoint(directory, fixtures_dir, tokenizer_path, *, seed=0):
+    """A micro official-layout SimplerEnv FC checkpoint: every key and shape the converter's
+    tables give for the official VLA (HF Kosmos-2 ``model.backbone.*`` at 56², the action token,
+    ``model.act_head.vggt_net.*`` of :func:`micro_esm_hyperparameters`, the FCDecoder_ESM head of
+    :data:`OFFICIAL_CONFIG`), random values (std 0.05; the LM head tied to the embedding, as HF ties it), as ``last.safetensors`` beside its
+    ``config.json``, ``hf_config.json`` and ``esm_hp.json``. Returns ``python -m
+    falcon_jax.convert vla`` arguments for it (without ``--statistics`` / ``--out``)."""
+    import json
+
+    import numpy as np
+    from safetensors.numpy import save_file
+
+    from falcon_jax.convert.esm import official_esm_shapes
+    from falcon_jax.convert.heads import official_head_shapes
+    from falcon_jax.convert.kosmos2 import hf_key_shapes
+    from falcon_jax.models.vlm.tokenizer import Kosmos2Tokenizer
+
+    act = OFFICIAL_CONFIG["act_head"]
+    vlm = Kosmos2Config(
+        vision=Kosmos2VisionConfig(
+            width=act["in_features"], layers=1, heads=4, mlp_dim=64, image_size=56, patch_size=14
+        ),
+        text=Kosmos2TextConfig(
+            vocab_size=Kosmos2Tokenizer.from_file(str(tokenizer_path)).vocab_size,
+            width=act["in_features"],
+            layers=1,
+            heads=4,
+            ffn_dim=64,
+        ),
+        latent_query_num=4,
+    )
+    esm_hp = micro_esm_hyperparameters(
+        json.loads((fixtures_dir / "esm.json").read_text())["hyperparameters"]
+    )
+    esm = ESMConfig.from_official_hyperparameters(esm_hp)
+    head = HeadConfig.tiny(
+        feature_dim=act["in_features"],
+        spatial_dim=esm.token_dim,
+        chunk=act["fwd_pred_next_n"],
+        hidden_size=act["hidden_size"],
+        adapter_widths=(16, 16),
+        mlp_head_widths=(16, 16, 16),
+    )
+    shapes = {f"model.backbone.{k}": s for k, s in hf_key_shapes(vlm).items()}
+    shapes.update({f"model.act_head.vggt_net.{k}": s for k, s in official_esm_shapes(esm).items()})
+    shapes.update({f"model.act_head.{k}": s for k, s in official_head_shapes(head).items()})
+    shapes["model.action_token"] = (act["in_features"],)
+    rng = np.random.default_rng(seed)
+    tensors = {k: (0.05 * rng.standard_normal(s)).astype(np.float32) for k, s in shapes.items()}
+    text = "model.backbone.text_model."
+    tensors[text + "lm_head.weight"] = tensors[text + "model.embed_tokens.weight"]  # tied (HF)
+    save_file(tensors, str(directory / "last.safetensors"))
+    (directory / "config.json").write_text(json.dumps(OFFICIAL_CONFIG))
+    (directory / "hf_config.json").write_text(json.dumps(vlm.to_hf()))
+    (directory / "esm_hp.json").write_text(json.dumps(esm_hp))
+    args = ["vla", "--checkpoint", str(directory / "last.safetensors")]
+    args += ["--config", str(directory / "config.json")]
+    args += ["--hf_config", str(directory / "hf_config.json")]
+    args += ["--esm_hyperparameters", str(directory / "esm_hp.json")]
+    return args + ["--tokenizer", str(tokenizer_path)]

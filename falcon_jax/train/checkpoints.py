@@ -402,6 +402,23 @@ class Checkpointer:
         )
 
 
+def checkpoint_assets(directory: str, step: int | None = None) -> tuple[int, dict]:
+    """``(step, assets)`` of ``step`` (default: the latest finalised one) of the checkpoint root
+    ``directory`` (a stage's ``checkpoints/`` or a converted checkpoint).
+
+    Raises:
+      FileNotFoundError: the directory does not exist or holds no finalised step (named).
+    """
+    if "://" not in str(directory) and not os.path.isdir(directory):
+        raise FileNotFoundError(f"checkpoint directory {str(directory)!r} does not exist")
+    ckpt = Checkpointer(directory, read_only=True)
+    try:
+        step = ckpt._resolve_step(step)
+        return step, ckpt.restore_assets(step)
+    finally:
+        ckpt.close()
+
+
 # ----------------------------------------------------------------------------------------------
 # Config comparison on resume.
 

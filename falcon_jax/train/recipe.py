@@ -44,9 +44,25 @@ def training_instructions(config: Any) -> list[str]:
     return texts
 
 
+def checkpoint_tokenizer(checkpoint: str):
+    """The ``tokenizer`` asset of the latest step of ``checkpoint`` (a stage's ``checkpoints/``
+    or a converted checkpoint), rebuilt."""
+    from falcon_jax.models.vlm.tokenizer import tokenizer_from_dict
+    from falcon_jax.train.checkpoints import checkpoint_assets
+
+    step, assets = checkpoint_assets(checkpoint)
+    if "tokenizer" not in assets:
+        raise ValueError(
+            f"config.tokenizer.path {checkpoint!r} step {step}: the checkpoint has no "
+            "'tokenizer' asset (convert it with `python -m falcon_jax.convert vla ... --tokenizer`)"
+        )
+    return tokenizer_from_dict(assets["tokenizer"])
+
+
 def make_tokenizer(config: Any, workdir: str):
     """The run's tokenizer: loaded from ``<workdir>/tokenizer.json`` if present, else built from
     ``config.tokenizer`` (``kind="kosmos2"``: the Kosmos-2 sentencepiece model at ``path``;
+    ``kind="checkpoint"``: the tokenizer asset of the checkpoint at ``path`` (fine-tuning);
     ``kind="word"``: a word-level vocabulary over the training instructions and ``corpus``)."""
     from falcon_jax.models.vlm.tokenizer import Kosmos2Tokenizer, WordTokenizer, tokenizer_from_dict
 
@@ -62,6 +78,8 @@ def make_tokenizer(config: Any, workdir: str):
                 "config.tokenizer.path must point to Kosmos-2's sentencepiece.bpe.model"
             )
         tok = Kosmos2Tokenizer.from_file(tc["path"])
+    elif kind == "checkpoint":  # the tokenizer a checkpoint was trained / converted with
+        tok = checkpoint_tokenizer(tc.get("path", ""))
     elif kind == "word":
         corpus = list(tc.get("corpus", ())) + training_instructions(config)
         # The prompt's own words must be in the vocabulary: build it from the trained template.
@@ -72,7 +90,9 @@ def make_tokenizer(config: Any, workdir: str):
             else WordTokenizer.from_instructions(corpus)
         )
     else:
-        raise ValueError(f"config.tokenizer.kind must be 'kosmos2' or 'word', got {kind!r}")
+        raise ValueError(
+            f"config.tokenizer.kind must be 'kosmos2', 'checkpoint' or 'word', got {kind!r}"
+        )
     vocab = int(config.model.vlm.text.vocab_size)
     if tok.vocab_size > vocab:
         raise ValueError(
@@ -91,16 +111,23 @@ def make_tokenizer(config: Any, workdir: str):
 
 
 def _resolve_source(spec: str, config: Any) -> str:
-    """``"$field|fallback"``: ``config.<field>`` when set, else the fallback (or an error)."""
-    for option in spec.split("|"):
+    """``"a|b|…"``: the first alternative that applies — ``$field`` when ``config.<field>`` is
+    set, ``stage:<name>`` when ``<name>`` is one of ``config.run_stages``, any other text as is;
+    the last alternative is required (an unset ``$field`` is an error, a ``stage:`` is taken)."""
+    options = [o for o in spec.split("|") if o]
+    for i, option in enumerate(options):
         if option.startswith("$"):
             value = config.get(option[1:], "")
             if value:
                 return value
-        elif option:
+        elif option.startswith("stage:") and i < len(options) - 1:
+            if option[len("stage:") :] in tuple(config.get("run_stages", ())):
+                return option
+        else:
             return option
+    fields = " or ".join(f"--config.{o[1:]}" for o in options if o.startswith("$"))
     raise ValueError(
-        f"init_from source {spec!r}: set --config.{spec.split('|')[0].lstrip('$')} "
+        f"init_from source {spec!r}: set {fields} "
         "(e.g. an ESM converted with `python -m falcon_jax.convert esm`)"
     )
 
