@@ -440,3 +440,35 @@ def test_bfloat16_policy_with_remat(model):
         a, b = np.asarray(ref[k]), np.asarray(out16[k])
         assert np.all(np.isfinite(b))
         assert np.abs(a - b).max() / np.abs(a).max() < 5e-2
+
+
+def test_point_head_is_the_dpt_output_under_inverse_log_against_float64():
+    """The point head = the DPT head's 3 value channels through sign(x)·(e^|x| − 1) and the
+    confidence 1 + e^c, checked in float64 NumPy: the same DPT under the depth head's ``exp``
+    activation exposes the pre-activation (its log), so one parameter tree serves both."""
+    from falcon_jax.models.esm.dpt_head import DPTHead, inverse_log
+
+    cfg = small_config(point_head=True)
+    b, s, (h, w) = 1, 2, (28, 42)
+    tokens = cfg.num_special_tokens + (h // 14) * (w // 14)
+    rng = np.random.default_rng(0)
+    layers = [
+        jnp.asarray(rng.standard_normal((b, s, tokens, 2 * cfg.embed_dim)), jnp.float32)
+        for _ in range(4)
+    ]
+    points_head = DPTHead(cfg, output_dim=4, activation="inv_log")
+    params = points_head.init(jax.random.PRNGKey(1), layers, (h, w))
+    pts, conf = points_head.apply(params, layers, (h, w))
+    exp_vals, exp_conf = DPTHead(cfg, output_dim=4, activation="exp").apply(params, layers, (h, w))
+    assert pts.shape == (b, s, h, w, 3) and conf.shape == (b, s, h, w)
+    raw = np.log(np.asarray(exp_vals, np.float64))  # the pre-activation values
+    assert np.abs(raw).max() > 0.05  # a real spread of signs and magnitudes
+    assert (raw < 0).any() and (raw > 0).any()
+    want = np.sign(raw) * np.expm1(np.abs(raw))
+    np.testing.assert_allclose(np.asarray(pts, np.float64), want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(conf), np.asarray(exp_conf))
+    # the activation alone, float64 reference, incl. the exponent clamp far out
+    x = np.array([-3.0, -0.5, 0.0, 0.25, 2.0, 200.0], np.float32)
+    got = np.asarray(inverse_log(jnp.asarray(x)), np.float64)
+    np.testing.assert_allclose(got[:5], np.sign(x[:5]) * np.expm1(np.abs(x[:5])), rtol=1e-6)
+    assert np.isfinite(got[5]) and got[5] > 1e30
