@@ -137,6 +137,7 @@ def get_config() -> ConfigDict:
         chains=0,
         resolution=RESOLUTION,
         execution=dict(mode="receding", replan_every=2),
+        compare_stages=["vla_2d"],  # the Kosmos-VLA-2D baseline FALCON starts from
         baselines=["noop", "random"],
         videos=1,  # per task and outcome: a success and a failure of each task, where one exists
         seed=1234,

@@ -255,6 +255,42 @@ def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path)
     assert finished_evaluation(out, evaluation_fingerprint(str(ckpt), config, None)) is None
 
 
+def test_compared_stages_are_siblings_in_the_fingerprint_and_the_report(tmp_path):
+    from falcon_jax.policy.evaluate import (
+        EvalConfig,
+        compared_checkpoints,
+        evaluation_fingerprint,
+        finished_evaluation,
+        report,
+    )
+
+    ckpt = tmp_path / "stage2" / "checkpoints"
+    (ckpt / "400").mkdir(parents=True)
+    config = EvalConfig(tasks=("lift",), episodes=2, compare_stages=("vla_2d",), videos=0)
+    with pytest.raises(FileNotFoundError, match=r"eval.compare_stages has 'vla_2d', but .*vla_2d"):
+        compared_checkpoints(str(ckpt), config)
+    (tmp_path / "vla_2d" / "checkpoints" / "1500").mkdir(parents=True)
+    assert compared_checkpoints(str(ckpt), config) == {
+        "vla_2d": str(tmp_path / "vla_2d" / "checkpoints")
+    }
+    fp = evaluation_fingerprint(str(ckpt), config, None)
+    assert fp["compared"]["vla_2d"]["checkpoint_entries"] == ["1500"]
+    rows = [dict(task="lift", variation="default", success=0.5, episodes=2)]
+    results = [
+        dict(name="falcon", rows=rows, success=0.5, episodes=2, seconds=1.0),
+        dict(name="vla_2d", rows=[dict(rows[0], success=1.0)], success=1.0, episodes=2, seconds=1),
+    ]
+    text = report(results, str(tmp_path / "eval"), fp)
+    assert "Overall success: **50.0 %**, Kosmos-VLA-2D: 100.0 %" in text
+    assert "| lift | default | 50.0 % | 2 | 9–91 % | 100.0 % |" in text
+    # the compared stage trained on: the stored evaluation is stale
+    (tmp_path / "vla_2d" / "checkpoints" / "3000").mkdir()
+    assert (
+        finished_evaluation(str(tmp_path / "eval"), evaluation_fingerprint(str(ckpt), config, None))
+        is None
+    )
+
+
 # ----------------------------------------------------------------------------- dry run
 
 

@@ -58,6 +58,9 @@ class EvalConfig:
       videos: captioned rollout videos to save per task and outcome (a success and a failure of
         every task, where the evaluation has one; 0 = none).
       seed: base seed of the episode initial states.
+      compare_stages: stages of the same run (siblings of the evaluated checkpoint's stage
+        directory, ``<workdir>/<stage>/checkpoints``) evaluated beside it on the same episodes,
+        e.g. ``("vla_2d",)``: the Kosmos-VLA-2D baseline the FALCON stages start from.
       force: evaluate even if ``<out>/results.json`` holds a finished evaluation of the same
         checkpoint and settings (otherwise that one is reused).
     """
@@ -73,6 +76,7 @@ class EvalConfig:
     baselines: tuple = ("noop",)
     videos: int = 1
     seed: int = 1234
+    compare_stages: tuple = ()
     force: bool = False
 
     def __post_init__(self):
@@ -81,6 +85,7 @@ class EvalConfig:
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "variations", tuple(self.variations))
         object.__setattr__(self, "baselines", tuple(self.baselines))
+        object.__setattr__(self, "compare_stages", tuple(self.compare_stages))
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise ValueError(f"unknown baselines {bad}; expected a subset of {BASELINES}")
@@ -661,12 +666,9 @@ def report(results: Sequence[dict], out_dir: str, fingerprint: Mapping | None = 
     return text
 
 
-def evaluation_fingerprint(checkpoint: str, config: EvalConfig, dataset: str | None) -> dict:
-    """What an evaluation's result depends on: the checkpoint (path, its step directories and
-    their newest modification time, so a resumed or retrained stage counts as new) and every
-    setting of ``config`` but ``force``; JSON-normalised (tuples become lists)."""
-    import json
-
+def _checkpoint_fingerprint(checkpoint: str) -> dict:
+    """A checkpoint directory's path, its step directories and their newest modification time
+    (so a resumed or retrained stage counts as new)."""
     path = os.path.realpath(checkpoint)
     entries = sorted(os.listdir(path)) if os.path.isdir(path) else []
     # A stage's checkpoints/ holds one directory per saved step: only those count (a manager
@@ -674,12 +676,39 @@ def evaluation_fingerprint(checkpoint: str, config: EvalConfig, dataset: str | N
     steps = [e for e in entries if e.isdigit()]
     entries = steps or entries
     mtime = max((os.stat(os.path.join(path, e)).st_mtime for e in entries), default=0.0)
+    return dict(checkpoint=path, checkpoint_entries=entries, checkpoint_mtime=mtime)
+
+
+def compared_checkpoints(checkpoint: str, config: EvalConfig) -> dict[str, str]:
+    """``config.compare_stages`` → {stage: its checkpoints directory}, the siblings of
+    ``checkpoint``'s stage directory. Raises FileNotFoundError naming a missing one."""
+    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(checkpoint)))
+    out = {}
+    for stage in config.compare_stages:
+        path = os.path.join(run_dir, stage, "checkpoints")
+        if not os.path.isdir(path):
+            raise FileNotFoundError(
+                f"eval.compare_stages has {stage!r}, but {path} does not exist (compared stages "
+                f"are siblings of the evaluated checkpoint's stage directory in {run_dir})"
+            )
+        out[stage] = path
+    return out
+
+
+def evaluation_fingerprint(checkpoint: str, config: EvalConfig, dataset: str | None) -> dict:
+    """What an evaluation's result depends on: the checkpoint and every compared one
+    (:func:`_checkpoint_fingerprint`) and every setting of ``config`` but ``force``;
+    JSON-normalised (tuples become lists)."""
+    import json
+
     settings = dataclasses.asdict(config)
     settings.pop("force")
     fp = dict(
-        checkpoint=path,
-        checkpoint_entries=entries,
-        checkpoint_mtime=mtime,
+        **_checkpoint_fingerprint(checkpoint),
+        compared={
+            s: _checkpoint_fingerprint(p)
+            for s, p in compared_checkpoints(checkpoint, config).items()
+        },
         dataset=dataset,
         eval=settings,
     )
@@ -714,8 +743,8 @@ def evaluate_checkpoint(
     dataset: str | None = None,
     progress: bool = True,
 ) -> str:
-    """Evaluates a trained (or converted) checkpoint and its baselines; writes and returns the
-    report. A finished evaluation of the same checkpoint and settings in ``out_dir`` is reused
+    """Evaluates a trained (or converted) checkpoint, the compared stages of its run and the
+    baselines on the same episodes; writes and returns the report. A finished evaluation of the same checkpoint and settings in ``out_dir`` is reused
     unless ``config.force``."""
     from falcon_jax.policy.policy import FalconPolicy
 
@@ -742,6 +771,19 @@ def evaluate_checkpoint(
             name="falcon",
         )
     ]
+    for stage, path in compared_checkpoints(checkpoint, config).items():
+        other = FalconPolicy.from_checkpoint(path, dataset=dataset, execution=config.execution)
+        results.append(
+            evaluate(
+                PolicyActor(other),
+                other.params,
+                config,
+                None,  # videos of the evaluated policy only
+                tokenize=other.tokenize,
+                progress=progress,
+                name=stage,
+            )
+        )
     for b in config.baselines:
         results.append(
             evaluate(
