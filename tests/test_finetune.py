@@ -228,8 +228,12 @@ def _policy_reference(policy, store_dir, stats, chunk):
 
 
 @pytest.mark.slow
-def test_finetune_statistics_held_out_evaluation_and_serving(official, store, tmp_path):
+def test_finetune_statistics_held_out_evaluation_and_serving(
+    official, store, tmp_path, monkeypatch
+):
     from falcon_jax.policy import ExecutionConfig, FalconPolicy
+
+    monkeypatch.chdir(REPO)
 
     store_dir, values = store
     workdir = tmp_path / "run"
@@ -300,6 +304,12 @@ def test_finetune_statistics_held_out_evaluation_and_serving(official, store, tm
     # the policy runs the same forward one sample at a time (bfloat16 compute)
     np.testing.assert_allclose(got, mse, rtol=2e-2, atol=1e-6)
     assert r["dimensions"][GRIPPER]["accuracy"] == pytest.approx(accuracy)
+
+    # a falcon_jax stage checkpoint is a starting point too: its model, tokenizer and conventions
+    again, _ = config_from_argv(_argv(checkpoint, store_dir, tmp_path / "again"), "x.py")
+    assert to_jsonable(again.model) == assets["model_config"]
+    assert again.data.prompt_template == assets["inputs"]["prompt_template"]
+    assert again.stages.stage1.init_from[0]["source"] == str(checkpoint)
 
 
 # ----------------------------------------------------------------------------- the trainer
