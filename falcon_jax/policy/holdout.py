@@ -227,11 +227,12 @@ def evaluate_holdout(
             "chunk": mc.head.chunk,
             "dimensions": sums[name].metrics(),
         }
-    os.makedirs(out_dir, exist_ok=True)
-    write_json(result, os.path.join(out_dir, FILES[0]))
-    with open(os.path.join(out_dir, FILES[1]), "w") as f:
-        f.write(holdout_table(result))
-    plot_holdout(result, os.path.join(out_dir, FILES[2]))
+    if jax.process_index() == 0:  # every process evaluates the whole split; one writes
+        os.makedirs(out_dir, exist_ok=True)
+        write_json(result, os.path.join(out_dir, FILES[0]))
+        with open(os.path.join(out_dir, FILES[1]), "w") as f:
+            f.write(holdout_table(result))
+        plot_holdout(result, os.path.join(out_dir, FILES[2]))
     return result
 
 
