@@ -1,0 +1,38 @@
+"""The ESM's effect on FALCON's success by pre-training length (0 = a randomly initialised, frozen
+ESM; the base config's length; 4 x longer).
+
+Not yet measured here: the ESM's own quality on held-out simulated scenes (depth AbsRel and
+delta < 1.25, camera rotation / translation error) with RGB / + depth / + depth and pose input —
+it needs an ESM evaluation (the ESM heads on held-out frames against the simulator's exact depth
+and cameras), which the runner does not have yet.
+"""
+
+from ml_collections import ConfigDict
+
+from falcon_jax.experiments import suite
+from falcon_jax.experiments.spec import at, base_config, merge
+from falcon_jax.models.components import VLA_2D
+
+# Pre-training steps of each arm, as multiples of the size's esm_pretrain steps.
+LENGTHS = {"esm_x0.25": 0.25, "esm_x1": 1.0, "esm_x4": 4.0}
+
+
+def get_config(size: str = "tiny") -> ConfigDict:
+    c = ConfigDict()
+    c.name = "esm"
+    c.claim = "A longer-trained ESM gives a more successful FALCON; no pre-training gives less."
+    c.base = "demo"
+    c.sizes = suite.sizes()
+    c.common = {}
+    c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
+    c.measure = "success"
+    no_pretraining = merge(
+        at("run_stages", ("vla_2d", "stage1", "stage2")),
+        at("stages.stage1.init_from", [dict(source="stage:vla_2d", components=list(VLA_2D))]),
+    )
+    steps = int(base_config(c.base, size).stages.esm_pretrain.steps)
+    c.arms = [dict(name="esm_none", overrides=no_pretraining)] + [
+        dict(name=name, overrides=at("stages.esm_pretrain.steps", int(steps * factor)))
+        for name, factor in LENGTHS.items()
+    ]
+    return c

@@ -1,0 +1,36 @@
+"""Modality transfer: ESM conditioning at training x at test (RGB only / + depth / + depth and
+pose). Arms that train alike share every stage and differ only in what the policy feeds the ESM
+at evaluation (``test_inputs``)."""
+
+from ml_collections import ConfigDict
+
+from falcon_jax.experiments import suite
+from falcon_jax.experiments.spec import at, merge
+
+TRAIN = {
+    "rgb": merge(at("model.esm_depth", False), at("model.esm_camera", False)),
+    "depth": merge(at("model.esm_depth", True), at("model.esm_camera", False)),
+    "depth_pose": merge(at("model.esm_depth", True), at("model.esm_camera", True)),
+}
+# What each training condition is tested with: never more than it trained with.
+TESTS = {"rgb": ("rgb",), "depth": ("rgb", "depth"), "depth_pose": ("rgb", "depth", "depth_pose")}
+
+
+def get_config() -> ConfigDict:
+    c = ConfigDict()
+    c.name = "modality"
+    c.claim = (
+        "A FALCON trained with depth still works with RGB only at test, and gains when depth is "
+        "present."
+    )
+    c.base = "demo"
+    c.sizes = suite.sizes()
+    c.common = {}
+    c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
+    c.measure = "success"
+    c.arms = [
+        dict(name=f"train_{train}/test_{test}", overrides=TRAIN[train], test_inputs=test)
+        for train, tests in TESTS.items()
+        for test in tests
+    ]
+    return c

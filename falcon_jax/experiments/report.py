@@ -1,0 +1,219 @@
+"""Experiment reports: ``<workdir>/<name>/{results.json, results.md, success.png}`` and the
+sections of docs/results.md that ``python -m falcon_jax.experiments report`` rebuilds from them.
+
+Each table cell reads ``mean ± half-width`` (95 % t-interval over the per-seed success rates) and,
+in brackets, the 95 % Wilson interval of all episodes pooled (:mod:`falcon_jax.experiments.stats`).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shutil
+import subprocess
+from collections.abc import Mapping, Sequence
+
+from falcon_jax.experiments import store
+from falcon_jax.experiments.spec import EXPERIMENTS, REPO
+from falcon_jax.experiments.stats import summarise_chains, summarise_success
+from falcon_jax.policy.metrics import plot_success
+
+RESULTS_DOC = os.path.join(REPO, "docs", "results.md")
+FIGURE_DIR = os.path.join(REPO, "docs", "results")
+NOT_RUN = "Not run yet: no results of this experiment exist (no numbers are shown until one has)."
+
+
+def _commit() -> str:
+    """``git describe``-like provenance: the commit, ``+dirty`` with uncommitted changes."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short=10", "HEAD"], cwd=REPO, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return "unknown"
+    return (head or "unknown") + ("+dirty" if dirty else "")
+
+
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{jax.device_count()} x {d.device_kind} ({d.platform})"
+
+
+def _percent(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}"
+
+
+def cell(row: Mapping, *, rate: bool = True) -> str:
+    """``"62.5 ± 12.0 % [51–73]"`` (t-interval over seeds, Wilson over pooled episodes), or for a
+    non-rate (average length) ``"2.40 ± 0.31"``."""
+    s = row["seeds"]
+    if not rate:
+        half = "n/a" if s["half_width"] is None else f"{s['half_width']:.2f}"
+        return f"{s['mean']:.2f} ± {half}"
+    text = f"{_percent(s['mean'])} ± {_percent(s['half_width'])} %"
+    if "pooled" in row:
+        p = row["pooled"]
+        text += f" [{100 * p['low']:.0f}–{100 * p['high']:.0f}]"
+    return text
+
+
+def summary_table(doc: Mapping) -> str:
+    """Markdown: one row per (task, variation) (or chain metric), one column per arm."""
+    arms = doc["arm_order"]
+    summaries = {a: doc["arms"][a]["summary"] for a in arms}
+    first = summaries[arms[0]]
+    head = "| task | variation | " + " | ".join(arms) + " |"
+    lines = [head, "|" + "|".join("---" for _ in range(len(arms) + 2)) + "|"]
+    for i, row in enumerate(first):
+        cells = []
+        for a in arms:
+            r = summaries[a][i]
+            cells.append(cell(r, rate="pooled" in r))
+        lines.append(f"| {row['task']} | {row['variation']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
+    seeds = ", ".join(str(s) for s in doc["seeds"])
+    lines = [
+        f"Size `{doc['size']}`, seeds {seeds}, commit `{doc['commit']}`, device {doc['device']}, "
+        f"{doc['date']} (`python -m falcon_jax.experiments run {doc['experiment']} "
+        f"--seeds {','.join(str(s) for s in doc['seeds'])} --size {doc['size']}`).",
+        "",
+        "Cells: mean ± 95 % t-interval over the per-seed rates (n − 1 degrees of freedom) "
+        "[95 % Wilson interval over all episodes pooled], in %.",
+        "",
+        summary_table(doc),
+    ]
+    arms = doc["arm_order"]
+    tests = [f"{a}: {doc['arms'][a]['test_inputs']}" for a in arms]
+    lines += ["", "ESM inputs at test: " + ", ".join(tests) + "."]
+    if plot:
+        lines += ["", f"![{doc['experiment']}]({plot})"]
+    return "\n".join(lines)
+
+
+def write_experiment_results(
+    experiment,
+    seeds: Sequence[int],
+    per_arm: Mapping[str, Mapping[int, dict]],
+    stage_keys: Mapping[str, Mapping[int, dict]],
+    workdir: str,
+    *,
+    seconds: float,
+) -> dict:
+    """Writes ``<workdir>/<name>/{results.json, results.md, success.png}``; returns the document."""
+    out = os.path.join(workdir, experiment.name)
+    os.makedirs(out, exist_ok=True)
+    summarise = summarise_chains if experiment.measure == "chains" else summarise_success
+    arms = {}
+    for arm in experiment.arms:
+        results = per_arm[arm.name]
+        arms[arm.name] = dict(
+            test_inputs=arm.test_inputs,
+            overrides=arm.overrides,
+            policy_stage=arm.policy_stage,
+            stages={str(s): stage_keys[arm.name][s] for s in seeds},
+            per_seed={str(s): results[s] for s in seeds},
+            summary=summarise({s: results[s] for s in seeds}),
+        )
+    doc = dict(
+        experiment=experiment.name,
+        claim=experiment.claim,
+        size=experiment.size,
+        measure=experiment.measure,
+        seeds=list(seeds),
+        eval=experiment.eval,
+        arm_order=experiment.arm_names,
+        arms=arms,
+        commit=_commit(),
+        device=_device(),
+        date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        seconds=seconds,
+    )
+    png = None
+    if experiment.measure == "success":
+        series = {
+            a: [
+                dict(
+                    task=r["task"],
+                    variation=r["variation"],
+                    success=r["pooled"]["rate"],
+                    episodes=r["pooled"]["episodes"],
+                )
+                for r in arms[a]["summary"]
+                if r["task"] != "all"
+            ]
+            for a in experiment.arm_names
+        }
+        png = plot_success(
+            series,
+            os.path.join(out, "success.png"),
+            title=f"{experiment.name}: pooled over seeds {', '.join(map(str, seeds))}",
+        )
+    text = f"## {experiment.name}\n\n" + experiment_markdown(
+        doc, plot=os.path.basename(png) if png else None
+    )
+    with open(os.path.join(out, "results.md.tmp"), "w") as f:
+        f.write(text + "\n")
+    os.replace(os.path.join(out, "results.md.tmp"), os.path.join(out, "results.md"))
+    store.write_json_atomic(doc, os.path.join(out, "results.json"))
+    return doc
+
+
+# ----------------------------------------------------------------------------- docs/results.md
+
+
+def section_markers(name: str) -> tuple[str, str]:
+    return f"<!-- experiment:{name} begin -->", f"<!-- experiment:{name} end -->"
+
+
+def section_body(name: str, workdir: str, figure_dir: str, doc_path: str) -> str:
+    """The docs section of one experiment: its stored results, or :data:`NOT_RUN`."""
+    doc = store.read_json(os.path.join(workdir, name, "results.json"))
+    if doc is None:
+        return NOT_RUN
+    plot = None
+    png = os.path.join(workdir, name, "success.png")
+    if os.path.isfile(png):
+        os.makedirs(figure_dir, exist_ok=True)
+        target = os.path.join(figure_dir, f"{name}.png")
+        shutil.copyfile(png, target)
+        plot = os.path.relpath(target, os.path.dirname(os.path.abspath(doc_path)))
+    return experiment_markdown(doc, plot=plot)
+
+
+def rebuild_docs(
+    workdir: str,
+    doc_path: str = RESULTS_DOC,
+    names: Sequence[str] = EXPERIMENTS,
+    figure_dir: str = FIGURE_DIR,
+) -> str:
+    """Replaces every experiment section of ``doc_path`` (between its markers) with the stored
+    results; text outside the markers is kept. Returns the new text.
+
+    Raises:
+      ValueError: a section's markers are missing from ``doc_path``.
+    """
+    with open(doc_path) as f:
+        text = f.read()
+    for name in names:
+        begin, end = section_markers(name)
+        if begin not in text or end not in text:
+            raise ValueError(f"{doc_path}: no section markers for experiment {name!r} ({begin})")
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        body = section_body(name, workdir, figure_dir, doc_path)
+        text = f"{head}{begin}\n{body}\n{end}{tail}"
+    with open(doc_path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(doc_path + ".tmp", doc_path)
+    return text

@@ -1,0 +1,79 @@
+"""The simulated data and evaluation grids the experiment configs share (one place for each).
+
+Every experiment of one size that trains on the same tasks names the same ``prepare`` section, so
+the demonstrations are collected once (``falcon_jax.sim_data`` caches them by their settings).
+"""
+
+from __future__ import annotations
+
+from falcon_jax.experiments.spec import at, merge
+
+# The CPU size trains on the demo's three tasks (configs/demo.py); the GPU size on every family.
+TINY_TASKS = ("lift", "light_on", "open_drawer")
+# Chainable families for the CALVIN-style chains at the CPU size (chains need chainable tasks).
+TINY_CHAIN_TASKS = ("light_on", "light_off", "open_drawer", "close_drawer", "push_left")
+# Every variation axis of the suite but the ones that only remove things (no_distractors).
+AXES = (
+    "default",
+    "scale_small",
+    "scale_large",
+    "height_3cm",
+    "height_6cm",
+    "unseen_color",
+    "unseen_shape",
+    "unseen_object",
+    "background_1",
+    "background_2",
+    "background_3",
+    "clutter",
+    "paraphrase",
+    "camera",
+)
+# The spatial axes the paper claims FALCON helps most on.
+SPATIAL_AXES = ("default", "scale_small", "scale_large", "height_3cm", "height_6cm")
+
+
+def all_tasks(*, chainable: bool = False) -> tuple[str, ...]:
+    """Every task family of the suite's registry (only the chainable ones with ``chainable``)."""
+    from falcon_jax.envs import tasks
+
+    return tuple(t.name for t in tasks.TASKS if t.chainable or not chainable)
+
+
+def data(name: str, tasks, episodes: int) -> dict:
+    """The ``prepare`` overrides: expert demonstrations of ``tasks`` in the default variation
+    (every other variation is unseen in training)."""
+    return merge(
+        at("prepare.name", name),
+        at("prepare.tasks", list(tasks)),
+        at("prepare.episodes", int(episodes)),
+        at("prepare.variations", ["default"]),
+        at("data.datasets", [name]),
+    )
+
+
+def sizes(*, chains: bool = False) -> dict:
+    """``{size: overrides}``: the data and evaluation tasks of the standard grid per size."""
+    if chains:
+        tiny, small = TINY_CHAIN_TASKS, all_tasks(chainable=True)
+        names = ("exp_chains_tiny", "exp_chains_small")
+    else:
+        tiny, small = TINY_TASKS, all_tasks()
+        names = ("exp_tiny", "exp_small")
+    return dict(
+        tiny=merge(data(names[0], tiny, 40), at("eval.tasks", list(tiny))),
+        small=merge(data(names[1], small, 100), at("eval.tasks", list(small))),
+    )
+
+
+# The evaluation every standard experiment runs (EvalConfig fields; tasks come from the size).
+EVAL = dict(
+    variations=["default"],
+    episodes=16,
+    batch_size=16,
+    chains=0,
+    baselines=[],
+    videos=0,
+    seed=1234,
+    force=False,
+)

@@ -1,0 +1,434 @@
+"""The experiment runner (falcon_jax.experiments): configs build and validate, shared stages train
+once, a killed run resumes where it stopped, the intervals are right on scripted outcomes, the
+reports and docs sections are rebuilt from stored results; one real end-to-end run at the
+smallest size."""
+
+import copy
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from falcon_jax.configs_lib import ConfigError, to_jsonable
+from falcon_jax.experiments import report, runner, spec, stats, store
+from falcon_jax.experiments.spec import Arm, Experiment, at
+
+
+class Killed(RuntimeError):
+    pass
+
+
+class ScriptedBackend(runner.Backend):
+    """Counts calls; a stage writes an empty checkpoints/ dir after checking that every
+    ``init_from`` source it reads exists; an evaluation scores success[(arm, seed)] on every
+    (task, variation) of its grid. ``kill_after`` raises on that many-th training call."""
+
+    def __init__(self, success=None, kill_after=None, episodes=None):
+        self.calls = dict(prepare=0, tokenizer=0, train=[], evaluate=[])
+        self.success = success or {}
+        self.kill_after = kill_after
+        self.episodes = episodes
+
+    def prepare(self, config):
+        self.calls["prepare"] += 1
+
+    def tokenizer(self, config, directory):
+        self.calls["tokenizer"] += 1
+        return "tokenizer"
+
+    def train(self, config, stage, workdir, tokenizer):
+        if self.kill_after is not None and len(self.calls["train"]) >= self.kill_after:
+            raise Killed(f"killed before {stage}")
+        for entry in config.stages[stage].get("init_from", []):
+            assert os.path.isdir(entry["source"]), (stage, entry["source"])
+        os.makedirs(os.path.join(workdir, stage, "checkpoints"), exist_ok=True)
+        self.calls["train"].append((stage, os.path.basename(workdir), int(config.seed)))
+        return dict(step=1)
+
+    def evaluate(self, checkpoint, eval_config, test_inputs, name):
+        assert os.path.isdir(checkpoint), checkpoint
+        self.calls["evaluate"].append((name, checkpoint, test_inputs))
+        rows = []
+        for t in eval_config.tasks:
+            for v in eval_config.variations:
+                rate = self.success.get(name, 0.5)
+                rows.append(dict(task=t, variation=v, success=rate, episodes=eval_config.episodes))
+        n = len(rows) * eval_config.episodes
+        return dict(name=name, rows=rows, success=rows[0]["success"], episodes=n, seconds=0.0)
+
+
+def _trained_stages(backend):
+    return [(stage, seed) for stage, _, seed in backend.calls["train"]]
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+@pytest.mark.parametrize("size", ["tiny", "small"])
+def test_every_experiment_config_builds_and_its_arms_validate(size):
+    for name in spec.EXPERIMENTS:
+        e = spec.load_experiment(name, size)
+        assert e.name == name and e.arms, name
+        for arm in e.arms:
+            spec.validate_arm(e, arm)  # again, explicitly: stages, models, eval, test inputs
+            # every arm meets the same evaluation
+            assert dict(arm.config.eval) == dict(e.arms[0].config.eval), (name, arm.name)
+    main = spec.load_experiment("main", size)
+    assert main.arm("vla_2d").policy_stage == "vla_2d"
+    assert main.arm("falcon").policy_stage == "stage2"
+    fusion = spec.load_experiment("fusion", size)
+    assert [a.config.model.head.fusion for a in fusion.arms] == [
+        "add",
+        "film",
+        "cross_attention",
+        "vlm_tokens",
+    ]
+
+
+def test_the_small_size_changes_every_image_size_together():
+    e = spec.load_experiment("main", "small")
+    c = e.arms[0].config
+    assert c.model.vlm.vision.image_size == c.model.esm.img_size == 112
+    assert list(c.data.image_size) == [112, 112]
+    assert c.prepare.resolution == c.eval.resolution == 112
+    tiny = spec.load_experiment("main", "tiny").arms[0].config
+    assert c.stages.vla_2d.steps == 4 * tiny.stages.vla_2d.steps
+
+
+def _experiment_file(tmp_path, arms, name="probe"):
+    path = tmp_path / f"{name}.py"
+    path.write_text(
+        "from ml_collections import ConfigDict\n"
+        "def get_config():\n"
+        "    c = ConfigDict()\n"
+        f"    c.name = {name!r}\n"
+        "    c.base = 'demo'\n"
+        "    c.eval = dict(tasks=['lift'], variations=['default'], episodes=2, baselines=[])\n"
+        f"    c.arms = {arms!r}\n"
+        "    return c\n"
+    )
+    return str(tmp_path)
+
+
+def test_bad_arms_fail_naming_the_file_the_arm_and_the_key(tmp_path):
+    d = _experiment_file(tmp_path, [dict(name="a", overrides=at("model.head.fusoin", "film"))])
+    with pytest.raises(ConfigError) as e:
+        spec.load_experiment("probe", "tiny", config_dir=d)
+    msg = str(e.value)
+    assert f"{tmp_path}/probe.py arm 'a': unknown config key config.model.head.fusoin;" in msg
+    assert "fusion" in msg  # the section's keys are listed
+    d = _experiment_file(tmp_path, [dict(name="a", overrides=at("eval.episodes", 3))])
+    with pytest.raises(ConfigError, match="overrides eval; every arm runs the experiment's eval"):
+        spec.load_experiment("probe", "tiny", config_dir=d)
+    rgb = [dict(name="rgb", overrides=at("model.esm_depth", False), test_inputs="depth")]
+    d = _experiment_file(tmp_path, rgb)
+    with pytest.raises(ConfigError, match="test_inputs 'depth' feeds depth=True camera=False"):
+        spec.load_experiment("probe", "tiny", config_dir=d)
+    d = _experiment_file(tmp_path, [dict(name="a"), dict(name="a")])
+    with pytest.raises(ConfigError, match="every arm needs a unique name"):
+        spec.load_experiment("probe", "tiny", config_dir=d)
+    with pytest.raises(ConfigError, match="no experiment 'nope'"):
+        spec.load_experiment("nope", "tiny", config_dir=d)
+
+
+# ----------------------------------------------------------------------------- keys and reuse
+
+
+def test_stage_keys_follow_what_each_stage_reads():
+    fusion = spec.load_experiment("fusion", "tiny")
+    plans = {
+        a.name: {p.name: p.key for p in runner.plan_stages(a.config, "/w", "tok")}
+        for a in fusion.arms
+    }
+    # one ESM and one 2D model serve every fusion; stages 1 and 2 differ per fusion
+    assert len({p["esm_pretrain"] for p in plans.values()}) == 1
+    assert len({p["vla_2d"] for p in plans.values()}) == 1
+    assert len({p["stage1"] for p in plans.values()}) == 4
+    base = fusion.arms[0].config
+    keys = {p.name: p.key for p in runner.plan_stages(base, "/w", "tok")}
+    for path, value, changed in [
+        ("seed", 1, {"esm_pretrain", "vla_2d", "stage1", "stage2"}),
+        ("model.esm.depth", 3, {"esm_pretrain", "stage1", "stage2"}),
+        ("stages.vla_2d.lr", 5e-4, {"vla_2d", "stage1", "stage2"}),  # downstream follows
+        ("stages.stage2.steps", 7, {"stage2"}),
+        ("model.esm_camera", False, {"stage1", "stage2"}),
+    ]:
+        c = copy.deepcopy(base)
+        spec.apply_tree(c, at(path, value), "test")
+        other = {p.name: p.key for p in runner.plan_stages(c, "/w", "tok")}
+        assert {k for k in keys if keys[k] != other[k]} == changed, path
+    assert {p.name: p.key for p in runner.plan_stages(base, "/w", "tok2")} != keys
+
+
+def test_init_from_sources_resolve_as_the_recipe_resolves_them():
+    c = spec.load_experiment("main", "tiny").arm("vla_2d").config  # run_stages: vla_2d only
+    assert runner._upstream_stage("stage:vla_2d", c) == "vla_2d"
+    assert runner._upstream_stage("stage:esm_pretrain|/ckpt/esm", c) is None  # not run: the path
+    assert runner._upstream_stage("/ckpt/esm", c) is None
+    c.run_stages = ("stage1",)
+    with pytest.raises(ValueError, match="init_from\\[0\\] reads stage 'vla_2d', which does not"):
+        runner.plan_stages(c, "/w", "tok")
+
+
+def test_shared_stages_train_once_per_seed_and_across_experiments(tmp_path):
+    backend = ScriptedBackend()
+    counts = runner.RunCounts()
+    fusion = spec.load_experiment("fusion", "tiny")
+    runner.run_experiment(fusion, [0, 1], str(tmp_path), backend=backend, counts=counts)
+    trained = _trained_stages(backend)
+    for seed in (0, 1):
+        assert trained.count(("esm_pretrain", seed)) == 1
+        assert trained.count(("vla_2d", seed)) == 1
+        assert trained.count(("stage1", seed)) == 4
+        assert trained.count(("stage2", seed)) == 4
+    assert len(trained) == 20 and len(counts.trained) == 20
+    assert backend.calls["prepare"] == 1 and backend.calls["tokenizer"] == 1
+    assert len(backend.calls["evaluate"]) == 8
+    # main's falcon arm is fusion's "add" arm and its 2D arm the shared vla_2d stage: no training
+    main = spec.load_experiment("main", "tiny")
+    again = ScriptedBackend()
+    runner.run_experiment(main, [0, 1], str(tmp_path), backend=again)
+    assert again.calls["train"] == []
+    assert len(again.calls["evaluate"]) == 4  # main's grid differs from fusion's
+    # the 2D arm evaluates the very vla_2d checkpoint FALCON's stage 1 started from
+    falcon_stage1 = [c for c in again.calls["evaluate"] if c[0] == "vla_2d"][0][1]
+    assert "/stages/vla_2d-" in falcon_stage1
+
+
+def test_modality_arms_that_train_alike_share_every_stage_and_differ_at_test(tmp_path):
+    backend = ScriptedBackend()
+    e = spec.load_experiment("modality", "tiny")
+    runner.run_experiment(e, [0], str(tmp_path), backend=backend)
+    # three training conditions: one ESM, one 2D model, three stage 1 / stage 2 pairs
+    assert sorted(s for s, _ in _trained_stages(backend)) == sorted(
+        ["esm_pretrain", "vla_2d"] + ["stage1"] * 3 + ["stage2"] * 3
+    )
+    tests = [(name, inputs) for name, _, inputs in backend.calls["evaluate"]]
+    assert ("train_depth_pose/test_rgb", "rgb") in tests and len(tests) == 6
+
+
+# ----------------------------------------------------------------------------- resume
+
+
+def test_a_killed_run_resumes_with_only_the_remaining_stages(tmp_path):
+    e = spec.load_experiment("main", "tiny")
+    killed = ScriptedBackend(kill_after=3)
+    with pytest.raises(Killed):
+        runner.run_experiment(e, [0, 1], str(tmp_path), backend=killed)
+    assert _trained_stages(killed) == [("esm_pretrain", 0), ("vla_2d", 0), ("stage1", 0)]
+    assert killed.calls["evaluate"] == []
+    rerun = ScriptedBackend()
+    counts = runner.RunCounts()
+    runner.run_experiment(e, [0, 1], str(tmp_path), backend=rerun, counts=counts)
+    assert _trained_stages(rerun) == [
+        ("stage2", 0),
+        ("esm_pretrain", 1),
+        ("vla_2d", 1),
+        ("stage1", 1),
+        ("stage2", 1),
+    ]
+    assert len(rerun.calls["evaluate"]) == 4
+    # a third run trains and evaluates nothing
+    third = ScriptedBackend()
+    doc = runner.run_experiment(e, [0, 1], str(tmp_path), backend=third)
+    assert third.calls["train"] == [] and third.calls["evaluate"] == []
+    assert doc["arm_order"] == ["falcon", "vla_2d"]
+
+
+def test_a_torn_marker_or_evaluation_is_redone(tmp_path):
+    e = spec.load_experiment("main", "tiny")
+    runner.run_experiment(e, [0], str(tmp_path), backend=ScriptedBackend())
+    stage2 = [d for d in os.listdir(tmp_path / "stages") if d.startswith("stage2-")][0]
+    (tmp_path / "stages" / stage2 / store.COMPLETE).write_text('{"stage": "sta')  # torn
+    evals = sorted(os.listdir(tmp_path / "evals"))
+    (tmp_path / "evals" / evals[0]).unlink()
+    (tmp_path / "evals" / f"{evals[0]}.tmp123").write_text("{")  # a rename that never happened
+    rerun = ScriptedBackend()
+    runner.run_experiment(e, [0], str(tmp_path), backend=rerun)
+    assert _trained_stages(rerun) == [("stage2", 0)]
+    assert len(rerun.calls["evaluate"]) == 1
+    assert json.loads((tmp_path / "stages" / stage2 / store.COMPLETE).read_text())["stage"] == (
+        "stage2"
+    )
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_t_quantiles_match_the_tables():
+    assert stats.t_quantile_975(2) == pytest.approx(4.302653, abs=1e-6)
+    assert stats.t_quantile_975(4) == pytest.approx(2.776445, abs=1e-6)
+    # Cornish-Fisher beyond the table: t_{0.975, 60} = 2.000298, t_{0.975, 120} = 1.979930
+    assert stats.t_quantile_975(60) == pytest.approx(2.000298, abs=1e-5)
+    assert stats.t_quantile_975(120) == pytest.approx(1.979930, abs=1e-5)
+    with pytest.raises(ValueError, match="df must be >= 1, got 0"):
+        stats.t_quantile_975(0)
+
+
+def _result(rows):
+    return dict(rows=[dict(task=t, variation=v, success=s, episodes=n) for t, v, s, n in rows])
+
+
+def test_intervals_on_scripted_outcomes():
+    # three seeds, lift: 2/4, 3/4, 4/4; push: 0/4, 0/4, 1/4
+    per_seed = {
+        0: _result([("lift", "default", 0.5, 4), ("push", "default", 0.0, 4)]),
+        1: _result([("lift", "default", 0.75, 4), ("push", "default", 0.0, 4)]),
+        2: _result([("lift", "default", 1.0, 4), ("push", "default", 0.25, 4)]),
+    }
+    lift, push, overall = stats.summarise_success(per_seed)
+    # lift: mean 0.75, sd 0.25, half = 4.302653 * 0.25 / sqrt(3) = 0.621034
+    assert lift["per_seed"] == [0.5, 0.75, 1.0]
+    assert lift["seeds"]["mean"] == pytest.approx(0.75)
+    assert lift["seeds"]["half_width"] == pytest.approx(0.621034, abs=1e-6)
+    assert lift["seeds"]["low"] == pytest.approx(0.128966, abs=1e-6)
+    # pooled 9 / 12: Wilson centre (0.75 + z²/24) / (1 + z²/12), half z/(1+z²/12)·sqrt(.1875/12 + z²/576)
+    z = 1.959963984540054
+    centre = (0.75 + z * z / 24) / (1 + z * z / 12)
+    half = z / (1 + z * z / 12) * math.sqrt(0.75 * 0.25 / 12 + z * z / 576)
+    assert lift["pooled"]["successes"] == 9 and lift["pooled"]["episodes"] == 12
+    assert lift["pooled"]["low"] == pytest.approx(centre - half, abs=1e-12)
+    assert lift["pooled"]["high"] == pytest.approx(centre + half, abs=1e-12)
+    assert (lift["pooled"]["low"], lift["pooled"]["high"]) == pytest.approx(
+        (0.4677, 0.9111), abs=1e-4
+    )
+    # push: mean 1/12, sd = sqrt(((1/12)²·2 + (1/6)²) / 2) = 0.144338
+    assert push["seeds"]["half_width"] == pytest.approx(
+        4.302653 * 0.1443376 / math.sqrt(3), abs=1e-6
+    )
+    # overall per seed: 2/8, 3/8, 5/8
+    assert overall["task"] == "all" and overall["per_seed"] == [0.25, 0.375, 0.625]
+    assert overall["pooled"]["successes"] == 10 and overall["pooled"]["episodes"] == 24
+    single = stats.seed_interval([0.4])
+    assert single == dict(mean=0.4, half_width=None, low=None, high=None, seeds=1)
+
+
+def test_chain_intervals_on_scripted_outcomes():
+    from falcon_jax.policy.metrics import chain_metrics
+
+    per_seed = {
+        0: dict(chains=chain_metrics(np.array([0, 1, 2, 5]))),
+        1: dict(chains=chain_metrics(np.array([1, 1, 3, 3]))),
+    }
+    rows = stats.summarise_chains(per_seed)
+    one, two = rows[0], rows[1]
+    assert one["per_seed"] == [0.75, 1.0] and one["pooled"]["successes"] == 7
+    # two seeds: half = t_{0.975,1} · sd / sqrt 2 = 12.706205 · 0.176777 / 1.414214 = 1.588276
+    assert one["seeds"]["half_width"] == pytest.approx(12.706205 * 0.125, abs=1e-6)
+    assert two["per_seed"] == [0.5, 0.5] and two["seeds"]["half_width"] == 0.0
+    length = rows[-1]
+    assert length["task"] == "avg. len" and length["per_seed"] == [2.0, 2.0]
+    assert "pooled" not in length
+
+
+# ----------------------------------------------------------------------------- reports
+
+
+def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_path):
+    e = spec.load_experiment("main", "tiny")
+    runner.run_experiment(e, [0, 1], str(tmp_path), backend=ScriptedBackend())
+    out = tmp_path / "main"
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["seeds"] == [0, 1] and doc["size"] == "tiny"
+    overall = doc["arms"]["falcon"]["summary"][-1]
+    assert overall["seeds"]["half_width"] == 0.0 and overall["pooled"]["rate"] == 0.5
+    assert (out / "success.png").stat().st_size > 0
+    md = (out / "results.md").read_text()
+    assert "| all | all | 50.0 ± 0.0 % [" in md
+    # columns follow the arms: 2 seeds x 16 episodes; 24 / 32 pooled -> Wilson [57.9, 86.7] %,
+    # 8 / 32 -> [13.3, 42.1] %
+    scripted = ScriptedBackend(success={"falcon": 0.75, "vla_2d": 0.25})
+    runner.run_experiment(e, [0, 1], str(tmp_path / "scripted"), backend=scripted)
+    md = (tmp_path / "scripted" / "main" / "results.md").read_text()
+    assert "| lift | height_3cm | 75.0 ± 0.0 % [58–87] | 25.0 ± 0.0 % [13–42] |" in md
+    docs = tmp_path / "results.md"
+    begin, end = report.section_markers("main")
+    lines = ["# Results", "kept", ""]
+    for name in spec.EXPERIMENTS:
+        b, en = report.section_markers(name)
+        lines += [b, "old", en]
+    docs.write_text("\n".join(lines) + "\n")
+    text = report.rebuild_docs(str(tmp_path), str(docs), figure_dir=str(tmp_path / "fig"))
+    assert "kept" in text and "old" not in text
+    section = text.split(begin)[1].split(end)[0]
+    assert "| lift | default | 50.0 ± 0.0 % [" in section
+    assert "![main](fig/main.png)" in section and (tmp_path / "fig" / "main.png").exists()
+    fusion = text.split(report.section_markers("fusion")[0])[1]
+    assert fusion.startswith("\n" + report.NOT_RUN)
+    docs.write_text("# no markers\n")
+    with pytest.raises(ValueError, match="no section markers for experiment 'main'"):
+        report.rebuild_docs(str(tmp_path), str(docs))
+
+
+def test_the_docs_page_has_a_section_per_experiment_and_no_numbers_yet():
+    text = open(report.RESULTS_DOC).read()
+    for name in spec.EXPERIMENTS:
+        begin, end = report.section_markers(name)
+        body = text.split(begin)[1].split(end)[0]
+        assert body.strip() == report.NOT_RUN, name
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def _tiny_arm_config(tmp_path):
+    """configs/demo.py at configs/tiny.py's widths, 28² images, one step per stage, on a tiny
+    random store (no simulator collection: its expert compile alone takes minutes)."""
+    from test_train_falcon import load_config, make_store
+
+    from falcon_jax.configs_lib import load_config_file
+    from falcon_jax.models.components import VLA_2D
+
+    make_store(tmp_path / "data" / "store")  # where runner.seeded points data.data_dir
+    tiny = load_config("tiny")
+    demo = load_config_file(os.path.join(spec.CONFIG_DIR, "demo.py"))
+    c = copy.deepcopy(demo)
+    del c["prepare"]
+    c.model = tiny.model
+    c.model.esm_depth = True
+    c.model.esm_camera = True
+    c.data = tiny.data
+    c.data.load_depth = True
+    c.data.load_camera = True
+    c.data.text_length = 24  # the suite's prompts (configs/tiny.py's 16 fits its store only)
+    c.tokenizer.corpus = ["pick up the red block"]
+    # No ESM pre-training (its compile alone is 1-2 min here): stage 1 starts from the 2D model
+    # and a fresh ESM; the shared ESM is covered by the scripted-backend tests.
+    c.run_stages = ("vla_2d", "stage1", "stage2")
+    c.stages.stage1.init_from = [dict(source="stage:vla_2d", components=list(VLA_2D))]
+    for stage in c.stages.values():
+        stage.steps = 1
+        stage.batch_size = 4  # the test process has 4 CPU devices (conftest)
+    c.progress_bar = False
+    c.eval.tasks = ["lift"]
+    c.eval.variations = ["default"]
+    c.eval.episodes = 2
+    c.eval.batch_size = 2
+    c.eval.resolution = 28
+    c.eval.baselines = []
+    c.eval.videos = 0
+    return c
+
+
+@pytest.mark.slow
+def test_end_to_end_at_the_smallest_size(tmp_path):
+    """Trains each stage one step and evaluates 2 episodes, for FALCON and the 2D arm sharing
+    the vla_2d stage; a rerun does nothing."""
+    c = _tiny_arm_config(tmp_path)
+    two_d = copy.deepcopy(c)
+    two_d.run_stages = ("vla_2d",)
+    arms = (Arm("falcon", {}, c, "as_trained"), Arm("vla_2d", {}, two_d, "as_trained"))
+    e = Experiment("smoke", "test", "", "tiny", "success", to_jsonable(c.eval), arms)
+    counts = runner.RunCounts()
+    doc = runner.run_experiment(
+        e, [0], str(tmp_path), backend=runner.RecipeBackend(progress=False), counts=counts
+    )
+    assert len(counts.trained) == 3 and len(counts.evaluated) == 2  # vla_2d trained once
+    for arm in ("falcon", "vla_2d"):
+        result = doc["arms"][arm]["per_seed"]["0"]
+        assert result["episodes"] == 2 and 0.0 <= result["success"] <= 1.0
+    again = runner.RunCounts()
+    runner.run_experiment(e, [0], str(tmp_path), backend=runner.RecipeBackend(), counts=again)
+    assert again.trained == [] and again.evaluated == []
