@@ -36,7 +36,7 @@ EXPECTED = [
     ("esm/camera_head/", "esm_heads"),
     ("esm/depth_head/", "esm_heads"),
     ("head/spatial_injector/", "adapter"),
-    ("head/cross_attn/", "fusion"),
+    ("head/fusion/", "fusion"),
     ("head/mlp/", "predictor"),
     ("head/rnn/", "predictor"),
     ("head/actions/", "arm_head"),
@@ -227,7 +227,7 @@ def test_init_from_components_resolve_to_the_subtrees_of_the_model():
     ]
     with pytest.raises(
         ValueError,
-        match=r"init_from\[0\]: component 'fusion' \(head/cross_attn/\) has no parameter",
+        match=r"init_from\[0\]: component 'fusion' \(head/fusion/\) has no parameter",
     ):
         C.subtree_prefixes(["fusion"], fc, "init_from[0]")
 

@@ -15,6 +15,7 @@ from model_helpers import init_params, micro_config
 from falcon_jax.models.components import COMPONENT_NAMES
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig
+from falcon_jax.models.head import fusion as fusion_registry
 from falcon_jax.models.losses import action_loss
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -28,7 +29,7 @@ def _loss(model, params, batch):
     )["loss"], out
 
 
-FUSIONS = ("add", "film", "cross_attention", "vlm_tokens")
+FUSIONS = tuple(fusion_registry.FUSIONS)  # every registered variant
 CONDITIONING = ((False, False), (True, False), (True, True))  # RGB, RGB-D, RGB-D + pose
 # Every (fusion, conditioning) pair once; the LSTM head conditions its ESM on RGB only (B4, a
 # config error otherwise), so RGB variants use the LSTM and conditioned ones the MLP, plus one

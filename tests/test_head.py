@@ -11,6 +11,7 @@ from safetensors.numpy import load_file
 from falcon_jax.convert.common import StateDict
 from falcon_jax.convert.heads import convert_head, head_config_from_official
 from falcon_jax.models.head import HeadConfig, SpatialActionHead
+from falcon_jax.models.head import fusion as fusion_registry
 from falcon_jax.models.losses import action_loss
 
 
@@ -126,9 +127,7 @@ def test_converter_rejects_missing_and_misshaped_keys(fx):
         sd.finish()
 
 
-VARIANTS = [
-    (p, f) for p in ("mlp", "lstm") for f in ("add", "film", "cross_attention", "vlm_tokens")
-]
+VARIANTS = [(p, f) for p in ("mlp", "lstm") for f in fusion_registry.FUSIONS]
 
 
 @pytest.mark.parametrize("predictor,fusion", VARIANTS)
@@ -159,7 +158,9 @@ def test_every_variant_runs_forward_and_backward(predictor, fusion):
         assert toks.shape == (2, 2, cfg.vlm_tokens, 32)
 
 
-@pytest.mark.parametrize("fusion", ["add", "film", "cross_attention"])
+@pytest.mark.parametrize(
+    "fusion", [n for n, v in fusion_registry.FUSIONS.items() if v.identity_at_init]
+)
 def test_zero_init_adapter_reproduces_the_2d_head_and_moves_after_one_step(fusion):
     cfg3d = HeadConfig.tiny(fusion=fusion)
     cfg2d = HeadConfig.tiny(use_spatial=False)
@@ -182,9 +183,10 @@ def test_zero_init_adapter_reproduces_the_2d_head_and_moves_after_one_step(fusio
         return jnp.mean((out["arm"] - labels) ** 2)
 
     grads = jax.grad(loss)(p3d)["params"]
-    out_layer = "cross_attn" if fusion == "cross_attention" else "spatial_injector"
-    name = "out_proj" if fusion == "cross_attention" else "proj1_0"
-    g = grads[out_layer][name]["kernel"]
+    zero_layer = ("spatial_injector", "proj1_0")  # the layer that starts at zero
+    if not HeadConfig.tiny(fusion=fusion).fusion_variant.adapter_zero_init:
+        zero_layer = ("fusion", "out_proj")
+    g = grads[zero_layer[0]][zero_layer[1]]["kernel"]
     assert float(jnp.max(jnp.abs(g))) > 0.0, (
         "the zero-initialised output layer must receive gradient"
     )

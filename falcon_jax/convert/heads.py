@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.convert.common import StateDict, layer_norm, linear
+from falcon_jax.models.head import fusion
 from falcon_jax.models.head.config import HeadConfig
 
 _ADAPTER = [
@@ -70,8 +71,11 @@ def convert_head(sd: StateDict, config: HeadConfig) -> dict:
     c = config
     out: dict = {}
     if c.use_spatial:
-        if c.fusion != "add":
-            raise ValueError(f"official checkpoints use 'add' fusion; config asks for {c.fusion!r}")
+        if not c.fusion_variant.official:
+            official = " / ".join(map(repr, fusion.official_names()))
+            raise ValueError(
+                f"official checkpoints use {official} fusion; config asks for {c.fusion!r}"
+            )
         inj = sd.scoped("spatial_injector.")
         tree = {ours: linear(inj, theirs) for ours, theirs in _ADAPTER}
         tree.update({ours: layer_norm(inj, theirs) for ours, theirs in _ADAPTER_LN})

@@ -30,6 +30,7 @@ import numpy as np
 
 from falcon_jax.models.example import batch_spec
 from falcon_jax.models.falcon import FALCON
+from falcon_jax.models.head import fusion
 
 
 class UncoveredParameterError(ValueError):
@@ -99,9 +100,9 @@ COMPONENTS: tuple[Component, ...] = (
     ),
     Component(
         "fusion",
-        ("head/cross_attn/",),
+        (f"head/{fusion.PARAM_SCOPE}/",),
         ("predictor",),
-        doc="parameters of the fusion itself (cross-attention; add / film / vlm_tokens have none)",
+        doc="the fusion variant's own module (film, cross-attention; add / vlm_tokens have none)",
     ),
     Component(
         "predictor",

@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.models import components
+from falcon_jax.models.head import fusion
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,22 +201,8 @@ def falcon_forward_cost(
             )
         out["aggregator"] = agg
 
-        w0, w1 = head.adapter_widths
-        ds = head.spatial_dim
-        if head.fusion == "cross_attention":
-            ntok = steps * grid
-            adapter_out = head.feature_dim
-        elif head.fusion == "vlm_tokens":
-            ntok = batch * head.vlm_tokens  # the policy injects the newest frame's tokens only
-            adapter_out = head.feature_dim
-        else:
-            ntok = steps
-            adapter_out = 2 * head.feature_dim if head.fusion == "film" else head.feature_dim
-        lin = 2.0 * ntok * (ds * w0 + w0 * w1 + w1 * w1 + w1 * adapter_out)
-        att = 0.0
-        if head.fusion == "cross_attention":
-            lin += 2.0 * steps * head.feature_dim**2 * 2 + 2.0 * ntok * head.feature_dim**2 * 2
-            att = 4.0 * steps * grid * head.feature_dim
+        # the adapter and the fusion variant's own module (the registry's cost)
+        lin, att = fusion.fusion_cost(head, steps=steps, tokens_per_frame=grid)
         out["adapter"] = Cost(lin, att, params.get("adapter", 0))
 
     hidden = head.hidden_size
@@ -245,7 +232,7 @@ def stage_gradient_paths(stage: Mapping[str, Any] | str, *, spatial_into_vlm: bo
 
     Args:
       stage: ``config.stages.<name>`` (its ``trains``, else its kind's preset) or a stage kind.
-      spatial_into_vlm: the adapter's output enters the VLM ("vlm_tokens" fusion).
+      spatial_into_vlm: the adapter's output enters the VLM (``FalconConfig.spatial_into_vlm``).
 
     Derived from :func:`components.gradient_path` (the ESM is under stop-gradient): stage 2 trains
     the VLM and the adapter and the loss reaches them through the frozen predictor; stage 1 trains
@@ -316,6 +303,6 @@ def stage_model_flops(
         camera=mc.esm_camera,
         with_params=False,
     )
-    return train_step_flops(costs, stage, remat=False, spatial_into_vlm=mc.extra_vlm_tokens > 0)[
+    return train_step_flops(costs, stage, remat=False, spatial_into_vlm=mc.spatial_into_vlm)[
         "model_flops"
     ]

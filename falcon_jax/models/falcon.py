@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from falcon_jax.batch_keys import ESM_IMAGE_KEY
 from falcon_jax.models.esm import EmbodiedSpatialModel, ESMConfig
 from falcon_jax.models.head import HeadConfig, SpatialActionHead
+from falcon_jax.models.head.fusion import ADAPTER_INPUTS
 from falcon_jax.models.vlm.config import Kosmos2Config
 from falcon_jax.models.vlm.kosmos2 import Kosmos2
 from falcon_jax.models.vlm.sequence import build_falcon_sequence
@@ -123,11 +124,17 @@ class FalconConfig:
         return self.head.window
 
     @property
+    def spatial_into_vlm(self) -> bool:
+        """The fusion variant inserts adapted spatial tokens into the VLM sequence."""
+        return self.esm is not None and self.head.fusion_variant.feeds_vlm
+
+    @property
     def extra_vlm_tokens(self) -> int:
-        """Spatial tokens injected into each VLM sequence ("vlm_tokens" fusion), else 0."""
-        return (
-            self.head.vlm_tokens if self.esm is not None and self.head.fusion == "vlm_tokens" else 0
-        )
+        """Spatial tokens injected into each VLM sequence by the fusion variant, else 0."""
+        if not self.spatial_into_vlm:
+            return 0
+        grid = (self.image_size // self.esm.patch_size) ** 2  # P spatial tokens per frame
+        return ADAPTER_INPUTS[self.head.fusion_variant.adapter_input].count(self.head, grid)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FalconConfig:
@@ -275,7 +282,7 @@ class FALCON(nn.Module):
 
         Args:
           extra_tokens: optional (B, T, K, D) tokens inserted after the image tokens
-            ("vlm_tokens" fusion).
+            (a fusion that feeds the VLM, ``spatial_into_vlm``).
         """
         c = self.config
         img = batch["image_primary"]
@@ -358,7 +365,8 @@ class FALCON(nn.Module):
         if cache is not None and cache.features is not None:
             if c.extra_vlm_tokens and t > 1:  # a frame's tokens depend on the window it is in
                 raise ValueError(
-                    "cache.features: a 'vlm_tokens' model with a window recomputes every frame"
+                    f"cache.features: head.fusion={c.head.fusion!r} feeds the VLM; with a window "
+                    "every frame is recomputed"
                 )
             views = {"image_primary"} | ({"image_wrist"} if c.use_wrist else set())
             newest = {

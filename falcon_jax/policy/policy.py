@@ -210,8 +210,8 @@ class FalconPolicy:
         if cache_esm_tokens is None:  # a single-frame ESM has no history to reuse
             cache_esm_tokens = self.window > 1
         self.cache_esm_tokens = bool(cache_esm_tokens) and model_config.esm is not None
-        # A "vlm_tokens" frame's feature depends on the window's spatial tokens: recompute them.
-        can_cache_features = self.window > 1 and not model_config.extra_vlm_tokens
+        # When the fusion feeds the VLM, a frame's feature depends on the window's spatial tokens.
+        can_cache_features = self.window > 1 and not model_config.spatial_into_vlm
         if cache_features is None:
             cache_features = can_cache_features
         elif cache_features and not can_cache_features:

@@ -1,7 +1,8 @@
 """The Spatial-Enhanced Action Head (official ``FCDecoder_ESM`` / ``LSTMDecoder_ESM``).
 
 ``action feature (B, T, D)`` + ``spatial tokens (B, T, P, Ds)`` → pooled spatial feature
-(B, T, Ds) → adapter → fusion → predictor (FC decoder or stacked LSTM) → ``arm`` (B, T, C, 6) after
+(B, T, Ds) → adapter → fusion (a variant of the registry ``head/fusion.py``, which also decides
+what the adapter sees) → predictor (FC decoder or stacked LSTM) → ``arm`` (B, T, C, 6) after
 tanh and ``gripper`` logits (B, T, C, 1). With ``use_spatial=False`` this is the Kosmos-VLA-2D head
 (official ``FCDecoder`` / ``LSTMDecoder``, the same predictor and heads without the spatial branch),
 so a 2D checkpoint's predictor loads into FALCON by name, as in the paper's recipe.
@@ -11,11 +12,10 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
+from falcon_jax.models.head import fusion as fusion_registry
 from falcon_jax.models.head.adapter import SpatialAdapter
 from falcon_jax.models.head.config import HeadConfig
-from falcon_jax.models.head.fusion import CrossAttentionFusion, pool_to_k_tokens, pool_tokens
 from falcon_jax.models.head.predictors import FCDecoder, MLPHead, StackedLSTM
 
 
@@ -28,18 +28,12 @@ class SpatialActionHead(nn.Module):
         c = self.config
         kw = dict(dtype=c.dtype, param_dtype=c.param_dtype)
         if c.use_spatial:
-            if c.fusion == "film":
-                self.spatial_injector = SpatialAdapter(2 * c.feature_dim, c.adapter_widths, **kw)
-            elif c.fusion == "cross_attention":
-                # Only the attention output is zero-initialised: zeroing the adapter as well would
-                # leave both with zero gradient (values and output projection both zero).
-                self.spatial_injector = SpatialAdapter(
-                    c.feature_dim, c.adapter_widths, zero_init_output=False, **kw
-                )
-            else:
-                self.spatial_injector = SpatialAdapter(c.feature_dim, c.adapter_widths, **kw)
-            if c.fusion == "cross_attention":
-                self.cross_attn = CrossAttentionFusion(c.cross_attention_heads, **kw)
+            v = c.fusion_variant
+            self.spatial_injector = SpatialAdapter(
+                c.feature_dim, c.adapter_widths, zero_init_output=v.adapter_zero_init, **kw
+            )
+            if v.module is not None:  # its parameters: head/fusion/ (component "fusion")
+                setattr(self, fusion_registry.PARAM_SCOPE, v.module(c))
         if c.predictor == "mlp":
             self.mlp = FCDecoder(c.hidden_size, c.fc_width, **kw)
         else:
@@ -50,42 +44,33 @@ class SpatialActionHead(nn.Module):
     # ------------------------------------------------------------------ pieces
 
     def vlm_tokens(self, spatial_tokens: jax.Array) -> jax.Array:
-        """ "vlm_tokens" fusion: (B, T, P, Ds) → (B, T, K, D) adapted tokens for the VLM sequence."""
+        """A fusion that feeds the VLM: (B, T, P, Ds) → (B, T, K, D) adapted tokens for its sequence."""
         c = self.config
-        if not (c.use_spatial and c.fusion == "vlm_tokens"):
-            raise ValueError("vlm_tokens() is only defined for fusion='vlm_tokens'")
-        return self.spatial_injector(pool_to_k_tokens(spatial_tokens, c.vlm_tokens))
+        if not (c.use_spatial and c.fusion_variant.feeds_vlm):
+            raise ValueError(
+                f"vlm_tokens() is only defined for a fusion that feeds the VLM, not {c.fusion!r}"
+            )
+        select = fusion_registry.ADAPTER_INPUTS[c.fusion_variant.adapter_input].select
+        return self.spatial_injector(select(spatial_tokens, c))
 
     def fuse(self, action_feature: jax.Array, spatial_tokens: jax.Array | None) -> dict:
-        """(B, T, D), (B, T, P, Ds) → {'fused' (B, T, D), 'spatial_feat', 'spatial_feat_adapted'}."""
+        """(B, T, D), (B, T, P, Ds) → {'fused' (B, T, D), 'spatial_feat' (B, T, Ds) for a pooled
+        adapter input, 'spatial_feat_adapted'}."""
         c = self.config
-        out = {}
-        if not c.use_spatial or c.fusion == "vlm_tokens":
-            out["fused"] = action_feature
-            return out
+        if not c.use_spatial or c.fusion_variant.module is None:
+            return {"fused": action_feature}
         if spatial_tokens is None:
             raise ValueError(
                 "this head fuses spatial tokens (use_spatial=True) but none were given"
             )
         _check_pair(action_feature, spatial_tokens, c)
-        if c.fusion == "cross_attention":
-            adapted = self.spatial_injector(spatial_tokens)  # (B, T, P, D)
-            out["spatial_feat_adapted"] = adapted
-            out["fused"] = action_feature + self.cross_attn(action_feature, adapted).astype(
-                action_feature.dtype
-            )
-            return out
-        pooled = pool_tokens(spatial_tokens, c.spatial_pooling)
-        adapted = self.spatial_injector(pooled)
-        out["spatial_feat"] = pooled
-        out["spatial_feat_adapted"] = adapted
-        if c.fusion == "film":
-            gamma, beta = jnp.split(adapted.astype(jnp.float32), 2, axis=-1)
-            out["fused"] = (action_feature.astype(jnp.float32) * (1.0 + gamma) + beta).astype(
-                action_feature.dtype
-            )
-        else:  # add
-            out["fused"] = action_feature + adapted.astype(action_feature.dtype)
+        adapter_input = fusion_registry.ADAPTER_INPUTS[c.fusion_variant.adapter_input]
+        selected = adapter_input.select(spatial_tokens, c)
+        adapted = self.spatial_injector(selected)
+        out = {"spatial_feat_adapted": adapted}
+        if adapter_input.pooled:
+            out["spatial_feat"] = selected
+        out["fused"] = getattr(self, fusion_registry.PARAM_SCOPE)(action_feature, adapted)
         return out
 
     def predict(self, fused: jax.Array, state: tuple | None = None) -> dict:
@@ -119,7 +104,7 @@ class SpatialActionHead(nn.Module):
         if (
             self.is_initializing()
             and self.config.use_spatial
-            and self.config.fusion == "vlm_tokens"
+            and self.config.fusion_variant.feeds_vlm
             and spatial_tokens is not None
         ):
             self.vlm_tokens(spatial_tokens)  # create the adapter's parameters

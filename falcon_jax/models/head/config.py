@@ -6,7 +6,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-FUSIONS = ("add", "cross_attention", "film", "vlm_tokens")
+from falcon_jax.models.head import fusion as fusion_registry
+
 PREDICTORS = ("mlp", "lstm")
 POOLINGS = ("max", "mean")
 
@@ -26,15 +27,16 @@ class HeadConfig:
       window: history length H of the LSTM (official 16 on CALVIN); the inference path re-runs the
         last ``window`` steps once the history is longer (behaviour 14).
       use_spatial: False builds the Kosmos-VLA-2D head (no ESM branch, no adapter).
-      fusion: "add" (paper/official), "cross_attention", "film" or "vlm_tokens" (spatial tokens go
-        into the VLM sequence instead of the head); see docs/model.md.
+      fusion: a variant of the fusion registry (``falcon_jax.models.head.fusion.FUSIONS``): "add"
+        (paper/official), "film", "cross_attention", "cross_attention_tokens" or "vlm_tokens"
+        (spatial tokens go into the VLM sequence instead of the head); see docs/model.md.
       pooling: "max" over the spatial tokens (official FC head, paper) or "mean" (official LSTM head,
         B3). ``None`` picks the official choice for the predictor.
       adapter_widths: hidden widths of the adapter (official 512, 1024).
       mlp_head_widths: trunk widths of the action / gripper MLP heads (official 1024, 512, 256).
       fc_mlp_width: first width of the FC decoder's ``mlp`` (official D/2 = 1024); 0 = D // 2.
-      cross_attention_heads: heads of the cross-attention fusion.
-      vlm_tokens: number of spatial tokens injected into the VLM sequence by "vlm_tokens" fusion.
+      cross_attention_heads: heads of the cross-attention fusions.
+      vlm_tokens: number K of spatial tokens injected into the VLM sequence by "vlm_tokens" fusion.
       dtype / param_dtype: compute / storage dtypes.
     """
 
@@ -60,8 +62,7 @@ class HeadConfig:
     def __post_init__(self):
         if self.predictor not in PREDICTORS:
             raise ValueError(f"head.predictor must be one of {PREDICTORS}, got {self.predictor!r}")
-        if self.fusion not in FUSIONS:
-            raise ValueError(f"head.fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        fusion = fusion_registry.variant(self.fusion, "head.fusion")
         if self.pooling is not None and self.pooling not in POOLINGS:
             raise ValueError(
                 f"head.pooling must be one of {POOLINGS} or None, got {self.pooling!r}"
@@ -80,10 +81,8 @@ class HeadConfig:
             raise ValueError(
                 f"head.mlp_head_widths must have 3 entries, got {self.mlp_head_widths}"
             )
-        if self.fusion == "cross_attention" and self.feature_dim % self.cross_attention_heads:
-            raise ValueError(
-                f"feature_dim {self.feature_dim} not divisible by cross_attention_heads {self.cross_attention_heads}"
-            )
+        if fusion.check is not None:
+            fusion.check(self)
         object.__setattr__(self, "adapter_widths", tuple(self.adapter_widths))
         object.__setattr__(self, "mlp_head_widths", tuple(self.mlp_head_widths))
 
@@ -92,6 +91,11 @@ class HeadConfig:
         if self.pooling is not None:
             return self.pooling
         return "mean" if self.predictor == "lstm" else "max"
+
+    @property
+    def fusion_variant(self) -> fusion_registry.FusionVariant:
+        """The registry entry of ``fusion``."""
+        return fusion_registry.variant(self.fusion)
 
     @property
     def fc_width(self) -> int:
