@@ -83,6 +83,7 @@ def test_every_experiment_config_builds_and_its_arms_validate(size):
         "add",
         "film",
         "cross_attention",
+        "cross_attention_tokens",
         "vlm_tokens",
     ]
 
@@ -145,7 +146,7 @@ def test_stage_keys_follow_what_each_stage_reads():
     # one ESM and one 2D model serve every fusion; stages 1 and 2 differ per fusion
     assert len({p["esm_pretrain"] for p in plans.values()}) == 1
     assert len({p["vla_2d"] for p in plans.values()}) == 1
-    assert len({p["stage1"] for p in plans.values()}) == 4
+    assert len({p["stage1"] for p in plans.values()}) == 5
     base = fusion.arms[0].config
     keys = {p.name: p.key for p in runner.plan_stages(base, "/w", "tok")}
     for path, value, changed in [
@@ -181,11 +182,11 @@ def test_shared_stages_train_once_per_seed_and_across_experiments(tmp_path):
     for seed in (0, 1):
         assert trained.count(("esm_pretrain", seed)) == 1
         assert trained.count(("vla_2d", seed)) == 1
-        assert trained.count(("stage1", seed)) == 4
-        assert trained.count(("stage2", seed)) == 4
-    assert len(trained) == 20 and len(counts.trained) == 20
+        assert trained.count(("stage1", seed)) == 5  # one per fusion arm
+        assert trained.count(("stage2", seed)) == 5
+    assert len(trained) == 24 and len(counts.trained) == 24  # 2 seeds × (1 + 1 + 5 + 5)
     assert backend.calls["prepare"] == 1 and backend.calls["tokenizer"] == 1
-    assert len(backend.calls["evaluate"]) == 8
+    assert len(backend.calls["evaluate"]) == 10  # 5 arms × 2 seeds
     # main's falcon arm is fusion's "add" arm and its 2D arm the shared vla_2d stage: no training
     main = spec.load_experiment("main", "tiny")
     again = ScriptedBackend()

@@ -1,11 +1,7 @@
 """Fusion of the spatial feature into the action feature: element-wise add (the paper's choice)
-vs FiLM vs cross-attention vs spatial tokens injected into the VLM.
-
-The variants that exist in falcon_jax.models.head today are the arms. Missing, and to be added as
-arms once the head has them (the paper's definitions):
-  - FiLM with the paper's gate (the current "film" has none);
-  - cross-attention with key / value = the pooled spatial feature (the current
-    "cross_attention" attends over all spatial tokens; it stays as an extra arm).
+vs gated FiLM vs cross-attention (query = action feature, key / value = the pooled spatial
+feature) vs spatial tokens injected into the VLM, plus the all-token cross-attention as an extra
+arm. The arms are the variants registered in falcon_jax.models.head.fusion (docs/model.md).
 """
 
 from ml_collections import ConfigDict
@@ -13,7 +9,7 @@ from ml_collections import ConfigDict
 from falcon_jax.experiments import suite
 from falcon_jax.experiments.spec import at
 
-FUSIONS = ("add", "film", "cross_attention", "vlm_tokens")
+FUSIONS = ("add", "film", "cross_attention", "cross_attention_tokens", "vlm_tokens")
 
 
 def get_config() -> ConfigDict:
