@@ -314,22 +314,10 @@ def test_missing_or_inconsistent_inputs_asset_is_an_error_naming_the_field():
 
 @pytest.fixture(scope="module")
 def sp_tokenizer(tmp_path_factory):
-    import sentencepiece as spm
+    from model_helpers import train_sentencepiece
 
-    d = tmp_path_factory.mktemp("sp")
     words = "pick up the red block open drawer push blue cube an image of a robot".split()
-    rng = np.random.default_rng(0)
-    lines = [" ".join(rng.choice(words, 8)) for _ in range(300)]
-    (d / "corpus.txt").write_text("\n".join(lines))
-    spm.SentencePieceTrainer.train(
-        input=str(d / "corpus.txt"),
-        model_prefix=str(d / "sp"),
-        vocab_size=32,  # the corpus has 39 distinct pieces at most
-        model_type="unigram",
-        character_coverage=1.0,
-        minloglevel=2,
-    )
-    return d / "sp.model"
+    return train_sentencepiece(tmp_path_factory.mktemp("sp"), words)  # ≤ 39 distinct pieces
 
 
 @pytest.mark.slow
