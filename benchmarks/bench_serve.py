@@ -9,8 +9,8 @@ The server (:class:`falcon_jax.serve.server.PolicyServer`, what ``python -m falc
 runs) listens on 127.0.0.1 in a thread of this process; clients are
 :class:`falcon_jax.serve.client.PolicyClient` threads (one environment each, as a robot would
 connect), so client, server and the policy share one Python interpreter: the overhead measured is
-an upper bound of a separate-process client. Every program (each padded batch size) is compiled
-before timing.
+an upper bound of a separate-process client. Every program (the in-process call and each
+padded batch size) is compiled before timing, all at once in threads.
 
 ==================  ==============================================================================
 in_process          ``FalconPolicy.__call__`` on one environment's frame (the robot API, no server)
@@ -29,6 +29,7 @@ Writes JSON (``--out``).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import os
 import sys
 import threading
@@ -110,14 +111,18 @@ def observation(policy, rng) -> dict:
     return {"image": rng.integers(0, 256, (s, s, 3), dtype=np.uint8), "instruction": INSTRUCTION}
 
 
-def compile_buckets(server: PolicyServer, obs: dict) -> float:
-    """Compiles the server's program of every padded batch size; returns the seconds it took."""
+def compile_programs(policy, server: PolicyServer, obs: dict, batched: dict) -> float:
+    """Compiles the in-process program and the server's program of every padded batch size, all
+    at once in threads (XLA compiles outside the GIL, so on a many-core host the full-size
+    programs take about as long as one); returns the seconds it took."""
     engine = server.engine
+    request = engine.parse(engine.new_client(), obs)
+    jobs = [lambda: policy(batched, [INSTRUCTION])]
+    jobs += [lambda b=b: engine.run([request] * b) for b in engine.buckets]
     t0 = time.perf_counter()
-    client = engine.new_client()
-    request = engine.parse(client, obs)
-    for b in engine.buckets:
-        engine.run([request] * b)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+        for future in [pool.submit(job) for job in jobs]:
+            future.result()
     return time.perf_counter() - t0
 
 
@@ -200,20 +205,18 @@ def main() -> int:
     obs = observation(policy, rng)
     batched = {"image": obs["image"][None]}
 
-    # in-process: the robot API on one environment (compiled by the first call)
-    policy(batched, [INSTRUCTION])
-    _, times = common.time_calls(
-        lambda c: policy(batched, [INSTRUCTION]),
-        None,
-        iters=iters,
-        warmup=warmup,
-        block=lambda c: c,
-    )
-    in_process = {"latency": common.summarize(times)}
-
     srv = ServerThread(policy, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms)
     try:
-        compile_s = compile_buckets(srv.server, obs)
+        compile_s = compile_programs(policy, srv.server, obs, batched)
+        # in-process: the robot API on one environment
+        _, times = common.time_calls(
+            lambda c: policy(batched, [INSTRUCTION]),
+            None,
+            iters=iters,
+            warmup=warmup,
+            block=lambda c: c,
+        )
+        in_process = {"latency": common.summarize(times)}
         with PolicyClient(srv.uri, timeout_s=args.timeout_s) as client:
             for _ in range(warmup):
                 client.infer(obs)
