@@ -29,13 +29,15 @@ policy path must keep (no ESM head traced, no host callback, the VLM encodes onl
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
 import time
 import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -54,15 +56,7 @@ from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 
 NAME = "policy"
-# Normalisation statistics of a 7-D action space (values only matter for un-normalisation).
-STATS = {
-    "action": {
-        "normalization": "bounds_q99",
-        "q01": [-0.05] * 3 + [-0.25] * 3 + [0.0],
-        "q99": [0.05] * 3 + [0.25] * 3 + [1.0],
-        "mask": [True] * 6 + [False],
-    }
-}
+STATS = common.action_statistics([-0.05] * 3 + [-0.25] * 3 + [0.0], [0.05] * 3 + [0.25] * 3 + [1.0])
 ESM_UNUSED_HEADS = ("camera_head", "depth_head", "point_head")
 # name -> (model, batch, depth, camera)
 VARIANTS = {
@@ -140,22 +134,78 @@ def observations(mc, batch: int, text_len: int, depth: bool, camera: bool, seed:
     return obs, ex["text_ids"], ex["text_mask"]
 
 
+def policy_step_floor(
+    mc,
+    *,
+    batch: int,
+    text_len: int,
+    depth: bool,
+    camera: bool,
+    abstract_params,
+    bytes_per_param: int,
+    dino_frames: int | None = None,
+) -> dict:
+    """``common.roofline`` of one policy call: the VLM encodes the newest frame only, the ESM and
+    the head see the window; ``dino_frames`` = 1 when the ESM's DINOv2 tokens are cached."""
+    costs = common.falcon_forward_cost(
+        mc,
+        batch=batch,
+        window=mc.window,
+        text_len=text_len,
+        vlm_frames=1,
+        dino_frames=dino_frames,
+        depth=depth,
+        camera=camera,
+        abstract_params=abstract_params,
+    )
+    return common.roofline(costs, bytes_per_param=bytes_per_param)
+
+
+def variant_fields(
+    mc, *, model: str, batch: int, depth: bool, camera: bool, views: int, text_len: int, dtype: str
+) -> dict:
+    """What a variant's result says it measured (this script's and bench_torch_peer.py's)."""
+    return {
+        "model": model,
+        "batch": batch,
+        "depth": depth,
+        "camera": camera,
+        "window": mc.window,
+        "chunk": mc.head.chunk,
+        "views": views,
+        "image_size": mc.image_size,
+        "text_length": text_len,
+        "dtype": dtype,
+    }
+
+
+def latency_fields(times: list, times_end_to_end: list, batch: int) -> dict:
+    """A variant's ``latency`` / ``latency_end_to_end`` summaries (per-call seconds in), its Hz and
+    samples/s at the median latency."""
+    lat = common.summarize(times)
+    return {
+        "latency": lat,
+        "latency_end_to_end": common.summarize(times_end_to_end),
+        "hz": 1e3 / lat["median_ms"],
+        "samples_per_s": batch * 1e3 / lat["median_ms"],
+    }
+
+
 def run_variant(
     name: str, mc, params, abstract_params, args, text_len: int, iters: int, warmup: int
 ) -> dict:
     kind, batch, depth, camera = VARIANTS[name]
     mc = dataclasses.replace(mc, esm_depth=depth, esm_camera=camera)
-    auto_on_off = {"auto": None, "on": True, "off": False}  # None: FalconPolicy's default
     policy = FalconPolicy(
         mc,
         params if params is not None else abstract_params,
         None,
         ModelInputs.for_model(mc, {"bench": STATS}, text_length=text_len),
         ExecutionConfig(mode="chunk"),
-        unroll_scans=auto_on_off[args.unroll],
-        fuse_qkv=auto_on_off[args.fuse_qkv],
+        unroll_scans=AUTO_ON_OFF[args.unroll],
+        fuse_qkv=AUTO_ON_OFF[args.fuse_qkv],
         forward_attention=args.attention == "serve",
-        cache_esm_tokens=auto_on_off[args.esm_cache],
+        cache_esm_tokens=AUTO_ON_OFF[args.esm_cache],
     )
     # The policy serves its own layout of the weights (fused q/k/v where on); costs read the trained tree.
     serving_abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), policy.params)
@@ -164,36 +214,33 @@ def run_variant(
     obs_np, ids_np, mask_np = observations(mc, batch, text_len, depth, camera, args.seed)
     state0 = policy.init_state(batch)
     result: dict = {
-        "model": kind,
-        "batch": batch,
-        "depth": depth,
-        "camera": camera,
-        "window": mc.window,
-        "chunk": mc.head.chunk,
-        "views": 2 if mc.use_wrist else 1,
-        "image_size": mc.image_size,
-        "text_length": text_len,
-        "dtype": args.dtype,
+        **variant_fields(
+            mc,
+            model=kind,
+            batch=batch,
+            depth=depth,
+            camera=camera,
+            views=2 if mc.use_wrist else 1,
+            text_len=text_len,
+            dtype=args.dtype,
+        ),
         "layer_stacks": "unrolled" if policy.model_config.vlm.scan_unroll > 1 else "scanned",
         "fused_qkv": policy.model_config.vlm.fused_qkv,
         "attention_impl": policy.model_config.vlm.attention_impl,
         "esm_token_cache": policy.cache_esm_tokens,
     }
 
-    # Analytic cost: the VLM encodes the newest frame only; the ESM and the head see the window.
-    costs = common.falcon_forward_cost(
+    step_floor = functools.partial(
+        policy_step_floor,
         mc,
         batch=batch,
-        window=mc.window,
         text_len=text_len,
-        vlm_frames=1,
-        dino_frames=1 if policy.cache_esm_tokens else None,
         depth=depth,
         camera=camera,
         abstract_params=abstract_params,
+        bytes_per_param=jnp.dtype(args.dtype).itemsize,
     )
-    bpp = jnp.dtype(args.dtype).itemsize
-    result["analytic"] = common.roofline(costs, bytes_per_param=bpp)
+    result["analytic"] = step_floor(dino_frames=1 if policy.cache_esm_tokens else None)
 
     # Invariants and the attention audit, from one abstract trace of the step.
     abstract_args = (serving_abstract, jax.eval_shape(lambda: state0), obs_np, ids_np, mask_np)
@@ -226,12 +273,7 @@ def run_variant(
         "host_callbacks": callbacks,
         "vlm_images_per_call": images_per_call,
     }
-    result["attention"] = common.summarize_attention(audit, simulated=simulate)
-    result["attention_audit"] = (
-        "simulated GPU trace on a CPU host (static cuDNN checks)"
-        if simulate
-        else f"traced on {jax.default_backend()}"
-    )
+    result.update(common.attention_fields(audit, simulated=simulate))
     result["params"] = common.tree_count(abstract_params)
     result["param_bytes"] = common.tree_bytes(abstract_params)
     if params is None:  # dry run
@@ -267,7 +309,6 @@ def run_variant(
 
         (state, actions), times = common.time_calls(call, (state, None), iters=iters, warmup=warmup)
         common.check_finite(f"{name} actions", actions)
-        lat = common.summarize(times)
 
         def call_e2e(carry):  # host observations in, host actions out
             st, _ = carry
@@ -282,30 +323,15 @@ def run_variant(
             (state, _), result["profile"] = profiling.profile_calls(
                 call, (state, None), args.profile, os.path.join(args.profile_dir, name)
             )
-    result["latency"] = lat
-    result["latency_end_to_end"] = common.summarize(times_e2e)
-    result["hz"] = 1e3 / lat["median_ms"]
-    result["samples_per_s"] = batch * 1e3 / lat["median_ms"]
+    result.update(latency_fields(times, times_e2e, batch))
+    lat = result["latency"]
     result["ratio_to_floor"] = lat["median_ms"] / result["analytic"]["floor_ms"]
     result["achieved_tflops"] = result["analytic"]["flops"] / (lat["median_ms"] * 1e-3) / 1e12
     result["device_memory"] = common.device_memory(device)
     if name in args.breakdown:
         # The parts run uncached (the ESM part computes DINOv2 on every frame of the window).
-        uncached = common.roofline(
-            common.falcon_forward_cost(
-                mc,
-                batch=batch,
-                window=mc.window,
-                text_len=text_len,
-                vlm_frames=1,
-                depth=depth,
-                camera=camera,
-                abstract_params=abstract_params,
-            ),
-            bytes_per_param=bpp,
-        )
         result["breakdown"] = breakdown(
-            policy, mc, params, obs_np, ids_np, mask_np, uncached, iters, warmup
+            policy, mc, params, obs_np, ids_np, mask_np, step_floor(), iters, warmup
         )
     del state, actions
     return result
@@ -401,51 +427,53 @@ def breakdown(
     return out
 
 
+# A column of variant_table: (header, format spec, its value in a variant's result or None).
+Column = tuple[str, str, Callable[[dict], Any]]
+
+
+def variant_table(variants: dict, *, before: Sequence[Column] = (), after: Sequence[Column] = ()):
+    """The table of policy-step variants (results in this script's schema, bench_torch_peer.py's
+    too): variant, B, the ``before`` columns, median / p90 / end-to-end ms, Hz, samples/s,
+    × floor, the ``after`` columns, the device's peak GB; '-' where a result has no value."""
+    columns: list[Column] = [
+        ("B", "d", lambda r: r["batch"]),
+        *before,
+        ("median ms", ".3f", lambda r: (r.get("latency") or {}).get("median_ms")),
+        ("p90 ms", ".3f", lambda r: (r.get("latency") or {}).get("p90_ms")),
+        ("e2e ms", ".3f", lambda r: (r.get("latency_end_to_end") or {}).get("median_ms")),
+        ("Hz", ".1f", lambda r: r.get("hz")),
+        ("samples/s", ".1f", lambda r: r.get("samples_per_s")),
+        ("x floor", ".2f", lambda r: r.get("ratio_to_floor")),
+        *after,
+        (
+            "peak GB",
+            ".3g",
+            lambda r: common.gb((r.get("device_memory") or {}).get("peak_bytes_in_use")),
+        ),
+    ]
+    rows = [
+        {"variant": name, **{h: value(r) for h, _, value in columns}}
+        for name, r in variants.items()
+    ]
+    return common.format_table(
+        rows, [("variant", "variant", ""), *((h, h, fmt) for h, fmt, _ in columns)]
+    )
+
+
 def print_report(payload: dict) -> None:
-    rows = []
-    for name, r in payload["variants"].items():
-        a = r["analytic"]
-        lat = r.get("latency", {})
-        dev = r.get("device_memory") or {}
-        rows.append(
-            {
-                "name": name,
-                "batch": r["batch"],
-                "gflop": a["flops"] / 1e9,
-                "wgb": a["weight_bytes"] / 1e9,
-                "floor": a["floor_ms"],
-                "med": lat.get("median_ms"),
-                "p90": lat.get("p90_ms"),
-                "e2e": (r.get("latency_end_to_end") or {}).get("median_ms"),
-                "hz": r.get("hz"),
-                "sps": r.get("samples_per_s"),
-                "ratio": r.get("ratio_to_floor"),
-                "mem": common.gb(r.get("resident_bytes")),
-                "peak": common.gb(dev.get("peak_bytes_in_use")),
-            }
-        )
     print(
         f"\nFALCON policy step ({payload['size']}, {payload['env']['device_kind']}, "
         f"{payload['variants'][next(iter(payload['variants']))]['dtype']})"
     )
     print(
-        common.format_table(
-            rows,
-            [
-                ("name", "variant", ""),
-                ("batch", "B", "d"),
-                ("gflop", "GFLOP", ".4g"),
-                ("wgb", "weights GB", ".3g"),
-                ("floor", "floor ms", ".3g"),
-                ("med", "median ms", ".3f"),
-                ("p90", "p90 ms", ".3f"),
-                ("e2e", "e2e ms", ".3f"),
-                ("hz", "Hz", ".1f"),
-                ("sps", "samples/s", ".1f"),
-                ("ratio", "x floor", ".2f"),
-                ("mem", "memory GB", ".3g"),
-                ("peak", "peak GB", ".3g"),
+        variant_table(
+            payload["variants"],
+            before=[
+                ("GFLOP", ".4g", lambda r: r["analytic"]["flops"] / 1e9),
+                ("weights GB", ".3g", lambda r: r["analytic"]["weight_bytes"] / 1e9),
+                ("floor ms", ".3g", lambda r: r["analytic"]["floor_ms"]),
             ],
+            after=[("memory GB", ".3g", lambda r: common.gb(r.get("resident_bytes")))],
         )
     )
     a = payload["assumptions"]
@@ -483,27 +511,30 @@ def print_report(payload: dict) -> None:
         print(common.format_attention(payload["variants"][names[0]]["attention"]))
 
 
+# An auto / on / off flag's value as a FalconPolicy option (None: the policy's own default).
+AUTO_ON_OFF = {"auto": None, "on": True, "off": False}
+
+
+def add_auto_on_off_flag(p, flag: str, help: str) -> None:
+    p.add_argument(flag, choices=tuple(AUTO_ON_OFF), default="auto", help=help)
+
+
 def main() -> int:
     p = common.base_parser(NAME, __doc__)
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
     p.add_argument("--dtype", default="bfloat16", help="storage dtype of the inference weights")
-    p.add_argument("--isolate", action="store_true", help="run each variant in its own process")
     p.add_argument(
         "--breakdown",
         default="",
         help="comma list of variants whose parts (VLM, ESM, DINO, head) are also timed separately",
     )
-    p.add_argument(
-        "--unroll",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)",
+    add_auto_on_off_flag(
+        p, "--unroll", "layer stacks unrolled for serving (auto: on GPUs, as FalconPolicy does)"
     )
-    p.add_argument(
+    add_auto_on_off_flag(
+        p,
         "--fuse_qkv",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)",
+        "Kosmos-2 q/k/v projections fused for serving (auto: on GPUs, as FalconPolicy does)",
     )
     p.add_argument(
         "--attention",
@@ -512,24 +543,14 @@ def main() -> int:
         help="serve: forward-only cuDNN attention, odd lengths unpadded (FalconPolicy's default); "
         "auto: the training form (odd lengths padded to even)",
     )
-    p.add_argument(
+    add_auto_on_off_flag(
+        p,
         "--esm_cache",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="cache the ESM's per-frame DINOv2 tokens across calls (auto: when the window > 1, "
+        "cache the ESM's per-frame DINOv2 tokens across calls (auto: when the window > 1, "
         "as FalconPolicy does)",
     )
-    p.add_argument(
-        "--profile",
-        type=int,
-        default=0,
-        metavar="N",
-        help="also trace N calls per variant with jax.profiler and summarise the device timeline",
-    )
-    p.add_argument(
-        "--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces")
-    )
-    p.add_argument("--only", default=None, help=argparse.SUPPRESS)
+    common.add_profile_flags(p, "calls per variant")
+    common.add_isolation_flags(p, "variant")
     args = p.parse_args()
     names = [v for v in (args.only or args.variants).split(",") if v]
     args.breakdown = [v for v in args.breakdown.split(",") if v]
@@ -546,14 +567,8 @@ def main() -> int:
     configs = model_configs(args.size)
     dtype = jnp.dtype(args.dtype)
     payload = {
-        "benchmark": NAME,
-        "size": args.size,
-        "quick": args.quick,
-        "dry_run": args.dry_run,
-        "iters": iters,
-        "warmup": warmup,
-        "env": common.environment(),
-        "assumptions": {"flops_per_s": common.FLOOR_FLOPS, "bytes_per_s": common.FLOOR_BANDWIDTH},
+        **common.payload_header(NAME, args, common.environment(), timing=(iters, warmup)),
+        "assumptions": common.floor_assumptions(),
         "variants": {},
     }
     # Variants sharing a model share its parameters; models are built one at a time.
@@ -580,10 +595,7 @@ def main() -> int:
             payload["variants"][name] = r
         del params
         common.free_memory()
-    common.write_json(args.out, payload)
-    print_report(payload)
-    print(f"\nwrote {args.out}")
-    return 0
+    return common.finish(args.out, payload, print_report)
 
 
 if __name__ == "__main__":

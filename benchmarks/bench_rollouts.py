@@ -38,44 +38,26 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
-from falcon_jax.configs_lib import model_config_from  # noqa: E402
-from falcon_jax.data.inputs import ModelInputs  # noqa: E402
-from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
+from falcon_jax.policy import ExecutionConfig  # noqa: E402
 from falcon_jax.policy.evaluate import BaselineActor, PolicyActor, make_episode_rollout  # noqa: E402
 
 NAME = "rollouts"
-STATS = {
-    "action": {
-        "normalization": "bounds_q99",
-        "q01": [-1.0] * 6 + [0.0],
-        "q99": [1.0] * 6 + [1.0],
-        "mask": [True] * 6 + [False],
-    }
-}
 
 
 def build_policy(size: str, resolution: int, seed: int):
     """(policy, text_len, model config) with random weights: the demo model (tiny) or the
     paper-size ``configs/oxe.py`` model with bf16 inference weights (full). The policy holds the
     weights in its serving layout (``policy.params``)."""
-    cfg = common.load_config("demo" if size == "tiny" else "oxe")
-    mc = model_config_from(cfg)
+    mc, text_len = common.policy_model("demo" if size == "tiny" else "oxe")
     if mc.image_size != resolution:
         raise BenchmarkError(
             f"--resolution {resolution}: the {size} policy reads {mc.image_size}² images "
             f"(pass --resolution {mc.image_size}, or --runs sim for the simulator alone)"
         )
-    text_len = int(cfg.data.text_length)
-    params = common.random_policy_params(mc, size, text_len, seed)
     # Throughput at B = 1024 is bound by matmul work, not per-layer launches: keep the stacks scanned
     # (unrolling the full model costs minutes of compile time for nothing here).
-    policy = FalconPolicy(
-        mc,
-        params,
-        None,
-        ModelInputs.for_model(mc, {"bench": STATS}, text_length=text_len),
-        ExecutionConfig(mode="chunk"),
-        unroll_scans=False,
+    policy = common.random_weight_policy(
+        mc, size, text_len, seed, ExecutionConfig(mode="chunk"), unroll_scans=False
     )
     return policy, text_len, mc
 
@@ -130,15 +112,29 @@ def run(name: str, env, actor, params, text_table, *, batch: int, calls: int, se
     }
 
 
+def print_report(payload: dict) -> None:
+    print(
+        f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {payload['size']} policy, "
+        f"{payload['resolution']}² RGB-D + wrist RGB)"
+    )
+    print(
+        common.format_table(
+            payload["runs"],
+            [
+                ("run", "run", ""),
+                ("batch", "B", "d"),
+                ("control_steps", "steps", "d"),
+                ("env_steps_per_s", "env-steps/s", ".1f"),
+                ("seconds", "timed s", ".3f"),
+                ("first_call_s", "first call s", ".1f"),
+            ],
+        )
+    )
+
+
 def main() -> int:
     p = common.base_parser(NAME, __doc__)
-    p.add_argument(
-        "--batch",
-        type=int,
-        nargs="+",
-        default=None,
-        help="environments per run (default 1024; quick: 2)",
-    )
+    common.add_counts_flag(p, "--batch", "environments per run (default 1024; quick: 2)")
     p.add_argument(
         "--calls", type=int, default=None, help="policy calls per rollout (default 10; quick: 1)"
     )
@@ -168,10 +164,9 @@ def main() -> int:
         steps_per_call, vocab = policy.steps_per_call, mc.vlm.text.vocab_size
         model = dataclasses.asdict(mc.head) | {"image_size": mc.image_size}
     else:  # the simulator alone: the demo model's chunk sets the step count, no model is built
-        cfg = common.load_config("demo")
-        chunk = model_config_from(cfg).head.chunk
-        text_len, vocab, model = int(cfg.data.text_length), 1000, None
-        steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(chunk)
+        demo, text_len = common.policy_model("demo")
+        vocab, model = 1000, None
+        steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(demo.head.chunk)
     n_instr = len(env.instructions)
     # token ids past the embedding table would embed as NaN
     ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(
@@ -179,10 +174,7 @@ def main() -> int:
     )
     text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
     payload = {
-        "benchmark": NAME,
-        "size": args.size,
-        "quick": args.quick,
-        "env": common.environment(),
+        **common.payload_header(NAME, args, common.environment()),
         "resolution": resolution,
         "model": model,
         "runs": [],
@@ -221,25 +213,7 @@ def main() -> int:
                 flush=True,
             )
             common.write_json(args.out, payload)
-    print(
-        f"\nclosed-loop rollouts ({payload['env']['device_kind']}, {args.size} policy, "
-        f"{resolution}² RGB-D + wrist RGB)"
-    )
-    print(
-        common.format_table(
-            payload["runs"],
-            [
-                ("run", "run", ""),
-                ("batch", "B", "d"),
-                ("control_steps", "steps", "d"),
-                ("env_steps_per_s", "env-steps/s", ".1f"),
-                ("seconds", "timed s", ".3f"),
-                ("first_call_s", "first call s", ".1f"),
-            ],
-        )
-    )
-    print(f"\nwrote {args.out}")
-    return 0
+    return common.finish(args.out, payload, print_report)
 
 
 if __name__ == "__main__":

@@ -41,8 +41,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
-from falcon_jax.configs_lib import model_config_from  # noqa: E402
-from falcon_jax.data.inputs import ModelInputs  # noqa: E402
 from falcon_jax.models.vlm.tokenizer import WordTokenizer  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
 from falcon_jax.serve.client import PolicyClient  # noqa: E402
@@ -50,28 +48,18 @@ from falcon_jax.serve.server import PolicyServer  # noqa: E402
 
 NAME = "serve"
 INSTRUCTION = "pick up the red block"
-STATS = {
-    "action": {
-        "normalization": "bounds_q99",
-        "q01": [-1.0] * 6 + [0.0],
-        "q99": [1.0] * 6 + [1.0],
-        "mask": [True] * 6 + [False],
-    }
-}
 
 
 def build_policy(size: str, seed: int) -> FalconPolicy:
     """Random weights: the tiny config's FALCON, or the paper-size OXE one in bf16."""
-    cfg = common.load_config("tiny" if size == "tiny" else "oxe")
-    mc = model_config_from(cfg)
-    text_len = int(cfg.data.text_length)
-    params = common.random_policy_params(mc, size, text_len, seed)
-    return FalconPolicy(
+    mc, text_len = common.policy_model("tiny" if size == "tiny" else "oxe")
+    return common.random_weight_policy(
         mc,
-        params,
-        WordTokenizer.from_instructions([INSTRUCTION]),
-        ModelInputs.for_model(mc, {"bench": STATS}, text_length=text_len),
+        size,
+        text_len,
+        seed,
         ExecutionConfig(mode="ensemble"),
+        tokenizer=WordTokenizer.from_instructions([INSTRUCTION]),
     )
 
 
@@ -181,13 +169,7 @@ def drive(uri: str, obs: dict, n_clients: int, iters: int, warmup: int, timeout_
 
 def main() -> int:
     p = common.base_parser(NAME, __doc__)
-    p.add_argument(
-        "--clients",
-        type=int,
-        nargs="+",
-        default=None,
-        help="concurrent client counts (default 1 2 4 8; quick: 1 2)",
-    )
+    common.add_counts_flag(p, "--clients", "concurrent client counts (default 1 2 4 8; quick: 1 2)")
     p.add_argument("--max_batch", type=int, default=8, help="the server's --max_batch")
     p.add_argument("--batch_wait_ms", type=float, default=2.0, help="the server's --batch_wait_ms")
     p.add_argument("--timeout_s", type=float, default=600.0, help="per-reply limit")
@@ -243,10 +225,7 @@ def main() -> int:
         if not all(np.isfinite([r["requests_per_s"], r["latency"]["median_ms"]])):
             raise BenchmarkError(f"non-finite throughput result {r}")
     payload = {
-        "benchmark": NAME,
-        "size": args.size,
-        "quick": args.quick,
-        "env": common.environment(),
+        **common.payload_header(NAME, args, common.environment()),
         "model": {
             "image_size": policy.model_config.image_size,
             "window": policy.window,
@@ -263,15 +242,19 @@ def main() -> int:
         "loopback": loopback,
         "throughput": throughput,
     }
-    common.write_json(out_path, payload)
+    return common.finish(out_path, payload, print_report)
+
+
+def print_report(payload: dict) -> None:
+    in_process, loopback = payload["in_process"], payload["loopback"]
     print(
-        f"\npolicy server on loopback ({payload['env']['device_kind']}, {args.size} policy): "
+        f"\npolicy server on loopback ({payload['env']['device_kind']}, {payload['size']} policy): "
         f"in-process {in_process['latency']['median_ms']:.2f} ms, round trip "
         f"{loopback['latency']['median_ms']:.2f} ms (overhead {loopback['overhead_ms']:.2f} ms)"
     )
     print(
         common.format_table(
-            [dict(r, median_ms=r["latency"]["median_ms"]) for r in throughput],
+            [dict(r, median_ms=r["latency"]["median_ms"]) for r in payload["throughput"]],
             [
                 ("clients", "clients", "d"),
                 ("requests_per_s", "requests/s", ".1f"),
@@ -280,8 +263,6 @@ def main() -> int:
             ],
         )
     )
-    print(f"\nwrote {out_path}")
-    return 0
 
 
 if __name__ == "__main__":

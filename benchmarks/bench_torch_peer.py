@@ -244,19 +244,26 @@ class OfficialPolicyStep(nn.Module):
 
     def forward(self, vlm_pixels, esm_images, text_ids, text_mask):
         feature = self.action_feature(vlm_pixels, text_ids, text_mask)
-        _, tokens = self.esm.inference(
-            images=esm_images,
-            extrinsics=None,
-            intrinsics=None,
-            depth=None,
-            mask=None,
-            camera_gt_pt=0.0,
-            depth_gt_pt=0.0,
-        )
+        _, tokens = rgb_inference(self.esm, esm_images)
         spatial = tokens[-1][:, :, PATCH_START:]
         b, s = spatial.shape[:2]
         arm, gripper = self.head(feature, spatial.reshape(b * s, -1, spatial.shape[-1]))
         return arm.reshape(b, s, self.chunk, self.arm_dim), gripper.reshape(b, s, self.chunk, 1)
+
+
+def rgb_inference(esm, images):
+    """The official ``ESM.inference`` on RGB frames alone (no depth or camera conditioning, as the
+    SimplerEnv FC policy runs it): ``images`` (B, S, 3, H, W) in [0, 1] → (predictions,
+    aggregated_tokens_list)."""
+    return esm.inference(
+        images=images,
+        extrinsics=None,
+        intrinsics=None,
+        depth=None,
+        mask=None,
+        camera_gt_pt=0.0,
+        depth_gt_pt=0.0,
+    )
 
 
 def check_spatial_tokens(esm, mc, device, dtype) -> tuple:
@@ -264,15 +271,7 @@ def check_spatial_tokens(esm, mc, device, dtype) -> tuple:
     size = mc.image_size
     images = torch.zeros((1, 1, 3, size, size), device=device, dtype=dtype)
     with torch.no_grad():
-        out = esm.inference(
-            images=images,
-            extrinsics=None,
-            intrinsics=None,
-            depth=None,
-            mask=None,
-            camera_gt_pt=0.0,
-            depth_gt_pt=0.0,
-        )
+        out = rgb_inference(esm, images)
     if not (isinstance(out, tuple) and len(out) == 2 and len(out[1]) > 0):
         raise BenchmarkError(
             "ESM.inference must return (predictions, aggregated_tokens_list), got "
@@ -378,25 +377,21 @@ def run_variant(step, mode: str, batch: int, mc, args, text_len, iters, warmup, 
     want = (batch, 1, mc.head.chunk, mc.head.arm_dim)
     if actions["arm"].shape != want:
         raise BenchmarkError(f"arm actions of shape {actions['arm'].shape}, expected {want}")
-    lat = common.summarize(times)
     result = {
         "mode": mode,
         "policy_variant": policy_variant(batch),
-        "model": "fc",
-        "batch": batch,
-        "depth": False,
-        "camera": False,
-        "window": mc.window,
-        "chunk": mc.head.chunk,
-        "views": 1,
-        "image_size": mc.image_size,
-        "text_length": text_len,
-        "dtype": args.dtype,
+        **bench_policy.variant_fields(
+            mc,
+            model="fc",
+            batch=batch,
+            depth=False,
+            camera=False,
+            views=1,
+            text_len=text_len,
+            dtype=args.dtype,
+        ),
         "first_call_s": first_call_s,
-        "latency": lat,
-        "latency_end_to_end": common.summarize(times_e2e),
-        "hz": 1e3 / lat["median_ms"],
-        "samples_per_s": batch * 1e3 / lat["median_ms"],
+        **bench_policy.latency_fields(times, times_e2e, batch),
     }
     if mode != "eager":
         result["compile_s"] = first_call_s  # trace + compile + one call
@@ -425,17 +420,15 @@ def torch_device_memory(device) -> dict | None:
 def analytic(mc, batch: int, text_len: int, abstract, bytes_per_param: int) -> dict:
     """bench_policy.py's floor of the same policy call (the official extras it leaves out: the
     ESM camera / DPT heads and the LM logits)."""
-    costs = common.falcon_forward_cost(
+    return bench_policy.policy_step_floor(
         mc,
         batch=batch,
-        window=mc.window,
         text_len=text_len,
-        vlm_frames=1,
         depth=False,
         camera=False,
         abstract_params=abstract,
+        bytes_per_param=bytes_per_param,
     )
-    return common.roofline(costs, bytes_per_param=bytes_per_param)
 
 
 def parse_list(text: str, flag: str, allowed=None, cast=str) -> list:
@@ -454,43 +447,14 @@ def parse_list(text: str, flag: str, allowed=None, cast=str) -> list:
 
 
 def print_report(payload: dict) -> None:
-    rows = []
-    for name, r in payload["variants"].items():
-        lat, dev = r["latency"], r.get("device_memory") or {}
-        rows.append(
-            {
-                "name": name,
-                "batch": r["batch"],
-                "med": lat["median_ms"],
-                "p90": lat["p90_ms"],
-                "e2e": r["latency_end_to_end"]["median_ms"],
-                "hz": r["hz"],
-                "sps": r["samples_per_s"],
-                "ratio": r.get("ratio_to_floor"),
-                "first": r["first_call_s"],
-                "peak": common.gb(dev.get("peak_bytes_in_use")),
-            }
-        )
     env = payload["env"]
     print(
         f"\nofficial PyTorch FC policy step ({payload['size']}, {env['device_kind']}, torch "
         f"{env['torch']}, transformers {env['transformers']})"
     )
     print(
-        common.format_table(
-            rows,
-            [
-                ("name", "variant", ""),
-                ("batch", "B", "d"),
-                ("med", "median ms", ".3f"),
-                ("p90", "p90 ms", ".3f"),
-                ("e2e", "e2e ms", ".3f"),
-                ("hz", "Hz", ".1f"),
-                ("sps", "samples/s", ".1f"),
-                ("ratio", "x floor", ".2f"),
-                ("first", "first call s", ".1f"),
-                ("peak", "peak GB", ".3g"),
-            ],
+        bench_policy.variant_table(
+            payload["variants"], after=[("first call s", ".1f", lambda r: r["first_call_s"])]
         )
     )
 
@@ -526,14 +490,10 @@ def main() -> int:
     text_len = bench_policy.text_length(args.size)
     abstract = bench_policy.inference_param_shapes(mc, text_len, jnp.dtype(args.dtype))
     payload = {
-        "benchmark": NAME,
-        "size": args.size,
-        "quick": args.quick,
-        "dry_run": args.dry_run,
-        "iters": iters,
-        "warmup": warmup,
-        "env": common.torch_environment(device),
-        "assumptions": {"flops_per_s": common.FLOOR_FLOPS, "bytes_per_s": common.FLOOR_BANDWIDTH},
+        **common.payload_header(
+            NAME, args, common.torch_environment(device), timing=(iters, warmup)
+        ),
+        "assumptions": common.floor_assumptions(),
         "peer": {
             "official_src": os.path.abspath(args.official_src),
             "esm_module": args.esm_module,

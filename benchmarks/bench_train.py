@@ -29,7 +29,6 @@ on) and ``<stage>_noremat`` (both off), for ``--stages`` (default stage2, stage1
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 import sys
@@ -257,12 +256,7 @@ def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
             f"{name}: the {st['kind']} step traces ESM heads its loss never uses: {heads}"
         )
     result["esm_heads_traced"] = heads
-    result["attention"] = common.summarize_attention(audit, simulated=simulate)
-    result["attention_audit"] = (
-        "simulated GPU trace on a CPU host (static cuDNN checks)"
-        if simulate
-        else f"traced on {jax.default_backend()}"
-    )
+    result.update(common.attention_fields(audit, simulated=simulate))
 
     def flops_for(b):
         costs = common.falcon_forward_cost(
@@ -466,20 +460,8 @@ def main() -> int:
         default=None,
         help="MFU denominator per device (default: device table)",
     )
-    p.add_argument(
-        "--isolate", action="store_true", help="run each stage / remat setting in its own process"
-    )
-    p.add_argument(
-        "--profile",
-        type=int,
-        default=0,
-        metavar="N",
-        help="also trace N steps per run with jax.profiler and summarise the device timeline",
-    )
-    p.add_argument(
-        "--profile_dir", default=os.path.join(common.REPO, "benchmarks", "results", "traces")
-    )
-    p.add_argument("--only", default=None, help=argparse.SUPPRESS)
+    common.add_isolation_flags(p, "stage / remat setting")
+    common.add_profile_flags(p, "steps per run")
     args = p.parse_args()
     if args.batch is None:
         args.batch = "8" if args.size == "full" else "2"
@@ -498,14 +480,9 @@ def main() -> int:
     iters, warmup = common.iteration_counts(args, full=(10, 2), tiny=(5, 1), quick=(2, 1))
     device = jax.local_devices()[0]
     payload = {
-        "benchmark": NAME,
-        "size": args.size,
-        "model": args.model,
-        "quick": args.quick,
-        "dry_run": args.dry_run,
-        "iters": iters,
-        "warmup": warmup,
-        "env": common.environment(),
+        **common.payload_header(
+            NAME, args, common.environment(), timing=(iters, warmup), model=args.model
+        ),
         "runs": {},
     }
     for name in names:
@@ -513,10 +490,7 @@ def main() -> int:
         t0 = time.perf_counter()
         payload["runs"][name] = run_one(name, args, device, iters, warmup)
         payload["runs"][name]["wall_s"] = time.perf_counter() - t0
-    common.write_json(args.out, payload)
-    print_report(payload)
-    print(f"\nwrote {args.out}")
-    return 0
+    return common.finish(args.out, payload, print_report)
 
 
 if __name__ == "__main__":

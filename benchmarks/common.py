@@ -1,5 +1,6 @@
-"""Shared pieces of the FALCON benchmarks: CLI flags, timing, memory, JSON, an analytic cost model
-(FLOPs and weight bytes per component, roofline floors, training FLOPs) and an attention audit.
+"""Shared pieces of the FALCON benchmarks: CLI flags, random-weight policies, timing, memory, the
+JSON results (header, writing, report), an analytic cost model (FLOPs and weight bytes per
+component, roofline floors, training FLOPs) and an attention audit.
 
 Nothing here is timed by tests; ``tests/test_benchmarks.py`` runs the scripts and checks their JSON.
 
@@ -98,6 +99,31 @@ def iteration_counts(
     if iters < 1 or warmup < 0:
         raise ValueError(f"--iters must be >= 1 and --warmup >= 0, got {iters}, {warmup}")
     return iters, warmup
+
+
+def add_profile_flags(p: argparse.ArgumentParser, traced: str) -> None:
+    """``--profile N`` (also trace N ``traced``, e.g. "calls per variant", with jax.profiler) and
+    ``--profile_dir`` (where the traces go)."""
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help=f"also trace N {traced} with jax.profiler and summarise the device timeline",
+    )
+    p.add_argument("--profile_dir", default=os.path.join(REPO, "benchmarks", "results", "traces"))
+
+
+def add_isolation_flags(p: argparse.ArgumentParser, each: str) -> None:
+    """``--isolate`` (run each ``each``, e.g. "variant", in its own process: see
+    :func:`isolated_main`) and the hidden ``--only NAME`` each isolated child gets."""
+    p.add_argument("--isolate", action="store_true", help=f"run each {each} in its own process")
+    p.add_argument("--only", default=None, help=argparse.SUPPRESS)
+
+
+def add_counts_flag(p: argparse.ArgumentParser, flag: str, help: str) -> None:
+    """``flag`` taking one or more whole numbers (None when not given: the script's default)."""
+    p.add_argument(flag, type=int, nargs="+", default=None, help=help)
 
 
 def git_commit() -> dict:
@@ -264,6 +290,58 @@ def random_params(abstract: Any, seed: jax.Array, dtype: Any = None) -> Any:
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(abstract), out)
 
 
+def action_statistics(q01: Sequence[float], q99: Sequence[float]) -> dict:
+    """Dataset statistics of a 7-D action space for a benchmark policy: the six arm dimensions
+    un-normalised with ``bounds_q99`` between ``q01`` and ``q99``, the gripper left as it is
+    (random weights: the values only matter for un-normalisation)."""
+    return {
+        "action": {
+            "normalization": "bounds_q99",
+            "q01": list(q01),
+            "q99": list(q99),
+            "mask": [True] * 6 + [False],
+        }
+    }
+
+
+# Arm actions in [-1, 1], gripper in [0, 1].
+UNIT_ACTION_STATS = action_statistics([-1.0] * 6 + [0.0], [1.0] * 6 + [1.0])
+
+
+def policy_model(config_name: str) -> tuple[Any, int]:
+    """(FalconConfig, instruction tokens) of ``configs/<config_name>.py``."""
+    from falcon_jax.configs_lib import model_config_from
+
+    cfg = load_config(config_name)
+    return model_config_from(cfg), int(cfg.data.text_length)
+
+
+def random_weight_policy(
+    model_config: Any,
+    size: str,
+    text_len: int,
+    seed: int,
+    execution: Any,
+    *,
+    tokenizer: Any = None,
+    stats: Mapping[str, Any] = UNIT_ACTION_STATS,
+    **options,
+):
+    """A ``FalconPolicy`` of :func:`random_policy_params` weights with ``stats`` as its one
+    dataset's statistics; ``options`` go to ``FalconPolicy`` (``unroll_scans``, ...)."""
+    from falcon_jax.data.inputs import ModelInputs
+    from falcon_jax.policy import FalconPolicy
+
+    return FalconPolicy(
+        model_config,
+        random_policy_params(model_config, size, text_len, seed),
+        tokenizer,
+        ModelInputs.for_model(model_config, {"bench": stats}, text_length=text_len),
+        execution,
+        **options,
+    )
+
+
 _RANDOM_INITS: dict = {}
 
 
@@ -415,6 +493,34 @@ def write_json(path: str, payload: Mapping[str, Any]) -> str:
     return path
 
 
+def payload_header(
+    name: str, args, env: dict, *, timing: tuple[int, int] | None = None, **identity
+) -> dict:
+    """The keys a benchmark's JSON starts with: ``benchmark``, ``size``, the run's ``identity``
+    keys (e.g. ``model``), ``quick``; with ``timing`` = (iters, warmup) also ``dry_run``,
+    ``iters``, ``warmup``; then ``env`` (:func:`environment` or :func:`torch_environment`)."""
+    head = {"benchmark": name, "size": args.size, **identity, "quick": args.quick}
+    if timing is not None:
+        head.update(dry_run=args.dry_run, iters=timing[0], warmup=timing[1])
+    head["env"] = env
+    return head
+
+
+def floor_assumptions() -> dict:
+    """The roofline's compute and bandwidth assumptions, as recorded in the policy benchmarks'
+    JSON (``assumptions``)."""
+    return {"flops_per_s": FLOOR_FLOPS, "bytes_per_s": FLOOR_BANDWIDTH}
+
+
+def finish(out: str, payload: Mapping[str, Any], report: Callable[[dict], None]) -> int:
+    """The end of a benchmark's ``main``: the JSON at ``out``, the script's report of it, the
+    path; returns the exit status 0."""
+    write_json(out, payload)
+    report(payload)
+    print(f"\nwrote {out}")
+    return 0
+
+
 def format_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str, str]]) -> str:
     """Fixed-width table. ``columns``: (key, header, format spec); missing values print as '-'."""
     cells = [[h for _, h, _ in columns]]
@@ -496,10 +602,7 @@ def isolated_main(
     argv = drop_flag([a for a in sys.argv[1:] if a != "--isolate"], "--out")
     payload = run_isolated(script, argv, names, out, key)
     payload["env"] = dict(environment(), isolated=True)
-    write_json(out, payload)
-    report(payload)
-    print(f"\nwrote {out}")
-    return 0
+    return finish(out, payload, report)
 
 
 # ----------------------------------------------------------------------------- cost model
@@ -731,6 +834,17 @@ def summarize_attention(report: Mapping[str, Any], *, simulated: bool) -> list[d
             seen.add(k)
             unique.append(r)
     return unique
+
+
+def attention_fields(report: Mapping[str, Any], *, simulated: bool) -> dict:
+    """A result's ``attention`` (:func:`summarize_attention` of an :func:`attention_audit` report)
+    and ``attention_audit`` (how it was traced: simulated GPU on a CPU host, or on the backend)."""
+    return {
+        "attention": summarize_attention(report, simulated=simulated),
+        "attention_audit": "simulated GPU trace on a CPU host (static cuDNN checks)"
+        if simulated
+        else f"traced on {jax.default_backend()}",
+    }
 
 
 def _collapse(path: str) -> str:
