@@ -199,3 +199,35 @@ def test_dense_loss_gradients_stay_finite_at_zero_error_and_overflow():
     g = jax.grad(loss)(logits)
     assert bool(jnp.all(jnp.isfinite(g)))
     assert bool(jnp.isfinite(loss(logits)))
+
+
+# ----------------------------------------------------------------------------- quality metrics
+def test_depth_metrics_by_hand():
+    from falcon_jax.models import esm_metrics
+
+    gt = jnp.array([[1.0, 2.0, 4.0, 0.0], [1.0, 1.0, 1.0, 1.0]])
+    pred = jnp.array([[1.2, 1.0, 4.0, 5.0], [-1.0, 1.24, 0.8, 9.0]])
+    valid = jnp.array([[True, True, True, True], [True, True, True, False]])
+    sums = esm_metrics.depth_error_sums(pred, gt, valid)
+    # counted: gt > 0 and valid -> 6 pixels (gt 0 and the invalid one drop out)
+    # |p - g| / g: 0.2, 0.5, 0, 2.0, 0.24, 0.2 -> 3.14
+    # max(p/g, g/p) < 1.25: 1.2 yes, 2.0 no, 1.0 yes, negative no, 1.24 yes, 1.25 no -> 3
+    assert float(sums["pixels"]) == 6
+    assert float(sums["abs_rel"]) == pytest.approx(3.14, rel=1e-6)
+    assert float(sums["delta"]) == 3
+    fov_pose = (
+        jnp.zeros((1, 2, 9)).at[..., 7].set(math.radians(60)).at[..., 8].set(math.radians(90))
+    )
+    f = 10.0 / math.tan(math.radians(30))  # H = 20 -> a true vertical FoV of 60 degrees
+    k = jnp.array([[f, 0, 10], [0, f, 10], [0, 0, 1]], jnp.float32)[None, None].repeat(2, 1)
+    fov = esm_metrics.fov_error_sums(fov_pose, k, (20, 20), jnp.array([[True, False]]))
+    # fov_w is 60 degrees too (W = H, f_x = f_y): errors 0 and 30 degrees -> mean 15, one frame
+    assert float(fov["frames"]) == 1 and float(fov["fov_deg"]) == pytest.approx(15.0, rel=1e-5)
+    done = esm_metrics.finish(
+        {**{k: float(v) for k, v in sums.items()}, "fov_deg": 15.0, "frames": 1}
+    )
+    assert done["abs_rel"] == pytest.approx(3.14 / 6) and done["delta_1_25"] == 0.5
+    with pytest.raises(ValueError, match="no valid depth pixels"):
+        esm_metrics.finish(
+            {"abs_rel": 0.0, "delta": 0.0, "pixels": 0.0, "fov_deg": 0.0, "frames": 1}
+        )

@@ -26,7 +26,7 @@ class ScriptedBackend(runner.Backend):
     (task, variation) of its grid. ``kill_after`` raises on that many-th training call."""
 
     def __init__(self, success=None, kill_after=None, episodes=None):
-        self.calls = dict(prepare=0, tokenizer=0, train=[], evaluate=[])
+        self.calls = dict(prepare=0, tokenizer=0, train=[], evaluate=[], esm=[])
         self.success = success or {}
         self.kill_after = kill_after
         self.episodes = episodes
@@ -57,6 +57,24 @@ class ScriptedBackend(runner.Backend):
                 rows.append(dict(task=t, variation=v, success=rate, episodes=eval_config.episodes))
         n = len(rows) * eval_config.episodes
         return dict(name=name, rows=rows, success=rows[0]["success"], episodes=n, seconds=0.0)
+
+    def esm_quality(self, checkpoint, config, stage, section):
+        """AbsRel 0.1 x (seed + 1) with RGB, half that with depth; δ 0.9; FoV 2°."""
+        assert os.path.isdir(checkpoint) and stage == "esm_pretrain", (checkpoint, stage)
+        self.calls["esm"].append(
+            (os.path.basename(os.path.dirname(os.path.dirname(checkpoint))), int(config.seed))
+        )
+        base = 0.1 * (int(config.seed) + 1)
+        return {
+            i: dict(
+                abs_rel=base / (2 if i != "rgb" else 1),
+                delta_1_25=0.9,
+                fov_deg=2.0,
+                pixels=100,
+                frames=4,
+            )
+            for i in section["inputs"]
+        }
 
 
 def _trained_stages(backend):
@@ -98,7 +116,7 @@ def test_the_small_size_changes_every_image_size_together():
     assert c.stages.vla_2d.steps == 4 * tiny.stages.vla_2d.steps
 
 
-def _experiment_file(tmp_path, arms, name="probe"):
+def _experiment_file(tmp_path, arms, name="probe", **extra):
     path = tmp_path / f"{name}.py"
     path.write_text(
         "from ml_collections import ConfigDict\n"
@@ -108,7 +126,8 @@ def _experiment_file(tmp_path, arms, name="probe"):
         "    c.base = 'demo'\n"
         "    c.eval = dict(tasks=['lift'], variations=['default'], episodes=2, baselines=[])\n"
         f"    c.arms = {arms!r}\n"
-        "    return c\n"
+        + "".join(f"    c.{k} = {v!r}\n" for k, v in extra.items())
+        + "    return c\n"
     )
     return str(tmp_path)
 
@@ -361,6 +380,39 @@ def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_pat
     docs.write_text("# no markers\n")
     with pytest.raises(ValueError, match="no section markers for experiment 'main'"):
         report.rebuild_docs(str(tmp_path), str(docs))
+
+
+def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
+    e = spec.load_experiment("esm", "tiny")
+    assert e.esm_quality == dict(
+        episodes=4, seed=1000, batch_size=16, batches=4, inputs=["rgb", "depth", "depth_pose"]
+    )
+    backend = ScriptedBackend()
+    counts = runner.RunCounts()
+    runner.run_experiment(e, [0, 1], str(tmp_path), backend=backend, counts=counts)
+    # esm_none pre-trains no ESM; the three lengths are three ESM stages per seed
+    assert len(backend.calls["esm"]) == 6 and len(set(backend.calls["esm"])) == 6
+    assert all(stage.startswith("esm_pretrain-") for stage, _ in backend.calls["esm"])
+    doc = json.loads((tmp_path / "esm" / "results.json").read_text())
+    assert sorted(doc["esm_quality"]) == ["esm_x0.25", "esm_x1", "esm_x4"]
+    rgb = doc["esm_quality"]["esm_x1"]["summary"]["rgb"]["abs_rel"]
+    # seeds give 0.1 and 0.2: mean 0.15, half-width t(0.975, 1) * 0.0707 / sqrt(2) = 12.706 * 0.05
+    assert rgb["mean"] == pytest.approx(0.15) and rgb["half_width"] == pytest.approx(0.6353, 1e-3)
+    md = (tmp_path / "esm" / "results.md").read_text()
+    assert "| esm_x1 | rgb | 0.150 ± 0.635 | 90.0 ± 0.0 | 2.00 ± 0.00 |" in md
+    assert "| esm_x1 | depth | 0.075 ± 0.318 |" in md and "| esm_none | rgb |" not in md
+    # a rerun measures nothing again; main's FALCON arm has the very ESM of esm_x1
+    again = ScriptedBackend()
+    runner.run_experiment(e, [0, 1], str(tmp_path), backend=again)
+    runner.run_experiment(
+        spec.load_experiment("main", "tiny"), [0, 1], str(tmp_path), backend=again
+    )
+    assert again.calls["esm"] == [] and again.calls["train"] == []
+    with pytest.raises(ConfigError, match=r"esm_quality has unknown keys \['frames'\]"):
+        spec.load_experiment(
+            "probe",
+            config_dir=_experiment_file(tmp_path, [dict(name="a")], esm_quality=dict(frames=3)),
+        )
 
 
 def test_the_docs_page_has_a_section_per_experiment_and_no_numbers_yet():

@@ -1,10 +1,9 @@
 """The ESM's effect on FALCON's success by pre-training length (0 = a randomly initialised, frozen
-ESM; the base config's length; 4 x longer).
-
-Not yet measured here: the ESM's own quality on held-out simulated scenes (depth AbsRel and
-delta < 1.25, camera rotation / translation error) with RGB / + depth / + depth and pose input —
-it needs an ESM evaluation (the ESM heads on held-out frames against the simulator's exact depth
-and cameras), which the runner does not have yet.
+ESM; the base config's length; 4 x longer), and the ESM's own quality on held-out simulated scenes
+(the paper's ESM depth table): depth AbsRel and delta < 1.25, the camera head's field-of-view error,
+with RGB only / + depth / + depth and pose as the ESM's input (``esm_quality``; measured for every
+arm that pre-trains an ESM; falcon_jax/experiments/esm_quality.py says why the suite has no
+camera rotation / translation error to measure).
 """
 
 from ml_collections import ConfigDict
@@ -26,6 +25,7 @@ def get_config(size: str = "tiny") -> ConfigDict:
     c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
     c.measure = "success"
+    c.esm_quality = dict(suite.ESM_QUALITY)
     no_pretraining = merge(
         at("run_stages", ("vla_2d", "stage1", "stage2")),
         at("stages.stage1.init_from", [dict(source="stage:vla_2d", components=list(VLA_2D))]),

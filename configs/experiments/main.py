@@ -22,6 +22,7 @@ def get_config() -> ConfigDict:
     c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.AXES))
     c.measure = "success"
+    c.esm_quality = dict(suite.ESM_QUALITY)  # the FALCON arm's pre-trained ESM
     c.arms = [
         dict(name="falcon", overrides={}),
         dict(name="vla_2d", overrides=at("run_stages", ("vla_2d",))),

@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 
 from falcon_jax.experiments import store
 from falcon_jax.experiments.spec import EXPERIMENTS, REPO
-from falcon_jax.experiments.stats import summarise_chains, summarise_success
+from falcon_jax.experiments.stats import seed_interval, summarise_chains, summarise_success
 from falcon_jax.policy.metrics import plot_success
 
 RESULTS_DOC = os.path.join(REPO, "docs", "results.md")
@@ -81,6 +81,41 @@ def summary_table(doc: Mapping) -> str:
     return "\n".join(lines)
 
 
+# ESM quality metrics: (key, column title, scale for the table, digits)
+ESM_METRICS = (
+    ("abs_rel", "AbsRel", 1.0, 3),
+    ("delta_1_25", "δ < 1.25 (%)", 100.0, 1),
+    ("fov_deg", "FoV error (°)", 1.0, 2),
+)
+
+
+def summarise_esm(per_seed: Mapping[int, Mapping[str, Mapping]]) -> dict:
+    """seed → ``{input: metrics}`` → ``{input: {metric: seed_interval}}``."""
+    seeds = sorted(per_seed)
+    inputs = list(per_seed[seeds[0]])
+    return {
+        i: {m: seed_interval([per_seed[s][i][m] for s in seeds]) for m, *_ in ESM_METRICS}
+        for i in inputs
+    }
+
+
+def esm_table(doc: Mapping) -> str:
+    """Markdown: one row per (arm, ESM input), mean ± 95 % t half-width over seeds."""
+    lines = [
+        "| arm | ESM input | " + " | ".join(t for _, t, _, _ in ESM_METRICS) + " |",
+        "|" + "|".join("---" for _ in range(len(ESM_METRICS) + 2)) + "|",
+    ]
+    for arm, entry in doc["esm_quality"].items():
+        for inputs, metrics in entry["summary"].items():
+            cells = []
+            for m, _, scale, digits in ESM_METRICS:
+                s = metrics[m]
+                half = "n/a" if s["half_width"] is None else f"{scale * s['half_width']:.{digits}f}"
+                cells.append(f"{scale * s['mean']:.{digits}f} ± {half}")
+            lines.append(f"| {arm} | {inputs} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
     seeds = ", ".join(str(s) for s in doc["seeds"])
     lines = [
@@ -98,6 +133,18 @@ def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
     lines += ["", "ESM inputs at test: " + ", ".join(tests) + "."]
     if plot:
         lines += ["", f"![{doc['experiment']}]({plot})"]
+    if doc.get("esm_quality"):
+        section = doc["esm_quality_settings"]
+        lines += [
+            "",
+            f"ESM quality on held-out scenes ({section['episodes']} episodes per task and "
+            f"variation, collection seed {section['seed']}, {section['batches']} batches of "
+            f"{section['batch_size']} frames; `falcon_jax/experiments/esm_quality.py`): depth "
+            "against the simulator's exact depth in the first camera's unit scale, the camera "
+            "head's field of view against the true intrinsics; mean ± 95 % t-interval over seeds.",
+            "",
+            esm_table(doc),
+        ]
     return "\n".join(lines)
 
 
@@ -109,6 +156,7 @@ def write_experiment_results(
     workdir: str,
     *,
     seconds: float,
+    esm_results: Mapping[str, Mapping[int, dict]] | None = None,
 ) -> dict:
     """Writes ``<workdir>/<name>/{results.json, results.md, success.png}``; returns the document."""
     out = os.path.join(workdir, experiment.name)
@@ -139,6 +187,13 @@ def write_experiment_results(
         date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         seconds=seconds,
     )
+    measured = {a: r for a, r in (esm_results or {}).items() if r and all(s in r for s in seeds)}
+    if measured:
+        doc["esm_quality_settings"] = dict(experiment.esm_quality)
+        doc["esm_quality"] = {
+            a: dict(per_seed={str(s): r[s] for s in seeds}, summary=summarise_esm(r))
+            for a, r in measured.items()
+        }
     png = None
     if experiment.measure == "success":
         series = {

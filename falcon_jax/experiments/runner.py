@@ -18,7 +18,7 @@ from typing import Any
 
 from falcon_jax.configs_lib import to_jsonable
 from falcon_jax.experiments import store
-from falcon_jax.experiments.spec import TEST_INPUTS, Arm, Experiment
+from falcon_jax.experiments.spec import TEST_INPUTS, Arm, Experiment, esm_stage
 
 log = logging.getLogger("falcon_jax.experiments")
 
@@ -42,6 +42,11 @@ class Backend:
 
     def evaluate(self, checkpoint: str, eval_config, test_inputs: str, name: str) -> dict:
         """Closed-loop evaluation of the policy in ``checkpoint`` (``evaluate``'s result dict)."""
+        raise NotImplementedError
+
+    def esm_quality(self, checkpoint: str, config: Any, stage: str, section: Mapping) -> dict:
+        """The ESM's quality on held-out scenes
+        (:func:`falcon_jax.experiments.esm_quality.evaluate_esm_quality`'s dict)."""
         raise NotImplementedError
 
 
@@ -84,6 +89,11 @@ class RecipeBackend(Backend):
             name=name,
         )
 
+    def esm_quality(self, checkpoint, config, stage, section):
+        from falcon_jax.experiments.esm_quality import evaluate_esm_quality
+
+        return evaluate_esm_quality(checkpoint, config, stage, section)
+
 
 def with_test_inputs(policy, test_inputs: str):
     """``policy`` feeding the ESM what ``test_inputs`` names (:data:`TEST_INPUTS`): a new
@@ -116,6 +126,7 @@ class RunCounts:
     # one entry per (arm, seed, stage) found finished (also when this run trained it earlier)
     reused: list = dataclasses.field(default_factory=list)
     evaluated: list = dataclasses.field(default_factory=list)  # (arm, seed) evaluated
+    esm_evaluated: list = dataclasses.field(default_factory=list)  # (arm, seed) ESM measured
     eval_reused: list = dataclasses.field(default_factory=list)  # (arm, seed) found finished
 
 
@@ -229,6 +240,7 @@ def run_experiment(
     tokenizers: dict = {}
     per_arm: dict[str, dict[int, dict]] = {a.name: {} for a in experiment.arms}
     stage_keys: dict[str, dict[int, dict]] = {a.name: {} for a in experiment.arms}
+    esm_results: dict[str, dict[int, dict]] = {a.name: {} for a in experiment.arms}
     eval_config = EvalConfig.from_dict(experiment.eval)
     for seed in seeds:
         for arm in experiment.arms:
@@ -248,11 +260,22 @@ def run_experiment(
             for plan in plans:
                 _run_stage(plan, tokenizers[tok_key], backend, counts, arm, seed)
             stage_keys[arm.name][seed] = {p.name: p.key for p in plans}
+            esm_plan = next((p for p in plans if p.name == esm_stage(config)), None)
+            if experiment.esm_quality and esm_plan is not None:
+                esm_results[arm.name][seed] = _measure_esm(
+                    experiment, arm, seed, esm_plan, workdir, backend, counts
+                )
             per_arm[arm.name][seed] = _evaluate_arm(
                 experiment, arm, seed, plans[-1], eval_config, workdir, backend, counts
             )
     doc = write_experiment_results(
-        experiment, seeds, per_arm, stage_keys, workdir, seconds=time.time() - t0
+        experiment,
+        seeds,
+        per_arm,
+        stage_keys,
+        workdir,
+        seconds=time.time() - t0,
+        esm_results=esm_results,
     )
     log.info(
         "[experiments] %s: trained %d stages (reused %d), evaluated %d (reused %d)",
@@ -303,4 +326,27 @@ def _evaluate_arm(
         dict(key=key, policy=policy.key, test_inputs=arm.test_inputs, result=result), path
     )
     counts.evaluated.append((arm.name, seed))
+    return result
+
+
+def _measure_esm(
+    experiment: Experiment,
+    arm: Arm,
+    seed: int,
+    plan: StagePlan,
+    workdir: str,
+    backend: Backend,
+    counts: RunCounts,
+) -> dict:
+    """The ESM quality of one pre-trained ESM, stored under ``evals/esm-<key>.json`` (one per ESM
+    stage and measurement settings: arms sharing the ESM share it)."""
+    key = store.digest(dict(esm_stage=plan.key, esm_quality=experiment.esm_quality))
+    path = os.path.join(workdir, "evals", f"esm-{key}.json")
+    stored = store.read_json(path)
+    if stored is not None and stored.get("key") == key:
+        return stored["result"]
+    log.info("[experiments] %s seed %d: measuring the ESM (%s)", arm.name, seed, plan.key)
+    result = backend.esm_quality(plan.checkpoints, plan.config, plan.name, experiment.esm_quality)
+    store.write_json_atomic(dict(key=key, esm_stage=plan.key, result=result), path)
+    counts.esm_evaluated.append((arm.name, seed))
     return result

@@ -11,6 +11,9 @@ An experiment file's ``get_config()`` (or ``get_config(size)``, when an arm depe
 - ``eval``: the evaluation every arm runs (``falcon_jax.policy.evaluate.EvalConfig`` fields over the
   base config's ``eval``), one for all arms so they meet the same episodes;
 - ``measure``: ``"success"`` (per task × variation) or ``"chains"`` (CALVIN-style 1..5 in a row);
+- ``esm_quality`` (optional): the ESM's own quality on held-out scenes, measured for every arm
+  that pre-trains an ESM (:mod:`falcon_jax.experiments.esm_quality`: ``episodes``, ``seed``,
+  ``batch_size``, ``batches``, ``inputs``);
 - ``arms``: a list of ``dict(name=..., overrides=..., test_inputs=...)``, in table order. An arm's
   ``overrides`` are nested dicts (:func:`at` / :func:`merge` build them) applied strictly to the
   base: an unknown key is an error naming the arm and the key. ``test_inputs`` is what the policy
@@ -32,6 +35,7 @@ from typing import Any
 import ml_collections
 
 from falcon_jax.configs_lib import ConfigError, load_config_file, to_jsonable
+from falcon_jax.experiments.esm_quality import check_section
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CONFIG_DIR = os.path.join(REPO, "configs")
@@ -45,7 +49,17 @@ TEST_INPUTS: Mapping[str, tuple[bool, bool] | None] = {
     "depth": (True, False),
     "depth_pose": (True, True),
 }
-EXPERIMENT_KEYS = ("name", "claim", "base", "common", "sizes", "eval", "measure", "arms")
+EXPERIMENT_KEYS = (
+    "name",
+    "claim",
+    "base",
+    "common",
+    "sizes",
+    "eval",
+    "measure",
+    "arms",
+    "esm_quality",
+)
 ARM_KEYS = ("name", "overrides", "test_inputs")
 
 
@@ -129,6 +143,7 @@ class Experiment:
     measure: str
     eval: Mapping
     arms: tuple[Arm, ...]
+    esm_quality: Mapping | None = None  # esm_quality.check_section's output
 
     def arm(self, name: str) -> Arm:
         for a in self.arms:
@@ -252,6 +267,14 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
         arms.append(Arm(arm_name, overrides, config, test_inputs))
     if not arms:
         raise ConfigError(f"{path}: no arms")
+    try:
+        esm_quality = check_section(
+            to_jsonable(raw["esm_quality"]) if "esm_quality" in raw else None, path
+        )
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if esm_quality and not any(_pretrains_esm(a.config) for a in arms):
+        raise ConfigError(f"{path}: esm_quality is set but no arm runs an esm_pretrain stage")
     experiment = Experiment(
         name=name,
         path=path,
@@ -260,10 +283,20 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
         measure=measure,
         eval=to_jsonable(arms[0].config.eval),
         arms=tuple(arms),
+        esm_quality=esm_quality,
     )
     for arm in arms:
         validate_arm(experiment, arm)
     return experiment
+
+
+def esm_stage(config: Any) -> str | None:
+    """The ``esm_pretrain`` stage among ``config.run_stages``, or None."""
+    return next((s for s in config.run_stages if config.stages[s]["kind"] == "esm_pretrain"), None)
+
+
+def _pretrains_esm(config: Any) -> bool:
+    return esm_stage(config) is not None
 
 
 def validate_arm(experiment: Experiment, arm: Arm) -> None:

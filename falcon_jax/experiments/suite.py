@@ -66,6 +66,10 @@ def sizes(*, chains: bool = False) -> dict:
     )
 
 
+# The ESM's own quality on held-out scenes (experiments.esm_quality), for the experiments that
+# pre-train an ESM and report it (esm; main, whose FALCON arm pre-trains the shared ESM).
+ESM_QUALITY = dict(episodes=4, seed=1000, batch_size=16, batches=4)
+
 # The evaluation every standard experiment runs (EvalConfig fields; tasks come from the size).
 EVAL = dict(
     variations=["default"],
