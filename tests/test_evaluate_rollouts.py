@@ -4,15 +4,23 @@
 ``reset_chain`` / ``step`` / ``next_subtask`` and an actor with ``init_state`` / ``step``; the
 scripted ones here make every outcome known in advance, so the rollouts' success flags, the
 frozen state of finished worlds, the per-sub-task actor reset and the "in a row" chain count are
-checked against hand-computed values.
+checked against hand-computed values. :class:`EpisodeGrid` (the episodes and result bookkeeping
+the in-process and the remote evaluator share) is checked on a stand-in environment.
 """
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from falcon_jax.policy.evaluate import make_chain_rollout, make_episode_rollout
+from falcon_jax.envs import tasks as task_defs
+from falcon_jax.policy.evaluate import (
+    EpisodeGrid,
+    EvalConfig,
+    make_chain_rollout,
+    make_episode_rollout,
+)
 
 # SCRIPT[world, subtask]: whether that world's sub-task can succeed. World 2 fails sub-task 1
 # but could succeed at sub-task 2: a chain counts only the sub-tasks done in a row.
@@ -152,3 +160,53 @@ def test_chain_rollout_without_the_actor_reset_would_fail():
     )
     completed = rollout(None, jax.random.key(1, impl="rbg"), jnp.arange(4, dtype=jnp.int32))
     np.testing.assert_array_equal(np.asarray(completed), 0)
+
+
+class GridEnv:
+    """The names and error messages of an environment with the first two registered tasks."""
+
+    task_names = [t.name for t in task_defs.TASKS[:2]]
+    variation_names = ["default", "other"]
+
+    def task_id(self, name):
+        return self.task_names.index(name)
+
+    def variation_id(self, name):
+        return self.variation_names.index(name)
+
+    def error_message(self, bits):
+        return f"error bits {bits}"
+
+
+def test_episode_grid_pads_the_last_batch_and_counts_only_the_real_episodes():
+    env = GridEnv()
+    a, b = env.task_names
+    config = EvalConfig(tasks=(a, b), variations=("default", "other"), episodes=3, batch_size=5)
+    grid = EpisodeGrid.build(env, config)
+    # 2 tasks x 2 variations x 3 episodes = 12 in 3 batches of 5: 3 padding worlds repeat 0..2
+    assert (grid.n, grid.n_batches, grid.batch(2)) == (12, 3, slice(10, 15))
+    np.testing.assert_array_equal(grid.task_ids, [0] * 6 + [1] * 6 + [0] * 3)
+    np.testing.assert_array_equal(grid.variation_ids, ([0] * 3 + [1] * 3) * 2 + [0] * 3)
+    assert grid.task_ids.dtype == grid.variation_ids.dtype == np.int32
+    # the padding worlds' outcomes (last 3) never count
+    success = np.array([1, 1, 0, 0, 0, 0, 1, 1, 1, 0, 0, 1, 1, 1, 1], bool)
+    summary = grid.summary(success, seconds=2.0)
+    assert [(r["task"], r["variation"], r["success"], r["episodes"]) for r in summary["rows"]] == [
+        (a, "default", 2 / 3, 3),
+        (a, "other", 0.0, 3),
+        (b, "default", 1.0, 3),
+        (b, "other", 1 / 3, 3),
+    ]
+    assert (summary["success"], summary["episodes"], summary["seconds"]) == (0.5, 12, 2.0)
+    limit = max(task_defs.TASKS[0].time_limit, task_defs.TASKS[1].time_limit)
+    assert grid.max_limit == limit and summary["env_steps_per_s"] == 12 * limit / 2.0
+    errors = np.zeros(15, np.int32)
+    errors[12:] = 4  # a padding world's error is not an episode's
+    grid.check_errors(errors, env, "falcon")
+    errors[[3, 5]] = [1, 2]
+    with pytest.raises(
+        RuntimeError, match=r"^evaluation of falcon: simulation error in 2 episodes: error bits 3$"
+    ):
+        grid.check_errors(errors, env, "falcon")
+    with pytest.raises(ValueError):
+        EpisodeGrid.build(env, EvalConfig(tasks=("nope",)))

@@ -106,7 +106,7 @@ class EvalConfig:
 # ----------------------------------------------------------------------------- actors
 
 
-def _where_done(done: jax.Array, old, new):
+def where_done(done: jax.Array, old, new):
     """Keeps ``old`` for the worlds that were already done (B,) — leaf by leaf."""
 
     def sel(o, n):
@@ -165,6 +165,16 @@ def _num_calls(steps: int, k: int) -> int:
     return int(math.ceil(steps / k))
 
 
+def _policy_call(actor, params, policy_state, es, text_table, key):
+    """One policy call of every world on its observation and its episode's instruction tokens
+    (``text_table``: (ids, mask) per instruction) → (policy state, actions (B, k, 7))."""
+    ids_table, mask_table = text_table
+    instruction = es.episode.instruction
+    return actor.step(
+        params, policy_state, es.obs, ids_table[instruction], mask_table[instruction], key
+    )
+
+
 def make_episode_segments(env, actor, text_table, *, record: bool):
     """An episode batch as ``start`` + repeated ``advance`` calls (both jittable), so the host can
     report progress and stop once every world is done.
@@ -175,7 +185,6 @@ def make_episode_segments(env, actor, text_table, *, record: bool):
     worlds ``record_idx`` (R,) int32: leaves (n, k, R, ...), with ``success`` / ``done`` (n, k, R)
     per control step; ``None`` without ``record``.
     """
-    ids_table, mask_table = text_table
 
     def start(params, rng, task, variation):
         del params
@@ -190,13 +199,11 @@ def make_episode_segments(env, actor, text_table, *, record: bool):
     def advance(params, carry, keys, record_idx):
         def call(carry, key):
             es, ps = carry
-            ids = ids_table[es.episode.instruction]
-            mask = mask_table[es.episode.instruction]
-            ps, actions = actor.step(params, ps, es.obs, ids, mask, key)
+            ps, actions = _policy_call(actor, params, ps, es, text_table, key)
 
             def env_step(es, a):
                 nxt = jax.vmap(env.step)(es, a)
-                nxt = _where_done(es.done, es, nxt)
+                nxt = where_done(es.done, es, nxt)
                 frame = _frame(nxt, record_idx) if record else None
                 return nxt, frame
 
@@ -234,7 +241,6 @@ def make_chain_segments(env, actor, text_table, *, calls_per_subtask: int, chain
     (chain_len,) one per sub-task); ``subtask(params, carry, key) -> carry`` runs one sub-task;
     ``completed(carry)`` (B,) counts the sub-tasks done in a row.
     """
-    ids_table, mask_table = text_table
 
     def start(params, rng, variation):
         del params
@@ -252,12 +258,10 @@ def make_chain_segments(env, actor, text_table, *, calls_per_subtask: int, chain
 
         def call(carry, key):
             es, ps = carry
-            ids = ids_table[es.episode.instruction]
-            mask = mask_table[es.episode.instruction]
-            ps, actions = actor.step(params, ps, es.obs, ids, mask, key)
+            ps, actions = _policy_call(actor, params, ps, es, text_table, key)
 
             def env_step(es, a):
-                return _where_done(es.done, es, jax.vmap(env.step)(es, a)), None
+                return where_done(es.done, es, jax.vmap(env.step)(es, a)), None
 
             es, _ = jax.lax.scan(env_step, es, jnp.swapaxes(actions, 0, 1))
             return (es, ps), None
@@ -387,6 +391,123 @@ def _episode_views(frames: Mapping[str, np.ndarray], world: int) -> tuple[dict, 
     return views, length, success_step
 
 
+CHAIN_LENGTH = 5  # sub-tasks per CALVIN-style chain
+CHAIN_SEED_OFFSET = 10_000  # chain batches' seeds, apart from the episode batches'
+
+
+def episode_batch_rng(seed: int, batch: int) -> jax.Array:
+    """The key of episode batch ``batch``'s initial states and actions: the same episodes for
+    every actor and for the remote evaluator."""
+    return jax.random.PRNGKey(seed + batch)
+
+
+def chain_batch_rng(seed: int, batch: int) -> jax.Array:
+    """The key of chain batch ``batch``'s scenes and actions (as :func:`episode_batch_rng`)."""
+    return jax.random.PRNGKey(seed + CHAIN_SEED_OFFSET + batch)
+
+
+def chain_time_limit() -> int:
+    """Control steps each sub-task of a chain may take: the longest limit of the chainable tasks."""
+    from falcon_jax.envs import tasks as task_defs
+
+    return max(t.time_limit for t in task_defs.TASKS if t.chainable)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeGrid:
+    """The episodes of an evaluation and their bookkeeping, shared by the in-process and the
+    remote evaluator: ``episodes`` per (task, variation) of ``grid``, run in batches of
+    ``batch_size`` worlds whose initial states come from :func:`episode_batch_rng`; the last batch
+    is padded with repeats of the first episodes (run, never counted).
+
+    ``task_ids`` / ``variation_ids``: (n_batches · batch_size,) int32 env ids of every world;
+    ``time_limits``: control steps per task; ``max_limit``: the longest of the grid's tasks.
+    """
+
+    tasks: tuple
+    grid: tuple
+    episodes: int
+    batch_size: int
+    task_ids: np.ndarray
+    variation_ids: np.ndarray
+    time_limits: Mapping[str, int]
+
+    @classmethod
+    def build(cls, env, config: EvalConfig) -> EpisodeGrid:
+        """The grid of ``config`` on ``env`` (clear errors for unknown task / variation names)."""
+        from falcon_jax.envs import tasks as task_defs
+
+        tasks = tuple(config.tasks or env.task_names)
+        for t in tasks:
+            env.task_id(t)
+        for v in config.variations:
+            env.variation_id(v)
+        grid = tuple((t, v) for t in tasks for v in config.variations)
+        task_ids = np.repeat([env.task_id(t) for t, _ in grid], config.episodes).astype(np.int32)
+        variation_ids = np.repeat([env.variation_id(v) for _, v in grid], config.episodes)
+        pad = -task_ids.size % config.batch_size
+        return cls(
+            tasks=tasks,
+            grid=grid,
+            episodes=config.episodes,
+            batch_size=config.batch_size,
+            task_ids=np.concatenate([task_ids, task_ids[:pad]]),
+            variation_ids=np.concatenate([variation_ids, variation_ids[:pad]]).astype(np.int32),
+            time_limits={t.name: t.time_limit for t in task_defs.TASKS},
+        )
+
+    @property
+    def n(self) -> int:
+        """Episodes counted (padding excluded)."""
+        return len(self.grid) * self.episodes
+
+    @property
+    def n_batches(self) -> int:
+        return self.task_ids.size // self.batch_size
+
+    @property
+    def max_limit(self) -> int:
+        return max(self.time_limits[t] for t in self.tasks)
+
+    def batch(self, i: int) -> slice:
+        """The worlds of batch ``i`` in ``task_ids`` / ``variation_ids`` / per-world results."""
+        return slice(i * self.batch_size, (i + 1) * self.batch_size)
+
+    def check_errors(self, errors: np.ndarray, env, name: str) -> None:
+        """RuntimeError naming the simulation errors of any counted episode (``errors``: the
+        env's error bits per world)."""
+        counted = errors[: self.n]
+        if counted.any():
+            raise RuntimeError(
+                f"evaluation of {name}: simulation error in {int((counted != 0).sum())} "
+                f"episodes: {env.error_message(int(np.bitwise_or.reduce(counted)))}"
+            )
+
+    def summary(self, success: np.ndarray, seconds: float) -> dict:
+        """The result keys of the episodes: ``rows`` (success per task and variation),
+        ``success``, ``episodes``, ``seconds``, ``env_steps_per_s`` (``success``: per world)."""
+        rows = []
+        for j, (t, v) in enumerate(self.grid):
+            s = success[j * self.episodes : (j + 1) * self.episodes]
+            rows.append(dict(task=t, variation=v, success=float(s.mean()), episodes=int(s.size)))
+        return {
+            "rows": rows,
+            "success": float(success[: self.n].mean()),
+            "episodes": self.n,
+            "seconds": seconds,
+            "env_steps_per_s": self.n * self.max_limit / max(seconds, 1e-9),
+        }
+
+
+def _progress_bar(progress: bool, total: int, desc: str, unit: str):
+    """A tqdm bar (None without ``progress``)."""
+    if not progress:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True)
+
+
 def evaluate(
     actor,
     params,
@@ -406,41 +527,26 @@ def evaluate(
     from falcon_jax.envs.env import EnvConfig, make_env
 
     env = env or make_env(EnvConfig(resolution=config.resolution))
-    tasks = list(config.tasks or env.task_names)
-    for t in tasks:
-        env.task_id(t)  # clear errors for unknown names
-    for v in config.variations:
-        env.variation_id(v)
-    from falcon_jax.envs import tasks as task_defs
-
+    grid = EpisodeGrid.build(env, config)
+    tasks, limits = grid.tasks, grid.time_limits
+    flat_t, flat_v, n = grid.task_ids, grid.variation_ids, grid.n
+    bs, n_batches = grid.batch_size, grid.n_batches
     text = _text_table(env, tokenize)
-    limits = {t.name: t.time_limit for t in task_defs.TASKS}
-    max_limit = max(limits[t] for t in tasks)
     k = actor.steps_per_call
     record = bool(out_dir and config.videos)
     start, advance = make_episode_segments(env, actor, text, record=record)
-
-    grid = [(t, v) for t in tasks for v in config.variations]
-    flat_t = np.repeat([env.task_id(t) for t, _ in grid], config.episodes).astype(np.int32)
-    flat_v = np.repeat([env.variation_id(v) for _, v in grid], config.episodes).astype(np.int32)
-    n = flat_t.size
-    bs = config.batch_size
-    n_batches = int(math.ceil(n / bs))
-    pad = n_batches * bs - n
-    flat_t = np.concatenate([flat_t, flat_t[:pad]])
-    flat_v = np.concatenate([flat_v, flat_v[:pad]])
     success = np.zeros(n_batches * bs, bool)
     errors = np.zeros(n_batches * bs, np.int32)
 
     calls_per_segment = max(1, CONTROL_STEPS_PER_SEGMENT // k)
-    n_segments = int(math.ceil(_num_calls(max_limit, k) / calls_per_segment))
+    n_segments = int(math.ceil(_num_calls(grid.max_limit, k) / calls_per_segment))
     steps_per_batch = n_segments * calls_per_segment * k
     n_record = min(MAX_RECORDED_WORLDS, bs)
     needed = video_targets(tasks, config.videos) if record else {}
     videos: list[dict] = []
 
     task0, var0 = jnp.asarray(flat_t[:bs]), jnp.asarray(flat_v[:bs])
-    rng0 = jax.random.PRNGKey(config.seed)
+    rng0 = episode_batch_rng(config.seed, 0)
     start_c = _compile(start, params, rng0, task0, var0, what=f"evaluation reset of {name}")
     carry0, k0 = jax.eval_shape(start, params, rng0, task0, var0)
     seg_keys = jax.ShapeDtypeStruct((calls_per_segment,) + k0.shape, k0.dtype)
@@ -449,21 +555,12 @@ def evaluate(
         advance, params, carry0, seg_keys, idx0, what=f"evaluation rollout of {name}"
     )
 
-    pbar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        pbar = tqdm(
-            total=n_batches * steps_per_batch,
-            desc=f"eval {name}",
-            unit="step",
-            dynamic_ncols=True,
-        )
+    pbar = _progress_bar(progress, n_batches * steps_per_batch, f"eval {name}", "step")
     t0 = time.time()
     finished = 0
     for i in range(n_batches):
-        sl = slice(i * bs, (i + 1) * bs)
-        rng = jax.random.PRNGKey(config.seed + i)  # identical initial states for every actor
+        sl = grid.batch(i)
+        rng = episode_batch_rng(config.seed, i)  # identical initial states for every actor
         carry, k_act = start_c(params, rng, jnp.asarray(flat_t[sl]), jnp.asarray(flat_v[sl]))
         keys = jax.random.split(k_act, n_segments * calls_per_segment).reshape(
             (n_segments, calls_per_segment) + k_act.shape
@@ -520,52 +617,29 @@ def evaluate(
     if pbar is not None:
         pbar.close()
     seconds = time.time() - t0
-    if errors[:n].any():
-        bad = int(np.bitwise_or.reduce(errors[:n]))
-        raise RuntimeError(
-            f"evaluation of {name}: simulation error in {int((errors[:n] != 0).sum())} "
-            f"episodes: {env.error_message(bad)}"
-        )
-    rows = []
-    for j, (t, v) in enumerate(grid):
-        s = success[j * config.episodes : (j + 1) * config.episodes]
-        rows.append(dict(task=t, variation=v, success=float(s.mean()), episodes=int(s.size)))
-    result = {
-        "name": name,
-        "rows": rows,
-        "success": float(success[:n].mean()),
-        "episodes": n,
-        "seconds": seconds,
-        "env_steps_per_s": n * max_limit / max(seconds, 1e-9),
-    }
+    grid.check_errors(errors, env, name)
+    result = {"name": name, **grid.summary(success, seconds)}
     if config.chains:
-        chain_limit = max(t.time_limit for t in task_defs.TASKS if t.chainable)
-        chain_len = 5
         c_start, c_subtask, c_completed = make_chain_segments(
-            env, actor, text, calls_per_subtask=_num_calls(chain_limit, k), chain_len=chain_len
+            env,
+            actor,
+            text,
+            calls_per_subtask=_num_calls(chain_time_limit(), k),
+            chain_len=CHAIN_LENGTH,
         )
         var = env.variation_id(config.chain_variation)
         variation = jnp.full((bs,), var, jnp.int32)
         n_chain_batches = int(math.ceil(config.chains / bs))
-        rng0 = jax.random.PRNGKey(config.seed + 10_000)
+        rng0 = chain_batch_rng(config.seed, 0)
         start_c = _compile(c_start, params, rng0, variation, what=f"chain reset of {name}")
         carry0, keys0 = jax.eval_shape(c_start, params, rng0, variation)
         key0 = jax.ShapeDtypeStruct(keys0.shape[1:], keys0.dtype)
         subtask_c = _compile(c_subtask, params, carry0, key0, what=f"chain sub-task of {name}")
-        cbar = None
-        if progress:
-            from tqdm.auto import tqdm
-
-            cbar = tqdm(
-                total=n_chain_batches * chain_len,
-                desc=f"chains {name}",
-                unit="sub-task",
-                dynamic_ncols=True,
-            )
+        cbar = _progress_bar(progress, n_chain_batches * CHAIN_LENGTH, f"chains {name}", "sub-task")
         done = []
         for i in range(n_chain_batches):
-            carry, keys = start_c(params, jax.random.PRNGKey(config.seed + 10_000 + i), variation)
-            for j in range(chain_len):
+            carry, keys = start_c(params, chain_batch_rng(config.seed, i), variation)
+            for j in range(CHAIN_LENGTH):
                 carry = subtask_c(params, carry, keys[j])
                 if cbar is not None:
                     cbar.update(1)

@@ -2,10 +2,11 @@
 
 The in-process evaluator (:mod:`falcon_jax.policy.evaluate`) runs policy and simulator in one
 jitted loop; here the simulator stays jitted (``vmap``-ed reset / step) and the policy is a
-websocket round trip per control call, in a host-side loop over *the same episodes*: the same
-(task × variation) grid, batches of ``batch_size`` worlds, initial states from
-``PRNGKey(seed + batch)`` split exactly as the in-process evaluator splits it, frozen worlds once
-done, CALVIN-style chains with the policy's memory cleared at every sub-task. One
+websocket round trip per control call, in a host-side loop over *the same episodes*
+(:class:`~falcon_jax.policy.evaluate.EpisodeGrid`, which also counts the results for both): the
+same (task × variation) grid, batches of ``batch_size`` worlds, initial states from
+``episode_batch_rng(seed, batch)`` split exactly as the in-process evaluator splits it, frozen
+worlds once done, CALVIN-style chains with the policy's memory cleared at every sub-task. One
 :class:`~falcon_jax.serve.client.PolicyClient` per world (the server keeps one state per
 connection); every call sends all live worlds' observations before reading any answer, so the
 server batches them. Given the same checkpoint the episodes end as in-process
@@ -24,17 +25,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from falcon_jax.policy.evaluate import (
+    CHAIN_LENGTH,
+    EpisodeGrid,
+    chain_batch_rng,
+    chain_time_limit,
+    episode_batch_rng,
+    where_done,
+)
 from falcon_jax.serve.client import PolicyClient
-
-
-def _freeze_done(done, old, new):
-    """``old`` for worlds that were already done (B,), ``new`` for the rest — leaf by leaf."""
-
-    def sel(o, n):
-        return jnp.where(done.reshape(done.shape + (1,) * (n.ndim - 1)), o, n)
-
-    return jax.tree.map(sel, old, new)
-
 
 _PROGRAMS: dict = {}
 
@@ -48,7 +47,7 @@ def env_programs(env) -> dict:
         programs = {
             "reset": jax.jit(jax.vmap(env.reset)),
             "reset_chain": jax.jit(jax.vmap(env.reset_chain)),
-            "step": jax.jit(lambda es, a: _freeze_done(es.done, es, jax.vmap(env.step)(es, a))),
+            "step": jax.jit(lambda es, a: where_done(es.done, es, jax.vmap(env.step)(es, a))),
             "next_subtask": jax.jit(jax.vmap(env.next_subtask)),
         }
         _PROGRAMS[key] = (env, programs)
@@ -110,27 +109,12 @@ def evaluate_remote(
     ``keep_states`` the simulator state of every episode batch at its start and end
     (``states``: [(initial, final)], host arrays; not JSON). ``worlds``: another policy side with
     :class:`RemoteWorlds`' interface (default: ``RemoteWorlds(uri, batch_size, env)``)."""
-    from falcon_jax.envs import tasks as task_defs
     from falcon_jax.envs.env import EnvConfig, make_env
     from falcon_jax.policy.metrics import chain_metrics
 
     env = env or make_env(EnvConfig(resolution=config.resolution))
-    tasks = list(config.tasks or env.task_names)
-    for t in tasks:
-        env.task_id(t)  # clear errors for unknown names
-    for v in config.variations:
-        env.variation_id(v)
-    limits = {t.name: t.time_limit for t in task_defs.TASKS}
-    max_limit = max(limits[t] for t in tasks)
-    grid = [(t, v) for t in tasks for v in config.variations]
-    flat_t = np.repeat([env.task_id(t) for t, _ in grid], config.episodes).astype(np.int32)
-    flat_v = np.repeat([env.variation_id(v) for _, v in grid], config.episodes).astype(np.int32)
-    n = flat_t.size
-    bs = config.batch_size
-    n_batches = int(math.ceil(n / bs))
-    pad = n_batches * bs - n  # padding worlds repeat episodes, as in-process
-    flat_t = np.concatenate([flat_t, flat_t[:pad]])
-    flat_v = np.concatenate([flat_v, flat_v[:pad]])
+    episodes = EpisodeGrid.build(env, config)  # the in-process evaluator's episodes
+    bs, n_batches = episodes.batch_size, episodes.n_batches
     success = np.zeros(n_batches * bs, bool)
     errors = np.zeros(n_batches * bs, np.int32)
     minus_one = jnp.full((bs,), -1, jnp.int32)
@@ -145,17 +129,17 @@ def evaluate_remote(
             f"for {config.execution.mode!r}: restart it with --execution {config.execution.mode}"
         )
     k = worlds.steps_per_call
-    max_calls = int(math.ceil(max_limit / k))
+    max_calls = int(math.ceil(episodes.max_limit / k))
     states = []
     t0 = time.time()
     try:
         for i in range(n_batches):
-            sl = slice(i * bs, (i + 1) * bs)
-            k_reset, _ = jax.random.split(jax.random.PRNGKey(config.seed + i))
+            sl = episodes.batch(i)
+            k_reset, _ = jax.random.split(episode_batch_rng(config.seed, i))
             es = programs["reset"](
                 jax.random.split(k_reset, bs),
-                jnp.asarray(flat_t[sl]),
-                jnp.asarray(flat_v[sl]),
+                jnp.asarray(episodes.task_ids[sl]),
+                jnp.asarray(episodes.variation_ids[sl]),
                 minus_one,
             )
             initial = jax.device_get(es) if keep_states else None
@@ -171,24 +155,11 @@ def evaluate_remote(
             if progress:
                 print(f"[{name}] batch {i + 1}/{n_batches}: {success[: sl.stop].mean():.1%}")
         seconds = time.time() - t0
-        if errors[:n].any():
-            bad = int(np.bitwise_or.reduce(errors[:n]))
-            raise RuntimeError(
-                f"evaluation of {name}: simulation error in {int((errors[:n] != 0).sum())} "
-                f"episodes: {env.error_message(bad)}"
-            )
-        rows = []
-        for j, (t, v) in enumerate(grid):
-            s = success[j * config.episodes : (j + 1) * config.episodes]
-            rows.append(dict(task=t, variation=v, success=float(s.mean()), episodes=int(s.size)))
+        episodes.check_errors(errors, env, name)
         result: dict[str, Any] = {
             "name": name,
             "server": uri,
-            "rows": rows,
-            "success": float(success[:n].mean()),
-            "episodes": n,
-            "seconds": seconds,
-            "env_steps_per_s": n * max_limit / max(seconds, 1e-9),
+            **episodes.summary(success, seconds),
         }
         if config.chains:
             result["chains"] = chain_metrics(_chains(env, worlds, config, bs)[: config.chains])
@@ -210,20 +181,17 @@ def _run_call(programs, worlds, es, live: np.ndarray, new_episode: bool):
 
 def _chains(env, worlds, config, bs: int) -> np.ndarray:
     """Completed sub-tasks (N,) of CALVIN-style 5-instruction chains, as in-process."""
-    from falcon_jax.envs import tasks as task_defs
-
-    chain_limit = max(t.time_limit for t in task_defs.TASKS if t.chainable)
-    calls = int(math.ceil(chain_limit / worlds.steps_per_call))
+    calls = int(math.ceil(chain_time_limit() / worlds.steps_per_call))
     var = jnp.full((bs,), env.variation_id(config.chain_variation), jnp.int32)
     minus_one = jnp.full((bs,), -1, jnp.int32)
     programs = env_programs(env)
     done = []
     for i in range(int(math.ceil(config.chains / bs))):
-        k_reset, _ = jax.random.split(jax.random.PRNGKey(config.seed + 10_000 + i))
+        k_reset, _ = jax.random.split(chain_batch_rng(config.seed, i))
         es = programs["reset_chain"](jax.random.split(k_reset, bs), var, minus_one)
         completed = np.zeros(bs, np.int32)
         alive = np.ones(bs, bool)
-        for _ in range(5):
+        for _ in range(CHAIN_LENGTH):
             for call in range(calls):  # a new sub-task clears the policy's memory
                 live = alive & ~np.asarray(es.done)
                 if not live.any():
