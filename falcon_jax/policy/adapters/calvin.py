@@ -32,7 +32,6 @@ CLI (needs ``calvin_env`` and ``calvin_agent`` from the CALVIN repository, and i
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Mapping, Sequence
@@ -43,14 +42,12 @@ import numpy as np
 from falcon_jax.data.inputs import OBSERVATION_KEYS, ModelInputs, view_pixels
 from falcon_jax.policy.adapters.common import (
     AdaptedPolicy,
+    AdapterCLI,
     AdapterError,
-    SimulatorNotInstalled,
     action_rows,
     check_execution,
     check_frame,
     check_instruction,
-    import_simulator,
-    load_inputs,
 )
 from falcon_jax.policy.executor import ExecutionConfig
 
@@ -197,19 +194,24 @@ def evaluate_sequence(env, agent, task_oracle, initial_state, sequence, instruct
     return solved
 
 
-INSTALL_HINT = (
-    "This command runs inside a CALVIN installation: install calvin_env and calvin_agent from "
-    "the CALVIN repository (github.com/mees/calvin) and download a CALVIN dataset split, then "
-    "run it again."
+CLI = AdapterCLI(
+    module="falcon_jax.policy.adapters.calvin",
+    benchmark="CALVIN",
+    description="Evaluate a FALCON checkpoint on CALVIN chains with the official wrapper's semantics.",
+    simulators=(
+        "calvin_env.envs.play_table_env",
+        "calvin_agent.evaluation.utils",
+        "calvin_agent.evaluation.multistep_sequences",
+        "hydra",
+        "omegaconf",
+    ),
+    install="calvin_env and calvin_agent from the CALVIN repository (github.com/mees/calvin) "
+    "and download a CALVIN dataset split",
 )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m falcon_jax.policy.adapters.calvin",
-        description="Evaluate a FALCON checkpoint on CALVIN chains with the official wrapper's semantics.",
-    )
-    parser.add_argument("--checkpoint", required=True)
+    parser = CLI.parser()
     parser.add_argument("--task", default="ABC_D", help="the CALVIN split, for the results file")
     parser.add_argument(
         "--dataset_path", required=True, help="dataset root with a validation/ folder"
@@ -222,34 +224,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--num_sequences", type=int, default=1000)
     parser.add_argument("--act_chunk", action="store_true", help="execute whole chunks (FC heads)")
-    parser.add_argument("--step", type=int, default=None)
-    parser.add_argument("--out", default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
 
-    try:  # the simulator first: fail before loading any weights
-        play_table = import_simulator(
-            "calvin_env.envs.play_table_env", benchmark="CALVIN", install=INSTALL_HINT
-        )
-        calvin_utils = import_simulator(
-            "calvin_agent.evaluation.utils", benchmark="CALVIN", install=INSTALL_HINT
-        )
-        sequences_lib = import_simulator(
-            "calvin_agent.evaluation.multistep_sequences", benchmark="CALVIN", install=INSTALL_HINT
-        )
-        hydra = import_simulator("hydra", benchmark="CALVIN", install=INSTALL_HINT)
-        omegaconf = import_simulator("omegaconf", benchmark="CALVIN", install=INSTALL_HINT)
-    except SimulatorNotInstalled as err:
-        print(f"falcon_jax.policy.adapters.calvin: {err}", file=sys.stderr)
+    simulators = CLI.import_simulators()  # before any weights are loaded
+    if simulators is None:
         return 2
+    play_table, calvin_utils, sequences_lib, hydra, omegaconf = simulators
     from pathlib import Path
 
-    from falcon_jax.policy import FalconPolicy
-
-    adapter = CalvinAdapter(load_inputs(args.checkpoint, args.step), act_chunk=args.act_chunk)
-    policy = FalconPolicy.from_checkpoint(
-        args.checkpoint, step=args.step, execution=adapter.execution_config()
-    )
-    agent = AdaptedPolicy(adapter, policy)
+    adapter = CalvinAdapter(CLI.checkpoint_inputs(args), act_chunk=args.act_chunk)
+    agent = CLI.agent(adapter, args)
     conf = Path(args.calvin_conf)
     oracle = hydra.utils.instantiate(
         omegaconf.OmegaConf.load(conf / "callbacks/rollout/tasks/new_playtable_tasks.yaml")
@@ -281,11 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     avg_len = float(np.mean(results)) if results else 0.0
     print(f"CALVIN {args.task}: average length {avg_len:.3f} over {len(results)} chains")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(
-                {"task": args.task, "average_length": avg_len, "chains": results}, f, indent=1
-            )
+    CLI.write_results(args, {"task": args.task, "average_length": avg_len, "chains": results})
     return 0
 
 

@@ -1,9 +1,14 @@
 """What the SimplerEnv and CALVIN adapters share: errors, input checks, the lazy simulator
-import, and :class:`AdaptedPolicy` (adapter + injected policy = one benchmark agent)."""
+import, :class:`AdaptedPolicy` (adapter + injected policy = one benchmark agent) and the parts of
+their command lines (flags, simulator imports, the checkpoint's agent, the results file)."""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import importlib
+import json
+import sys
 from collections.abc import Mapping
 from typing import Any, Protocol
 
@@ -118,6 +123,8 @@ class Adapter(Protocol):
 
     def check_policy(self, policy: Any) -> None: ...
 
+    def execution_config(self) -> Any: ...
+
 
 class AdaptedPolicy:
     """One benchmark agent: ``step(raw observation) → benchmark action``.
@@ -152,3 +159,72 @@ def check_execution(policy: Any, expected, benchmark: str) -> None:
             f"the policy executes {got}, but the official {benchmark} wrapper needs {expected}: "
             "build the policy with execution=adapter.execution_config()"
         )
+
+
+# ----------------------------------------------------------------------------- command lines
+
+
+@dataclasses.dataclass(frozen=True)
+class AdapterCLI:
+    """What names an adapter's command line ``python -m <module>``: the ``benchmark``, the
+    ``simulators`` it imports (module names, in the order :meth:`import_simulators` returns them)
+    and ``install``, how to get them (completes "install …, then run it again")."""
+
+    module: str
+    benchmark: str
+    description: str
+    simulators: tuple[str, ...]
+    install: str
+
+    def parser(self) -> argparse.ArgumentParser:
+        """The CLI's parser with the flags every adapter takes: ``--checkpoint``, ``--step``,
+        ``--out``."""
+        parser = argparse.ArgumentParser(
+            prog=f"python -m {self.module}", description=self.description
+        )
+        parser.add_argument(
+            "--checkpoint", required=True, help="a checkpoint with the 'inputs' asset"
+        )
+        parser.add_argument(
+            "--step", type=int, default=None, help="checkpoint step (default: latest)"
+        )
+        parser.add_argument("--out", default=None, help="write the results as JSON here")
+        return parser
+
+    def import_simulators(self) -> list | None:
+        """Every module of ``simulators`` (:func:`import_simulator`), or None after telling
+        stderr which one is missing and how to install it (the CLI then exits with status 2,
+        before any weights are loaded)."""
+        install = (
+            f"This command runs inside a {self.benchmark} installation: install {self.install}, "
+            "then run it again."
+        )
+        try:
+            return [
+                import_simulator(m, benchmark=self.benchmark, install=install)
+                for m in self.simulators
+            ]
+        except SimulatorNotInstalled as err:
+            print(f"{self.module}: {err}", file=sys.stderr)
+            return None
+
+    def checkpoint_inputs(self, args: argparse.Namespace) -> ModelInputs:
+        """:func:`load_inputs` of ``--checkpoint`` at ``--step`` (the adapter is built from it)."""
+        return load_inputs(args.checkpoint, args.step)
+
+    def agent(self, adapter: Adapter, args: argparse.Namespace, **policy_options) -> AdaptedPolicy:
+        """``adapter`` driving the ``FalconPolicy`` of ``--checkpoint`` at ``--step``, built with
+        the adapter's execution settings (``policy_options``: e.g. ``dataset=``)."""
+        from falcon_jax.policy import FalconPolicy
+
+        policy = FalconPolicy.from_checkpoint(
+            args.checkpoint, step=args.step, execution=adapter.execution_config(), **policy_options
+        )
+        return AdaptedPolicy(adapter, policy)
+
+    def write_results(self, args: argparse.Namespace, results: Mapping[str, Any]) -> None:
+        """``results`` as indented JSON at ``--out`` (nothing without it; NumPy scalars as
+        floats)."""
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(results, f, indent=1, default=float)

@@ -38,8 +38,6 @@ CLI (needs SimplerEnv: ``simpler_env``, with ManiSkill2_real2sim and SAPIEN)::
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -50,14 +48,12 @@ import numpy as np
 from falcon_jax.data.inputs import ModelInputs
 from falcon_jax.policy.adapters.common import (
     AdaptedPolicy,
+    AdapterCLI,
     AdapterError,
-    SimulatorNotInstalled,
     action_rows,
     check_execution,
     check_frame,
     check_instruction,
-    import_simulator,
-    load_inputs,
 )
 from falcon_jax.policy.executor import ExecutionConfig
 
@@ -307,47 +303,32 @@ def robot_of_task(task: str) -> str:
     )
 
 
-INSTALL_HINT = (
-    "This command runs inside a SimplerEnv installation: install SimplerEnv and its "
-    "ManiSkill2_real2sim fork (github.com/simpler-env/SimplerEnv, with SAPIEN and a GPU "
-    "renderer), then run it again."
+CLI = AdapterCLI(
+    module="falcon_jax.policy.adapters.simpler",
+    benchmark="SimplerEnv",
+    description="Evaluate a FALCON checkpoint in SimplerEnv with the official wrapper's semantics.",
+    simulators=("simpler_env", "simpler_env.utils.env.observation_utils"),
+    install="SimplerEnv and its ManiSkill2_real2sim fork (github.com/simpler-env/SimplerEnv, "
+    "with SAPIEN and a GPU renderer)",
 )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m falcon_jax.policy.adapters.simpler",
-        description="Evaluate a FALCON checkpoint in SimplerEnv with the official wrapper's semantics.",
-    )
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint with the 'inputs' asset")
+    parser = CLI.parser()
     parser.add_argument(
         "--task", required=True, help="a simpler_env task, e.g. google_robot_pick_coke_can"
     )
-    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     parser.add_argument("--dataset", default=None, help="statistics to un-normalise with")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--out", default=None, help="write the per-episode results as JSON here")
     args = parser.parse_args(argv)
 
     robot = robot_of_task(args.task)
-    try:  # the simulator first: fail before loading any weights
-        simpler_env = import_simulator("simpler_env", benchmark="SimplerEnv", install=INSTALL_HINT)
-        obs_utils = import_simulator(
-            "simpler_env.utils.env.observation_utils", benchmark="SimplerEnv", install=INSTALL_HINT
-        )
-    except SimulatorNotInstalled as err:
-        print(f"falcon_jax.policy.adapters.simpler: {err}", file=sys.stderr)
+    simulators = CLI.import_simulators()  # before any weights are loaded
+    if simulators is None:
         return 2
-    from falcon_jax.policy import FalconPolicy
-
-    adapter = SimplerAdapter(robot, load_inputs(args.checkpoint, args.step), args.dataset)
-    policy = FalconPolicy.from_checkpoint(
-        args.checkpoint,
-        step=args.step,
-        dataset=adapter.dataset,
-        execution=adapter.execution_config(),
-    )
-    agent = AdaptedPolicy(adapter, policy)
+    simpler_env, obs_utils = simulators
+    adapter = SimplerAdapter(robot, CLI.checkpoint_inputs(args), args.dataset)
+    agent = CLI.agent(adapter, args, dataset=adapter.dataset)
     env = simpler_env.make(args.task)
     results = []
     for episode in range(args.episodes):
@@ -363,14 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     rate = float(np.mean([r["success"] for r in results])) if results else 0.0
     print(f"{args.task}: success rate {rate:.3f} over {len(results)} episodes")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(
-                {"task": args.task, "success_rate": rate, "episodes": results},
-                f,
-                indent=1,
-                default=float,
-            )
+    CLI.write_results(args, {"task": args.task, "success_rate": rate, "episodes": results})
     return 0
 
 
