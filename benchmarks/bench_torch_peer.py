@@ -131,35 +131,11 @@ def offline_dinov2_hub():
 
 
 def kosmos2_config(vlm):
-    """``transformers.Kosmos2Config`` of falcon_jax's :class:`Kosmos2Config` (same dimensions)."""
+    """``transformers.Kosmos2Config`` of falcon_jax's :class:`Kosmos2Config` (same dimensions;
+    its dropout rates never act: the step runs in eval mode)."""
     from transformers import Kosmos2Config
 
-    t, v = vlm.text, vlm.vision
-    return Kosmos2Config(
-        text_config=dict(
-            vocab_size=t.vocab_size,
-            embed_dim=t.width,
-            layers=t.layers,
-            ffn_dim=t.ffn_dim,
-            attention_heads=t.heads,
-            max_position_embeddings=t.max_position_embeddings,
-            layer_norm_eps=t.layer_norm_eps,
-            scale_embedding=t.scale_embedding,
-            pad_token_id=t.pad_token_id,
-            bos_token_id=t.bos_token_id,
-            eos_token_id=t.eos_token_id,
-        ),
-        vision_config=dict(
-            hidden_size=v.width,
-            intermediate_size=v.mlp_dim,
-            num_hidden_layers=v.layers,
-            num_attention_heads=v.heads,
-            image_size=v.image_size,
-            patch_size=v.patch_size,
-            layer_norm_eps=v.layer_norm_eps,
-        ),
-        latent_query_num=vlm.latent_query_num,
-    )
+    return Kosmos2Config(**vlm.to_hf())
 
 
 def mlp(widths, act: type[nn.Module], last_act: type[nn.Module] | None = None) -> nn.Sequential:
