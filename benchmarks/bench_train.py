@@ -72,8 +72,6 @@ def load_run_config(size: str, model: str, *, stage: str, batch: int, remat: boo
             cfg.model.head.predictor = "lstm"
             cfg.model.head.window = 4
             cfg.model.head.chunk = 4
-            cfg.data.window = 4
-            cfg.data.chunk = 4
     if stage not in cfg.stages:
         raise SystemExit(
             f"--stages: {stage!r} is not a stage of the config (has {sorted(cfg.stages)})"

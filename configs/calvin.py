@@ -15,7 +15,7 @@ The released CALVIN checkpoints feed the ESM 0–255 pixels (behaviour B1): the 
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.data.images import AugmentConfig
 from falcon_jax.models.components import VLA_2D
@@ -36,20 +36,17 @@ def get_config() -> ConfigDict:
     c.esm_checkpoint = ""
     c.kosmos2_checkpoint = ""
     c.vla_init = ""
-    c.data = DataConfig.full(
+    c.data = data_section(
+        DataConfig.full,
         data_dir="",
         datasets=["calvin_abc_d"],
-        window=16,
-        chunk=10,
-        batch_size=128,
-        views=("primary", "wrist"),
         pad_history=False,
         normalization="fixed",
         fixed_bounds=(-0.65, 0.65),
         text_length=64,
         augment=AugmentConfig.calvin(),  # RandomShiftsAug: static 10 px, wrist 4 px; no crop/jitter
         num_workers=8,
-    ).to_dict()
+    )
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
     c.mesh = dict(fsdp=-1)
     c.sharding = dict()

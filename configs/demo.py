@@ -18,7 +18,7 @@ Pipeline (``python train.py --config configs/demo.py --workdir runs/demo``):
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
@@ -81,19 +81,14 @@ def get_config() -> ConfigDict:
         variations=["default"],
         rlds_dir="data/sim",
     )
-    c.data = DataConfig.tiny(
+    c.data = data_section(
+        DataConfig.tiny,
         data_dir="data/store",
         datasets=["falcon_sim_demo"],
-        window=1,
-        chunk=4,
-        image_size=(RESOLUTION, RESOLUTION),
-        batch_size=32,
         text_length=24,
         val_fraction=0.0,
-        load_depth=True,
-        load_camera=True,
         verbose=True,
-    ).to_dict()
+    )
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=False)
     c.mesh = dict()
     c.sharding = dict()

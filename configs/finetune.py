@@ -112,7 +112,6 @@ def get_config(checkpoint: str = "") -> ConfigDict:
     c.data.datasets = ()  # the user's converted dataset(s): --config.data.datasets=my_arm
     c.data.val_fraction = VAL_FRACTION
     c.data.normalization = "bounds_q99"
-    c.data.views = tuple(inputs.views)
     c.data.prompt_template = inputs.prompt_template
     c.data.text_length = int(inputs.text_length)
     c.data.pad_history = bool(inputs.pad_history)

@@ -19,7 +19,7 @@ existing Kosmos-VLA-2D checkpoint (e.g. a converted official one) instead of the
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
@@ -39,17 +39,15 @@ def get_config() -> ConfigDict:
     c.esm_checkpoint = ""
     c.kosmos2_checkpoint = ""
     c.vla_init = ""
-    c.data = DataConfig.full(
+    c.data = data_section(
+        DataConfig.full,
         data_dir="",
         mix="oxe_magic_soup",
-        window=1,
-        chunk=5,
-        batch_size=128,
         text_length=64,
         num_workers=8,
         read_threads=8,
         skip_unlabeled=True,
-    ).to_dict()
+    )
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
     c.mesh = dict(fsdp=-1)
     c.sharding = dict()

@@ -5,7 +5,7 @@ python train.py --config configs/tiny.py --workdir /tmp/tiny --config.data.data_
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
@@ -39,15 +39,12 @@ def get_config() -> ConfigDict:
     )
     c.model = model_section(vlm, esm, head)
     c.tokenizer = dict(kind="word", corpus=[])
-    c.data = DataConfig.tiny(
+    c.data = data_section(
+        DataConfig.tiny,
         data_dir="data/store",
         datasets=["sim_tiny"],
-        window=1,
-        chunk=3,
-        image_size=(28, 28),
-        batch_size=4,
         val_fraction=0.0,
-    ).to_dict()
+    )
     c.loss = dict(arm="huber", gripper_weight=0.01, dropout=False)
     c.mesh = dict()
     c.sharding = dict()

@@ -58,6 +58,38 @@ def model_config_from(config: Any, *, two_d: bool = False) -> FalconConfig:
     return FalconConfig.from_dict(d)
 
 
+# ``config.data`` fields that follow from the model and the stage (``recipe.stage_data_config``
+# fills them): a config file never writes them, so each has one place. Values: where each comes
+# from, for the error that names both fields when a config sets one that disagrees.
+DERIVED_DATA_FIELDS = {
+    "batch_size": "config.stages.<stage>.batch_size",
+    "window": "config.model.head.window",
+    "chunk": "config.model.head.chunk",
+    "image_size": "config.model.vlm.vision.image_size",
+    "views": "config.model.use_wrist",
+    "load_depth": "config.model.esm_depth",
+    "load_camera": "config.model.esm_camera",
+}
+
+
+def data_section(preset: Any, **fields) -> dict:
+    """The ``config.data`` section: ``preset(**fields)`` (a ``DataConfig`` constructor such as
+    ``DataConfig.full``) as a plain dict, without the fields the model and stage determine.
+
+    Raises:
+      ConfigError: ``fields`` sets one of :data:`DERIVED_DATA_FIELDS` (naming where it comes from).
+    """
+    derived = sorted(set(fields) & set(DERIVED_DATA_FIELDS))
+    if derived:
+        raise ConfigError(
+            "data_section: "
+            + "; ".join(f"data.{k} follows {DERIVED_DATA_FIELDS[k]}" for k in derived)
+            + " -- set it there, not in the data section"
+        )
+    section = preset(**fields).to_dict()
+    return {k: v for k, v in section.items() if k not in DERIVED_DATA_FIELDS}
+
+
 def to_jsonable(value: Any) -> Any:
     """A ConfigDict (or any config tree) as JSON-serialisable plain data (saved in checkpoints)."""
     return _plain(value)
@@ -219,6 +251,11 @@ def apply_override(config: ml_collections.ConfigDict, path: str, raw: str) -> No
         if not isinstance(node, (ml_collections.ConfigDict, dict)):
             raise ConfigError(f"unknown config key {full}: {prefix} is a {type(node).__name__}")
         if key not in node:
+            if prefix == "config.data" and key in DERIVED_DATA_FIELDS:
+                raise ConfigError(
+                    f"config key {full} is derived: it follows {DERIVED_DATA_FIELDS[key]}; "
+                    "override that field instead"
+                )
             raise ConfigError(f"unknown config key {full}; {_close_keys(key, list(node), prefix)}")
         if i < len(keys) - 1:
             node, prefix = node[key], full

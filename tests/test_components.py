@@ -142,7 +142,6 @@ def _tiny_config(**model):
     cfg = load_config()
     mc = micro_config(**model)
     cfg.model = ml_collections.ConfigDict(to_jsonable(mc))
-    cfg.data.window = mc.window
     return cfg, mc
 
 

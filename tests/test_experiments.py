@@ -11,9 +11,10 @@ import os
 import numpy as np
 import pytest
 
-from falcon_jax.configs_lib import ConfigError, to_jsonable
+from falcon_jax.configs_lib import ConfigError, model_config_from, to_jsonable
 from falcon_jax.experiments import report, runner, spec, stats, store
 from falcon_jax.experiments.spec import Arm, Experiment, at
+from falcon_jax.train.recipe import stage_data_config
 
 
 class Killed(RuntimeError):
@@ -110,7 +111,9 @@ def test_the_small_size_changes_every_image_size_together():
     e = spec.load_experiment("main", "small")
     c = e.arms[0].config
     assert c.model.vlm.vision.image_size == c.model.esm.img_size == 112
-    assert list(c.data.image_size) == [112, 112]
+    assert "image_size" not in c.data  # derived from the model (recipe.stage_data_config)
+    mc = model_config_from(c)
+    assert stage_data_config(c, c.stages.stage2, mc)["image_size"] == [112, 112]
     assert c.prepare.resolution == c.eval.resolution == 112
     tiny = spec.load_experiment("main", "tiny").arms[0].config
     assert c.stages.vla_2d.steps == 4 * tiny.stages.vla_2d.steps
@@ -442,9 +445,7 @@ def _tiny_arm_config(tmp_path):
     c.model = tiny.model
     c.model.esm_depth = True
     c.model.esm_camera = True
-    c.data = tiny.data
-    c.data.load_depth = True
-    c.data.load_camera = True
+    c.data = tiny.data  # depth and cameras load because the model reads them
     c.data.text_length = 24  # the suite's prompts (configs/tiny.py's 16 fits its store only)
     c.tokenizer.corpus = ["pick up the red block"]
     # No ESM pre-training (its compile alone is 1-2 min here): stage 1 starts from the 2D model

@@ -140,11 +140,15 @@ def test_calvin_shifts_per_frame_move_image_depth_and_principal_point(wide_store
 
 # --------------------------------------------------------------------------- configs
 def test_calvin_config_uses_the_shift_recipe():
-    cfg = DataConfig.from_dict(_load_config("configs/calvin.py").data)
+    from falcon_jax.train.recipe import stage_data_config
+
+    c = _load_config("configs/calvin.py")
+    cfg = DataConfig.from_dict(stage_data_config(c, c.stages.stage2, model_config_from(c)))
     assert cfg.augment == I.AugmentConfig.calvin()
     assert (cfg.augment.pad_for("primary"), cfg.augment.pad_for("wrist")) == (10, 4)
     assert not cfg.augment.crop and not cfg.augment.jitter
-    assert cfg.views == ("primary", "wrist")
+    # the official CALVIN layout: both views, 16-frame window, 10-step chunks, from the model
+    assert (cfg.views, cfg.window, cfg.chunk) == (("primary", "wrist"), 16, 10)
     # the OXE recipe stays on the OXE config
     assert (
         DataConfig.from_dict(_load_config("configs/oxe.py").data).augment == I.AugmentConfig.oxe()

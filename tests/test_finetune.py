@@ -22,9 +22,10 @@ import pytest
 from model_helpers import micro_config, train_sentencepiece, write_official_checkpoint
 from test_data_lerobot import LENGTHS, TASKS, episode_of, write_v21
 
-from falcon_jax.configs_lib import ConfigError, config_from_argv, to_jsonable
+from falcon_jax.configs_lib import ConfigError, config_from_argv, model_config_from, to_jsonable
 from falcon_jax.policy.holdout import ARM_DIMS, GRIPPER, ErrorSums
 from falcon_jax.train.checkpoints import checkpoint_assets
+from falcon_jax.train.recipe import stage_data_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATASET = "my_arm"
@@ -110,7 +111,9 @@ def test_config_is_the_checkpoints_model_with_the_papers_post_training_recipe(
         == ("<grounding>An image of a robot {instruction}")
     )
     assert (c.data.text_length, c.data.pad_history) == (inputs["text_length"], False)
-    assert (c.data.esm_preprocess, tuple(c.data.views)) == (inputs["esm_preprocess"], ("primary",))
+    assert c.data.esm_preprocess == inputs["esm_preprocess"]
+    stage1 = stage_data_config(c, c.stages.stage1, model_config_from(c))
+    assert stage1["views"] == list(inputs["views"]) == ["primary"]  # from the model (no wrist)
     assert c.data.datasets == (DATASET,) and c.data.mix == ""
     assert (c.data.normalization, c.data.val_fraction) == ("bounds_q99", 0.1)
     # paper App. B, Real-World Tasks / Tab. 7: lr 1e-4 then 2e-5, batch 512, constant, no warm-up

@@ -70,7 +70,6 @@ def _small(config: ml_collections.ConfigDict) -> None:
         mlp_head_widths=(256, 128, 128),
     )
     config.model = model_section(vlm, esm, head, esm_depth=old.esm_depth, esm_camera=old.esm_camera)
-    config.data.image_size = (r, r)
     if "prepare" in config:
         config.prepare.resolution = r
         config.prepare.episodes = 4 * int(config.prepare.episodes)

@@ -182,7 +182,7 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     mc = model_config_from(config, two_d=(kind == "vla_2d"))
     _check_gradients_reach(stage_name, stage, mc)
     model = FALCON(mc)
-    window = int(config.data.window)
+    window = mc.window
     text_len = int(config.data.text_length)
 
     def init_params(rng):
@@ -230,7 +230,7 @@ def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
     heads = ("camera", "depth") + (("point",) if esm_cfg.point_head else ())
     pixel_scale = 255.0 if mc.esm_pixel_range == "byte" else 1.0
     size = mc.image_size
-    window = int(config.data.window)
+    window = mc.window  # the frames per sample the data pipeline gives (stage_data_config)
 
     def init_params(rng):
         return {"esm": init_esm(esm_cfg, rng, num_frames=window, image_hw=(size, size))["params"]}

@@ -173,30 +173,56 @@ def _param_sources(config: Any, name: str, workdir: str, init_params=None) -> li
     return sources
 
 
+def derived_data_fields(stage: Any, model_config) -> dict:
+    """The ``config.data`` fields a stage's model and settings determine
+    (:data:`~falcon_jax.configs_lib.DERIVED_DATA_FIELDS`): the stage's global batch, the model's
+    window, chunk, image size and views, and depth / cameras when the model (or ESM pre-training,
+    which learns them) reads them."""
+    mc = model_config
+    esm_pretrain = stage["kind"] == "esm_pretrain"
+    s = int(mc.image_size)
+    return {
+        "batch_size": int(stage["batch_size"]),
+        "window": int(mc.window),
+        "chunk": int(mc.head.chunk),
+        "image_size": [s, s],
+        "views": ["primary"] + (["wrist"] if mc.use_wrist and not esm_pretrain else []),
+        "load_depth": esm_pretrain or (mc.esm is not None and bool(mc.esm_depth)),
+        "load_camera": esm_pretrain or (mc.esm is not None and bool(mc.esm_camera)),
+    }
+
+
 def stage_data_config(config: Any, stage: Any, model_config) -> dict:
-    """``config.data`` specialised for a stage (per-process batch, depth / camera when needed)."""
+    """``config.data`` with the fields the stage and its model determine (per-process batch).
+
+    Raises:
+      ValueError: ``config.data`` sets a derived field to a value other than the derived one
+        (naming both fields), or the batch does not split over the processes.
+    """
     import jax
 
+    from falcon_jax.configs_lib import DERIVED_DATA_FIELDS
+
     data = dict(to_jsonable(config.data))
-    global_batch = int(stage["batch_size"])
-    if global_batch % jax.process_count():
+    derived = derived_data_fields(stage, model_config)
+    for key, value in derived.items():
+        if key in data and to_jsonable(data[key]) != value:
+            source = DERIVED_DATA_FIELDS[key].replace("<stage>", _stage_name(config, stage))
+            raise ValueError(
+                f"config.data.{key} = {to_jsonable(data[key])!r} disagrees with {source} "
+                f"(gives {value!r}); data.{key} follows {source}: leave it out of config.data"
+            )
+    data.update(derived)
+    if derived["batch_size"] % jax.process_count():
         raise ValueError(
-            f"batch_size {global_batch} is not divisible by {jax.process_count()} processes"
+            f"batch_size {derived['batch_size']} is not divisible by {jax.process_count()} processes"
         )
-    data["batch_size"] = global_batch // jax.process_count()
-    if stage["kind"] == "esm_pretrain":
-        data["load_depth"] = True
-        data["load_camera"] = True
-    else:
-        data["load_depth"] = bool(data.get("load_depth")) or model_config.esm_depth
-        data["load_camera"] = bool(data.get("load_camera")) or model_config.esm_camera
-    data["window"] = model_config.window if stage["kind"] != "esm_pretrain" else int(data["window"])
-    data["chunk"] = model_config.head.chunk
-    s = model_config.image_size
-    data["image_size"] = [s, s]
-    if model_config.use_wrist and "wrist" not in data.get("views", ["primary"]):
-        data["views"] = list(data.get("views", ["primary"])) + ["wrist"]
+    data["batch_size"] = derived["batch_size"] // jax.process_count()
     return data
+
+
+def _stage_name(config: Any, stage: Any) -> str:
+    return next((n for n, s in config.stages.items() if s is stage or s == stage), "<stage>")
 
 
 def _sharding(config: Any) -> dict:
