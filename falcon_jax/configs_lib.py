@@ -9,7 +9,6 @@ the frozen :class:`FalconConfig` with strict key checking.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -21,25 +20,13 @@ from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.falcon import FalconConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
-
-
-def _plain(value: Any) -> Any:
-    """Dataclass / ConfigDict / tuple trees → plain dicts and lists."""
-    if dataclasses.is_dataclass(value):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, ml_collections.ConfigDict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
+from falcon_jax.tree import plain
 
 
 def model_section(vlm: Kosmos2Config, esm: ESMConfig | None, head: HeadConfig, **options) -> dict:
     """The ``config.model`` section as a plain dict (``esm=None`` → Kosmos-VLA-2D)."""
     cfg = FalconConfig(vlm=vlm, esm=esm, head=head, **options)  # validates the combination
-    out = _plain(cfg)
+    out = plain(cfg)
     return out
 
 
@@ -51,7 +38,7 @@ def model_config_from(config: Any, *, two_d: bool = False) -> FalconConfig:
         ``vla_2d`` stage trains it.
     """
     section = config.model if hasattr(config, "model") else config
-    d = _plain(section)
+    d = plain(section)
     if two_d:
         d["esm"] = None
         d["head"] = dict(d["head"], use_spatial=False)
@@ -90,9 +77,8 @@ def data_section(preset: Any, **fields) -> dict:
     return {k: v for k, v in section.items() if k not in DERIVED_DATA_FIELDS}
 
 
-def to_jsonable(value: Any) -> Any:
-    """A ConfigDict (or any config tree) as JSON-serialisable plain data (saved in checkpoints)."""
-    return _plain(value)
+# A ConfigDict (or any config tree) as JSON-serialisable plain data (saved in checkpoints).
+to_jsonable = plain
 
 
 def stage(

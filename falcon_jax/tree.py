@@ -1,11 +1,14 @@
-"""Parameter trees as path → leaf maps: flattening, unflattening and counting.
+"""Trees: parameter trees as path → leaf maps (flattening, unflattening, counting) and config
+trees as plain data (:func:`plain`).
 
 A leaf module (numpy only), so the model, the converters, the trainer and the summaries share one
-path convention (``"vlm/text/layers/..."``, ``/``-separated) and one parameter count.
+path convention (``"vlm/text/layers/..."``, ``/``-separated), one parameter count and one way of
+turning a config (dataclass, ConfigDict, mapping) into plain nested dicts.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -42,3 +45,25 @@ def unflatten_tree(flat: Mapping[str, Any], sep: str = "/") -> dict:
 def count_params(tree: Any) -> int:
     """Number of scalars in the tree's leaves (arrays or ``jax.ShapeDtypeStruct``)."""
     return int(sum(int(np.prod(v.shape)) for v in flatten_tree(tree).values()))
+
+
+def plain(value: Any, *, keep_tuples: bool = False) -> Any:
+    """A config-like tree as plain nested dicts and lists (what JSON and checkpoints store).
+
+    Dataclasses become dicts field by field, objects with ``to_dict`` (ml_collections
+    ``ConfigDict``) and mappings become dicts, lists and tuples become lists (``keep_tuples``:
+    tuples stay tuples); every other leaf (numbers, strings, arrays) is returned as it is.
+    """
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: plain(getattr(value, f.name), keep_tuples=keep_tuples)
+            for f in dataclasses.fields(value)
+        }
+    if hasattr(value, "to_dict") and not isinstance(value, type):
+        value = value.to_dict()
+    if isinstance(value, Mapping):
+        return {k: plain(v, keep_tuples=keep_tuples) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        items = [plain(v, keep_tuples=keep_tuples) for v in value]
+        return tuple(items) if keep_tuples and isinstance(value, tuple) else items
+    return value

@@ -418,12 +418,18 @@ def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
         )
 
 
-def test_the_docs_page_has_a_section_per_experiment_and_no_numbers_yet():
+def test_the_docs_page_has_a_section_per_experiment_written_by_the_report():
+    """Each section is the report's text: "not run", or a stored run with its provenance line
+    and its table (numbers reach the page only through ``report``)."""
     text = open(report.RESULTS_DOC).read()
     for name in spec.EXPERIMENTS:
         begin, end = report.section_markers(name)
-        body = text.split(begin)[1].split(end)[0]
-        assert body.strip() == report.NOT_RUN, name
+        body = text.split(begin)[1].split(end)[0].strip()
+        if body == report.NOT_RUN:
+            continue
+        assert body.startswith("Size `"), name
+        assert f"`python -m falcon_jax.experiments run {name} --seeds " in body, name
+        assert "| task | variation |" in body, name
 
 
 # ----------------------------------------------------------------------------- end to end

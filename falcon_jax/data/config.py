@@ -17,6 +17,7 @@ from falcon_jax.data.stats import NORMALIZATIONS
 
 # The one prompt builder (re-exported here for the data pipeline and ``falcon_jax.data``).
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, falcon_prompt  # noqa: F401
+from falcon_jax.tree import plain
 
 # How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
 # kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
@@ -203,13 +204,7 @@ class DataConfig:
 
 
 def _plain(d: Any) -> Any:
-    if hasattr(d, "to_dict") and not dataclasses.is_dataclass(d):
-        d = d.to_dict()
-    if isinstance(d, Mapping):
-        return {k: _plain(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return type(d)(_plain(v) for v in d)
-    return d
+    return plain(d, keep_tuples=True)  # tuples stay tuples: views, image_size, datasets
 
 
 def _from_dict(cls, d: Any, where_: str):

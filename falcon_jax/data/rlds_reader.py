@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
 from falcon_jax.data.errors import DataCorruptionError, DataValidationError, where
 from falcon_jax.data.registry import DatasetSpec, required_keys
+from falcon_jax.tree import plain
 
 _TF = None
 
@@ -226,7 +227,7 @@ def iter_episodes(
             raise _corrupt_shard_error(
                 builder, split, spec.name, i, last_id, e, current=True
             ) from e
-        yield i, _to_plain(steps), _to_plain(meta)
+        yield i, plain(steps, keep_tuples=True), plain(meta, keep_tuples=True)
         i += 1
 
 
@@ -310,12 +311,6 @@ def _corrupt_shard_error(
         f"{where(dataset, episode, split=split, file=paths[shard])}: {what} — {tf_error}; "
         f"re-download or re-generate this shard"
     )
-
-
-def _to_plain(tree: Any) -> Any:
-    if isinstance(tree, Mapping):
-        return {k: _to_plain(v) for k, v in tree.items()}
-    return tree
 
 
 def split_names(builder) -> list[str]:

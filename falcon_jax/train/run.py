@@ -47,6 +47,7 @@ from falcon_jax.train.metrics import MetricWriter
 from falcon_jax.train.optim import StageConfig
 from falcon_jax.train.program import InitParamsFn, TrainProgram, build_program
 from falcon_jax.train.step import LossFn, TrainState
+from falcon_jax.tree import plain
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -70,9 +71,7 @@ class RunResult:
 
 def plain_config(config: Any) -> dict:
     """A ConfigDict / dataclass / mapping as JSON-normalised nested dicts (the stored form)."""
-    if hasattr(config, "to_dict"):
-        config = config.to_dict()
-    return jsonable(dict(config))
+    return jsonable(plain(config))
 
 
 def run_training(

@@ -7,7 +7,6 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from falcon_jax.models.esm.aggregator import Aggregator
 from falcon_jax.models.esm.camera_head import CameraHead
@@ -20,6 +19,7 @@ from falcon_jax.models.esm.geometry import (
     normalize_depth,
     normalize_extrinsics,
 )
+from falcon_jax.tree import count_params
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -290,10 +290,6 @@ def esm_param_shapes(config: ESMConfig) -> dict:
     return jax.eval_shape(lambda k, x: model.init(k, x), jax.random.PRNGKey(0), spec)["params"]
 
 
-def _count(tree) -> int:
-    return int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def esm_param_counts(config: ESMConfig) -> dict[str, int]:
     """Parameter counts per part, from ``jax.eval_shape`` (no allocation).
 
@@ -305,13 +301,13 @@ def esm_param_counts(config: ESMConfig) -> dict[str, int]:
     """
     shapes = esm_param_shapes(config)
     agg = dict(shapes["aggregator"])
-    patch = _count(agg.pop("patch_embed"))
+    patch = count_params(agg.pop("patch_embed"))
     counts = {
         "patch_embed": patch,
-        "aggregator": _count(agg),
-        "camera_head": _count(shapes["camera_head"]),
-        "depth_head": _count(shapes["depth_head"]),
-        "point_head": _count(shapes["point_head"]) if "point_head" in shapes else 0,
+        "aggregator": count_params(agg),
+        "camera_head": count_params(shapes["camera_head"]),
+        "depth_head": count_params(shapes["depth_head"]),
+        "point_head": count_params(shapes["point_head"]) if "point_head" in shapes else 0,
     }
     counts["total"] = (
         counts["patch_embed"] + counts["aggregator"] + counts["camera_head"] + counts["depth_head"]
