@@ -15,10 +15,9 @@ The released CALVIN checkpoints feed the ESM 0–255 pixels (behaviour B1): the 
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, paper_stages
 from falcon_jax.data import DataConfig
 from falcon_jax.data.images import AugmentConfig
-from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
@@ -53,34 +52,6 @@ def get_config() -> ConfigDict:
     c.checkpoint = dict(save_every=2000, max_to_keep=3, async_save=True)
     c.log_every = 50
     c.progress_bar = True
-    c.stages = dict(
-        vla_2d=stage(
-            "vla_2d",
-            steps=40_000,
-            batch_size=128,
-            lr=2e-5,
-            warmup_steps=2000,
-            init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])],
-        ),
-        stage1=stage(
-            "stage1",
-            steps=40_000,
-            batch_size=128,
-            lr=1e-4,
-            frozen_dtype="bfloat16",
-            init_from=[
-                dict(source="$vla_init|stage:vla_2d", components=VLA_2D),
-                dict(source="$esm_checkpoint", paths=["esm"]),
-            ],
-        ),
-        stage2=stage(
-            "stage2",
-            steps=40_000,
-            batch_size=128,
-            lr=2e-5,
-            frozen_dtype="bfloat16",
-            init_from=[dict(source="stage:stage1", paths=[""])],
-        ),
-    )
+    c.stages = paper_stages(steps=40_000, batch_size=128, warmup_steps=2000)
     c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

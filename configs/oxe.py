@@ -19,9 +19,8 @@ existing Kosmos-VLA-2D checkpoint (e.g. a converted official one) instead of the
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, stage
+from falcon_jax.configs_lib import data_section, model_section, paper_stages
 from falcon_jax.data import DataConfig
-from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
@@ -54,34 +53,6 @@ def get_config() -> ConfigDict:
     c.checkpoint = dict(save_every=5000, max_to_keep=3, keep_period=50000, async_save=True)
     c.log_every = 50
     c.progress_bar = True
-    c.stages = dict(
-        vla_2d=stage(
-            "vla_2d",
-            steps=150_000,
-            batch_size=128,
-            lr=2e-5,
-            warmup_steps=2500,
-            init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])],
-        ),
-        stage1=stage(
-            "stage1",
-            steps=150_000,
-            batch_size=128,
-            lr=1e-4,
-            frozen_dtype="bfloat16",
-            init_from=[
-                dict(source="$vla_init|stage:vla_2d", components=VLA_2D),
-                dict(source="$esm_checkpoint", paths=["esm"]),
-            ],
-        ),
-        stage2=stage(
-            "stage2",
-            steps=150_000,
-            batch_size=128,
-            lr=2e-5,
-            frozen_dtype="bfloat16",
-            init_from=[dict(source="stage:stage1", paths=[""])],
-        ),
-    )
+    c.stages = paper_stages(steps=150_000, batch_size=128, warmup_steps=2500)
     c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

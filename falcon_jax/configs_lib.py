@@ -131,6 +131,46 @@ def stage(
 # ----------------------------------------------------------------------------- command line
 
 
+def paper_stages(*, steps: int, batch_size: int, warmup_steps: int) -> dict:
+    """The paper's full-size stage recipe (App. B), as ``config.stages``.
+
+    ``vla_2d``: Kosmos-VLA-2D from Kosmos-2 (``$kosmos2_checkpoint``), lr 2e-5 with a warm-up;
+    ``stage1``: the adapter on the 2D model (``$vla_init``, else this run's ``vla_2d``) and the
+    pre-trained ESM (``$esm_checkpoint``), lr 1e-4; ``stage2``: VLM + adapter from stage 1,
+    lr 2e-5. Frozen parameters are kept in bf16. ``steps`` and ``batch_size`` (global) per stage.
+    """
+    frozen = dict(frozen_dtype="bfloat16")
+    return dict(
+        vla_2d=stage(
+            "vla_2d",
+            steps=steps,
+            batch_size=batch_size,
+            lr=2e-5,
+            warmup_steps=warmup_steps,
+            init_from=[dict(source="$kosmos2_checkpoint", paths=["vlm"])],
+        ),
+        stage1=stage(
+            "stage1",
+            steps=steps,
+            batch_size=batch_size,
+            lr=1e-4,
+            init_from=[
+                dict(source="$vla_init|stage:vla_2d", components=components.VLA_2D),
+                dict(source="$esm_checkpoint", paths=["esm"]),
+            ],
+            **frozen,
+        ),
+        stage2=stage(
+            "stage2",
+            steps=steps,
+            batch_size=batch_size,
+            lr=2e-5,
+            init_from=[dict(source="stage:stage1", paths=[""])],
+            **frozen,
+        ),
+    )
+
+
 class ConfigError(ValueError):
     """A bad config file or ``--config.<path>=<value>`` override; the message is one line."""
 
