@@ -67,3 +67,28 @@ def plain(value: Any, *, keep_tuples: bool = False) -> Any:
         items = [plain(v, keep_tuples=keep_tuples) for v in value]
         return tuple(items) if keep_tuples and isinstance(value, tuple) else items
     return value
+
+
+def check_keys(given: Any, known: Any, where: str, *, error: type[Exception] = ValueError) -> None:
+    """The one unknown-key check of the config classes: raises ``error`` naming ``where``, the
+    unknown keys, the closest known key of each and every known key.
+
+    Args:
+      given: the keys a user wrote (any iterable, e.g. a mapping).
+      known: the valid keys, or a dataclass (type or instance) whose fields are the valid keys.
+    """
+    import difflib
+
+    if dataclasses.is_dataclass(known):
+        known = [f.name for f in dataclasses.fields(known)]
+    known = sorted(known)
+    unknown = sorted(set(given) - set(known))
+    if not unknown:
+        return
+    hints = []
+    for key in unknown:
+        close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+        if close:
+            hints.append(f"{key!r} -> {close[0]!r}?")
+    hint = f" (closest: {', '.join(hints)})" if hints else ""
+    raise error(f"{where}: unknown keys {unknown}{hint}; known keys: {known}")

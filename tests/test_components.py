@@ -133,7 +133,7 @@ def test_stage_config_groups_follow_trains():
     with pytest.raises(ValueError, match=r"stages.old.heads_lr is gone; use component_lr="):
         stage_config("old", dict(st, heads_lr=1e-3))
     with pytest.raises(
-        ValueError, match=r"stages.old: unknown key 'lr_heads'; stage keys are kind"
+        ValueError, match=r"stages.old: unknown keys \['lr_heads'\]; known keys: \['accumulate'"
     ):
         stage_config("old", dict(st, lr_heads=1e-3))
 

@@ -76,7 +76,7 @@ def test_stage_config_validation_messages():
         ValueError, match="rule #0 'x' -> 'nope' names an unknown group; groups are \\['a'\\]"
     ):
         T.StageConfig(name="s", rules=(("x", "nope"),), groups={"a": None})
-    with pytest.raises(ValueError, match="unknown key\\(s\\) \\['learning_rate'\\]"):
+    with pytest.raises(ValueError, match="unknown keys \\['learning_rate'\\]"):
         T.StageConfig.from_dict(
             {"name": "s", "rules": [[".*", "a"]], "groups": {"a": {"learning_rate": 1.0}}}
         )

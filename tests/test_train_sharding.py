@@ -205,7 +205,11 @@ def test_maybe_initialize_distributed_only_when_asked(monkeypatch):
         {"coordinator_address": "h:1", "num_processes": 2, "process_id": 1}
     )
     assert calls[-1] == {"coordinator_address": "h:1", "num_processes": 2, "process_id": 1}
-    with pytest.raises(ValueError, match="unknown key\\(s\\) \\['coordinator'\\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"distributed config: unknown keys \['coordinator'\] \(closest: 'coordinator' -> "
+        r"'coordinator_address'\?\)",
+    ):
         T.maybe_initialize_distributed({"coordinator": "h:1"})
 
 

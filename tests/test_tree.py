@@ -4,8 +4,9 @@ import dataclasses
 
 import ml_collections
 import numpy as np
+import pytest
 
-from falcon_jax.tree import count_params, flatten_tree, plain, unflatten_tree
+from falcon_jax.tree import check_keys, count_params, flatten_tree, plain, unflatten_tree
 
 
 def test_flatten_unflatten_and_count_by_hand():
@@ -41,3 +42,15 @@ def test_plain_turns_dataclasses_configdicts_and_tuples_into_plain_data():
     leaf = np.arange(3)
     assert plain({"x": leaf})["x"] is leaf  # arrays stay arrays
     assert plain(_Outer) is _Outer  # a class is a leaf, not a dataclass instance
+
+
+def test_check_keys_names_the_place_the_unknown_keys_the_closest_and_all_known():
+    check_keys({"name": 1}, _Outer, "Outer")  # known: no error
+    with pytest.raises(ValueError) as e:
+        check_keys({"nmae": 1, "zzz": 2, "views": 3}, _Outer, "config.outer")
+    assert str(e.value) == (
+        "config.outer: unknown keys ['nmae', 'zzz'] (closest: 'nmae' -> 'name'?); "
+        "known keys: ['inner', 'name', 'views']"
+    )
+    with pytest.raises(KeyError, match=r"^\"x: unknown keys \['b'\]; known keys: \['a'\]\"$"):
+        check_keys(["b"], ("a",), "x", error=KeyError)

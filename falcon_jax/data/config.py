@@ -17,7 +17,7 @@ from falcon_jax.data.stats import NORMALIZATIONS
 
 # The one prompt builder (re-exported here for the data pipeline and ``falcon_jax.data``).
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, falcon_prompt  # noqa: F401
-from falcon_jax.tree import plain
+from falcon_jax.tree import check_keys, plain
 
 # How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
 # kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
@@ -49,11 +49,9 @@ class DatasetEntry:
         if isinstance(d, (tuple, list)):
             return cls(name=d[0], weight=float(d[1]))
         d = _plain(d)
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise DataValidationError(
-                f"config.data.datasets entry {d.get('name', '?')!r}: unknown keys {unknown}"
-            )
+        check_keys(
+            d, cls, f"config.data.datasets entry {d.get('name', '?')!r}", error=DataValidationError
+        )
         if "name" not in d:
             raise DataValidationError(f"config.data.datasets entry {d}: missing key 'name'")
         return cls(**d)
@@ -213,10 +211,7 @@ def _from_dict(cls, d: Any, where_: str):
     d = _plain(d)
     if not isinstance(d, Mapping):
         raise DataValidationError(f"{where_}: expected a mapping, got {type(d).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise DataValidationError(f"{where_}: unknown keys {unknown}; known keys: {sorted(names)}")
+    check_keys(d, cls, where_, error=DataValidationError)
     kw = dict(d)
     for k in (
         "crop_scale",

@@ -36,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from falcon_jax.data.errors import DataValidationError
+from falcon_jax.tree import check_keys
 
 VIEWS = ("primary", "secondary", "wrist")
 
@@ -201,13 +202,7 @@ class DatasetSpec:
     def from_dict(cls, d: Mapping[str, Any]) -> DatasetSpec:
         """Builds a spec from a plain dict (e.g. a config), rejecting unknown keys."""
         d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise DataValidationError(
-                f"dataset spec {d.get('name', '?')!r}: unknown keys {unknown}; "
-                f"expected a subset of {sorted(known)}"
-            )
+        check_keys(d, cls, f"dataset spec {d.get('name', '?')!r}", error=DataValidationError)
         missing = [k for k in ("name", "images", "arm", "gripper") if k not in d]
         if missing:
             raise DataValidationError(

@@ -21,6 +21,8 @@ import functools
 from collections.abc import Mapping
 from typing import Any
 
+from falcon_jax.tree import check_keys
+
 # test-time ESM inputs: name -> (depth, camera)
 ESM_INPUTS = {"rgb": (False, False), "depth": (True, False), "depth_pose": (True, True)}
 DEFAULTS = dict(episodes=4, seed=1000, batch_size=16, batches=4, inputs=list(ESM_INPUTS))
@@ -38,9 +40,7 @@ def check_section(section: Mapping[str, Any] | None, where: str) -> dict | None:
     if section is None:
         return None
     section = dict(section)
-    unknown = sorted(set(section) - set(DEFAULTS))
-    if unknown:
-        raise ValueError(f"{where}: esm_quality has unknown keys {unknown}; keys: {list(DEFAULTS)}")
+    check_keys(section, DEFAULTS, f"{where}: esm_quality")
     out = {**DEFAULTS, **section}
     bad = [i for i in out["inputs"] if i not in ESM_INPUTS]
     if bad or not out["inputs"]:

@@ -33,6 +33,7 @@ from etils import epath
 
 from falcon_jax.train import paths as paths_lib
 from falcon_jax.train.step import TrainState
+from falcon_jax.tree import check_keys
 
 PARAMS, TRAIN_STATE, DATA_STATE, ASSETS = "params", "train_state", "data_state", "assets"
 
@@ -156,9 +157,7 @@ class CheckpointConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> CheckpointConfig:
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"CheckpointConfig.from_dict: unknown key(s) {unknown}")
+        check_keys(d, cls, "CheckpointConfig.from_dict")
         return cls(**dict(d))
 
 
@@ -526,9 +525,7 @@ class ParamSource:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ParamSource:
-        unknown = sorted(set(d) - {"subtrees", "checkpoint", "step", "name"})
-        if unknown:
-            raise ValueError(f"ParamSource.from_dict: unknown key(s) {unknown}")
+        check_keys(d, ("subtrees", "checkpoint", "step", "name"), "ParamSource.from_dict")
         return cls(**dict(d))
 
 

@@ -31,6 +31,7 @@ from falcon_jax.models import components as C
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig, falcon_forward
 from falcon_jax.models.losses import action_loss
+from falcon_jax.tree import check_keys
 
 # The keys of ``config.stages.<name>`` (``falcon_jax.configs_lib.stage`` writes them).
 STAGE_KEYS = (
@@ -64,10 +65,7 @@ def check_stage_keys(name: str, stage: Mapping[str, Any]) -> None:
     for key in stage:
         if key in _REPLACED_KEYS:
             raise ValueError(f"stages.{name}.{key} is gone; use {_REPLACED_KEYS[key]}")
-        if key not in STAGE_KEYS:
-            raise ValueError(
-                f"stages.{name}: unknown key {key!r}; stage keys are {', '.join(STAGE_KEYS)}"
-            )
+    check_keys(stage, STAGE_KEYS, f"stages.{name}")
 
 
 def component_lrs(name: str, stage: Mapping[str, Any]) -> dict[str, float]:

@@ -16,6 +16,7 @@ from falcon_jax.train import metrics as metrics_lib
 from falcon_jax.train.checkpoints import Checkpointer
 from falcon_jax.train.program import TrainProgram
 from falcon_jax.train.step import TrainState
+from falcon_jax.tree import check_keys
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -81,9 +82,7 @@ class LoopConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> LoopConfig:
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"LoopConfig.from_dict: unknown key(s) {unknown}")
+        check_keys(d, cls, "LoopConfig.from_dict")
         return cls(**dict(d))
 
 

@@ -37,6 +37,7 @@ import optax
 
 from falcon_jax.nn.precision import canonical_dtype
 from falcon_jax.train import paths as paths_lib
+from falcon_jax.tree import check_keys
 
 FROZEN = "frozen"
 SCHEDULES = ("constant", "cosine")
@@ -47,11 +48,7 @@ class StageRulesError(ValueError):
 
 
 def _reject_unknown(cls_name: str, d: Mapping[str, Any], allowed: Sequence[str]) -> None:
-    unknown = sorted(set(d) - set(allowed))
-    if unknown:
-        raise ValueError(
-            f"{cls_name}.from_dict: unknown key(s) {unknown}; expected a subset of {sorted(allowed)}"
-        )
+    check_keys(d, allowed, f"{cls_name}.from_dict")
 
 
 @dataclasses.dataclass(frozen=True)

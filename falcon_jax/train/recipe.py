@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from falcon_jax.configs_lib import to_jsonable
+from falcon_jax.tree import check_keys
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -147,12 +148,7 @@ def _param_sources(config: Any, name: str, workdir: str, init_params=None) -> li
     for i, entry in enumerate(stage.get("init_from", ())):
         entry = to_jsonable(entry)
         where = f"stages.{name}.init_from[{i}]"
-        unknown = sorted(set(entry) - {"source", "paths", "components", "subtrees"})
-        if unknown:
-            raise ValueError(
-                f"{where}: unknown key(s) {unknown}; expected source and one of "
-                "components / paths / subtrees"
-            )
+        check_keys(entry, ("source", "paths", "components", "subtrees"), where)
         src = _resolve_source(entry["source"], config)
         if src.startswith("stage:"):
             ckpt = os.path.join(workdir, src[len("stage:") :], "checkpoints")

@@ -43,6 +43,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from falcon_jax.train import paths as paths_lib
+from falcon_jax.tree import check_keys
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -217,9 +218,7 @@ class ShardingConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ShardingConfig:
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"ShardingConfig.from_dict: unknown key(s) {unknown}")
+        check_keys(d, cls, "ShardingConfig.from_dict")
         return cls(**dict(d))
 
 
@@ -487,12 +486,11 @@ def maybe_initialize_distributed(config: Mapping[str, Any] | None = None) -> boo
       Whether ``jax.distributed.initialize`` was called.
     """
     config = dict(config or {})
-    unknown = sorted(
-        set(config)
-        - {"enabled", "coordinator_address", "num_processes", "process_id", "local_device_ids"}
+    check_keys(
+        config,
+        ("enabled", "coordinator_address", "num_processes", "process_id", "local_device_ids"),
+        "distributed config",
     )
-    if unknown:
-        raise ValueError(f"distributed config: unknown key(s) {unknown}")
     enabled = config.pop("enabled", "auto")
     if enabled not in (True, False, "auto"):
         raise ValueError(

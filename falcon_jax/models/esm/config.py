@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
+from falcon_jax.tree import check_keys
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 _CAMERA_NORMS = ("official", "robust")
@@ -184,12 +185,7 @@ class ESMConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ESMConfig:
         """Builds a config from a plain mapping; unknown keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(
-                f"ESMConfig.from_dict: unknown keys {unknown}; valid keys are {sorted(names)}"
-            )
+        check_keys(d, cls, "ESMConfig.from_dict")
         return cls(**dict(d))
 
     def to_dict(self) -> dict[str, Any]:

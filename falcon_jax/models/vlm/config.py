@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
+from falcon_jax.tree import check_keys
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 
@@ -29,10 +30,7 @@ def _as_dict(d: Any) -> Any:
 def _reject_unknown(cls, d: Mapping[str, Any], where: str) -> None:
     if not isinstance(d, Mapping):
         raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(known)}")
+    check_keys(d, cls, where)
 
 
 @dataclasses.dataclass(frozen=True)
