@@ -49,6 +49,11 @@ def test_wilson_interval_matches_hand_computed_values():
     # 12 of 16 (a demo cell): centre 0.70160, half-width 0.19658
     lo, hi = wilson_interval(np.array([12]), np.array([16]))
     assert (float(lo[0]), float(hi[0])) == pytest.approx((0.50502, 0.89818), abs=1e-5)
+    # the bounds at 0 and n successes are exact for every n (rounding left 0 of 7 at 2.8e-17,
+    # above its own rate, which broke the plot's error bars)
+    ns = np.arange(1, 200)
+    assert np.all(wilson_interval(np.zeros_like(ns), ns)[0] == 0.0)
+    assert np.all(wilson_interval(ns, ns)[1] == 1.0)
     with pytest.raises(ValueError, match="0 <= successes <= n"):
         wilson_interval(3, 2)
 

@@ -109,7 +109,11 @@ def wilson_interval(successes, n, z: float = Z_95) -> tuple[np.ndarray, np.ndarr
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z / denom * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
+    # At 0 (n) successes the bound is exactly 0 (1); rounding would otherwise leave it a hair
+    # above (below) the rate itself, an interval that misses its own point estimate.
+    low = np.where(k == 0, 0.0, np.clip(centre - half, 0.0, 1.0))
+    high = np.where(k == n, 1.0, np.clip(centre + half, 0.0, 1.0))
+    return low, high
 
 
 def success_figure(series: Mapping[str, Sequence[Mapping]], title: str = "success rate"):
