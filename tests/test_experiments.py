@@ -411,7 +411,9 @@ def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
         spec.load_experiment("main", "tiny"), [0, 1], str(tmp_path), backend=again
     )
     assert again.calls["esm"] == [] and again.calls["train"] == []
-    with pytest.raises(ConfigError, match=r"esm_quality has unknown keys \['frames'\]"):
+    with pytest.raises(
+        ConfigError, match=r"esm_quality: unknown keys \['frames'\]; known keys: \['batch_size'"
+    ):
         spec.load_experiment(
             "probe",
             config_dir=_experiment_file(tmp_path, [dict(name="a")], esm_quality=dict(frames=3)),
