@@ -142,13 +142,14 @@ def evaluate_esm_quality(
             ),
         }
 
-    tokenizer = tokenizer_from_dict(assets["tokenizer"])
+    # the held-out frames are read once; every ESM input runs on the same batches
+    iterator, _ = make_eval_dataset(data, tokenizer_from_dict(assets["tokenizer"]))
+    batches = list(iterator)
     results = {}
     for name in section["inputs"]:
         use_depth, use_camera = ESM_INPUTS[name]
-        iterator, _ = make_eval_dataset(data, tokenizer)
         totals: dict[str, float] = {}
-        for batch in iterator:
+        for batch in batches:
             sums = batch_sums(params["esm"], batch, use_depth=use_depth, use_camera=use_camera)
             for k, v in sums.items():
                 totals[k] = totals.get(k, 0.0) + float(np.asarray(v))

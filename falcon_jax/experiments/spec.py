@@ -273,7 +273,7 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
         )
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    if esm_quality and not any(_pretrains_esm(a.config) for a in arms):
+    if esm_quality and all(esm_stage(a.config) is None for a in arms):
         raise ConfigError(f"{path}: esm_quality is set but no arm runs an esm_pretrain stage")
     experiment = Experiment(
         name=name,
@@ -293,10 +293,6 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
 def esm_stage(config: Any) -> str | None:
     """The ``esm_pretrain`` stage among ``config.run_stages``, or None."""
     return next((s for s in config.run_stages if config.stages[s]["kind"] == "esm_pretrain"), None)
-
-
-def _pretrains_esm(config: Any) -> bool:
-    return esm_stage(config) is not None
 
 
 def validate_arm(experiment: Experiment, arm: Arm) -> None:
