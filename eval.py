@@ -13,7 +13,7 @@ import os
 
 from absl import flags
 
-from falcon_jax.configs_lib import cli_main
+from falcon_jax.recipe.configs_lib import cli_main
 
 flags.DEFINE_string(
     "checkpoint", None, "checkpoint directory (default: <workdir>/<last stage>/checkpoints)"

@@ -22,7 +22,7 @@ import os
 
 from absl import flags
 
-from falcon_jax.configs_lib import cli_main
+from falcon_jax.recipe.configs_lib import cli_main
 
 flags.DEFINE_string("workdir", None, "run directory (checkpoints, TensorBoard, results)")
 flags.DEFINE_bool("dry_run", False, "print shardings / memory plan without allocating")
@@ -47,7 +47,7 @@ def main(config, argv):
             os.environ.get("XLA_FLAGS", "")
             + f" --xla_force_host_platform_device_count={FLAGS.dry_run_devices}"
         )
-    from falcon_jax.train.recipe import run_recipe
+    from falcon_jax.recipe.stages import run_recipe
 
     workdir = (
         FLAGS.workdir or config.get("workdir") or os.path.join("runs", config.get("name", "run"))
@@ -80,9 +80,9 @@ def main(config, argv):
 def print_dry_run(config, name, result, *, table: bool) -> None:
     """A stage's memory plan (summary), then its per-array shardings table when ``table``."""
     from falcon_jax.models.example import batch_spec
-    from falcon_jax.train.falcon_task import build_task
+    from falcon_jax.recipe.stages import stage_data_config
+    from falcon_jax.recipe.task import build_task
     from falcon_jax.train.memory_plan import stage_plan
-    from falcon_jax.train.recipe import stage_data_config
 
     stage = config.stages[name]
     task = build_task(config, name)

@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from falcon_jax.data import DataConfig, make_dataset  # noqa: E402
-from falcon_jax.data.convert import write_episodes  # noqa: E402
+from falcon_jax.data.ingest import write_episodes  # noqa: E402
 from falcon_jax.data.transforms import StandardEpisode  # noqa: E402
 
 

@@ -49,11 +49,11 @@ import common  # noqa: E402
 import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
-from falcon_jax.configs_lib import model_config_from  # noqa: E402
 from falcon_jax.data.inputs import ModelInputs  # noqa: E402
 from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
 from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.policy import ExecutionConfig, FalconPolicy  # noqa: E402
+from falcon_jax.recipe.configs_lib import model_config_from  # noqa: E402
 
 NAME = "policy"
 STATS = common.action_statistics([-0.05] * 3 + [-0.25] * 3 + [0.0], [0.05] * 3 + [0.25] * 3 + [1.0])

@@ -5,8 +5,8 @@
     python benchmarks/bench_train.py --size full --dry_run              # CPU: eval_shape, state bytes, FLOPs
     python benchmarks/bench_train.py --size tiny --quick                # CI smoke run
 
-Each run builds the stage exactly as ``train.py`` does (``falcon_task.build_task`` +
-``recipe.trainer_config`` → ``build_program`` on a one-device mesh; the state comes from
+Each run builds the stage exactly as ``train.py`` does (``recipe.task.build_task`` +
+``recipe.stages.trainer_config`` → ``build_program`` on a one-device mesh; the state comes from
 ``program.init_from_params`` — the trainer's path for a stage started from other weights — fed
 random parameters generated on the device (``common.random_params``: the model's own initialiser
 takes minutes to compile at full size and the values do not change the speed); frozen parts in the
@@ -46,6 +46,8 @@ import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
 from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
+from falcon_jax.recipe.stages import trainer_config  # noqa: E402
+from falcon_jax.recipe.task import build_task  # noqa: E402
 from falcon_jax.train import (  # noqa: E402
     ShardingConfig,
     StageConfig,
@@ -53,9 +55,7 @@ from falcon_jax.train import (  # noqa: E402
     make_mesh,
     peak_flops_per_device,
 )
-from falcon_jax.train.falcon_task import build_task  # noqa: E402
 from falcon_jax.train.metrics import compiled_flops_per_device  # noqa: E402
-from falcon_jax.train.recipe import trainer_config  # noqa: E402
 
 NAME = "train"
 STAGES = ("stage2", "stage1")

@@ -310,7 +310,7 @@ UNIT_ACTION_STATS = action_statistics([-1.0] * 6 + [0.0], [1.0] * 6 + [1.0])
 
 def policy_model(config_name: str) -> tuple[Any, int]:
     """(FalconConfig, instruction tokens) of ``configs/<config_name>.py``."""
-    from falcon_jax.configs_lib import model_config_from
+    from falcon_jax.recipe.configs_lib import model_config_from
 
     cfg = load_config(config_name)
     return model_config_from(cfg), int(cfg.data.text_length)

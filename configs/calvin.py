@@ -1,7 +1,7 @@
 """FALCON on CALVIN at full size (paper Tab. 1): LSTM head, history 16, chunk 10, side + wrist
 views into the VLM, side view into the ESM (mean-pooled spatial tokens, as the official LSTM head).
 
-    python -m falcon_jax.data.convert calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
+    python -m falcon_jax.data.ingest calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
     python train.py --config configs/calvin.py --workdir /ckpt/falcon_calvin \
         --config.data.data_dir=/data/store \
         --config.tokenizer.path=/models/kosmos-2-patch14-224/sentencepiece.bpe.model \
@@ -15,12 +15,12 @@ The released CALVIN checkpoints feed the ESM 0–255 pixels (behaviour B1): the 
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, paper_stages
 from falcon_jax.data import DataConfig
 from falcon_jax.data.images import AugmentConfig
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
+from falcon_jax.recipe.configs_lib import data_section, model_section, paper_stages
 
 
 def get_config() -> ConfigDict:

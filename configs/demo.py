@@ -18,12 +18,12 @@ Pipeline (``python train.py --config configs/demo.py --workdir runs/demo``):
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+from falcon_jax.recipe.configs_lib import data_section, model_section, stage
 
 RESOLUTION = 56
 TASKS = ("lift", "light_on", "open_drawer")

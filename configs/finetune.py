@@ -1,7 +1,7 @@
 """Fine-tune FALCON on your own robot's data, from a converted official checkpoint
 (``python -m falcon_jax.convert vla``) or any falcon_jax checkpoint (a stage's ``checkpoints/``).
 
-    python -m falcon_jax.data.convert lerobot --root /data/lerobot/my_arm --name my_arm --out /data/store
+    python -m falcon_jax.data.ingest lerobot --root /data/lerobot/my_arm --name my_arm --out /data/store
     python train.py --config configs/finetune.py:/ckpt/falcon_bridge --workdir runs/my_arm \
         --config.data.data_dir=/data/store --config.data.datasets=my_arm
     python -m falcon_jax.serve --checkpoint runs/my_arm/stage2/checkpoints
@@ -35,9 +35,9 @@ import os
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import ConfigError, load_config_file
 from falcon_jax.data.inputs import INPUTS_ASSET, InputsAssetError, ModelInputs
 from falcon_jax.models.falcon import FalconConfig
+from falcon_jax.recipe.configs_lib import ConfigError, load_config_file
 
 # Paper App. B "Hyper-Parameters and Training Details", Real-World Tasks (the post-training the
 # paper runs on its own robot's data, after OXE pre-training), and Tab. 7's "Real-World

@@ -19,11 +19,11 @@ existing Kosmos-VLA-2D checkpoint (e.g. a converted official one) instead of the
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, paper_stages
 from falcon_jax.data import DataConfig
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
+from falcon_jax.recipe.configs_lib import data_section, model_section, paper_stages
 
 
 def get_config() -> ConfigDict:

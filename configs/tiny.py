@@ -5,12 +5,12 @@ python train.py --config configs/tiny.py --workdir /tmp/tiny --config.data.data_
 
 from ml_collections import ConfigDict
 
-from falcon_jax.configs_lib import data_section, model_section, stage
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
+from falcon_jax.recipe.configs_lib import data_section, model_section, stage
 
 
 def get_config() -> ConfigDict:

@@ -25,13 +25,13 @@ sys.path.insert(0, str(BENCH))
 import bench_train  # noqa: E402
 import common  # noqa: E402
 
-from falcon_jax.configs_lib import model_section  # noqa: E402
 from falcon_jax.models.esm import ESMConfig  # noqa: E402
 from falcon_jax.models.example import batch_spec  # noqa: E402
 from falcon_jax.models.falcon import FALCON  # noqa: E402
 from falcon_jax.models.head import HeadConfig  # noqa: E402
 from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig  # noqa: E402
-from falcon_jax.summary import abstract_params  # noqa: E402
+from falcon_jax.recipe.configs_lib import model_section  # noqa: E402
+from falcon_jax.recipe.summary import abstract_params  # noqa: E402
 
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 POLICY_VARIANTS = {"fc_rgb", "fc_rgbd_pose", "calvin_lstm", "fc_rgb_b8", "fc_rgb_b64"}
@@ -642,8 +642,8 @@ def test_trainer_gets_the_analytic_model_flops_of_each_stage():
     """train.py's MFU uses the cost model (XLA counts one layer per scanned stack), per global batch."""
     from falcon_jax.models.cost import falcon_forward_cost as forward_cost
     from falcon_jax.models.cost import train_step_flops
-    from falcon_jax.train.falcon_task import build_task
-    from falcon_jax.train.recipe import trainer_config
+    from falcon_jax.recipe.stages import trainer_config
+    from falcon_jax.recipe.task import build_task
 
     cfg = common.load_config("tiny")
     for name, stage in cfg.stages.items():

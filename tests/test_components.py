@@ -11,13 +11,13 @@ import pytest
 from model_helpers import micro_config
 from test_train_falcon import load_config
 
-from falcon_jax import summary
-from falcon_jax.configs_lib import stage, to_jsonable
 from falcon_jax.models import components as C
 from falcon_jax.models import cost
 from falcon_jax.models.example import example_batch
+from falcon_jax.recipe import summary
+from falcon_jax.recipe.configs_lib import stage, to_jsonable
+from falcon_jax.recipe.task import build_task, stage_config
 from falcon_jax.train import StageConfig, make_optimizer
-from falcon_jax.train.falcon_task import build_task, stage_config
 from falcon_jax.train.step import init_state, make_train_step
 
 MODELS = {

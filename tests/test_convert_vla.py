@@ -211,7 +211,7 @@ def test_full_size_vla_key_list_maps_completely(head_type):
     mc2 = falcon_config_from_official(cfg, tensors, benchmark="calvin" if lstm else "simpler")
     assert mc2.head == head and mc2.esm_pixel_range == ("byte" if lstm else "unit")
     params, reports = convert_vla_state_dict(tensors, mc2, shapes_only=True)
-    from falcon_jax.summary import abstract_params
+    from falcon_jax.recipe.summary import abstract_params
 
     ref = abstract_params(mc2)
     got = {k: tuple(np.shape(v)) for k, v in flatten_tree(params).items()}

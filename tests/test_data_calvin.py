@@ -56,7 +56,7 @@ def _write_calvin(task_dir, rng):
 
 @pytest.fixture(scope="module")
 def calvin(tmp_path_factory):
-    from falcon_jax.data.convert import main
+    from falcon_jax.data.ingest import main
 
     root = tmp_path_factory.mktemp("calvin")
     raw = _write_calvin(root / "task_ABC_D", np.random.default_rng(0))
@@ -134,7 +134,7 @@ def test_calvin_batches_official_windowing(calvin):
 
 
 def test_calvin_missing_annotations_named(tmp_path):
-    from falcon_jax.data.convert import convert_calvin
+    from falcon_jax.data.ingest import convert_calvin
 
     (tmp_path / "task" / "training").mkdir(parents=True)
     with pytest.raises(

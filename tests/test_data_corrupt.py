@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_data_helpers import WordTokenizer, build_tfds, make_raw_episode, toy_episode
 
-from falcon_jax.data import DataConfig, DataValidationError, convert, make_dataset
+from falcon_jax.data import DataConfig, DataValidationError, ingest, make_dataset
 from falcon_jax.data.errors import DataCorruptionError
 from falcon_jax.data.store import EpisodeStore, available_splits
 
@@ -30,7 +30,7 @@ def sources(tmp_path_factory):
     rng = np.random.default_rng(0)
     eps = [make_raw_episode("falcon_sim", rng, STEPS, text)[0] for text in INSTR]
     build_tfds(root / "tfds", "falcon_sim", eps, name=NAME)
-    convert.convert_rlds(
+    ingest.convert_rlds(
         str(root / "tfds"), NAME, str(root / "store"), spec="falcon_sim", progress=False
     )
     return root
@@ -86,7 +86,7 @@ def test_truncated_tfrecord_shard_names_file_and_offset_and_publishes_nothing(
     shutil.copytree(sources / "store" / NAME, out / NAME)
     before = _snapshot(out)
     with pytest.raises(DataCorruptionError) as exc:
-        convert.convert_rlds(str(tfds_dir), NAME, str(out), spec="falcon_sim", progress=False)
+        ingest.convert_rlds(str(tfds_dir), NAME, str(out), spec="falcon_sim", progress=False)
     msg = str(exc.value)
     assert msg.startswith(f"dataset '{NAME}' split 'train' episode 2 file '{shard}': "), msg
     assert f"record 2 of the shard, byte offset {offsets[2]}" in msg
@@ -96,7 +96,7 @@ def test_truncated_tfrecord_shard_names_file_and_offset_and_publishes_nothing(
 
     # through the command line, into an empty root: exit status 2, the error, no store at all
     fresh = tmp_path / "fresh"
-    rc = convert.main(
+    rc = ingest.main(
         ["rlds", "--data_dir", str(tfds_dir), "--name", NAME, "--spec", "falcon_sim"]
         + ["--out", str(fresh), "--no_progress"]
     )
@@ -195,11 +195,11 @@ def test_intact_copy_builds_and_a_file_damaged_later_is_named_when_read(sources,
 
 def test_failed_write_keeps_the_previous_store(tmp_path):
     rng = np.random.default_rng(0)
-    convert.write_episodes([toy_episode(rng, 3, "good")], str(tmp_path), "toy", "train")
+    ingest.write_episodes([toy_episode(rng, 3, "good")], str(tmp_path), "toy", "train")
     before = _snapshot(tmp_path)
     bad = [toy_episode(rng, 3, "a"), toy_episode(rng, 3, "b", views=("primary", "wrist"))]
     with pytest.raises(DataValidationError, match="camera views"):
-        convert.write_episodes(bad, str(tmp_path), "toy", "train")
+        ingest.write_episodes(bad, str(tmp_path), "toy", "train")
     assert _snapshot(tmp_path) == before
     assert os.listdir(tmp_path / "toy") == ["train"]
 

@@ -275,7 +275,7 @@ def v30(tmp_path_factory):
 
 # --------------------------------------------------------------------------- conversion
 def test_v21_converts_with_the_default_mapping_through_the_cli(v21, tmp_path):
-    from falcon_jax.data.convert import main
+    from falcon_jax.data.ingest import main
 
     root, values = v21
     out = tmp_path / "store"
@@ -653,7 +653,7 @@ def test_declared_custom_rlds_dataset_in_the_same_vocabulary(tmp_path):
     from a JSON file, no code."""
     from test_data_helpers import build_tfds, make_raw_episode
 
-    from falcon_jax.data.convert import main
+    from falcon_jax.data.ingest import main
     from falcon_jax.data.registry import OXE_DATASETS, DatasetSpec
 
     declared = {

@@ -27,7 +27,7 @@ FRACTAL_GRIPPER = np.array([0, 0, 1, 0, 0, -1, 0, 0], np.float32)  # relative ±
 @pytest.fixture(scope="module")
 def oxe(tmp_path_factory):
     """TFDS datasets → converted store (one conversion through the CLI)."""
-    from falcon_jax.data import convert
+    from falcon_jax.data import ingest
 
     root = tmp_path_factory.mktemp("oxe")
     rng = np.random.default_rng(0)
@@ -46,9 +46,9 @@ def oxe(tmp_path_factory):
         build_tfds(root / "tfds", kind, eps)
         raws[kind] = raw
     store = root / "store"
-    convert.convert_rlds(str(root / "tfds"), "bridge_dataset", str(store), progress=False)
-    convert.convert_rlds(str(root / "tfds"), "fractal20220817_data", str(store), progress=False)
-    rc = convert.main(
+    ingest.convert_rlds(str(root / "tfds"), "bridge_dataset", str(store), progress=False)
+    ingest.convert_rlds(str(root / "tfds"), "fractal20220817_data", str(store), progress=False)
+    rc = ingest.main(
         ["rlds", "--data_dir", str(root / "tfds"), "--name", "taco_play", "--out", str(store)]
     )
     assert rc == 0
@@ -204,7 +204,7 @@ print('ok')
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    from falcon_jax.data import convert
+    from falcon_jax.data import ingest
 
     root = tmp_path_factory.mktemp("sim")
     rng = np.random.default_rng(1)
@@ -214,7 +214,7 @@ def sim(tmp_path_factory):
         eps.append(e)
         raws.append(r)
     build_tfds(root / "tfds", "falcon_sim", eps, name="falcon_tabletop_pick")
-    convert.convert_rlds(
+    ingest.convert_rlds(
         str(root / "tfds"),
         "falcon_tabletop_pick",
         str(root / "store"),
@@ -259,7 +259,7 @@ def test_simulated_dataset_loads_with_depth_and_cameras(sim):
 
 def test_custom_rlds_dataset_declared_in_a_config(tmp_path):
     """A user's own RLDS dataset: key mapping in config.data, converted by the CLI, no code."""
-    from falcon_jax.data.convert import main
+    from falcon_jax.data.ingest import main
 
     rng = np.random.default_rng(2)
     eps, raws = zip(*[make_raw_episode("taco_play", rng, 4, t) for t in ("stack cups", "wipe")])

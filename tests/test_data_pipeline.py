@@ -11,7 +11,7 @@ import pytest
 from test_data_helpers import WordTokenizer, toy_episode
 
 from falcon_jax.data import DataConfig, make_dataset, make_eval_dataset
-from falcon_jax.data.convert import write_episodes
+from falcon_jax.data.ingest import write_episodes
 
 LENGTHS = {"alpha": [5, 3, 7], "beta": [4, 6], "gamma": [2, 9, 3, 4]}
 

@@ -7,7 +7,7 @@ import pytest
 from test_data_helpers import WordTokenizer, build_tfds, make_raw_episode, toy_episode
 
 from falcon_jax.data import DataConfig, DatasetSpec, DataValidationError, make_dataset
-from falcon_jax.data.convert import convert_rlds, write_episodes
+from falcon_jax.data.ingest import convert_rlds, write_episodes
 from falcon_jax.data.registry import get_spec
 from falcon_jax.data.transforms import standardize_episode
 

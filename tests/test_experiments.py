@@ -11,10 +11,10 @@ import os
 import numpy as np
 import pytest
 
-from falcon_jax.configs_lib import ConfigError, model_config_from, to_jsonable
 from falcon_jax.experiments import report, runner, spec, stats, store
 from falcon_jax.experiments.spec import Arm, Experiment, at
-from falcon_jax.train.recipe import stage_data_config
+from falcon_jax.recipe.configs_lib import ConfigError, model_config_from, to_jsonable
+from falcon_jax.recipe.stages import stage_data_config
 
 
 class Killed(RuntimeError):
@@ -111,7 +111,7 @@ def test_the_small_size_changes_every_image_size_together():
     e = spec.load_experiment("main", "small")
     c = e.arms[0].config
     assert c.model.vlm.vision.image_size == c.model.esm.img_size == 112
-    assert "image_size" not in c.data  # derived from the model (recipe.stage_data_config)
+    assert "image_size" not in c.data  # derived from the model (recipe.stages.stage_data_config)
     mc = model_config_from(c)
     assert stage_data_config(c, c.stages.stage2, mc)["image_size"] == [112, 112]
     assert c.prepare.resolution == c.eval.resolution == 112
@@ -442,8 +442,8 @@ def _tiny_arm_config(tmp_path):
     random store (no simulator collection: its expert compile alone takes minutes)."""
     from test_train_falcon import load_config, make_store
 
-    from falcon_jax.configs_lib import load_config_file
     from falcon_jax.models.components import VLA_2D
+    from falcon_jax.recipe.configs_lib import load_config_file
 
     make_store(tmp_path / "data" / "store")  # where runner.seeded points data.data_dir
     tiny = load_config("tiny")

@@ -150,10 +150,10 @@ def test_bad_batches_are_rejected():
 
 @pytest.mark.slow
 def test_full_size_parameter_counts_match_the_official_model():
-    """python -m falcon_jax.summary --config configs/oxe.py --json (jax.eval_shape, nothing allocated)."""
+    """python -m falcon_jax.recipe.summary --config configs/oxe.py --json (jax.eval_shape, nothing allocated)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.run(
-        [sys.executable, "-m", "falcon_jax.summary", "--config", "configs/oxe.py", "--json"],
+        [sys.executable, "-m", "falcon_jax.recipe.summary", "--config", "configs/oxe.py", "--json"],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -12,11 +12,11 @@ import pytest
 from PIL import Image
 from test_data_helpers import WordTokenizer, toy_episode
 
-from falcon_jax.configs_lib import model_config_from
 from falcon_jax.data import DataConfig, make_dataset, make_eval_dataset, resolve_mix
 from falcon_jax.data import images as I
-from falcon_jax.data.convert import write_episodes
 from falcon_jax.data.errors import DataValidationError
+from falcon_jax.data.ingest import write_episodes
+from falcon_jax.recipe.configs_lib import model_config_from
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -140,7 +140,7 @@ def test_calvin_shifts_per_frame_move_image_depth_and_principal_point(wide_store
 
 # --------------------------------------------------------------------------- configs
 def test_calvin_config_uses_the_shift_recipe():
-    from falcon_jax.train.recipe import stage_data_config
+    from falcon_jax.recipe.stages import stage_data_config
 
     c = _load_config("configs/calvin.py")
     cfg = DataConfig.from_dict(stage_data_config(c, c.stages.stage2, model_config_from(c)))
@@ -160,7 +160,7 @@ def test_calvin_config_uses_the_shift_recipe():
     [("bridge", "bridge", ["bridge_orig"]), ("fractal", "rt_1", ["fractal20220817_data"])],
 )
 def test_simpler_post_training_configs(dataset, mix, members):
-    from falcon_jax.train.recipe import _resolve_source, stage_data_config, trainer_config
+    from falcon_jax.recipe.stages import _resolve_source, stage_data_config, trainer_config
 
     c = _load_config(f"configs/simpler.py:{dataset}")
     assert c.name == f"falcon_simpler_{dataset}"

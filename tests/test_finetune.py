@@ -22,10 +22,15 @@ import pytest
 from model_helpers import micro_config, train_sentencepiece, write_official_checkpoint
 from test_data_lerobot import LENGTHS, TASKS, episode_of, write_v21
 
-from falcon_jax.configs_lib import ConfigError, config_from_argv, model_config_from, to_jsonable
 from falcon_jax.policy.holdout import ARM_DIMS, GRIPPER, ErrorSums
+from falcon_jax.recipe.configs_lib import (
+    ConfigError,
+    config_from_argv,
+    model_config_from,
+    to_jsonable,
+)
+from falcon_jax.recipe.stages import stage_data_config
 from falcon_jax.train.checkpoints import checkpoint_assets
-from falcon_jax.train.recipe import stage_data_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATASET = "my_arm"
@@ -50,7 +55,7 @@ def official(fixtures_dir, tmp_path_factory):
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     """README command 1: the LeRobot folder → the store (default mapping)."""
-    from falcon_jax.data.convert import main as data_convert
+    from falcon_jax.data.ingest import main as data_convert
 
     root = tmp_path_factory.mktemp("lerobot")
     values = write_v21(root / "raw")
@@ -82,7 +87,7 @@ def _argv(checkpoint, store_dir, workdir, *extra):
 def test_config_is_the_checkpoints_model_with_the_papers_post_training_recipe(
     official, store, tmp_path, monkeypatch
 ):
-    from falcon_jax.train.recipe import _resolve_source
+    from falcon_jax.recipe.stages import _resolve_source
 
     monkeypatch.chdir(REPO)
     c, rest = config_from_argv(_argv(official, store[0], tmp_path), "configs/demo.py")
@@ -167,7 +172,7 @@ def test_a_config_argument_after_the_file_name_reaches_get_config(monkeypatch):
 def test_init_from_alternatives():
     from ml_collections import ConfigDict
 
-    from falcon_jax.train.recipe import _resolve_source
+    from falcon_jax.recipe.stages import _resolve_source
 
     c = ConfigDict({"run_stages": ("stage1", "stage2"), "ckpt": "", "other": "/o"})
     assert _resolve_source("stage:stage1|/ckpt", c) == "stage:stage1"

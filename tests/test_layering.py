@@ -16,11 +16,12 @@ LAYERS = (
     ("batch_keys", "tree", "nn", "logging_setup", "versions"),
     # the model families and the simulator, independent of each other
     ("models", "envs"),
-    # data pipeline (tokenises with the VLM's tokenizer), simulated demonstrations (envs → data
-    # store), config helpers, parameter summaries
-    ("data", "sim_data", "configs_lib", "summary"),
-    # training: loop, checkpoints, the FALCON recipe
+    # data pipeline (tokenises with the VLM's tokenizer)
+    ("data",),
+    # model-agnostic training: loop, checkpoints, optimiser stages, sharding
     ("train",),
+    # the FALCON recipe: configs, stages, tasks, simulated demonstrations, parameter summaries
+    ("recipe",),
     # weight conversion (writes checkpoints), the policy and its evaluation
     ("convert", "policy"),
     # entry points built on the policy: server, experiments

@@ -9,7 +9,12 @@ import sys
 import pytest
 
 from falcon_jax import logging_setup
-from falcon_jax.configs_lib import ConfigError, apply_override, config_from_argv, parse_sequence
+from falcon_jax.recipe.configs_lib import (
+    ConfigError,
+    apply_override,
+    config_from_argv,
+    parse_sequence,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEMO = os.path.join(ROOT, "configs", "demo.py")
@@ -85,9 +90,9 @@ def _run(script, *args):
 def test_data_fields_follow_the_model_and_stage_and_a_disagreeing_one_names_both(demo_argv):
     """window / chunk / image size / views / depth / cameras / batch come from the model and the
     stage: the config files leave them out of config.data; a value set anyway must agree."""
-    from falcon_jax.configs_lib import DERIVED_DATA_FIELDS, data_section, model_config_from
     from falcon_jax.data import DataConfig
-    from falcon_jax.train.recipe import stage_data_config
+    from falcon_jax.recipe.configs_lib import DERIVED_DATA_FIELDS, data_section, model_config_from
+    from falcon_jax.recipe.stages import stage_data_config
 
     config, _ = demo_argv()
     assert not set(DERIVED_DATA_FIELDS) & set(config.data)

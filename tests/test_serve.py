@@ -26,13 +26,13 @@ from openpi_client import msgpack_numpy as openpi_msgpack
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.sync.client import connect
 
-from falcon_jax.configs_lib import to_jsonable
 from falcon_jax.convert.__main__ import write_checkpoint
 from falcon_jax.data.inputs import ModelInputs
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import FalconPolicy
+from falcon_jax.recipe.configs_lib import to_jsonable
 from falcon_jax.serve import wire
 from falcon_jax.serve.batcher import (
     Batcher,

@@ -22,14 +22,14 @@ from PIL import Image
 
 from falcon_jax.convert.common import flatten_tree
 from falcon_jax.data import make_dataset, unnormalize_actions
-from falcon_jax.data.convert import write_episodes
+from falcon_jax.data.ingest import write_episodes
 from falcon_jax.data.inputs import INPUTS_ASSET, InputsAssetError, ModelInputs, view_pixels
 from falcon_jax.data.transforms import StandardEpisode
 from falcon_jax.models.falcon import FALCON, falcon_forward
 from falcon_jax.policy import ExecutionConfig, FalconPolicy
+from falcon_jax.recipe.stages import run_recipe, stage_data_config
+from falcon_jax.recipe.task import build_task
 from falcon_jax.train.checkpoints import Checkpointer
-from falcon_jax.train.falcon_task import build_task
-from falcon_jax.train.recipe import run_recipe, stage_data_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TEMPLATE = "<grounding>Robot task: {instruction}, carefully"
@@ -107,7 +107,7 @@ def wide_store(tmp_path_factory):
 
 def _first_batch(cfg, workdir):
     """The first training batch (the trainer's seed) and the statistics the pipeline computed."""
-    from falcon_jax.train.recipe import make_tokenizer
+    from falcon_jax.recipe.stages import make_tokenizer
 
     task = build_task(cfg, "stage2")
     data = stage_data_config(cfg, cfg.stages.stage2, task.model_config)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from falcon_jax.convert.common import flatten_tree
-from falcon_jax.data.convert import write_episodes
+from falcon_jax.data.ingest import write_episodes
 from falcon_jax.data.transforms import StandardEpisode
+from falcon_jax.recipe.stages import run_recipe
+from falcon_jax.recipe.task import build_task, stage_config
 from falcon_jax.train import StageConfig, StageRulesError, frozen_state_paths, make_optimizer
-from falcon_jax.train.falcon_task import build_task, stage_config
-from falcon_jax.train.recipe import run_recipe
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

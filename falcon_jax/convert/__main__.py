@@ -94,7 +94,6 @@ def cmd_kosmos2(args) -> dict:
 
 
 def cmd_vla(args) -> dict:
-    from falcon_jax.configs_lib import to_jsonable
     from falcon_jax.convert.common import load_tensors
     from falcon_jax.convert.vla import (
         calvin_statistics,
@@ -107,6 +106,7 @@ def cmd_vla(args) -> dict:
     )
     from falcon_jax.models.esm import ESMConfig
     from falcon_jax.models.vlm import Kosmos2Config
+    from falcon_jax.recipe.configs_lib import to_jsonable
 
     official = _read_json(args.config)
     benchmark = args.benchmark or guess_benchmark(official, args.checkpoint)

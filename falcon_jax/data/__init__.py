@@ -1,7 +1,7 @@
 """RLDS / Open X-Embodiment / CALVIN data pipeline on grain (see docs/data.md).
 
 Importing this package never imports TensorFlow: only :mod:`falcon_jax.data.rlds_reader`
-(used by ``python -m falcon_jax.data.convert``) does.
+(used by ``python -m falcon_jax.data.ingest``) does.
 """
 
 from falcon_jax.data.config import FALCON_PROMPT, DataConfig, DatasetEntry, falcon_prompt

@@ -61,7 +61,7 @@ class DatasetEntry:
 class DataConfig:
     """The data pipeline's configuration (see docs/data.md for every field)."""
 
-    data_dir: str = ""  # root of the converted store (python -m falcon_jax.data.convert)
+    data_dir: str = ""  # root of the converted store (python -m falcon_jax.data.ingest)
     mix: str = ""  # a named mix (falcon_jax.data.mixes.NAMED_MIXES) ...
     datasets: tuple[DatasetEntry, ...] = ()  # ... and/or explicit entries
     balance_weights: bool = True  # weight × number of samples (OpenVLA default)

@@ -891,7 +891,7 @@ def convert_lerobot(
 
 # --------------------------------------------------------------------------- CLI
 def add_subcommand(sub, common) -> None:
-    """The ``lerobot`` subcommand of ``python -m falcon_jax.data.convert``."""
+    """The ``lerobot`` subcommand of ``python -m falcon_jax.data.ingest``."""
     p = sub.add_parser("lerobot", parents=[common], help="a local LeRobot v2.1 / v3.0 dataset")
     p.add_argument("--root", required=True, help="the dataset directory (meta/, data/, videos/)")
     p.add_argument("--name", required=True, help="dataset name in the store")

@@ -118,7 +118,7 @@ def _open_store(cfg: DataConfig, name: str, split: str) -> EpisodeStore | None:
         if name in OXE_DATASETS:
             raise DataValidationError(
                 f"{where(name)}: registered but not converted under data_dir {cfg.data_dir!r} "
-                f"(has {have}); run `python -m falcon_jax.data.convert rlds --name {name} ...`"
+                f"(has {have}); run `python -m falcon_jax.data.ingest rlds --name {name} ...`"
             )
         raise DataValidationError(
             f"{where(name)}: unknown dataset — not converted under data_dir {cfg.data_dir!r} "

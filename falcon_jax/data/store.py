@@ -447,7 +447,7 @@ class EpisodeStore:
                 why = "missing meta.json"
             raise DataValidationError(
                 f"{where(dataset)}: no converted store at {self.path!r} ({why}); "
-                f"convert it first with `python -m falcon_jax.data.convert`"
+                f"convert it first with `python -m falcon_jax.data.ingest`"
             )
         self.meta = self._load_json("meta.json", dict)
         if self.meta.get("format_version") != FORMAT_VERSION:

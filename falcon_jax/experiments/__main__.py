@@ -10,7 +10,7 @@ import argparse
 import os
 import sys
 
-from falcon_jax.configs_lib import ConfigError
+from falcon_jax.recipe.configs_lib import ConfigError
 
 
 def _seeds(text: str) -> list[int]:

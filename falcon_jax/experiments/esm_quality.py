@@ -4,7 +4,7 @@ only / + depth / + depth and pose as the ESM's input.
 
 The held-out scenes are a collection of their own: the training collection's tasks and variations
 with another name and seed (``heldout_prepare``), read through the data pipeline exactly as ESM
-pre-training reads its frames (``recipe.stage_data_config`` of the stage: one view, depth and
+pre-training reads its frames (``recipe.stages.stage_data_config`` of the stage: one view, depth and
 cameras), in order and without augmentation (``make_eval_dataset``). Depth is compared in the
 frame VGGT's losses train the head for: the first camera's, at unit scale
 (``esm_losses.normalize_ground_truth``), with no further alignment.
@@ -85,14 +85,14 @@ def evaluate_esm_quality(
     import jax.numpy as jnp
     import numpy as np
 
-    from falcon_jax import sim_data
-    from falcon_jax.configs_lib import model_config_from, to_jsonable
     from falcon_jax.data import make_eval_dataset
     from falcon_jax.models import esm_losses, esm_metrics
     from falcon_jax.models.esm import EmbodiedSpatialModel, esm_param_shapes
     from falcon_jax.models.vlm.tokenizer import tokenizer_from_dict
+    from falcon_jax.recipe import sim_data
+    from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
+    from falcon_jax.recipe.stages import stage_data_config
     from falcon_jax.train.checkpoints import ParamSource, checkpoint_assets, load_params
-    from falcon_jax.train.recipe import stage_data_config
 
     mc = model_config_from(config)
     if mc.esm is None:

@@ -16,9 +16,9 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from falcon_jax.configs_lib import to_jsonable
 from falcon_jax.experiments import store
 from falcon_jax.experiments.spec import TEST_INPUTS, Arm, Experiment, esm_stage
+from falcon_jax.recipe.configs_lib import to_jsonable
 
 log = logging.getLogger("falcon_jax.experiments")
 
@@ -51,24 +51,24 @@ class Backend:
 
 
 class RecipeBackend(Backend):
-    """The real thing: ``sim_data.prepare``, ``recipe.make_tokenizer`` / ``run_stage`` and the
+    """The real thing: ``sim_data.prepare``, ``recipe.stages.make_tokenizer`` / ``run_stage`` and the
     batched closed loop of ``falcon_jax.policy.evaluate``."""
 
     def __init__(self, progress: bool = True):
         self.progress = progress
 
     def prepare(self, config):
-        from falcon_jax import sim_data
+        from falcon_jax.recipe import sim_data
 
         sim_data.prepare(config.prepare, config.data)
 
     def tokenizer(self, config, directory):
-        from falcon_jax.train.recipe import make_tokenizer
+        from falcon_jax.recipe.stages import make_tokenizer
 
         return make_tokenizer(config, directory)
 
     def train(self, config, stage, workdir, tokenizer):
-        from falcon_jax.train.recipe import run_stage
+        from falcon_jax.recipe.stages import run_stage
 
         result = run_stage(config, stage, workdir, tokenizer)
         return dict(step=int(result.state.step), resumed_from=result.resumed_from)

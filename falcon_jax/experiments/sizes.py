@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import ml_collections
 
-from falcon_jax.configs_lib import model_section
+from falcon_jax.recipe.configs_lib import model_section
 
 SMALL_RESOLUTION = 112
 
@@ -25,10 +25,10 @@ def _tiny(config: ml_collections.ConfigDict) -> None:
 
 
 def _small(config: ml_collections.ConfigDict) -> None:
-    from falcon_jax.configs_lib import model_config_from
     from falcon_jax.models.esm import ESMConfig
     from falcon_jax.models.head import HeadConfig
     from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+    from falcon_jax.recipe.configs_lib import model_config_from
 
     r = SMALL_RESOLUTION
     old = model_config_from(config)

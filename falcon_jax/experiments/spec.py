@@ -34,8 +34,8 @@ from typing import Any
 
 import ml_collections
 
-from falcon_jax.configs_lib import ConfigError, load_config_file, to_jsonable
 from falcon_jax.experiments.esm_quality import check_section
+from falcon_jax.recipe.configs_lib import ConfigError, load_config_file, to_jsonable
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CONFIG_DIR = os.path.join(REPO, "configs")
@@ -303,9 +303,9 @@ def validate_arm(experiment: Experiment, arm: Arm) -> None:
     Raises:
       ConfigError: naming the experiment file, the arm and the offending stage or key.
     """
-    from falcon_jax.configs_lib import model_config_from
     from falcon_jax.policy.evaluate import EvalConfig
-    from falcon_jax.train.falcon_task import stage_config
+    from falcon_jax.recipe.configs_lib import model_config_from
+    from falcon_jax.recipe.task import stage_config
 
     where = f"{experiment.path} arm {arm.name!r}"
     c = arm.config

@@ -22,11 +22,11 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
-from falcon_jax.configs_lib import model_config_from, to_jsonable
+from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
 
 COMPLETE = "complete.json"
 KEY_LENGTH = 12
-# What ESM pre-training reads of the model section (falcon_task's ESM task: the ESM tower, its
+# What ESM pre-training reads of the model section (recipe.task's ESM task: the ESM tower, its
 # pixel range and the image size). Only these enter its key, so arms that differ in the head,
 # the fusion or the ESM conditioning of stages 1 / 2 share one pre-trained ESM.
 ESM_PRETRAIN_MODEL_FIELDS = ("esm", "esm_pixel_range")
@@ -121,7 +121,7 @@ def stage_doc(config: Any, name: str, upstream: Mapping[int, str], tokenizer_key
     """What stage ``name`` of ``config`` depends on: its own section (with each ``init_from``
     source replaced by the key of the stage it reads, ``upstream[i]``), the model it trains, the
     data as the stage loads it, the loss, the seed, the collected data and the tokenizer."""
-    from falcon_jax.train.recipe import stage_data_config
+    from falcon_jax.recipe.stages import stage_data_config
 
     stage = dict(to_jsonable(config.stages[name]))
     kind = stage["kind"]

@@ -1,7 +1,7 @@
 """The simulated data and evaluation grids the experiment configs share (one place for each).
 
 Every experiment of one size that trains on the same tasks names the same ``prepare`` section, so
-the demonstrations are collected once (``falcon_jax.sim_data`` caches them by their settings).
+the demonstrations are collected once (``falcon_jax.recipe.sim_data`` caches them by their settings).
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ that belongs to none is an :class:`UncoveredParameterError` naming its path. Eve
 
 - a training stage is data — the set of components it trains (``config.stages.<name>.trains``,
   default: its kind's entry in :data:`STAGE_PRESETS`); the optimiser's rules and groups, and with
-  them the frozen-parameter dtype, follow from it (``falcon_jax.train.falcon_task.stage_config``);
+  them the frozen-parameter dtype, follow from it (``falcon_jax.recipe.task.stage_config``);
 - the FLOP model's gradient paths (:func:`gradient_path`, used by ``falcon_jax.models.cost``);
-- the parameter counts of ``python -m falcon_jax.summary`` (:func:`count_by_component`);
+- the parameter counts of ``python -m falcon_jax.recipe.summary`` (:func:`count_by_component`);
 - which subtrees ``init_from`` copies for a list of components (:func:`subtree_prefixes`).
 
 Each component also names the components its output flows into (``feeds``), the data-flow graph

@@ -875,7 +875,7 @@ def evaluate_checkpoint(
 
 def evaluate_from_config(config: Any, checkpoint: str, out_dir: str) -> str:
     """``config.eval`` of an ml_collections config → :func:`evaluate_checkpoint`; prints the table."""
-    from falcon_jax.configs_lib import to_jsonable
+    from falcon_jax.recipe.configs_lib import to_jsonable
 
     ec = EvalConfig.from_dict(to_jsonable(config.eval))
     text = evaluate_checkpoint(checkpoint, ec, out_dir)

@@ -110,7 +110,7 @@ def _load(checkpoint: str, step: int | None):
     import jax.numpy as jnp
 
     from falcon_jax.models.falcon import FalconConfig
-    from falcon_jax.summary import abstract_params
+    from falcon_jax.recipe.summary import abstract_params
     from falcon_jax.train.checkpoints import ParamSource, checkpoint_assets, load_params
 
     step, assets = checkpoint_assets(checkpoint, step)
@@ -146,7 +146,7 @@ def evaluate_holdout(
       checkpoint: a stage's ``checkpoints/`` dir (or a converted checkpoint) with the
         ``model_config``, ``tokenizer`` and ``statistics`` assets.
       data: the data config the checkpoint was trained with (a ``DataConfig`` or its dict, e.g.
-        ``falcon_jax.train.recipe.stage_data_config``); its window / chunk / views must be the
+        ``falcon_jax.recipe.stages.stage_data_config``); its window / chunk / views must be the
         model's.
       batch_size: samples per forward call (the last call is padded; every sample counts once).
       max_samples: evaluate this many samples, evenly strided over the split (0 = all).
@@ -296,10 +296,10 @@ def holdout_from_config(config: Any, workdir: str) -> dict:
     """``train.py``'s step after the last stage of a config with a ``holdout`` section: evaluates
     ``<workdir>/<last stage>/checkpoints`` on the held-out split of ``config.data`` into
     ``<workdir>/holdout/``, prints the table and the command that serves the checkpoint."""
-    from falcon_jax.configs_lib import to_jsonable
     from falcon_jax.models.falcon import FalconConfig
+    from falcon_jax.recipe.configs_lib import to_jsonable
+    from falcon_jax.recipe.stages import stage_data_config
     from falcon_jax.train.checkpoints import checkpoint_assets
-    from falcon_jax.train.recipe import stage_data_config
 
     name = list(config.run_stages)[-1]
     checkpoint = os.path.join(workdir, name, "checkpoints")

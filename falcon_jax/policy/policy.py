@@ -253,7 +253,7 @@ class FalconPolicy:
             or the checkpoint's ``statistics`` asset (named in the message).
         """
         from falcon_jax.models.vlm.tokenizer import tokenizer_from_dict
-        from falcon_jax.summary import abstract_params
+        from falcon_jax.recipe.summary import abstract_params
         from falcon_jax.train.checkpoints import Checkpointer, ParamSource, load_params
 
         ckpt = Checkpointer(checkpoint_dir, read_only=True)

@@ -208,8 +208,8 @@ def _chains(env, worlds, config, bs: int) -> np.ndarray:
 def evaluate_remote_from_config(config: Any, server: str, out_dir: str) -> str:
     """``config.eval`` against the server at ``server``; writes results.json / results.md /
     success.png under ``out_dir`` and returns (and prints) the Markdown report."""
-    from falcon_jax.configs_lib import to_jsonable
     from falcon_jax.policy.evaluate import EvalConfig, report
+    from falcon_jax.recipe.configs_lib import to_jsonable
 
     ec = EvalConfig.from_dict(to_jsonable(config.eval))
     result = evaluate_remote(server, ec, progress=True)

@@ -26,14 +26,14 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from falcon_jax.configs_lib import model_config_from, to_jsonable
 from falcon_jax.models import components as C
 from falcon_jax.models.example import example_batch
 from falcon_jax.models.falcon import FALCON, FalconConfig, falcon_forward
 from falcon_jax.models.losses import action_loss
+from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
 from falcon_jax.tree import check_keys
 
-# The keys of ``config.stages.<name>`` (``falcon_jax.configs_lib.stage`` writes them).
+# The keys of ``config.stages.<name>`` (``falcon_jax.recipe.configs_lib.stage`` writes them).
 STAGE_KEYS = (
     "kind",
     "steps",

@@ -45,7 +45,7 @@ def model_config_from(config: Any, *, two_d: bool = False) -> FalconConfig:
     return FalconConfig.from_dict(d)
 
 
-# ``config.data`` fields that follow from the model and the stage (``recipe.stage_data_config``
+# ``config.data`` fields that follow from the model and the stage (``recipe.stages.stage_data_config``
 # fills them): a config file never writes them, so each has one place. Values: where each comes
 # from, for the error that names both fields when a config sets one that disagrees.
 DERIVED_DATA_FIELDS = {
@@ -100,7 +100,7 @@ def stage(
     """One training stage.
 
     Args:
-      kind: one of ``components.STAGE_KINDS``: the model and loss (falcon_jax.train.falcon_task).
+      kind: one of ``components.STAGE_KINDS``: the model and loss (falcon_jax.recipe.task).
       trains: the components (``falcon_jax.models.components``) the stage trains; everything else
         is frozen. Default: the kind's preset (``components.STAGE_PRESETS``).
       init_from: where parameters come from before training starts: a tuple of

@@ -3,17 +3,17 @@
 Usage::
 
     # an OXE / RLDS dataset from a local TFDS data dir (every split it has)
-    python -m falcon_jax.data.convert rlds --data_dir /data/oxe --name bridge_orig --out /data/store
+    python -m falcon_jax.data.ingest rlds --data_dir /data/oxe --name bridge_orig --out /data/store
     # a whole named mix
-    python -m falcon_jax.data.convert rlds --data_dir /data/oxe --mix oxe_magic_soup --out /data/store
+    python -m falcon_jax.data.ingest rlds --data_dir /data/oxe --mix oxe_magic_soup --out /data/store
     # a custom RLDS dataset declared by a spec (JSON with the DatasetSpec fields)
-    python -m falcon_jax.data.convert rlds --data_dir /data --name my_robot --spec my_robot.json ...
+    python -m falcon_jax.data.ingest rlds --data_dir /data --name my_robot --spec my_robot.json ...
     # every dataset of a training config (custom datasets declare their spec in config.data)
-    python -m falcon_jax.data.convert config --config configs/oxe.py --data_dir /data/oxe --out /data/store
+    python -m falcon_jax.data.ingest config --config configs/oxe.py --data_dir /data/oxe --out /data/store
     # CALVIN (ABC→D: training = envs A, B, C; validation = env D)
-    python -m falcon_jax.data.convert calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
+    python -m falcon_jax.data.ingest calvin --task_dir /data/calvin/task_ABC_D --name calvin_abc_d --out /data/store
     # a LeRobot v2.1 / v3.0 dataset on local disk (mapping: docs/data.md, falcon_jax/data/lerobot.py)
-    python -m falcon_jax.data.convert lerobot --root /data/lerobot/my_arm --name my_arm --mapping m.json --out /data/store
+    python -m falcon_jax.data.ingest lerobot --root /data/lerobot/my_arm --name my_arm --mapping m.json --out /data/store
 
 Images keep their source encoding by default (``--image_encoding source``: the JPEG bytes of OXE
 are copied, not re-encoded); ``--image_size H W`` stores them pre-resized (re-encoded), which
@@ -338,7 +338,7 @@ _SUBCOMMANDS = (_add_rlds, _add_calvin, _add_config, _add_lerobot)
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m falcon_jax.data.convert", description=__doc__.split("\n\n")[0]
+        prog="python -m falcon_jax.data.ingest", description=__doc__.split("\n\n")[0]
     )
     sub = parser.add_subparsers(dest="source", required=True)
     common = argparse.ArgumentParser(add_help=False)

@@ -20,7 +20,7 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from falcon_jax.configs_lib import to_jsonable
+from falcon_jax.recipe.configs_lib import to_jsonable
 from falcon_jax.tree import check_keys
 
 log = logging.getLogger("falcon_jax.train")
@@ -171,7 +171,7 @@ def _param_sources(config: Any, name: str, workdir: str, init_params=None) -> li
 
 def derived_data_fields(stage: Any, model_config) -> dict:
     """The ``config.data`` fields a stage's model and settings determine
-    (:data:`~falcon_jax.configs_lib.DERIVED_DATA_FIELDS`): the stage's global batch, the model's
+    (:data:`~falcon_jax.recipe.configs_lib.DERIVED_DATA_FIELDS`): the stage's global batch, the model's
     window, chunk, image size and views, and depth / cameras when the model (or ESM pre-training,
     which learns them) reads them."""
     mc = model_config
@@ -197,7 +197,7 @@ def stage_data_config(config: Any, stage: Any, model_config) -> dict:
     """
     import jax
 
-    from falcon_jax.configs_lib import DERIVED_DATA_FIELDS
+    from falcon_jax.recipe.configs_lib import DERIVED_DATA_FIELDS
 
     data = dict(to_jsonable(config.data))
     derived = derived_data_fields(stage, model_config)
@@ -236,7 +236,7 @@ def trainer_config(config: Any, name: str, stage: Any, model_config=None) -> dic
     step for MFU (``falcon_jax.models.cost``), which unlike XLA's count sees all scanned layers.
     """
     from falcon_jax.models.cost import stage_model_flops
-    from falcon_jax.train.falcon_task import stage_config
+    from falcon_jax.recipe.task import stage_config
 
     train = {
         "num_steps": int(stage["steps"]),
@@ -286,8 +286,8 @@ def run_stage(
     """Trains one stage of ``config`` under ``<workdir>/<name>``; returns the trainer's RunResult."""
     from falcon_jax.data import make_dataset
     from falcon_jax.data.inputs import INPUTS_ASSET, inputs_from_data_config
+    from falcon_jax.recipe.task import build_task
     from falcon_jax.train import run_training
-    from falcon_jax.train.falcon_task import build_task
 
     if name not in config.stages:
         raise ValueError(f"unknown stage {name!r}; config.stages has {sorted(config.stages)}")
@@ -359,7 +359,7 @@ def run_recipe(
     if unknown:
         raise ValueError(f"unknown stages {unknown}; config.stages has {sorted(config.stages)}")
     if config.get("prepare") and not dry_run:
-        from falcon_jax import sim_data
+        from falcon_jax.recipe import sim_data
 
         sim_data.prepare(config.prepare, config.data)
     os.makedirs(workdir, exist_ok=True)

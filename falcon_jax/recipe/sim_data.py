@@ -12,7 +12,7 @@ import json
 import os
 from typing import Any
 
-from falcon_jax.configs_lib import to_jsonable
+from falcon_jax.recipe.configs_lib import to_jsonable
 
 
 def dataset_name(prepare: Any) -> str:
@@ -57,7 +57,7 @@ def prepare(prepare_cfg: Any, data_cfg: Any) -> dict:
             f"{root}/{name} was prepared with other collection settings; delete it or rename "
             f"config.prepare.name (fingerprint {fp} differs)"
         )
-    from falcon_jax.data.convert import convert_rlds
+    from falcon_jax.data.ingest import convert_rlds
     from falcon_jax.envs.collect import collect
 
     rlds_dir = os.path.join(p.get("rlds_dir", "data/sim"), fp)

@@ -1,8 +1,8 @@
 """Parameter counts per component (``falcon_jax.models.components``), computed with
 ``jax.eval_shape`` (nothing is allocated).
 
-python -m falcon_jax.summary --config configs/oxe.py          # table
-python -m falcon_jax.summary --config configs/oxe.py --json   # {"vision": ..., "vlm": ..., ...}
+python -m falcon_jax.recipe.summary --config configs/oxe.py          # table
+python -m falcon_jax.recipe.summary --config configs/oxe.py --json   # {"vision": ..., "vlm": ..., ...}
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def main(argv=None):
     flags.DEFINE_bool("json", False, "print one JSON object instead of a table")
 
     def run(_):
-        from falcon_jax.configs_lib import model_config_from
+        from falcon_jax.recipe.configs_lib import model_config_from
 
         mc = model_config_from(flags_.config)
         counts = param_counts(mc)
