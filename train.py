@@ -86,7 +86,7 @@ def print_dry_run(config, name, result, *, table: bool) -> None:
 
     stage = config.stages[name]
     task = build_task(config, name)
-    data = stage_data_config(config, stage, task.model_config)
+    data = stage_data_config(config, name, task.model_config)
 
     def batch_fn(b):
         return batch_spec(

@@ -113,7 +113,7 @@ def test_the_small_size_changes_every_image_size_together():
     assert c.model.vlm.vision.image_size == c.model.esm.img_size == 112
     assert "image_size" not in c.data  # derived from the model (recipe.stages.stage_data_config)
     mc = model_config_from(c)
-    assert stage_data_config(c, c.stages.stage2, mc)["image_size"] == [112, 112]
+    assert stage_data_config(c, "stage2", mc)["image_size"] == [112, 112]
     assert c.prepare.resolution == c.eval.resolution == 112
     tiny = spec.load_experiment("main", "tiny").arms[0].config
     assert c.stages.vla_2d.steps == 4 * tiny.stages.vla_2d.steps

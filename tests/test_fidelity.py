@@ -143,7 +143,7 @@ def test_calvin_config_uses_the_shift_recipe():
     from falcon_jax.recipe.stages import stage_data_config
 
     c = _load_config("configs/calvin.py")
-    cfg = DataConfig.from_dict(stage_data_config(c, c.stages.stage2, model_config_from(c)))
+    cfg = DataConfig.from_dict(stage_data_config(c, "stage2", model_config_from(c)))
     assert cfg.augment == I.AugmentConfig.calvin()
     assert (cfg.augment.pad_for("primary"), cfg.augment.pad_for("wrist")) == (10, 4)
     assert not cfg.augment.crop and not cfg.augment.jitter
@@ -179,7 +179,7 @@ def test_simpler_post_training_configs(dataset, mix, members):
     for name in c.run_stages:
         tc = trainer_config(c, name, c.stages[name])
         assert {g["lr"] for g in tc["stage"]["groups"].values() if g} == {declared[name]}
-        data = DataConfig.from_dict(stage_data_config(c, c.stages[name], model))
+        data = DataConfig.from_dict(stage_data_config(c, name, model))
         assert (data.mix, data.batch_size, data.window, data.chunk) == (mix, 128, 1, 5)
         assert data.augment == I.AugmentConfig.oxe()
     # stage 1 starts from the OXE-pretrained Kosmos-VLA-2D and the ESM; stage 2 from stage 1

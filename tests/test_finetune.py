@@ -117,7 +117,7 @@ def test_config_is_the_checkpoints_model_with_the_papers_post_training_recipe(
     )
     assert (c.data.text_length, c.data.pad_history) == (inputs["text_length"], False)
     assert c.data.esm_preprocess == inputs["esm_preprocess"]
-    stage1 = stage_data_config(c, c.stages.stage1, model_config_from(c))
+    stage1 = stage_data_config(c, "stage1", model_config_from(c))
     assert stage1["views"] == list(inputs["views"]) == ["primary"]  # from the model (no wrist)
     assert c.data.datasets == (DATASET,) and c.data.mix == ""
     assert (c.data.normalization, c.data.val_fraction) == ("bounds_q99", 0.1)

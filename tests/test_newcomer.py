@@ -99,13 +99,13 @@ def test_data_fields_follow_the_model_and_stage_and_a_disagreeing_one_names_both
     apply_override(config, "model.head.chunk", "6")
     apply_override(config, "stages.stage1.batch_size", "8")
     fc, two_d = model_config_from(config), model_config_from(config, two_d=True)
-    s1 = stage_data_config(config, config.stages.stage1, fc)
+    s1 = stage_data_config(config, "stage1", fc)
     assert (s1["window"], s1["chunk"], s1["batch_size"], s1["image_size"]) == (1, 6, 8, [56, 56])
     assert (s1["views"], s1["load_depth"], s1["load_camera"]) == (["primary"], True, True)
     # the 2D model reads no depth / cameras; ESM pre-training learns them, one view
-    vla = stage_data_config(config, config.stages.vla_2d, two_d)
+    vla = stage_data_config(config, "vla_2d", two_d)
     assert (vla["load_depth"], vla["load_camera"], vla["batch_size"]) == (False, False, 32)
-    esm = stage_data_config(config, config.stages.esm_pretrain, fc)
+    esm = stage_data_config(config, "esm_pretrain", fc)
     assert (esm["load_depth"], esm["load_camera"], esm["batch_size"]) == (True, True, 16)
 
     with pytest.raises(
@@ -120,12 +120,14 @@ def test_data_fields_follow_the_model_and_stage_and_a_disagreeing_one_names_both
         match=r"config.data.chunk = 4 disagrees with "
         r"config.model.head.chunk \(gives 6\)",
     ):
-        stage_data_config(config, config.stages.stage1, fc)
+        stage_data_config(config, "stage1", fc)
     del config.data["chunk"]
     config.data.batch_size = 32
     with pytest.raises(ValueError, match=r"disagrees with config.stages.stage1.batch_size"):
-        stage_data_config(config, config.stages.stage1, fc)
-    assert stage_data_config(config, config.stages.stage2, fc)["batch_size"] == 32  # agrees
+        stage_data_config(config, "stage1", fc)
+    assert stage_data_config(config, "stage2", fc)["batch_size"] == 32  # agrees
+    with pytest.raises(ValueError, match=r"^unknown stage 'stage3'; config.stages has \['esm_pre"):
+        stage_data_config(config, "stage3", fc)
     with pytest.raises(ConfigError, match=r"data.window follows config.model.head.window"):
         data_section(DataConfig.tiny, datasets=["x"], window=2)
 

@@ -110,7 +110,7 @@ def _first_batch(cfg, workdir):
     from falcon_jax.recipe.stages import make_tokenizer
 
     task = build_task(cfg, "stage2")
-    data = stage_data_config(cfg, cfg.stages.stage2, task.model_config)
+    data = stage_data_config(cfg, "stage2", task.model_config)
     it, info = make_dataset(
         data,
         make_tokenizer(cfg, str(workdir)),

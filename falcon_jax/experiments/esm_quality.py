@@ -98,7 +98,7 @@ def evaluate_esm_quality(
     if mc.esm is None:
         raise ValueError(f"esm_quality: the model of {checkpoint!r} has no ESM")
     prepare = heldout_prepare(to_jsonable(config.prepare), section)
-    data = stage_data_config(config, config.stages[stage], mc)
+    data = stage_data_config(config, stage, mc)
     data.update(
         datasets=[prepare["name"]],
         mix="",

@@ -137,7 +137,7 @@ def stage_doc(config: Any, name: str, upstream: Mapping[int, str], tokenizer_key
         kind=kind,
         stage=stage,
         model=stage_model_doc(config, kind),
-        data=stage_data_config(config, config.stages[name], model),
+        data=stage_data_config(config, name, model),
         loss=None if kind == "esm_pretrain" else to_jsonable(config.get("loss", {})),
         seed=int(config.seed),
         prepare=to_jsonable(config.get("prepare")),

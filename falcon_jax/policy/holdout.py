@@ -305,7 +305,7 @@ def holdout_from_config(config: Any, workdir: str) -> dict:
     checkpoint = os.path.join(workdir, name, "checkpoints")
     _, assets = checkpoint_assets(checkpoint)
     model = FalconConfig.from_dict(assets["model_config"])
-    data = stage_data_config(config, config.stages[name], model)
+    data = stage_data_config(config, name, model)
     options = to_jsonable(config.holdout)
     out_dir = os.path.join(workdir, "holdout")
     result = evaluate_holdout(

@@ -188,22 +188,24 @@ def derived_data_fields(stage: Any, model_config) -> dict:
     }
 
 
-def stage_data_config(config: Any, stage: Any, model_config) -> dict:
-    """``config.data`` with the fields the stage and its model determine (per-process batch).
+def stage_data_config(config: Any, name: str, model_config) -> dict:
+    """``config.data`` with the fields stage ``name`` and its model determine (per-process batch).
 
     Raises:
-      ValueError: ``config.data`` sets a derived field to a value other than the derived one
-        (naming both fields), or the batch does not split over the processes.
+      ValueError: an unknown stage; ``config.data`` sets a derived field to a value other than the
+        derived one (naming both fields); or the batch does not split over the processes.
     """
     import jax
 
     from falcon_jax.recipe.configs_lib import DERIVED_DATA_FIELDS
 
+    if name not in config.stages:
+        raise ValueError(f"unknown stage {name!r}; config.stages has {sorted(config.stages)}")
     data = dict(to_jsonable(config.data))
-    derived = derived_data_fields(stage, model_config)
+    derived = derived_data_fields(config.stages[name], model_config)
     for key, value in derived.items():
         if key in data and to_jsonable(data[key]) != value:
-            source = DERIVED_DATA_FIELDS[key].replace("<stage>", _stage_name(config, stage))
+            source = DERIVED_DATA_FIELDS[key].replace("<stage>", name)
             raise ValueError(
                 f"config.data.{key} = {to_jsonable(data[key])!r} disagrees with {source} "
                 f"(gives {value!r}); data.{key} follows {source}: leave it out of config.data"
@@ -215,10 +217,6 @@ def stage_data_config(config: Any, stage: Any, model_config) -> dict:
         )
     data["batch_size"] = derived["batch_size"] // jax.process_count()
     return data
-
-
-def _stage_name(config: Any, stage: Any) -> str:
-    return next((n for n, s in config.stages.items() if s is stage or s == stage), "<stage>")
 
 
 def _sharding(config: Any) -> dict:
@@ -294,7 +292,7 @@ def run_stage(
     stage = config.stages[name]
     task = build_task(config, name)
     tcfg = trainer_config(config, name, stage, task.model_config)
-    data_cfg = stage_data_config(config, stage, task.model_config)
+    data_cfg = stage_data_config(config, name, task.model_config)
     info_box: dict = {}
 
     def make_train_iterator(seed, process_index, process_count):
