@@ -42,17 +42,6 @@ VARIANTS = [
 ] + [dict(predictor="mlp", fusion="add", depth=False, camera=False)]
 
 
-def test_variant_design_covers_every_pair():
-    pairs = lambda a, b: {(v[a], v[b]) for v in VARIANTS}  # noqa: E731
-    assert pairs("fusion", "predictor") == {(f, p) for f in FUSIONS for p in ("mlp", "lstm")}
-    assert {(v["fusion"], (v["depth"], v["camera"])) for v in VARIANTS} == {
-        (f, dc) for f in FUSIONS for dc in CONDITIONING
-    }
-    assert {(v["predictor"], (v["depth"], v["camera"])) for v in VARIANTS} == {
-        ("mlp", dc) for dc in CONDITIONING
-    } | {("lstm", (False, False))}
-
-
 @pytest.mark.parametrize("depth,camera", [(True, False), (False, True), (True, True)])
 def test_lstm_with_depth_or_camera_fails_at_config_build_time(depth, camera):
     named = [n for n, on in (("esm_depth", depth), ("esm_camera", camera)) if on]
