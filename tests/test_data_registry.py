@@ -1,13 +1,25 @@
 """Every registered spec standardises synthetic steps built from the keys it declares; specific
-per-dataset rewrites checked against values computed here."""
+per-dataset rewrites checked against values computed here; the registry file's loader and its
+errors."""
 
 from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import json
 
 import numpy as np
 import pytest
 
 from falcon_jax.data import NAMED_MIXES, OXE_DATASETS, resolve_mix
-from falcon_jax.data.registry import Field, required_keys
+from falcon_jax.data.errors import DataValidationError
+from falcon_jax.data.registry import (
+    REGISTRY_FILE,
+    DatasetSpec,
+    Field,
+    load_registry,
+    required_keys,
+)
 from falcon_jax.data.transforms import standardize_episode
 
 REQUIRED = [
@@ -156,3 +168,96 @@ def test_specific_rewrites():
     spec = OXE_DATASETS["berkeley_cable_routing"]
     ep = standardize_episode(_synthetic_steps(spec, rng), spec, episode=0)
     np.testing.assert_array_equal(ep.action[:, 6], 0.0)
+
+
+# --------------------------------------------------------------------------- the registry file
+_ENTRY = {"name": "a", "images": {"primary": "im"}, "arm": ["action[:6]"], "gripper": "action[6]"}
+_KNOWN_KEYS = sorted(f.name for f in dataclasses.fields(DatasetSpec))
+
+
+def test_builtin_registry_is_the_package_data_file():
+    resource = importlib.resources.files("falcon_jax.data") / REGISTRY_FILE
+    assert resource.is_file()
+    assert load_registry(resource.read_text(encoding="utf-8"), "x.json") == OXE_DATASETS
+    # the alias is the same spec under the second builder name
+    bridge = OXE_DATASETS["bridge_orig"]
+    assert OXE_DATASETS["bridge_dataset"] == dataclasses.replace(bridge, name="bridge_dataset")
+    # one entry pinned field by field (omitted keys take DatasetSpec's defaults)
+    assert OXE_DATASETS["taco_play"].to_dict() == {
+        "name": "taco_play",
+        "images": {"primary": "rgb_static", "wrist": "rgb_gripper"},
+        "arm": ["action/rel_actions_world[:6]"],
+        "gripper": "action/rel_actions_world[6]",
+        "gripper_rule": "clip01",
+        "depth": {"primary": "depth_static", "wrist": "depth_gripper"},
+        "proprio": ["observation/robot_obs[:6]", "zeros:1", "observation/robot_obs[6:7]"],
+        "language": "observation/natural_language_instruction",
+        "language_encoding": "text",
+        "drop_first_step": False,
+        "relabel_arm_from_state": "",
+        "intrinsics": {},
+        "extrinsics": {},
+        "depth_mask": {},
+        "notes": "proprio gripper = robot_obs[6] (gripper width, as the TFDS feature doc says); "
+        "Octo/OpenVLA read robot_obs[7:8], which is the first joint angle.",
+    }
+
+
+def test_registry_file_round_trips_every_spec():
+    doc = {"datasets": [s.to_dict() for s in OXE_DATASETS.values()]}
+    assert load_registry(json.dumps(doc), "all.json") == OXE_DATASETS
+
+
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        (
+            '{\n "datasets": [,]}',
+            "file 'reg.json': not valid JSON (line 2 column 15: Expecting value)",
+        ),
+        ("[]", "file 'reg.json': expected a JSON object, got list"),
+        (
+            {"datasets": [], "alias": {}},
+            "file 'reg.json': unknown keys ['alias'] (closest: 'alias' -> 'aliases'?); "
+            "known keys: ['aliases', 'datasets']",
+        ),
+        ({"datasets": {}}, "key 'datasets' file 'reg.json': expected a list, got dict"),
+        ({"aliases": []}, "key 'aliases' file 'reg.json': expected an object, got list"),
+        ({"datasets": [3]}, "key 'datasets[0]' file 'reg.json': expected an object, got int"),
+        (
+            {"datasets": [{**_ENTRY, "gripper_rul": "invert"}]},
+            "dataset 'a' key 'datasets[0]' file 'reg.json': dataset spec 'a': unknown keys "
+            f"['gripper_rul'] (closest: 'gripper_rul' -> 'gripper_rule'?); known keys: "
+            f"{_KNOWN_KEYS}",
+        ),
+        (
+            {"datasets": [{k: v for k, v in _ENTRY.items() if k != "gripper"}]},
+            "dataset 'a' key 'datasets[0]' file 'reg.json': dataset spec 'a': missing "
+            "required keys ['gripper']",
+        ),
+        (
+            {"datasets": [{**_ENTRY, "arm": ["action[:x]"]}]},
+            "dataset 'a' key 'datasets[0]' file 'reg.json': field 'action[:x]': expected "
+            "'path/to/key', 'path/to/key[a:b]' or 'path[i]'",
+        ),
+        (
+            {"datasets": [_ENTRY, _ENTRY]},
+            "dataset 'a' key 'datasets[1]' file 'reg.json': declared again (first at datasets[0])",
+        ),
+        (
+            {"datasets": [_ENTRY], "aliases": {"b": "c"}},
+            "dataset 'b' key \"aliases['b']\" file 'reg.json': names 'c', which the file does "
+            "not declare; declared: ['a']",
+        ),
+        (
+            {"datasets": [_ENTRY], "aliases": {"a": "a"}},
+            "dataset 'a' key \"aliases['a']\" file 'reg.json': the alias is also a declared "
+            "dataset",
+        ),
+    ],
+)
+def test_registry_file_errors_name_the_file_dataset_and_key(doc, message):
+    text = doc if isinstance(doc, str) else json.dumps(doc)
+    with pytest.raises(DataValidationError) as e:
+        load_registry(text, "reg.json")
+    assert str(e.value) == message

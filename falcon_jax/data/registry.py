@@ -6,6 +6,10 @@ X-Embodiment registry as used by OpenVLA / FALCON (``prismatic/vla/datasets/rlds
 derived from ``octo/data/oxe``); the transforms that interpret a spec are plain numpy in
 :mod:`falcon_jax.data.transforms`.
 
+The built-in specs are the package data file ``oxe_datasets.json`` beside this module
+(:data:`REGISTRY_FILE`, read by :func:`load_registry` into :data:`OXE_DATASETS`): each entry is the
+``DatasetSpec.from_dict`` mapping a user writes for a custom dataset, defaults omitted.
+
 Standard step schema produced from a spec (per episode, N steps):
 
 ==================  ==================  ======================================================
@@ -30,12 +34,13 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.resources
 import json
 import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from falcon_jax.data.errors import DataValidationError
+from falcon_jax.data.errors import DataValidationError, where
 from falcon_jax.tree import check_keys
 
 VIEWS = ("primary", "secondary", "wrist")
@@ -223,315 +228,73 @@ class DatasetSpec:
         return 7
 
 
-def _spec(name, images, arm, gripper, rule="none", **kw) -> DatasetSpec:
-    return DatasetSpec(
-        name=name, images=images, arm=tuple(arm), gripper=gripper, gripper_rule=rule, **kw
-    )
+REGISTRY_FILE = "oxe_datasets.json"  # package data beside this module
 
 
-_ARM_WV_RD = ("action/world_vector", "action/rotation_delta")
-_NL = "observation/natural_language_instruction"
+def load_registry(text: str, source: str) -> dict[str, DatasetSpec]:
+    """The specs of a registry file: ``{"datasets": [mapping, ...], "aliases": {name: name}}``.
 
-_BRIDGE = dict(
-    images={"primary": "image_0", "secondary": "image_1"},
-    arm=("action[:6]",),
-    gripper="action[6]",
-    rule="binarize",
-    proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
-    language="language_instruction",
-    drop_first_step=True,
-    relabel_arm_from_state="observation/state[:6]",
-    notes="Bridge V2 (project-website copy): first all-zero step dropped, arm relabelled from "
-    "reached EEF state deltas (last step dropped), gripper binarised.",
-)
+    Each ``datasets`` entry is a :meth:`DatasetSpec.from_dict` mapping (the format of a declared
+    custom dataset, docs/data.md); an alias names a second builder of the same data (Bridge V2's
+    ``bridge_dataset`` is ``bridge_orig``) and gets that spec under its own name. ``source``
+    names the file in every error, with the dataset and the key at fault.
+    """
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DataValidationError(
+            f"{where(file=source)}: not valid JSON (line {e.lineno} column {e.colno}: {e.msg})"
+        ) from None
+    if not isinstance(doc, dict):
+        raise DataValidationError(
+            f"{where(file=source)}: expected a JSON object, got {type(doc).__name__}"
+        )
+    check_keys(doc, ("datasets", "aliases"), where(file=source), error=DataValidationError)
+    entries, aliases = doc.get("datasets", []), doc.get("aliases", {})
+    if not isinstance(entries, list):
+        raise DataValidationError(
+            f"{where(key='datasets', file=source)}: expected a list, got {type(entries).__name__}"
+        )
+    if not isinstance(aliases, dict):
+        raise DataValidationError(
+            f"{where(key='aliases', file=source)}: expected an object, got {type(aliases).__name__}"
+        )
+    specs: dict[str, DatasetSpec] = {}
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            raise DataValidationError(
+                f"{where(key=f'datasets[{i}]', file=source)}: expected an object, got "
+                f"{type(entry).__name__}"
+            )
+        # Field.parse's messages name only the expression: the location adds the dataset
+        loc = where(entry.get("name", "?"), key=f"datasets[{i}]", file=source)
+        try:
+            spec = DatasetSpec.from_dict(entry)
+        except DataValidationError as e:
+            raise DataValidationError(f"{loc}: {e}") from None
+        if spec.name in specs:
+            first = list(specs).index(spec.name)
+            raise DataValidationError(f"{loc}: declared again (first at datasets[{first}])")
+        specs[spec.name] = spec
+    for alias, target in aliases.items():
+        loc = where(alias, key=f"aliases[{alias!r}]", file=source)
+        if alias in specs:
+            raise DataValidationError(f"{loc}: the alias is also a declared dataset")
+        if target not in specs:
+            raise DataValidationError(
+                f"{loc}: names {target!r}, which the file does not declare; declared: "
+                f"{sorted(specs)}"
+            )
+        specs[alias] = dataclasses.replace(specs[target], name=alias)
+    return specs
 
-_SPECS: list[DatasetSpec] = [
-    _spec("bridge_orig", **_BRIDGE),
-    _spec("bridge_dataset", **_BRIDGE),
-    _spec(
-        "bridge_oxe",
-        images={"primary": "image"},
-        arm=_ARM_WV_RD,
-        gripper="action/open_gripper",
-        rule="bool",
-        proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
-        language=_NL,
-        drop_first_step=True,
-        relabel_arm_from_state="observation/state[:6]",
-        notes="Bridge V2 as stored in the OXE bucket ('bridge' builder).",
-    ),
-    _spec(
-        "fractal20220817_data",
-        images={"primary": "image"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action[0]",
-        rule="rel2abs",
-        proprio=("observation/base_pose_tool_reached", "observation/gripper_closed"),
-        language=_NL,
-    ),
-    _spec(
-        "kuka",
-        images={"primary": "image"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action[0]",
-        rule="rel2abs",
-        language=_NL,
-        notes="proprio is ZLIB-compressed upstream and not decoded here.",
-    ),
-    _spec(
-        "taco_play",
-        images={"primary": "rgb_static", "wrist": "rgb_gripper"},
-        depth={"primary": "depth_static", "wrist": "depth_gripper"},
-        arm=("action/rel_actions_world[:6]",),
-        gripper="action/rel_actions_world[6]",
-        rule="clip01",
-        proprio=("observation/robot_obs[:6]", "zeros:1", "observation/robot_obs[6:7]"),
-        language=_NL,
-        notes="proprio gripper = robot_obs[6] (gripper width, as the TFDS feature doc says); "
-        "Octo/OpenVLA read robot_obs[7:8], which is the first joint angle.",
-    ),
-    _spec(
-        "jaco_play",
-        images={"primary": "image", "wrist": "image_wrist"},
-        arm=("action/world_vector", "zeros:3"),
-        gripper="action/gripper_closedness_action[0]",
-        rule="rel2abs",
-        proprio=(
-            "observation/end_effector_cartesian_pos[:6]",
-            "zeros:1",
-            "observation/end_effector_cartesian_pos[-1:]",
-        ),
-        language=_NL,
-    ),
-    _spec(
-        "berkeley_cable_routing",
-        images={"primary": "image", "secondary": "top_image", "wrist": "wrist45_image"},
-        arm=_ARM_WV_RD,
-        gripper="const:0",
-        proprio=("observation/robot_state", "zeros:1"),
-        language=_NL,
-        notes="no gripper action stored; constant 0 as upstream.",
-    ),
-    _spec(
-        "roboturk",
-        images={"primary": "front_rgb"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action[0]",
-        rule="clip01_invert",
-        language=_NL,
-    ),
-    _spec(
-        "nyu_door_opening_surprising_effectiveness",
-        images={"wrist": "image"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action[0]",
-        rule="rel2abs",
-        language=_NL,
-    ),
-    _spec(
-        "viola",
-        images={"primary": "agentview_rgb", "wrist": "eye_in_hand_rgb"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action",
-        rule="clip01_invert",
-        proprio=("observation/joint_states", "observation/gripper_states"),
-        language=_NL,
-    ),
-    _spec(
-        "berkeley_autolab_ur5",
-        images={"primary": "image", "wrist": "hand_image"},
-        depth={"primary": "image_with_depth"},
-        arm=_ARM_WV_RD,
-        gripper="action/gripper_closedness_action",
-        rule="rel2abs",
-        proprio=("observation/robot_state[6:14]",),
-        language=_NL,
-    ),
-    _spec(
-        "toto",
-        images={"primary": "image"},
-        arm=_ARM_WV_RD,
-        gripper="action/open_gripper",
-        rule="bool",
-        proprio=("observation/state", "zeros:1"),
-        language=_NL,
-    ),
-    _spec(
-        "language_table",
-        images={"primary": "rgb"},
-        arm=("action[:2]", "zeros:4"),
-        gripper="const:1",
-        proprio=("observation/effector_translation", "zeros:6"),
-        language="observation/instruction",
-        language_encoding="unicode_codepoints",
-        notes="2-D planar pushing; gripper constant open.",
-    ),
-    _spec(
-        "stanford_hydra_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        rule="invert",
-        proprio=(
-            "observation/state[:3]",
-            "observation/state[7:10]",
-            "zeros:1",
-            "observation/state[-3:-2]",
-        ),
-    ),
-    _spec(
-        "austin_buds_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        rule="clip01_invert",
-        proprio=("observation/state[:8]",),
-    ),
-    _spec(
-        "nyu_franka_play_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "secondary": "image_additional_view"},
-        depth={"primary": "depth", "secondary": "depth_additional_view"},
-        arm=("action[-8:-2]",),
-        gripper="action[-2]",
-        rule="clip01",
-        proprio=("observation/state[-6:]", "zeros:2"),
-    ),
-    _spec(
-        "furniture_bench_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:3]", "quat2euler:action[3:7]"),
-        gripper="action[-1]",
-        rule="clip01_invert",
-        proprio=("observation/state[:7]", "observation/state[-1:]"),
-    ),
-    _spec(
-        "ucsd_kitchen_dataset_converted_externally_to_rlds",
-        images={"primary": "image"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        proprio=("observation/state[:7]", "zeros:1"),
-    ),
-    _spec(
-        "austin_sailor_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[-1]",
-        rule="clip01_invert",
-        proprio=("observation/state",),
-    ),
-    _spec(
-        "austin_sirius_dataset_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[-1]",
-        rule="clip01_invert",
-        proprio=("observation/state",),
-    ),
-    _spec(
-        "dlr_edan_shared_control_converted_externally_to_rlds",
-        images={"primary": "image"},
-        arm=("action[:6]",),
-        gripper="action[-1]",
-        rule="invert",
-        proprio=("observation/state", "zeros:1"),
-    ),
-    _spec(
-        "iamlab_cmu_pickup_insert_converted_externally_to_rlds",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:3]", "quat2euler:action[3:7]"),
-        gripper="action[7]",
-        proprio=("observation/state[:7]", "observation/state[7:8]"),
-    ),
-    _spec(
-        "utaustin_mutex",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[-1]",
-        rule="clip01_invert",
-        proprio=("observation/state[:8]",),
-    ),
-    _spec(
-        "berkeley_fanuc_manipulation",
-        images={"primary": "image", "wrist": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="observation/state[6]",
-        rule="invert",
-        proprio=("observation/state[:6]", "zeros:1", "observation/state[6:7]"),
-        notes="no gripper action stored; the gripper state (1 = closed) is inverted.",
-    ),
-    _spec(
-        "cmu_stretch",
-        images={"primary": "image"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        proprio=("observation/state[:3]", "zeros:3", "zeros:1", "observation/state[-1:]"),
-    ),
-    _spec(
-        "bc_z",
-        images={"primary": "image"},
-        arm=("action/future/xyz_residual[:3]", "action/future/axis_angle_residual[:3]"),
-        gripper="action/future/target_close[0]",
-        rule="invert",
-        proprio=(
-            "observation/present/xyz",
-            "observation/present/axis_angle",
-            "zeros:1",
-            "observation/present/sensed_close",
-        ),
-        language=_NL,
-        notes="use version 0.1.0 (later versions are broken upstream).",
-    ),
-    _spec(
-        "fmb_dataset",
-        images={"primary": "image_side_1", "secondary": "image_side_2", "wrist": "image_wrist_1"},
-        depth={
-            "primary": "image_side_1_depth",
-            "secondary": "image_side_2_depth",
-            "wrist": "image_wrist_1_depth",
-        },
-        arm=("action[:6]",),
-        gripper="action[6]",
-        proprio=("observation/eef_pose", "observation/state_gripper_pose"),
-    ),
-    _spec(
-        "dobbe",
-        images={"primary": "wrist_image"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        proprio=("observation/state",),
-        notes="only a wrist camera exists; OpenVLA feeds it as the primary view.",
-    ),
-    _spec(
-        "droid",
-        images={
-            "primary": "exterior_image_1_left",
-            "secondary": "exterior_image_2_left",
-            "wrist": "wrist_image_left",
-        },
-        arm=("action_dict/cartesian_velocity[:6]",),
-        gripper="action_dict/gripper_position[0]",
-        rule="invert",
-        proprio=("observation/cartesian_position", "observation/gripper_position"),
-        notes="base-frame velocity actions; OpenVLA's random swap of the two exterior "
-        "cameras is not applied (choose the view in the spec instead).",
-    ),
-    # The project's own simulated datasets (falcon_jax.envs.collect, docs/design.md schema).
-    _spec(
-        "falcon_sim",
-        images={"primary": "image", "wrist": "wrist_image"},
-        depth={"primary": "depth"},
-        depth_mask={"primary": "depth_mask"},
-        intrinsics={"primary": "intrinsics"},
-        extrinsics={"primary": "extrinsics"},
-        arm=("action[:6]",),
-        gripper="action[6]",
-        rule="pm1_to_01",
-        proprio=("observation/state",),
-        notes="falcon_jax.envs.collect schema; gripper −1 close / +1 open.",
-    ),
-]
 
-OXE_DATASETS: dict[str, DatasetSpec] = {s.name: s for s in _SPECS}
+def _load_builtin_registry() -> dict[str, DatasetSpec]:
+    resource = importlib.resources.files(__package__) / REGISTRY_FILE
+    return load_registry(resource.read_text(encoding="utf-8"), str(resource))
+
+
+OXE_DATASETS: dict[str, DatasetSpec] = _load_builtin_registry()
 
 
 def get_spec(name: str, custom: Mapping[str, Any] | DatasetSpec | str | None = None) -> DatasetSpec:
