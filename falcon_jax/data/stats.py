@@ -273,75 +273,55 @@ def _bounds(block: Mapping[str, Any], mode: str):
     raise ValueError(mode)
 
 
-def _normalization_setup(actions, stats, mask, mode, key):
-    """(array module, statistics block, checked mode, (D,) bool mask) of a (un)normalisation
-    (module and mask None for mode 'none')."""
-    block = _block(stats, key)
-    mode = mode or block.get("normalization", "bounds_q99")
-    if mode not in NORMALIZATIONS:
-        raise DataValidationError(f"normalization {mode!r} unknown; expected {NORMALIZATIONS}")
-    if mode == "none":  # the identity reads no mask
-        return None, block, mode, None
-    dim = actions.shape[-1]
-    m = np.asarray(block.get("mask", [True] * dim) if mask is None else mask, bool)
-    if m.shape != (dim,):
-        raise DataValidationError(f"mask has shape {m.shape}, actions have {dim} dims")
-    return _xp(actions), block, mode, m
-
-
-def normalize_actions(
-    actions,
-    stats: Mapping[str, Any],
-    mask: Sequence[bool] | None = None,
-    *,
-    mode: str | None = None,
-    key: str = "action",
-):
+def normalize_actions(actions, stats, mask=None, *, mode=None, key="action"):
     """Raw actions (…, D) → normalised (see the module docstring). numpy- and jnp-friendly.
 
     Args:
       actions: (…, D) array.
       stats: a statistics dict (``{"action": {...}}``) or its per-key block.
-      mask: (D,) True where a dim is normalised; default the block's ``mask`` (gripper off).
+      mask: (D,) sequence of bool, True where a dim is normalised; default the block's ``mask``
+        (gripper off).
       mode: ``bounds_q99`` (default, or the block's ``normalization``), ``bounds``, ``normal``,
         ``none``.
+      key: the block of ``stats`` to use when ``stats`` holds several.
     """
-    xp, block, mode, m = _normalization_setup(actions, stats, mask, mode, key)
-    if mode == "none":
+    return _normalization(actions, stats, mask, mode, key, inverse=False)
+
+
+def unnormalize_actions(actions, stats, mask=None, *, mode=None, key="action"):
+    """Inverse of :func:`normalize_actions` (inside the clipping range); the same arguments."""
+    return _normalization(actions, stats, mask, mode, key, inverse=True)
+
+
+def _normalization(actions, stats: Mapping[str, Any], mask, mode, key: str, *, inverse: bool):
+    """The per-dim affine map of ``mode`` (``inverse``: its inverse) on the masked dims of
+    (…, D) ``actions``; degenerate dims (std or range below _EPS) normalise to 0."""
+    block = _block(stats, key)
+    mode = mode or block.get("normalization", "bounds_q99")
+    if mode not in NORMALIZATIONS:
+        raise DataValidationError(f"normalization {mode!r} unknown; expected {NORMALIZATIONS}")
+    if mode == "none":  # the identity reads no mask
         return actions
-    x = xp.asarray(actions, xp.float32)
+    dim = actions.shape[-1]
+    m = np.asarray(block.get("mask", [True] * dim) if mask is None else mask, bool)
+    if m.shape != (dim,):
+        raise DataValidationError(f"mask has shape {m.shape}, actions have {dim} dims")
+    xp = _xp(actions)
+    a = xp.asarray(actions, xp.float32)
     if mode == "normal":
         mean = np.asarray(block["mean"], np.float32)
         std = np.asarray(block["std"], np.float32)
         degenerate = std < _EPS
-        y = (x - mean) / np.where(degenerate, 1.0, std)
+        if inverse:
+            out = a * np.where(degenerate, 0.0, std) + mean
+        else:
+            out = xp.where(degenerate, 0.0, (a - mean) / np.where(degenerate, 1.0, std))
     else:
         lo, hi = _bounds(block, mode)
-        degenerate = (hi - lo) < _EPS
-        y = 2.0 * (x - lo) / np.where(degenerate, 1.0, hi - lo) - 1.0
-        y = xp.clip(y, -1.0, 1.0)
-    y = xp.where(degenerate, 0.0, y)
-    return xp.where(m, y, x)
-
-
-def unnormalize_actions(
-    actions,
-    stats: Mapping[str, Any],
-    mask: Sequence[bool] | None = None,
-    *,
-    mode: str | None = None,
-    key: str = "action",
-):
-    """Inverse of :func:`normalize_actions` (inside the clipping range)."""
-    xp, block, mode, m = _normalization_setup(actions, stats, mask, mode, key)
-    if mode == "none":
-        return actions
-    y = xp.asarray(actions, xp.float32)
-    if mode == "normal":
-        mean = np.asarray(block["mean"], np.float32)
-        std = np.asarray(block["std"], np.float32)
-        x = y * np.where(std < _EPS, 0.0, std) + mean
-    else:
-        lo, hi = _bounds(block, mode)
-        x = (y + 1.0) / 2.0 * np.maximum(hi - lo, 0.0) + lo
-    return xp.where(m, x, y)
+        if inverse:
+            out = (a + 1.0) / 2.0 * np.maximum(hi - lo, 0.0) + lo
+        else:
+            degenerate = (hi - lo) < _EPS
+            y = xp.clip(2.0 * (a - lo) / np.where(degenerate, 1.0, hi - lo) - 1.0, -1.0, 1.0)
+            out = xp.where(degenerate, 0.0, y)
+    return xp.where(m, out, a)
