@@ -51,6 +51,11 @@ def _cfg(root, **kw):
     return DataConfig.tiny(**base)
 
 
+def _frame_cfg(root, datasets, **kw):
+    """_cfg of single-frame samples (window 1, chunk 1) of ``datasets``, every episode trained."""
+    return _cfg(root, datasets=datasets, window=1, chunk=1, val_fraction=0.0, **kw)
+
+
 def test_windows_chunks_and_masks_match_reference(toy_store):
     root, raw = toy_store
     T, C = 3, 4
@@ -87,15 +92,8 @@ def test_no_history_padding_keeps_only_full_windows(toy_store):
 
 def test_normalisation_bounds_q99_with_gripper_and_degenerate_dims(toy_store):
     root, raw = toy_store
-    cfg = _cfg(
-        root,
-        datasets=[("beta", 1.0)],
-        normalization="bounds_q99",
-        binarize_gripper=True,
-        window=1,
-        chunk=1,
-        batch_size=4,
-        val_fraction=0.0,
+    cfg = _frame_cfg(
+        root, [("beta", 1.0)], normalization="bounds_q99", binarize_gripper=True, batch_size=4
     )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     acts = np.concatenate([e.action for e in raw["beta", "train"]])
@@ -123,15 +121,7 @@ def test_normalisation_bounds_q99_with_gripper_and_degenerate_dims(toy_store):
 
 def test_fixed_bounds_normalisation(toy_store):
     root, raw = toy_store
-    cfg = _cfg(
-        root,
-        datasets=[("beta", 1.0)],
-        normalization="fixed",
-        fixed_bounds=(-0.65, 0.65),
-        window=1,
-        chunk=1,
-        val_fraction=0.0,
-    )
+    cfg = _frame_cfg(root, [("beta", 1.0)], normalization="fixed", fixed_bounds=(-0.65, 0.65))
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     st = info.statistics["beta"]["action"]
     assert st["q01"][:6] == [-0.65] * 6 and st["q99"][:6] == [0.65] * 6
@@ -145,15 +135,8 @@ def test_fixed_bounds_normalisation(toy_store):
 def test_mixture_empirical_weights_match_config(toy_store, balance):
     root, _ = toy_store
     weights = {"alpha": 1.0, "beta": 3.0, "gamma": 0.5}
-    cfg = _cfg(
-        root,
-        datasets=list(weights.items()),
-        balance_weights=balance,
-        batch_size=8,
-        window=1,
-        chunk=1,
-        val_fraction=0.0,
-        image_size=(14, 14),
+    cfg = _frame_cfg(
+        root, list(weights.items()), balance_weights=balance, batch_size=8, image_size=(14, 14)
     )
     it, info = make_dataset(cfg, WordTokenizer(), seed=0)
     n = {k: sum(v) for k, v in LENGTHS.items()}
@@ -170,15 +153,7 @@ def test_global_shuffle_epochs_and_process_sharding(toy_store):
     n = sum(LENGTHS["alpha"])
     ids = {}
     for p in range(2):
-        cfg = _cfg(
-            root,
-            datasets=[("alpha", 1.0)],
-            window=1,
-            chunk=1,
-            batch_size=1,
-            val_fraction=0.0,
-            image_size=(14, 14),
-        )
+        cfg = _frame_cfg(root, [("alpha", 1.0)], batch_size=1, image_size=(14, 14))
         it, _ = make_dataset(cfg, WordTokenizer(), seed=5, process_index=p, process_count=2)
         ids[p] = [int(next(it)["action"][0, 0, 0, 1]) for _ in range(2 * ((n + 1 - p) // 2))]
     all_ids = {int(i) for e in raw["alpha", "train"] for i in e.action[:, 1]}
