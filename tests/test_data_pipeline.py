@@ -208,26 +208,23 @@ def test_resume_is_bit_exact_with_worker_processes(toy_store):
 
 
 def test_augmentation_is_consistent_across_the_window(tmp_path):
-    rng = np.random.default_rng(3)
-    ep = toy_episode(rng, 6, "stack blocks", hw=(40, 40), views=("primary", "wrist"))
-    for v in ("primary", "wrist"):
+    views = ("primary", "wrist")
+    ep = toy_episode(np.random.default_rng(3), 6, "stack blocks", hw=(40, 40), views=views)
+    for v in views:
         ep.images[v][:] = ep.images[v][0]  # a static scene: every frame identical
     write_episodes([ep], str(tmp_path), "static", "train")
-    kw = dict(
-        data_dir=str(tmp_path),
+    cfg = _cfg(
+        tmp_path,
         datasets=["static"],
         window=3,
         chunk=1,
         val_fraction=0.0,
-        views=("primary", "wrist"),
-        image_size=(28, 28),
+        views=views,
         batch_size=4,
     )
-    plain = next(make_dataset(DataConfig.tiny(**kw), WordTokenizer(), seed=0)[0])
-    aug = DataConfig.tiny(
-        **kw, augment={"enabled": True, "crop_scale": (0.5, 0.7), "wrist_crop": True}
-    )
-    b = next(make_dataset(aug, WordTokenizer(), seed=0)[0])
+    plain = next(make_dataset(cfg, WordTokenizer(), seed=0)[0])
+    augment = {"enabled": True, "crop_scale": (0.5, 0.7), "wrist_crop": True}
+    b = next(make_dataset(dataclasses.replace(cfg, augment=augment), WordTokenizer(), seed=0)[0])
     for key in ("image_primary", "image_wrist"):
         x = b[key]
         for i in range(4):
@@ -295,17 +292,8 @@ def test_random_shift_moves_image_depth_and_principal_point_together(tmp_path):
         "hue": 0.0,
         "shift_pad": 2,
     }
-    cfg = DataConfig.tiny(
-        data_dir=str(tmp_path),
-        datasets=["cam"],
-        window=1,
-        chunk=1,
-        val_fraction=0.0,
-        image_size=(28, 28),
-        load_depth=True,
-        load_camera=True,
-        augment=aug,
-        batch_size=8,
+    cfg = _frame_cfg(
+        tmp_path, ["cam"], load_depth=True, load_camera=True, augment=aug, batch_size=8
     )
     b = next(make_dataset(cfg, WordTokenizer(), seed=0)[0])
     shifts_seen = set()
