@@ -116,28 +116,38 @@ def rows_of(e, n, first_index, values):
     }
 
 
-def write_v21(root, lengths=LENGTHS):
-    """A LeRobot v2.1 dataset: one Parquet and one MP4 per camera per episode."""
-    root = str(root)
-    values = [episode_values(e, n) for e, n in enumerate(lengths)]
+def write_info(root: str, version: str, lengths) -> None:
+    """``meta/info.json`` of a test dataset: the keys v2.1 and v3.0 share, then the version's own
+    (docs/data.md, "LeRobot on-disk layouts")."""
+    if version == "v2.1":
+        paths = {"data_path": V21_DATA, "video_path": V21_VIDEO}
+        own = {"total_videos": len(lengths) * len(CAMS), "total_chunks": 1}
+    else:
+        paths = {"data_path": V30_DATA, "video_path": V30_VIDEO}
+        own = {"data_files_size_in_mb": 100, "video_files_size_in_mb": 200}
     info = {
-        "codebase_version": "v2.1",
+        "codebase_version": version,
         "robot_type": "test_arm",
         "total_episodes": len(lengths),
         "total_frames": sum(lengths),
         "total_tasks": len(TASKS),
-        "total_videos": len(lengths) * len(CAMS),
-        "total_chunks": 1,
         "chunks_size": 1000,
         "fps": FPS,
         "splits": {"train": f"0:{len(lengths)}"},
-        "data_path": V21_DATA,
-        "video_path": V21_VIDEO,
+        **paths,
         "features": features(),
+        **own,
     }
-    os.makedirs(os.path.join(root, "meta"))
+    os.makedirs(os.path.join(root, "meta"), exist_ok=True)
     with open(os.path.join(root, "meta", "info.json"), "w") as f:
         json.dump(info, f)
+
+
+def write_v21(root, lengths=LENGTHS):
+    """A LeRobot v2.1 dataset: one Parquet and one MP4 per camera per episode."""
+    root = str(root)
+    values = [episode_values(e, n) for e, n in enumerate(lengths)]
+    write_info(root, "v2.1", lengths)
     with open(os.path.join(root, "meta", "tasks.jsonl"), "w") as f:
         f.writelines(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(TASKS))
     with open(os.path.join(root, "meta", "episodes.jsonl"), "w") as f:
@@ -167,24 +177,8 @@ def write_v30(root, lengths=LENGTHS):
 
     root = str(root)
     values = [episode_values(e, n) for e, n in enumerate(lengths)]
-    info = {
-        "codebase_version": "v3.0",
-        "robot_type": "test_arm",
-        "total_episodes": len(lengths),
-        "total_frames": sum(lengths),
-        "total_tasks": len(TASKS),
-        "chunks_size": 1000,
-        "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200,
-        "fps": FPS,
-        "splits": {"train": f"0:{len(lengths)}"},
-        "data_path": V30_DATA,
-        "video_path": V30_VIDEO,
-        "features": features(),
-    }
+    write_info(root, "v3.0", lengths)
     os.makedirs(os.path.join(root, "meta", "episodes", "chunk-000"))
-    with open(os.path.join(root, "meta", "info.json"), "w") as f:
-        json.dump(info, f)
     pq.write_table(
         pa.table({"task_index": pa.array(range(len(TASKS)), pa.int64()), "task": TASKS}),
         os.path.join(root, "meta", "tasks.parquet"),
@@ -604,9 +598,7 @@ def test_feature_of_the_wrong_shape(broken, tmp_path):
     rows["action"] = rows["action"][:, :6]
     write_parquet(data, rows, fixed=False)
     with pytest.raises(
-        DataValidationError,
-        match=r"rows have shape \(6,\), info.json declares "
-        r"\(7,\)",
+        DataValidationError, match=r"rows have shape \(6,\), info.json declares \(7,\)"
     ) as e:
         _convert(root, tmp_path / "out")
     assert "episode 1" in str(e.value) and "'action'" in str(e.value)
@@ -617,9 +609,7 @@ def test_video_frames_of_the_wrong_size(broken, tmp_path):
     video = _path(root, V21_VIDEO, video_key=CAMS[1])
     write_video(video, [level(1, t, CAMS[1]) for t in range(LENGTHS[1])], hw=(32, 48))
     with pytest.raises(
-        DataValidationError,
-        match=r"frames are \(32, 48, 3\), info.json "
-        r"declares \(32, 32, 3\)",
+        DataValidationError, match=r"frames are \(32, 48, 3\), info.json declares \(32, 32, 3\)"
     ) as e:
         _convert(root, tmp_path / "out")
     assert repr(video) in str(e.value)
@@ -678,18 +668,9 @@ def test_declared_custom_rlds_dataset_in_the_same_vocabulary(tmp_path):
     build_tfds(tmp_path / "raw", "falcon_sim", list(eps), name="my_arm")
     (tmp_path / "my_arm.json").write_text(json.dumps(declared))
     rc = main(
-        [
-            "rlds",
-            "--data_dir",
-            str(tmp_path / "raw"),
-            "--name",
-            "my_arm",
-            "--spec",
-            str(tmp_path / "my_arm.json"),
-            "--out",
-            str(tmp_path / "store"),
-            "--no_progress",
-        ]
+        ["rlds", "--data_dir", str(tmp_path / "raw"), "--name", "my_arm"]
+        + ["--spec", str(tmp_path / "my_arm.json"), "--out", str(tmp_path / "store")]
+        + ["--no_progress"]
     )
     assert rc == 0
     store = EpisodeStore(tmp_path / "store" / "my_arm" / "train")

@@ -280,16 +280,8 @@ def get_config():
         "image_size": [28, 28], "verbose": False}}}})
 """)
     rc = main(
-        [
-            "config",
-            "--config",
-            str(tmp_path / "my_config.py"),
-            "--data_dir",
-            str(tmp_path / "raw"),
-            "--out",
-            str(tmp_path / "store"),
-            "--no_progress",
-        ]
+        ["config", "--config", str(tmp_path / "my_config.py"), "--data_dir", str(tmp_path / "raw")]
+        + ["--out", str(tmp_path / "store"), "--no_progress"]
     )
     assert rc == 0
     store = EpisodeStore(tmp_path / "store" / "my_franka" / "train")
