@@ -40,9 +40,9 @@ from falcon_jax.data.store import StoreWriter
 from falcon_jax.data.transforms import StandardEpisode
 
 
-def _progress(iterable, total, desc, enabled, unit="ep"):
+def progress_bar(iterable, total, desc, enabled, unit="ep"):
     """``iterable`` wrapped in a tqdm bar (a bare bar when ``iterable`` is None), or unchanged
-    when disabled."""
+    when disabled. Every converter's progress display."""
     if not enabled:
         return iterable
     from tqdm import tqdm
@@ -51,10 +51,11 @@ def _progress(iterable, total, desc, enabled, unit="ep"):
 
 
 @contextlib.contextmanager
-def _publish_together() -> Iterator[list[StoreWriter]]:
+def publish_together() -> Iterator[list[StoreWriter]]:
     """Collects the StoreWriters of one dataset's splits (each closed with ``publish=False``)
     and publishes them only once every split is written; an exception aborts them all, so a
     failed conversion publishes no split and leaves a previous store of the dataset as it was.
+    Every converter writes its splits inside it.
     """
     writers: list[StoreWriter] = []
     try:
@@ -119,7 +120,7 @@ def convert_rlds(
     rlds_reader.validate_features(builder, spec)
     formats = rlds_reader.image_formats(builder, spec)
     metas = {}
-    with _publish_together() as writers:
+    with publish_together() as writers:
         for split in splits or rlds_reader.split_names(builder):
             writer = StoreWriter(
                 out,
@@ -138,7 +139,7 @@ def convert_rlds(
                 total = min(total, max_episodes)
             skipped = 0
             it = rlds_reader.iter_episodes(builder, split, spec, max_episodes=max_episodes)
-            for i, steps, _ in _progress(it, total, f"{name}/{split}", progress):
+            for i, steps, _ in progress_bar(it, total, f"{name}/{split}", progress):
                 ep = standardize_episode(steps, spec, episode=i, image_formats=formats)
                 if not ep.language.strip() and spec.language:
                     if skip_unlabeled:
@@ -168,7 +169,7 @@ def convert_calvin(
     from falcon_jax.data.calvin import calvin_split_dir, iter_calvin_chunks, load_annotations
 
     metas = {}
-    with _publish_together() as writers:
+    with publish_together() as writers:
         for split in splits:
             split_dir = calvin_split_dir(task_dir, split)
             n_seg = len(load_annotations(split_dir, dataset=name))
@@ -184,7 +185,7 @@ def convert_calvin(
             )
             writers.append(writer)
             segments_total = min(n_seg, max_segments or n_seg)
-            bar = _progress(None, segments_total, f"{name}/{split}", progress, unit="seg")
+            bar = progress_bar(None, segments_total, f"{name}/{split}", progress, unit="seg")
             for first, ep, segments in iter_calvin_chunks(
                 split_dir, dataset=name, with_depth=with_depth, max_segments=max_segments
             ):
@@ -241,8 +242,18 @@ def _load_config_file(path: str):
 # One ``_add_<source>`` per subcommand: it declares the subparser and sets ``run`` to a function
 # ``(args, **common) -> {name: {split: meta}}``; a new source is one more such pair in
 # _SUBCOMMANDS (``common`` = the encoding / progress options every source shares).
+def _episode_selection() -> argparse.ArgumentParser:
+    """The options that choose what of a dataset is converted (sources with episode splits)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
+    p.add_argument("--max_episodes", type=int, default=None)
+    return p
+
+
 def _add_rlds(sub, common: argparse.ArgumentParser) -> None:
-    r = sub.add_parser("rlds", parents=[common], help="an RLDS/TFDS dataset (or a named mix)")
+    r = sub.add_parser(
+        "rlds", parents=[common, _episode_selection()], help="an RLDS/TFDS dataset (or a named mix)"
+    )
     r.add_argument("--data_dir", required=True)
     g = r.add_mutually_exclusive_group(required=True)
     g.add_argument("--name", help="TFDS builder name, e.g. bridge_orig")
@@ -253,9 +264,7 @@ def _add_rlds(sub, common: argparse.ArgumentParser) -> None:
         help="JSON file with a custom DatasetSpec, or a registered spec name to reuse "
         "(e.g. falcon_sim for falcon_jax.envs.collect datasets)",
     )
-    r.add_argument("--split", nargs="*", default=None, help="splits (default: all)")
     r.add_argument("--version", default=None)
-    r.add_argument("--max_episodes", type=int, default=None)
     r.add_argument(
         "--skip_unlabeled",
         action="store_true",
@@ -330,7 +339,7 @@ def _run_config(args, **common) -> dict[str, dict[str, dict]]:
 def _add_lerobot(sub, common: argparse.ArgumentParser) -> None:
     from falcon_jax.data.lerobot import add_subcommand
 
-    add_subcommand(sub, common)
+    add_subcommand(sub, [common, _episode_selection()])
 
 
 _SUBCOMMANDS = (_add_rlds, _add_calvin, _add_config, _add_lerobot)
@@ -369,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
         )
     except DataValidationError as e:
-        # the failing dataset published no split (see _publish_together); datasets of a mix
+        # the failing dataset published no split (see publish_together); datasets of a mix
         # converted before it are complete and kept
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -27,6 +27,7 @@ The splits' stores are published together once all are written (as the RLDS conv
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import glob
 import hashlib
@@ -40,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from falcon_jax.data.errors import DataCorruptionError, DataValidationError, where
+from falcon_jax.data.ingest import progress_bar, publish_together
 from falcon_jax.data.registry import DatasetSpec, Field
 from falcon_jax.data.store import StoreWriter, encode_image, pack_record, unpack_record
 from falcon_jax.data.transforms import StandardEpisode, standardize_episode
@@ -762,11 +764,11 @@ def convert_lerobot(
     *,
     mapping: Mapping[str, Any] | str | None = None,
     splits: Sequence[str] | None = None,
+    tolerance_s: float = DEFAULT_TOLERANCE_S,
+    max_episodes: int | None = None,
     image_encoding: str = "source",
     image_size: Sequence[int] | None = None,
     jpeg_quality: int = 95,
-    tolerance_s: float = DEFAULT_TOLERANCE_S,
-    max_episodes: int | None = None,
     progress: bool = True,
 ) -> dict[str, dict]:
     """Converts every (or the given) split of a local LeRobot v2.1 / v3.0 dataset.
@@ -823,12 +825,7 @@ def convert_lerobot(
         ).hexdigest()[:16]
         cache = _ResumeCache(out, name, split, fingerprint)
         resumed = 0
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(wanted), desc=f"{name}/{split}", unit="ep", dynamic_ncols=True)
-        for e in wanted:
+        for e in progress_bar(wanted, len(wanted), f"{name}/{split}", progress):
             if cache.has(e):
                 resumed += 1
             else:
@@ -842,16 +839,12 @@ def convert_lerobot(
                     frame_encoder=frame_encoder,
                 )
                 cache.put(e, ep)
-            if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.close()
         done.append((split, wanted, cache, resumed))
     # every split is converted: write the stores (frames copied from the caches) and publish
     # them only once all are written, as the RLDS converter does
-    writers, metas = [], {}
+    metas = {}
     encoding = "raw" if target == "raw" else "source"
-    try:
+    with publish_together() as writers:
         for split, wanted, cache, resumed in done:
             writer = StoreWriter(
                 out,
@@ -878,36 +871,14 @@ def convert_lerobot(
                 writer.add_episode(ep, episode=e)
             meta = writer.close(publish=False)
             metas[split] = {**meta, "resumed_episodes": resumed, "mapping": spec.to_dict()}
-    except BaseException:
-        for writer in writers:
-            writer.abort()
-        raise
-    for writer in writers:
-        writer.publish()
     for _, _, cache, _ in done:
         cache.remove()
     return metas
 
 
 # --------------------------------------------------------------------------- CLI
-def add_subcommand(sub, common) -> None:
-    """The ``lerobot`` subcommand of ``python -m falcon_jax.data.ingest``."""
-    p = sub.add_parser("lerobot", parents=[common], help="a local LeRobot v2.1 / v3.0 dataset")
-    p.add_argument("--root", required=True, help="the dataset directory (meta/, data/, videos/)")
-    p.add_argument("--name", required=True, help="dataset name in the store")
-    p.add_argument(
-        "--mapping",
-        default=None,
-        help="JSON mapping of LeRobot features to views / arm / gripper / proprio "
-        "(docs/data.md); default: one camera (+ a wrist camera), a 7-D action",
-    )
-    p.add_argument("--split", nargs="*", default=None, help="splits of info.json (default: all)")
-    p.add_argument("--tolerance_s", type=float, default=DEFAULT_TOLERANCE_S)
-    p.add_argument("--max_episodes", type=int, default=None)
-    p.set_defaults(run=run_subcommand)
-
-
 def run_subcommand(args, **common) -> dict[str, dict[str, dict]]:
+    """``python -m falcon_jax.data.ingest lerobot``: ``{name: {split: meta}}``."""
     return {
         args.name: convert_lerobot(
             args.root,
@@ -920,3 +891,19 @@ def run_subcommand(args, **common) -> dict[str, dict[str, dict]]:
             **common,
         )
     }
+
+
+def add_subcommand(sub, parents: Sequence[argparse.ArgumentParser]) -> None:
+    """The ``lerobot`` subcommand of ``python -m falcon_jax.data.ingest`` (``parents``: the
+    options it shares with the other sources)."""
+    p = sub.add_parser("lerobot", parents=parents, help="a local LeRobot v2.1 / v3.0 dataset")
+    p.add_argument("--root", required=True, help="the dataset directory (meta/, data/, videos/)")
+    p.add_argument("--name", required=True, help="dataset name in the store")
+    p.add_argument(
+        "--mapping",
+        default=None,
+        help="JSON mapping of LeRobot features to views / arm / gripper / proprio "
+        "(docs/data.md); default: one camera (+ a wrist camera), a 7-D action",
+    )
+    p.add_argument("--tolerance_s", type=float, default=DEFAULT_TOLERANCE_S)
+    p.set_defaults(run=run_subcommand)
