@@ -20,12 +20,9 @@ from ml_collections import ConfigDict
 
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
-from falcon_jax.models.esm import ESMConfig
-from falcon_jax.models.head import HeadConfig
-from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
+from falcon_jax.models.sizes import model_configs
 from falcon_jax.recipe.configs_lib import data_section, model_section, stage
 
-RESOLUTION = 56
 TASKS = ("lift", "light_on", "open_drawer")
 
 
@@ -33,50 +30,15 @@ def get_config() -> ConfigDict:
     c = ConfigDict()
     c.name = "demo"
     c.seed = 0
-    vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(
-            width=64, layers=2, heads=4, mlp_dim=128, image_size=RESOLUTION, patch_size=14
-        ),
-        text=Kosmos2TextConfig(
-            vocab_size=256,
-            width=64,
-            layers=2,
-            heads=4,
-            ffn_dim=128,
-            dropout=0.0,
-            attention_dropout=0.0,
-            max_position_embeddings=256,
-        ),
-        latent_query_num=8,
-    )
-    esm = ESMConfig.tiny(
-        img_size=RESOLUTION,
-        embed_dim=48,
-        num_heads=4,
-        depth=2,
-        dino_depth=2,
-        dino_num_heads=4,
-        camera_trunk_depth=1,
-        camera_num_heads=4,
-        dpt_features=16,
-        dpt_out_channels=(16, 16, 32, 32),
-        dpt_layers=(0, 0, 1, 1),
-    )
-    head = HeadConfig.tiny(
-        feature_dim=vlm.embed_dim,
-        spatial_dim=esm.token_dim,
-        chunk=4,
-        hidden_size=64,
-        adapter_widths=(64, 64),
-        mlp_head_widths=(128, 64, 64),
-    )
+    vlm, esm, head = model_configs("demo")
+    resolution = vlm.image_size  # of the collected demonstrations and the evaluation too
     c.model = model_section(vlm, esm, head, esm_depth=True, esm_camera=True)
     c.tokenizer = dict(kind="word", corpus=[])
     c.prepare = dict(
         name="falcon_sim_demo",
         tasks=list(TASKS),
         episodes=40,
-        resolution=RESOLUTION,
+        resolution=resolution,
         seed=0,
         variations=["default"],
         rlds_dir="data/sim",
@@ -130,7 +92,7 @@ def get_config() -> ConfigDict:
         episodes=16,
         batch_size=16,
         chains=0,
-        resolution=RESOLUTION,
+        resolution=resolution,
         execution=dict(mode="receding", replan_every=2),
         compare_stages=["vla_2d"],  # the Kosmos-VLA-2D baseline FALCON starts from
         baselines=["noop", "random"],

@@ -7,9 +7,7 @@ from ml_collections import ConfigDict
 
 from falcon_jax.data import DataConfig
 from falcon_jax.models.components import VLA_2D
-from falcon_jax.models.esm import ESMConfig
-from falcon_jax.models.head import HeadConfig
-from falcon_jax.models.vlm import Kosmos2Config
+from falcon_jax.models.sizes import model_configs
 from falcon_jax.recipe.configs_lib import data_section, model_section, stage
 
 
@@ -17,26 +15,7 @@ def get_config() -> ConfigDict:
     c = ConfigDict()
     c.name = "tiny"
     c.seed = 0
-    vlm = Kosmos2Config.tiny()
-    esm = ESMConfig.tiny(
-        embed_dim=32,
-        num_heads=2,
-        dino_num_heads=2,
-        camera_num_heads=2,
-        depth=2,
-        dino_depth=1,
-        camera_trunk_depth=1,
-        dpt_features=8,
-        dpt_out_channels=(8, 8, 16, 16),
-    )
-    head = HeadConfig.tiny(
-        feature_dim=vlm.embed_dim,
-        spatial_dim=esm.token_dim,
-        chunk=3,
-        hidden_size=16,
-        adapter_widths=(16, 16),
-        mlp_head_widths=(16, 16, 16),
-    )
+    vlm, esm, head = model_configs("tiny")
     c.model = model_section(vlm, esm, head)
     c.tokenizer = dict(kind="word", corpus=[])
     c.data = data_section(

@@ -5,58 +5,19 @@ import jax
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.falcon import FalconConfig
 from falcon_jax.models.head import HeadConfig
+from falcon_jax.models.sizes import model_configs
 from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
 
 
 def micro_config(
     *, esm=True, predictor="mlp", fusion="add", depth=False, camera=False, wrist=False
 ) -> FalconConfig:
-    """The smallest FALCON that still has every part (1 layer per stack, 28² images)."""
-    vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(
-            width=16, layers=1, heads=2, mlp_dim=32, image_size=28, patch_size=14
-        ),
-        text=Kosmos2TextConfig(
-            vocab_size=64,
-            width=16,
-            layers=1,
-            heads=2,
-            ffn_dim=32,
-            dropout=0.0,
-            attention_dropout=0.0,
-        ),
-        latent_query_num=2,
-    )
-    esm_cfg = (
-        ESMConfig.tiny(
-            embed_dim=16,
-            num_heads=2,
-            depth=1,
-            dino_depth=1,
-            dino_num_heads=2,
-            camera_trunk_depth=1,
-            camera_num_heads=2,
-            dpt_features=8,
-            dpt_out_channels=(8, 8, 8, 8),
-            dpt_layers=(0, 0, 0, 0),
-        )
-        if esm
-        else None
-    )
-    head = HeadConfig.tiny(
-        feature_dim=16,
-        spatial_dim=32,
-        chunk=2,
-        hidden_size=8,
-        adapter_widths=(8, 8),
-        mlp_head_widths=(8, 8, 8),
-        predictor=predictor,
-        window=2 if predictor == "lstm" else 1,
-        fusion=fusion,
-        use_spatial=esm,
-        cross_attention_heads=2,
-        vlm_tokens=2,
-    )
+    """The smallest FALCON that still has every part (1 layer per stack, 28² images): the
+    ``micro`` size of falcon_jax.models.sizes."""
+    window = 2 if predictor == "lstm" else 1
+    head_fields = dict(predictor=predictor, window=window, fusion=fusion, use_spatial=esm)
+    vlm, esm_cfg, head = model_configs("micro", head=head_fields)
+    esm_cfg = esm_cfg if esm else None  # Kosmos-VLA-2D
     return FalconConfig(
         vlm=vlm, esm=esm_cfg, head=head, use_wrist=wrist, esm_depth=depth, esm_camera=camera
     )

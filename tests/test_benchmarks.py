@@ -36,6 +36,15 @@ from falcon_jax.recipe.summary import abstract_params  # noqa: E402
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 POLICY_VARIANTS = {"fc_rgb", "fc_rgbd_pose", "calvin_lstm", "fc_rgb_b8", "fc_rgb_b64"}
 TRAIN_RUNS = {"stage2", "stage2_noremat", "stage1", "stage1_noremat"}
+# The policy's attention layers that take jax's cuDNN path on a GPU (the text model's does not: its
+# padding mask); each policy variant records all of them and the text model's.
+CUDNN_ATTENTION_LAYERS = (
+    "esm/aggregator/patch_embed/blocks",
+    "esm/aggregator/aa_layers/frame_blocks",
+    "esm/aggregator/aa_layers/global_blocks",
+    "vlm/vision_model/layers",
+    "vlm/image_to_text_projection",
+)
 
 
 def run_script(
@@ -85,16 +94,8 @@ def assert_timing(t: dict, where: str) -> None:
 @pytest.mark.slow
 def test_bench_policy_tiny_quick(tmp_path):
     out = tmp_path / "policy.json"
-    proc = run_script(
-        "bench_policy.py",
-        "--size",
-        "tiny",
-        "--quick",
-        "--breakdown",
-        "calvin_lstm",
-        "--out",
-        str(out),
-    )
+    args = "--size tiny --quick --breakdown calvin_lstm".split()
+    proc = run_script("bench_policy.py", *args, "--out", str(out))
     assert "median ms" in proc.stdout and "attention backends" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "policy" and data["size"] == "tiny" and not data["dry_run"]
@@ -131,14 +132,7 @@ def test_bench_policy_tiny_quick(tmp_path):
             "vlm_images_per_call": r["batch"] * r["views"],
         }, name
         modules = {a["module"] for a in r["attention"]}
-        for layer in (
-            "esm/aggregator/patch_embed/blocks",
-            "esm/aggregator/aa_layers/frame_blocks",
-            "esm/aggregator/aa_layers/global_blocks",
-            "vlm/vision_model/layers",
-            "vlm/image_to_text_projection",
-            "vlm/text_model/layers",
-        ):
+        for layer in (*CUDNN_ATTENTION_LAYERS, "vlm/text_model/layers"):
             assert layer in modules, (
                 f"{name}: no attention recorded for {layer} (got {sorted(modules)})"
             )
@@ -166,19 +160,9 @@ def test_bench_policy_tiny_quick(tmp_path):
 @pytest.mark.slow
 def test_bench_train_tiny_quick(tmp_path):
     out = tmp_path / "train.json"
+    args = "--size tiny --quick --peak_tflops 1.0 --profile 1".split()
     proc = run_script(
-        "bench_train.py",
-        "--size",
-        "tiny",
-        "--quick",
-        "--peak_tflops",
-        "1.0",
-        "--out",
-        str(out),
-        "--profile",
-        "1",
-        "--profile_dir",
-        str(tmp_path / "traces"),
+        "bench_train.py", *args, "--out", str(out), "--profile_dir", str(tmp_path / "traces")
     )
     assert "MFU against 1 TFLOP/s (--peak_tflops)" in proc.stdout
     assert "profile [stage2]:" in proc.stdout
@@ -253,13 +237,7 @@ def test_full_size_dry_runs_allocate_nothing_and_report_the_floors(tmp_path):
     # CALVIN: the ESM re-runs on the 16-frame window every call -> an order of magnitude more work.
     assert v["calvin_lstm"]["analytic"]["flops"] > 8 * fc["analytic"]["flops"]
     by_layer = {a["module"]: a for a in fc["attention"]}
-    for layer in (
-        "esm/aggregator/patch_embed/blocks",
-        "esm/aggregator/aa_layers/frame_blocks",
-        "esm/aggregator/aa_layers/global_blocks",
-        "vlm/vision_model/layers",
-        "vlm/image_to_text_projection",
-    ):
+    for layer in CUDNN_ATTENTION_LAYERS:
         assert by_layer[layer]["backend"] == "cudnn", (layer, by_layer[layer])
     # The one layer jax's cuDNN path rejects (update this when the padding mask reaches cuDNN).
     text = by_layer["vlm/text_model/layers"]
@@ -511,17 +489,8 @@ def one_layer_config(*, lstm: bool = False, remat: bool = False):
         latent_query_num=8,
         remat=remat,
     )
-    esm = ESMConfig.tiny(
-        embed_dim=w // 2,
-        num_heads=4,
-        depth=1,
-        dino_depth=1,
-        dino_num_heads=4,
-        img_size=56,
-        camera_trunk_depth=1,
-        camera_num_heads=4,
-        dpt_layers=(0, 0, 0, 0),
-    )
+    one_layer = dict(depth=1, dino_depth=1, camera_trunk_depth=1, dpt_layers=(0, 0, 0, 0))
+    esm = ESMConfig.tiny(img_size=56, embed_dim=w // 2, **one_layer)  # the fixture's 4 heads
     head = HeadConfig.tiny(
         feature_dim=w,
         spatial_dim=w,

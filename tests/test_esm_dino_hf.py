@@ -14,14 +14,10 @@ from falcon_jax.models.esm.dino import DinoPatchEmbed  # noqa: E402
 
 
 def _config():
+    # The fixture ESM at width 32 (2 heads) with one aggregator pair; its camera head (unused
+    # here) keeps the fixture's 4 heads.
     return ESMConfig.tiny(
-        embed_dim=32,
-        num_heads=2,
-        dino_depth=2,
-        dino_num_heads=2,
-        depth=1,
-        dpt_layers=(0, 0, 0, 0),
-        img_size=70,
+        embed_dim=32, num_heads=2, depth=1, dpt_layers=(0, 0, 0, 0), camera_num_heads=4
     )
 
 

@@ -9,31 +9,17 @@ import pytest
 from falcon_jax.convert.esm import convert_esm_state_dict, random_official_esm_state_dict
 from falcon_jax.models.esm import (
     EmbodiedSpatialModel,
-    ESMConfig,
     esm_param_shapes,
     normalize_extrinsics,
     sample_condition_masks,
     select_frames_official,
 )
+from falcon_jax.models.sizes import ESM_SIZES
 
 
 def small_config(**kw):
-    base = dict(
-        img_size=28,
-        embed_dim=32,
-        depth=2,
-        num_heads=2,
-        dino_depth=1,
-        dino_num_heads=2,
-        camera_trunk_depth=1,
-        camera_num_heads=2,
-        camera_iterations=2,
-        dpt_features=8,
-        dpt_out_channels=(8, 8, 16, 16),
-        dpt_layers=(0, 0, 1, 1),
-    )
-    base.update(kw)
-    return ESMConfig(**base)
+    """The ``tiny`` ESM size at 28² with two camera iterations."""
+    return ESM_SIZES["tiny"].config(**{"img_size": 28, "camera_iterations": 2, **kw})
 
 
 def random_rotation(rng):

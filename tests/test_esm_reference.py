@@ -19,30 +19,18 @@ from scipy.special import erf
 from falcon_jax.convert.esm import convert_esm_state_dict, random_official_esm_state_dict
 from falcon_jax.models.esm import (
     EmbodiedSpatialModel,
-    ESMConfig,
     extrinsics_to_pose_encoding,
     matrix_to_quaternion,
 )
+from falcon_jax.models.sizes import ESM_SIZES
 
 MEAN = np.array([0.485, 0.456, 0.406])
 STD = np.array([0.229, 0.224, 0.225])
 
 
 def config():
-    return ESMConfig(
-        img_size=42,
-        embed_dim=32,
-        depth=2,
-        num_heads=2,
-        dino_depth=1,
-        dino_num_heads=2,
-        camera_trunk_depth=1,
-        camera_num_heads=2,
-        camera_iterations=3,
-        dpt_features=8,
-        dpt_out_channels=(8, 8, 16, 16),
-        dpt_layers=(0, 1, 1, 1),
-    )
+    """The ``tiny`` ESM size at 42² (grid 3), three camera iterations, DPT reading layers 0, 1, 1, 1."""
+    return ESM_SIZES["tiny"].config(img_size=42, camera_iterations=3, dpt_layers=(0, 1, 1, 1))
 
 
 # ----------------------------------------------------------------------------- NumPy building blocks

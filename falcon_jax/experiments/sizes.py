@@ -2,8 +2,9 @@
 
 - ``tiny``: the base config as it is (configs/demo.py: 56² images, a few hundred thousand
   parameters per model; the 2-core CPU size).
-- ``small``: one GPU: 112² images, Kosmos-2 and ESM towers of 384 / 256 width (≈ 30 M parameters
-  in all), more demonstrations and more steps. Not tuned yet: the first GPU runs will set them.
+- ``small``: one GPU: the ``small`` model size of falcon_jax.models.sizes (112² images, Kosmos-2
+  and ESM towers of 384 / 256 width, ≈ 30 M parameters in all; the base config's vocabulary and
+  chunk), more demonstrations and more steps. Not tuned yet: the first GPU runs will set them.
 
 A size touches every field that must agree (the VLM's and the ESM's image size, the head's widths,
 the data's image size, the collection's and the evaluation's resolution), so arms never do.
@@ -15,9 +16,8 @@ from collections.abc import Callable
 
 import ml_collections
 
-from falcon_jax.recipe.configs_lib import model_section
-
-SMALL_RESOLUTION = 112
+from falcon_jax.models.sizes import model_configs
+from falcon_jax.recipe.configs_lib import model_config_from, model_section
 
 
 def _tiny(config: ml_collections.ConfigDict) -> None:
@@ -25,56 +25,16 @@ def _tiny(config: ml_collections.ConfigDict) -> None:
 
 
 def _small(config: ml_collections.ConfigDict) -> None:
-    from falcon_jax.models.esm import ESMConfig
-    from falcon_jax.models.head import HeadConfig
-    from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmos2VisionConfig
-    from falcon_jax.recipe.configs_lib import model_config_from
-
-    r = SMALL_RESOLUTION
     old = model_config_from(config)
-    vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(
-            width=384, layers=4, heads=6, mlp_dim=1536, image_size=r, patch_size=14
-        ),
-        text=Kosmos2TextConfig(
-            vocab_size=old.vlm.text.vocab_size,
-            width=384,
-            layers=4,
-            heads=6,
-            ffn_dim=1536,
-            dropout=0.0,
-            attention_dropout=0.0,
-            max_position_embeddings=256,
-        ),
-        latent_query_num=16,
-    )
-    esm = ESMConfig.tiny(
-        img_size=r,
-        embed_dim=256,
-        num_heads=4,
-        depth=6,
-        dino_depth=4,
-        dino_num_heads=4,
-        camera_trunk_depth=2,
-        camera_num_heads=4,
-        dpt_features=32,
-        dpt_out_channels=(32, 32, 64, 64),
-        dpt_layers=(1, 2, 3, 5),
-    )
-    head = HeadConfig.tiny(
-        feature_dim=vlm.embed_dim,
-        spatial_dim=esm.token_dim,
-        chunk=old.head.chunk,
-        hidden_size=256,
-        adapter_widths=(256, 384),
-        mlp_head_widths=(256, 128, 128),
+    vlm, esm, head = model_configs(
+        "small", vlm=dict(vocab_size=old.vlm.text.vocab_size), head=dict(chunk=old.head.chunk)
     )
     config.model = model_section(vlm, esm, head, esm_depth=old.esm_depth, esm_camera=old.esm_camera)
     if "prepare" in config:
-        config.prepare.resolution = r
+        config.prepare.resolution = vlm.image_size
         config.prepare.episodes = 4 * int(config.prepare.episodes)
     if "eval" in config:
-        config.eval.resolution = r
+        config.eval.resolution = vlm.image_size
     for stage in config.stages.values():
         stage.steps = 4 * int(stage.steps)
 

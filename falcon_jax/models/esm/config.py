@@ -165,22 +165,13 @@ class ESMConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> ESMConfig:
-        """CPU-test sizes (those of the official golden fixtures)."""
-        base = dict(
-            img_size=70,
-            embed_dim=64,
-            depth=2,
-            num_heads=4,
-            dino_depth=2,
-            dino_num_heads=4,
-            camera_trunk_depth=2,
-            camera_num_heads=4,
-            dpt_features=16,
-            dpt_out_channels=(16, 32, 64, 64),
-            dpt_layers=(0, 0, 1, 1),
-        )
-        base.update(overrides)
-        return cls(**base)
+        """CPU-test sizes (those of the official golden fixtures: falcon_jax.models.sizes'
+        ``fixture`` row); ``overrides`` as :meth:`falcon_jax.models.sizes.ESMSize.config` takes
+        them (the DINOv2 and camera heads follow ``num_heads`` unless given)."""
+        # falcon_jax.models.sizes imports this module: imported here, not at the top
+        from falcon_jax.models.sizes import ESM_SIZES
+
+        return ESM_SIZES["fixture"].config(**overrides)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ESMConfig:

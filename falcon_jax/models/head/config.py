@@ -115,18 +115,12 @@ class HeadConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> HeadConfig:
-        kw = dict(
-            feature_dim=32,
-            spatial_dim=128,
-            chunk=3,
-            hidden_size=24,
-            adapter_widths=(40, 48),
-            mlp_head_widths=(64, 48, 32),
-            cross_attention_heads=4,
-            vlm_tokens=4,
-        )
-        kw.update(overrides)
-        return cls(**kw)
+        """The head of the fixture-size VLM and ESM (the ``fixture`` row of
+        falcon_jax.models.sizes); ``overrides``: any field."""
+        # falcon_jax.models.sizes imports this module: imported here, not at the top
+        from falcon_jax.models.sizes import model_configs
+
+        return model_configs("fixture", head=overrides)[2]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> HeadConfig:

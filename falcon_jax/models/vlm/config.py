@@ -241,23 +241,13 @@ class Kosmos2Config:
 
     @classmethod
     def tiny(cls, **overrides) -> Kosmos2Config:
-        """A few-thousand-parameter Kosmos-2 for CPU tests (28 px images, 4 image tokens)."""
-        base = dict(
-            vision=Kosmos2VisionConfig(
-                width=32, layers=2, heads=4, mlp_dim=64, image_size=28, patch_size=14
-            ),
-            text=Kosmos2TextConfig(
-                vocab_size=1200,
-                width=32,
-                layers=2,
-                heads=4,
-                ffn_dim=64,
-                max_position_embeddings=512,
-            ),
-            latent_query_num=4,
-        )
-        base.update(overrides)
-        return cls(**base)
+        """A few-thousand-parameter Kosmos-2 for CPU tests (28 px images, 4 image tokens: the
+        ``fixture`` row of falcon_jax.models.sizes); ``overrides`` as
+        :meth:`falcon_jax.models.sizes.VLMSize.config` takes them."""
+        # falcon_jax.models.sizes imports this module: imported here, not at the top
+        from falcon_jax.models.sizes import VLM_SIZES
+
+        return VLM_SIZES["fixture"].config(**overrides)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2Config:
