@@ -11,30 +11,39 @@ Augmentation is RoboVLMs' CALVIN recipe (``AugmentConfig.calvin()``: random shif
 the static view and 4 px for the wrist view, edge-replicate padded), not the OXE crop + jitter.
 The released CALVIN checkpoints feed the ESM 0–255 pixels (behaviour B1): the converter sets
 ``model.esm_pixel_range="byte"`` for them; training from scratch uses [0, 1] by default.
+
+Everything but the head, the views, the data, the checkpoint cadence and the stage lengths is
+configs/oxe.py's (read from that file, not repeated here): the full-size models and their training
+precision, the checkpoints the stages start from, loss, mesh and the paper's stage recipe.
 """
+
+import os
 
 from ml_collections import ConfigDict
 
 from falcon_jax.data import DataConfig
 from falcon_jax.data.images import AugmentConfig
-from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
-from falcon_jax.models.vlm import Kosmos2Config
-from falcon_jax.recipe.configs_lib import data_section, model_section, paper_stages
+from falcon_jax.recipe.configs_lib import (
+    data_section,
+    load_config_file,
+    model_config_from,
+    model_section,
+    paper_stages,
+)
 
 
 def get_config() -> ConfigDict:
-    c = ConfigDict()
+    c = load_config_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "oxe.py"))
     c.name = "falcon_calvin"
-    c.seed = 0
-    vlm = Kosmos2Config.full(dtype="bfloat16", remat=True)
-    esm = ESMConfig.full(dtype="bfloat16", head_dtype="float32")
-    head = HeadConfig.calvin()
-    c.model = model_section(vlm, esm, head, use_wrist=True, esm_pixel_range="unit")
-    c.tokenizer = dict(kind="kosmos2", path="")
-    c.esm_checkpoint = ""
-    c.kosmos2_checkpoint = ""
-    c.vla_init = ""
+    full = model_config_from(c)
+    c.model = model_section(
+        full.vlm,
+        full.esm,
+        HeadConfig.calvin(),
+        use_wrist=True,
+        esm_pixel_range=full.esm_pixel_range,
+    )
     c.data = data_section(
         DataConfig.full,
         data_dir="",
@@ -46,12 +55,6 @@ def get_config() -> ConfigDict:
         augment=AugmentConfig.calvin(),  # RandomShiftsAug: static 10 px, wrist 4 px; no crop/jitter
         num_workers=8,
     )
-    c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
-    c.mesh = dict(fsdp=-1)
-    c.sharding = dict()
     c.checkpoint = dict(save_every=2000, max_to_keep=3, async_save=True)
-    c.log_every = 50
-    c.progress_bar = True
     c.stages = paper_stages(steps=40_000, batch_size=128, warmup_steps=2000)
-    c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

@@ -19,21 +19,14 @@ dataset with RGB inputs to ESM". Stage 1 starts from ``vla_init``, the Kosmos-VL
 on ``oxe_magic_soup`` (configs/oxe.py's ``vla_2d`` stage), and the ESM from ``esm_checkpoint``.
 """
 
-import importlib.util
-import pathlib
+import os
 
 from ml_collections import ConfigDict
 
+from falcon_jax.recipe.configs_lib import load_config_file
+
 # dataset switch (``configs/simpler.py:<dataset>``) → NAMED_MIXES entry (falcon_jax/data/mixes.py)
 POST_TRAINING_MIXES = {"bridge": "bridge", "fractal": "rt_1"}
-
-
-def _oxe_config() -> ConfigDict:
-    path = pathlib.Path(__file__).with_name("oxe.py")
-    spec = importlib.util.spec_from_file_location("falcon_configs_oxe", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config()
 
 
 def get_config(dataset: str = "") -> ConfigDict:
@@ -42,7 +35,7 @@ def get_config(dataset: str = "") -> ConfigDict:
             f"configs/simpler.py:<dataset>: expected one of {sorted(POST_TRAINING_MIXES)} "
             f"(e.g. --config configs/simpler.py:bridge), got {dataset!r}"
         )
-    c = _oxe_config()
+    c = load_config_file(os.path.join(os.path.dirname(os.path.abspath(__file__)), "oxe.py"))
     c.name = f"falcon_simpler_{dataset}"
     c.data.mix = POST_TRAINING_MIXES[dataset]
     stage1 = c.stages.stage1
