@@ -45,19 +45,23 @@ def wide_store(tmp_path_factory):
     return root, ep
 
 
-def test_pad_square_gives_the_esm_its_own_image(wide_store):
-    root, ep = wide_store
-    base = dict(
+def _wide_config(root, **fields) -> DataConfig:
+    """A tiny DataConfig over ``wide_store``: 28² frames, 1-step chunks, every episode in train."""
+    return DataConfig.tiny(
         data_dir=str(root),
         datasets=["wide"],
-        window=2,
         chunk=1,
         val_fraction=0.0,
         image_size=(28, 28),
-        batch_size=4,
+        **fields,
     )
+
+
+def test_pad_square_gives_the_esm_its_own_image(wide_store):
+    root, ep = wide_store
+    base = dict(window=2, batch_size=4)
     it, info = make_eval_dataset(
-        DataConfig.tiny(**base, esm_preprocess="pad_square"), WordTokenizer()
+        _wide_config(root, **base, esm_preprocess="pad_square"), WordTokenizer()
     )
     assert info.element_spec["esm_image_primary"] == ((4, 2, 28, 28, 3), "uint8")
     batch = next(it)
@@ -75,7 +79,7 @@ def test_pad_square_gives_the_esm_its_own_image(wide_store):
             np.testing.assert_array_equal(esm[4:24], frames[step])
             assert (esm[:4] == 0).all() and (esm[24:] == 0).all()
     # "stretch" (the default) yields no separate ESM image
-    it, info = make_eval_dataset(DataConfig.tiny(**base), WordTokenizer())
+    it, info = make_eval_dataset(_wide_config(root, **base), WordTokenizer())
     assert "esm_image_primary" not in next(it) and "esm_image_primary" not in info.element_spec
 
 
@@ -99,13 +103,9 @@ def test_calvin_shifts_per_frame_move_image_depth_and_principal_point(wide_store
     root, ep = wide_store
     pad = 2
     aug = dataclasses.replace(I.AugmentConfig.calvin(), shift_pad=pad)  # 2 px for 28² frames
-    cfg = DataConfig.tiny(
-        data_dir=str(root),
-        datasets=["wide"],
+    cfg = _wide_config(
+        root,
         window=3,
-        chunk=1,
-        val_fraction=0.0,
-        image_size=(28, 28),
         batch_size=8,
         augment=aug,
         load_depth=True,

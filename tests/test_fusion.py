@@ -121,6 +121,17 @@ def _f32(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
 
+def _fuse(model, params, t, spatial):
+    """``model.fuse`` on float32 copies of the float64 ``params`` / t (B, T, D) / spatial
+    (B, T, P, DS); the head's fusion outputs ("fused", ...)."""
+    return model.apply(
+        {"params": _f32(params)},
+        jnp.asarray(t, jnp.float32),
+        jnp.asarray(spatial, jnp.float32),
+        method=SpatialActionHead.fuse,
+    )
+
+
 def _inputs(seed=1):
     rng = np.random.default_rng(seed)
     return rng.normal(size=(B, T, D)), rng.normal(size=(B, T, P, DS))
@@ -147,12 +158,7 @@ def test_fused_feature_matches_the_float64_reference(name, highest_precision):
     t, spatial = _inputs()
     p = explicit_params(name)
     model = SpatialActionHead(tiny_head(name))
-    out = model.apply(
-        {"params": _f32(p)},
-        jnp.asarray(t, jnp.float32),
-        jnp.asarray(spatial, jnp.float32),
-        method=SpatialActionHead.fuse,
-    )
+    out = _fuse(model, p, t, spatial)
     np.testing.assert_allclose(np.asarray(out["fused"]), ref_fused(name, t, spatial, p), atol=2e-5)
     assert set(p) == set(out_params(name))  # the tree holds exactly the adapter (+ module)
 
@@ -174,12 +180,7 @@ def test_pooled_cross_attention_has_one_key_so_the_query_does_not_matter(highest
     s = ref_adapter(spatial.max(-2), p["spatial_injector"])
     by_hand = t + _lin(_lin(s, p["fusion"]["v_proj"]), p["fusion"]["out_proj"])
     model = SpatialActionHead(tiny_head("cross_attention"))
-    fused = model.apply(
-        {"params": _f32(p)},
-        jnp.asarray(t, jnp.float32),
-        jnp.asarray(spatial, jnp.float32),
-        method=SpatialActionHead.fuse,
-    )["fused"]
+    fused = _fuse(model, p, t, spatial)["fused"]
     np.testing.assert_allclose(np.asarray(fused), by_hand, atol=2e-5)
 
 
@@ -193,12 +194,7 @@ def test_vlm_tokens_are_the_adapted_group_max_and_the_head_passes_t_act(highest_
     )
     assert tokens.shape == (B, T, K, D)
     np.testing.assert_allclose(np.asarray(tokens), ref_tokens, atol=2e-5)
-    fused = model.apply(
-        {"params": _f32(p)},
-        jnp.asarray(t, jnp.float32),
-        jnp.asarray(spatial, jnp.float32),
-        method=SpatialActionHead.fuse,
-    )["fused"]
+    fused = _fuse(model, p, t, spatial)["fused"]
     np.testing.assert_array_equal(np.asarray(fused), np.asarray(t, np.float32))
     with pytest.raises(ValueError, match="only defined for a fusion that feeds the VLM, not 'add'"):
         SpatialActionHead(tiny_head("add")).apply(

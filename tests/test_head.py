@@ -38,6 +38,19 @@ def _atol(meta, name):
     return meta["tensors"][name]["deviation"]["recommended"]["atol"]
 
 
+def _assert_matches(got, head, meta, prefix, names):
+    """Each ``got[ours]`` has the shape of the stored ``{prefix}.{theirs}`` and lies within its
+    recommended atol; ``names``: a name where both agree, else an (ours, theirs) pair."""
+    for name in names:
+        ours, theirs = (name, name) if isinstance(name, str) else name
+        ref = head[f"{prefix}.{theirs}"]
+        value = np.asarray(got[ours])
+        assert value.shape == ref.shape, ours
+        np.testing.assert_allclose(
+            value, ref, rtol=0, atol=_atol(meta, f"{prefix}.{theirs}"), err_msg=ours
+        )
+
+
 @pytest.mark.parametrize("case", ["rgb", "depth", "depth_cam"])
 def test_fc_head_matches_official(fx, case, highest_precision):
     head, esm, meta = fx
@@ -46,13 +59,8 @@ def test_fc_head_matches_official(fx, case, highest_precision):
     tok = head["inputs.tok_seq"][:, :, 0]  # (B, T, 1, D) → (B, T, D), latent = 1
     spatial = esm[f"outputs.{case}.spatial_tokens"]
     out = jax.jit(SpatialActionHead(cfg).apply)(params, tok, spatial)
-    for name in ["spatial_feat", "spatial_feat_adapted", "fused", "mlp_out", "arm", "gripper"]:
-        ref = head[f"outputs.fc.{case}.{name}"]
-        got = np.asarray(out[name])
-        assert got.shape == ref.shape, name
-        np.testing.assert_allclose(
-            got, ref, rtol=0, atol=_atol(meta, f"outputs.fc.{case}.{name}"), err_msg=name
-        )
+    fc_outputs = ["spatial_feat", "spatial_feat_adapted", "fused", "mlp_out", "arm", "gripper"]
+    _assert_matches(out, head, meta, f"outputs.fc.{case}", fc_outputs)
     losses = action_loss(
         out["arm"],
         out["gripper"],
@@ -60,20 +68,8 @@ def test_fc_head_matches_official(fx, case, highest_precision):
         head["inputs.labels_gripper"],
         head["inputs.labels_mask"].astype(bool),
     )
-    for ours, theirs in [
-        ("loss_arm", "loss_arm"),
-        ("loss_gripper", "loss_gripper"),
-        ("acc_gripper", "acc_gripper"),
-        ("loss", "loss_total"),
-    ]:
-        ref = head[f"outputs.fc.{case}.{theirs}"]
-        np.testing.assert_allclose(
-            np.asarray(losses[ours]),
-            ref,
-            rtol=0,
-            atol=_atol(meta, f"outputs.fc.{case}.{theirs}"),
-            err_msg=ours,
-        )
+    loss_names = ["loss_arm", "loss_gripper", "acc_gripper", ("loss", "loss_total")]
+    _assert_matches(losses, head, meta, f"outputs.fc.{case}", loss_names)
 
 
 def test_lstm_head_training_path_matches_official(fx, highest_precision):
@@ -84,24 +80,8 @@ def test_lstm_head_training_path_matches_official(fx, highest_precision):
     out = jax.jit(SpatialActionHead(cfg).apply)(params, tok, esm["outputs.rgb.spatial_tokens"])
     h_n, c_n = out["state"]
     got = dict(out, h_n=h_n, c_n=c_n)
-    for name in [
-        "spatial_feat",
-        "spatial_feat_adapted",
-        "fused",
-        "rnn_out",
-        "h_n",
-        "c_n",
-        "arm",
-        "gripper",
-    ]:
-        ref = head[f"outputs.lstm.train.{name}"]
-        np.testing.assert_allclose(
-            np.asarray(got[name]),
-            ref,
-            rtol=0,
-            atol=_atol(meta, f"outputs.lstm.train.{name}"),
-            err_msg=name,
-        )
+    lstm_outputs = "spatial_feat spatial_feat_adapted fused rnn_out h_n c_n arm gripper".split()
+    _assert_matches(got, head, meta, "outputs.lstm.train", lstm_outputs)
 
 
 def test_converter_rejects_missing_and_misshaped_keys(fx):

@@ -9,6 +9,18 @@ import sys
 import pytest
 
 from falcon_jax import logging_setup
+from falcon_jax.policy.evaluate import (
+    EvalConfig,
+    _episode_views,
+    compared_checkpoints,
+    evaluate_checkpoint,
+    evaluation_fingerprint,
+    finished_evaluation,
+    keep_videos,
+    pick_recorded_worlds,
+    report,
+    video_targets,
+)
 from falcon_jax.recipe.configs_lib import (
     ConfigError,
     apply_override,
@@ -190,8 +202,6 @@ def test_logging_setup_shows_project_lines_and_hides_known_noise(capsys):
 
 
 def test_recorded_worlds_cover_every_task_that_still_needs_a_video():
-    from falcon_jax.policy.evaluate import keep_videos, pick_recorded_worlds, video_targets
-
     needed = video_targets(["lift", "light_on"], per_outcome=1)
     batch = ["lift"] * 3 + ["light_on"] * 3
     # round-robin over the tasks of the batch: lift 0, light_on 3, lift 1, light_on 4
@@ -218,8 +228,6 @@ def test_recorded_worlds_cover_every_task_that_still_needs_a_video():
 
 def test_episode_views_end_at_done_and_find_the_success_step():
     import numpy as np
-
-    from falcon_jax.policy.evaluate import _episode_views
 
     t_all, r = 6, 2
     done = np.zeros((t_all, r), bool)
@@ -269,14 +277,6 @@ def test_captions_name_task_instruction_step_and_outcome():
 
 
 def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path):
-    from falcon_jax.policy.evaluate import (
-        EvalConfig,
-        evaluate_checkpoint,
-        evaluation_fingerprint,
-        finished_evaluation,
-        report,
-    )
-
     ckpt = tmp_path / "stage2" / "checkpoints"
     (ckpt / "400").mkdir(parents=True)
     out = str(tmp_path / "eval")
@@ -306,14 +306,6 @@ def test_a_rerun_reuses_a_finished_evaluation_unless_forced_or_changed(tmp_path)
 
 
 def test_compared_stages_are_siblings_in_the_fingerprint_and_the_report(tmp_path):
-    from falcon_jax.policy.evaluate import (
-        EvalConfig,
-        compared_checkpoints,
-        evaluation_fingerprint,
-        finished_evaluation,
-        report,
-    )
-
     ckpt = tmp_path / "stage2" / "checkpoints"
     (ckpt / "400").mkdir(parents=True)
     config = EvalConfig(tasks=("lift",), episodes=2, compare_stages=("vla_2d",), videos=0)

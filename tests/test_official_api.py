@@ -37,6 +37,22 @@ def _check(got, ref_t, meta, prefix, names):
         )
 
 
+# The LSTM head's stored training-path outputs (head.json "outputs.lstm.train.*").
+LSTM_TRAIN_OUTPUTS = "arm gripper spatial_feat spatial_feat_adapted fused rnn_out h_n c_n".split()
+
+
+def _check_action_loss(out, t, meta, prefix):
+    """The official loss of the head outputs ``out`` against the stored ``{prefix}.loss_*``."""
+    losses = official.action_loss(
+        out["arm"],
+        out["gripper"],
+        t["inputs.labels_arm"],
+        t["inputs.labels_gripper"],
+        t["inputs.labels_mask"],
+    )
+    _check(losses, t, meta, prefix, ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"])
+
+
 FC_CASES = {"rgb": (0.0, 0.0), "depth": (0.0, 1.0), "depth_cam": (1.0, 1.0)}
 
 
@@ -61,20 +77,7 @@ def test_fc_head_end_to_end(fx, case, highest_precision):
         f"outputs.fc.{case}",
         ["arm", "gripper", "spatial_feat", "spatial_feat_adapted", "fused", "mlp_out"],
     )
-    losses = official.action_loss(
-        out["arm"],
-        out["gripper"],
-        t["inputs.labels_arm"],
-        t["inputs.labels_gripper"],
-        t["inputs.labels_mask"],
-    )
-    _check(
-        losses,
-        t,
-        meta,
-        f"outputs.fc.{case}",
-        ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"],
-    )
+    _check_action_loss(out, t, meta, f"outputs.fc.{case}")
 
 
 def test_lstm_head_training_and_incremental_paths(fx, highest_precision):
@@ -82,36 +85,8 @@ def test_lstm_head_training_and_incremental_paths(fx, highest_precision):
     hp = meta["hyperparameters"]["LSTMDecoder_ESM"]
     lstm = official.load_lstm_head(_head_params(t, "lstm"), hp, esm)
     out = lstm(t["inputs.tok_seq"], t["inputs.images"])
-    _check(
-        out,
-        t,
-        meta,
-        "outputs.lstm.train",
-        [
-            "arm",
-            "gripper",
-            "spatial_feat",
-            "spatial_feat_adapted",
-            "fused",
-            "rnn_out",
-            "h_n",
-            "c_n",
-        ],
-    )
-    losses = official.action_loss(
-        out["arm"],
-        out["gripper"],
-        t["inputs.labels_arm"],
-        t["inputs.labels_gripper"],
-        t["inputs.labels_mask"],
-    )
-    _check(
-        losses,
-        t,
-        meta,
-        "outputs.lstm.train",
-        ["loss_arm", "loss_gripper", "acc_gripper", "loss_total"],
-    )
+    _check(out, t, meta, "outputs.lstm.train", LSTM_TRAIN_OUTPUTS)
+    _check_action_loss(out, t, meta, "outputs.lstm.train")
 
     lstm.reset()
     toks, imgs = t["inputs.lstm_steps.tok_seq"], t["inputs.lstm_steps.images"]
