@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from falcon_jax.models.vlm.config import Kosmos2Config
-from falcon_jax.models.vlm.layers import MultiHeadAttention, dense_init
+from falcon_jax.models.vlm.layers import dense, tower_attention
 
 
 class ImageToTextProjection(nn.Module):
@@ -24,9 +24,7 @@ class ImageToTextProjection(nn.Module):
     def __call__(self, features: jax.Array, *, deterministic: bool = True) -> jax.Array:
         """(N, T, Wv) normalised vision tokens -> (N, latent_query_num, D) float32 image tokens."""
         c, t = self.config, self.config.text
-        x = nn.Dense(
-            t.width, dtype=c.dtype, param_dtype=c.param_dtype, kernel_init=dense_init, name="dense"
-        )(features).astype(jnp.float32)
+        x = dense(t.width, c.dtype, c.param_dtype, "dense")(features).astype(jnp.float32)
         latents = self.param(
             "latent_query",
             nn.initializers.normal(1.0),
@@ -35,13 +33,4 @@ class ImageToTextProjection(nn.Module):
         )
         latents = jnp.broadcast_to(latents.astype(jnp.float32)[None], (x.shape[0],) + latents.shape)
         keys = jnp.concatenate([x, latents], axis=1)
-        return MultiHeadAttention(
-            width=t.width,
-            heads=t.heads,
-            dropout_rate=t.attention_dropout,
-            deterministic=deterministic,
-            dtype=c.dtype,
-            param_dtype=c.param_dtype,
-            attention_impl=c.attention_impl,
-            name="x_attn",
-        )(latents, keys)
+        return tower_attention(c, t, deterministic=deterministic, name="x_attn")(latents, keys)

@@ -38,6 +38,13 @@ def layer_norm(eps: float, param_dtype: Any, name: str) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=eps, dtype=jnp.float32, param_dtype=param_dtype, name=name)
 
 
+def dense(features: int, dtype: Any, param_dtype: Any, name: str) -> nn.Dense:
+    """A Dense layer of the towers: ``dense_init`` kernel, computing in ``dtype``, stored in ``param_dtype``."""
+    return nn.Dense(
+        features, dtype=dtype, param_dtype=param_dtype, kernel_init=dense_init, name=name
+    )
+
+
 def sinusoidal_positions(position_ids: jax.Array, dim: int, padding_idx: int | None) -> jax.Array:
     """fairseq / M2M-100 sinusoidal embeddings, computed on the fly (no table).
 
@@ -123,13 +130,7 @@ class MultiHeadAttention(nn.Module):
         head_dim = self.width // self.heads
 
         def proj(name, width=self.width):
-            return nn.Dense(
-                width,
-                dtype=self.dtype,
-                param_dtype=self.param_dtype,
-                kernel_init=dense_init,
-                name=name,
-            )
+            return dense(width, self.dtype, self.param_dtype, name)
 
         b, tq, _ = inputs_q.shape
         tk = inputs_kv.shape[1]
@@ -156,6 +157,29 @@ class MultiHeadAttention(nn.Module):
         return proj("out_proj")(out).astype(jnp.float32)
 
 
+def tower_attention(
+    config: Any, tower: Any, *, deterministic: bool, name: str, **options
+) -> MultiHeadAttention:
+    """The :class:`MultiHeadAttention` of one tower with the model-wide dtypes and backend.
+
+    Args:
+      config: the ``Kosmos2Config`` (``dtype``, ``param_dtype``, ``attention_impl``).
+      tower: ``config.text`` or ``config.vision`` (``width``, ``heads``, ``attention_dropout``).
+      options: further :class:`MultiHeadAttention` fields (``fused_qkv``, ``inner_layernorm``, ...).
+    """
+    return MultiHeadAttention(
+        width=tower.width,
+        heads=tower.heads,
+        dropout_rate=tower.attention_dropout,
+        deterministic=deterministic,
+        dtype=config.dtype,
+        param_dtype=config.param_dtype,
+        attention_impl=config.attention_impl,
+        name=name,
+        **options,
+    )
+
+
 def _attention_with_dropout(q, k, v, mask, is_causal, dropout: nn.Dropout):
     """Reference softmax attention with dropout on the probabilities; (B, T, N, H) arrays."""
     scale = q.shape[-1] ** -0.5
@@ -169,27 +193,20 @@ def _attention_with_dropout(q, k, v, mask, is_causal, dropout: nn.Dropout):
     return jnp.einsum("bnqk,bknh->bqnh", probs.astype(v.dtype), v)
 
 
-def scanned(
-    block: Callable[..., nn.Module],
-    *,
-    length: int,
-    remat: bool,
-    name: str,
-    unroll: int = 1,
-    **block_kwargs,
-):
-    """``length`` copies of ``block`` as one ``nn.scan`` (parameters stacked on a leading axis).
+def scanned(block: Callable[..., nn.Module], config: Any, *, length: int, deterministic: bool):
+    """``length`` copies of ``block(config, deterministic)`` as one ``nn.scan`` named ``layers``.
 
-    The block's ``__call__(carry, key_mask) -> (carry, None)`` receives the same ``key_mask`` in
-    every layer (``nn.broadcast``); with ``remat`` each layer's activations are recomputed in the
-    backward pass.
+    Parameters are stacked on a leading axis. The block's ``__call__(carry, key_mask) -> (carry,
+    None)`` receives the same ``key_mask`` in every layer (``nn.broadcast``); with ``config.remat``
+    each layer's activations are recomputed in the backward pass; ``config.scan_unroll`` layers run
+    per loop iteration.
     """
-    cls = nn.remat(block, prevent_cse=False) if remat else block
+    cls = nn.remat(block, prevent_cse=False) if config.remat else block
     return nn.scan(
         cls,
         variable_axes={"params": 0},
         split_rngs={"params": True, "dropout": True},
         in_axes=nn.broadcast,
         length=length,
-        unroll=min(max(int(unroll), 1), length),
-    )(name=name, **block_kwargs)
+        unroll=min(max(int(config.scan_unroll), 1), length),
+    )(name="layers", config=config, deterministic=deterministic)

@@ -8,12 +8,13 @@ import jax.numpy as jnp
 
 from falcon_jax.models.vlm.config import Kosmos2Config
 from falcon_jax.models.vlm.layers import (
-    MultiHeadAttention,
+    dense,
     dense_init,
     exact_gelu,
     layer_norm,
     scanned,
     sinusoidal_positions,
+    tower_attention,
 )
 
 
@@ -26,17 +27,10 @@ class TextFFN(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c, t = self.config, self.config.text
-        dense = lambda n, name: nn.Dense(
-            n,
-            dtype=c.dtype,
-            param_dtype=c.param_dtype,  # noqa: E731
-            kernel_init=dense_init,
-            name=name,
-        )
-        h = exact_gelu(dense(t.ffn_dim, "fc1")(x).astype(jnp.float32))
+        h = exact_gelu(dense(t.ffn_dim, c.dtype, c.param_dtype, "fc1")(x).astype(jnp.float32))
         h = nn.Dropout(t.activation_dropout)(h, deterministic=self.deterministic)
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "ffn_layernorm")(h)
-        h = dense(t.width, "fc2")(h).astype(jnp.float32)
+        h = dense(t.width, c.dtype, c.param_dtype, "fc2")(h).astype(jnp.float32)
         return nn.Dropout(t.dropout)(h, deterministic=self.deterministic)
 
 
@@ -51,18 +45,14 @@ class TextBlock(nn.Module):
         """(N, L, D) float32, key_mask (N, L) bool -> ((N, L, D) float32, None)."""
         c, t = self.config, self.config.text
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "self_attn_layer_norm")(x)
-        h = MultiHeadAttention(
-            width=t.width,
-            heads=t.heads,
+        h = tower_attention(
+            c,
+            t,
+            deterministic=self.deterministic,
+            name="self_attn",
             inner_layernorm=True,
             layer_norm_eps=t.layer_norm_eps,
-            dropout_rate=t.attention_dropout,
-            deterministic=self.deterministic,
-            dtype=c.dtype,
-            param_dtype=c.param_dtype,
-            attention_impl=c.attention_impl,
             fused_qkv=c.fused_qkv,
-            name="self_attn",
         )(h, key_mask=key_mask, is_causal=True)
         x = x + nn.Dropout(t.dropout)(h, deterministic=self.deterministic)
         h = layer_norm(t.layer_norm_eps, c.param_dtype, "final_layer_norm")(x)
@@ -147,13 +137,7 @@ class TextDecoder(nn.Module):
         # HF applies the embedding dropout twice (in forward_embedding and again in forward).
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
         x = nn.Dropout(t.dropout)(x, deterministic=deterministic)
-        x, _ = scanned(
-            TextBlock,
-            length=t.layers,
-            remat=c.remat,
-            name="layers",
-            unroll=c.scan_unroll,
-            config=c,
-            deterministic=deterministic,
-        )(x, attention_mask.astype(bool))
+        x, _ = scanned(TextBlock, c, length=t.layers, deterministic=deterministic)(
+            x, attention_mask.astype(bool)
+        )
         return self.layer_norm(x)

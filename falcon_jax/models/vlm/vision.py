@@ -8,11 +8,12 @@ import jax.numpy as jnp
 
 from falcon_jax.models.vlm.config import Kosmos2Config
 from falcon_jax.models.vlm.layers import (
-    MultiHeadAttention,
+    dense,
     dense_init,
     layer_norm,
     quick_gelu,
     scanned,
+    tower_attention,
 )
 
 
@@ -24,15 +25,8 @@ class VisionMLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c, v = self.config, self.config.vision
-        dense = lambda n, name: nn.Dense(
-            n,
-            dtype=c.dtype,
-            param_dtype=c.param_dtype,  # noqa: E731
-            kernel_init=dense_init,
-            name=name,
-        )
-        x = quick_gelu(dense(v.mlp_dim, "fc1")(x))
-        return dense(v.width, "fc2")(x).astype(jnp.float32)
+        x = quick_gelu(dense(v.mlp_dim, c.dtype, c.param_dtype, "fc1")(x))
+        return dense(v.width, c.dtype, c.param_dtype, "fc2")(x).astype(jnp.float32)
 
 
 class VisionLayer(nn.Module):
@@ -46,16 +40,8 @@ class VisionLayer(nn.Module):
         """(N, T, W) float32 -> ((N, T, W) float32, None); no padding in images (key_mask unused)."""
         c, v = self.config, self.config.vision
         h = layer_norm(v.layer_norm_eps, c.param_dtype, "layer_norm1")(x)
-        h = MultiHeadAttention(
-            width=v.width,
-            heads=v.heads,
-            dropout_rate=v.attention_dropout,
-            deterministic=self.deterministic,
-            dtype=c.dtype,
-            param_dtype=c.param_dtype,
-            attention_impl=c.attention_impl,
-            fused_qkv=c.fused_qkv,
-            name="self_attn",
+        h = tower_attention(
+            c, v, deterministic=self.deterministic, name="self_attn", fused_qkv=c.fused_qkv
         )(h)
         x = x + h
         h = layer_norm(v.layer_norm_eps, c.param_dtype, "layer_norm2")(x)
@@ -104,13 +90,5 @@ class VisionTower(nn.Module):
         cls = jnp.broadcast_to(class_embedding.astype(jnp.float32), (n, 1, v.width))
         x = jnp.concatenate([cls, patches], axis=1) + positions.astype(jnp.float32)[None]
         x = layer_norm(v.layer_norm_eps, c.param_dtype, "pre_layernorm")(x)
-        x, _ = scanned(
-            VisionLayer,
-            length=v.layers,
-            remat=c.remat,
-            name="layers",
-            unroll=c.scan_unroll,
-            config=c,
-            deterministic=deterministic,
-        )(x, None)
+        x, _ = scanned(VisionLayer, c, length=v.layers, deterministic=deterministic)(x, None)
         return layer_norm(v.layer_norm_eps, c.param_dtype, "post_layernorm")(x)
