@@ -92,3 +92,13 @@ def check_keys(given: Any, known: Any, where: str, *, error: type[Exception] = V
             hints.append(f"{key!r} -> {close[0]!r}?")
     hint = f" (closest: {', '.join(hints)})" if hints else ""
     raise error(f"{where}: unknown keys {unknown}{hint}; known keys: {known}")
+
+
+class FromDict:
+    """Mixin for frozen config dataclasses: ``Cls.from_dict(d)`` builds one from a mapping, unknown
+    keys an error of :func:`check_keys` naming ``Cls.from_dict``."""
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]):
+        check_keys(d, cls, f"{cls.__name__}.from_dict")
+        return cls(**dict(d))

@@ -33,7 +33,7 @@ from etils import epath
 
 from falcon_jax.train import paths as paths_lib
 from falcon_jax.train.step import TrainState
-from falcon_jax.tree import check_keys
+from falcon_jax.tree import FromDict, check_keys
 
 PARAMS, TRAIN_STATE, DATA_STATE, ASSETS = "params", "train_state", "data_state", "assets"
 
@@ -134,7 +134,7 @@ class DataStateRestore(ocp.args.CheckpointArgs):
 
 
 @dataclasses.dataclass(frozen=True)
-class CheckpointConfig:
+class CheckpointConfig(FromDict):
     """Attributes:
     save_every: save when ``step % save_every == 0`` (and at the end of training).
     max_to_keep: keep the newest k steps (``None`` = all).
@@ -154,11 +154,6 @@ class CheckpointConfig:
             raise ValueError(
                 f"CheckpointConfig.max_to_keep: expected None or >= 1, got {self.max_to_keep}"
             )
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> CheckpointConfig:
-        check_keys(d, cls, "CheckpointConfig.from_dict")
-        return cls(**dict(d))
 
 
 @dataclasses.dataclass

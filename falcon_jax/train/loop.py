@@ -16,7 +16,7 @@ from falcon_jax.train import metrics as metrics_lib
 from falcon_jax.train.checkpoints import Checkpointer
 from falcon_jax.train.program import TrainProgram
 from falcon_jax.train.step import TrainState
-from falcon_jax.tree import check_keys
+from falcon_jax.tree import FromDict
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -55,7 +55,7 @@ class NonFiniteError(FloatingPointError):
 
 
 @dataclasses.dataclass(frozen=True)
-class LoopConfig:
+class LoopConfig(FromDict):
     """Attributes:
     num_steps: train until ``state.step == num_steps`` (resumed runs continue from their step).
     log_every: log metrics (TensorBoard + progress bar) every this many steps.
@@ -79,11 +79,6 @@ class LoopConfig:
             raise ValueError(
                 f"LoopConfig: expected num_steps >= 0 and log_every >= 1, got {self.num_steps}, {self.log_every}"
             )
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> LoopConfig:
-        check_keys(d, cls, "LoopConfig.from_dict")
-        return cls(**dict(d))
 
 
 def _to_host_scalars(metrics: Mapping[str, Any]) -> dict[str, float]:

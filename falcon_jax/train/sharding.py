@@ -43,7 +43,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from falcon_jax.train import paths as paths_lib
-from falcon_jax.tree import check_keys
+from falcon_jax.tree import FromDict, check_keys
 
 log = logging.getLogger("falcon_jax.train")
 
@@ -144,7 +144,7 @@ RuleSpec = str | tuple
 
 
 @dataclasses.dataclass(frozen=True)
-class ShardingConfig:
+class ShardingConfig(FromDict):
     """Parameter sharding rules (see the module docstring).
 
     Attributes:
@@ -215,11 +215,6 @@ class ShardingConfig:
         object.__setattr__(self, "rules", tuple(rules))
         object.__setattr__(self, "scanned", tuple(self.scanned))
         object.__setattr__(self, "logical_axis_rules", tuple(logical.items()))
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> ShardingConfig:
-        check_keys(d, cls, "ShardingConfig.from_dict")
-        return cls(**dict(d))
 
 
 def _as_axes(axes: Any) -> tuple[str, ...]:
