@@ -299,7 +299,9 @@ def test_two_processes_train_like_one(tmp_path):
         )
         for i in range(2)
     ]
-    outs = [p.communicate(timeout=300)[0] for p in procs]
+    # A guard against a hung rendezvous, not a timing: two compiling processes beside another
+    # test worker on a 2-core machine take minutes.
+    outs = [p.communicate(timeout=900)[0] for p in procs]
     for i, (p, out) in enumerate(zip(procs, outs)):
         assert p.returncode == 0, out
         assert f"DONE {i} 2 4 3" in out, out
