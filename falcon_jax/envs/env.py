@@ -29,7 +29,7 @@ from falcon_jax.envs import registry as G
 from falcon_jax.envs import render as R
 from falcon_jax.envs import scene as S
 from falcon_jax.envs import tasks as T
-from falcon_jax.envs.success import SceneView
+from falcon_jax.envs.success import SceneView, SubtaskObjects
 
 POS_SCALE = 0.025  # metres per unit action (0.25 m/s at 10 Hz)
 ROT_SCALE = 0.15  # radians per unit action
@@ -736,34 +736,39 @@ class TabletopEnv:
         gripping = (opening < 2 * jnp.maximum(half[0], half[1]) + 0.008) & (opening > lo)
         return (slot >= 0) & near & gripping
 
-    def scene_view(self, state: State) -> SceneView:
-        """What the success predicates read (success.SceneView) for one world."""
+    def subtask_objects(self, state: State) -> SubtaskObjects:
+        """The subtask's A and B, drawer, cloth and TCP (success.SubtaskObjects) of one world."""
         ep = state.episode
-        info = state.info
         pos, _ = self.object_poses(state)
         a = jnp.maximum(ep.obj_a, 0)
         b = jnp.maximum(ep.obj_b, 0)
-        held_a = self._held(state, ep.obj_a)
-        plate_xy = state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][
-            jnp.maximum(ep.plate, 0), :2
-        ]
-        return SceneView(
+        return SubtaskObjects(
             pos=pos,
             pa=pos[a],
             ha=ep.obj_half[a],
             pb=pos[b],
             hb=ep.obj_half[b],
-            start_a=info["start_obj_pos"][a],
+            start_a=state.info["start_obj_pos"][a],
             bottom_a=pos[a][2] - ep.obj_half[a][2],
-            held_a=held_a,
-            released=~held_a,
             drawer_opening=self._drawer_opening(state.data),
-            start_drawer=info["start_drawer"],
-            plate_xy=plate_xy,
-            light=info["light_on"],
-            start_light=info["start_light"],
+            plate_xy=state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][
+                jnp.maximum(ep.plate, 0), :2
+            ],
             tcp=self.tcp(state),
             state=state,
+        )
+
+    def scene_view(self, state: State) -> SceneView:
+        """What the success predicates read (success.SceneView) for one world."""
+        info = state.info
+        held_a = self._held(state, state.episode.obj_a)
+        return SceneView(
+            **vars(self.subtask_objects(state)),
+            held_a=held_a,
+            released=~held_a,
+            start_drawer=info["start_drawer"],
+            light=info["light_on"],
+            start_light=info["start_light"],
         )
 
     def predicates(self, state: State) -> jax.Array:

@@ -67,44 +67,28 @@ def _grasp_yaw(yaw, kind):
 
 def context(env: E.TabletopEnv, ex: ExpertState, state: E.State) -> P.ExpertContext:
     """The scene as the expert programs read it (programs.ExpertContext), one world."""
-    ep = state.episode
-    info = state.info
-    pos, yaw = env.object_poses(state)
+    objects = env.subtask_objects(state)
+    _, yaw = env.object_poses(state)
     q = state.data.qpos[env.index.gripper_qpos]
-    a = jnp.maximum(ep.obj_a, 0)
-    b = jnp.maximum(ep.obj_b, 0)
-    pa, ha = pos[a], ep.obj_half[a]
-    kind_a = ep.desc[a] % T.N_KINDS
-    bottom_a = pa[2] - ha[2]
+    a = jnp.maximum(state.episode.obj_a, 0)
+    pa, ha, bottom_a = objects.pa, objects.ha, objects.bottom_a
+    kind_a = state.episode.desc[a] % T.N_KINDS
     is_can = (kind_a == T.KIND_CAN) | (kind_a == T.KIND_BOTTLE)
     zg = jnp.maximum(pa[2] + jnp.where(is_can, 0.2 * ha[2], 0.0), bottom_a + 0.027)
     grasp_xy = pa[:2] + ex.grasp_offset
-    opening = env._drawer_opening(state.data)
     return P.ExpertContext(
+        **vars(objects),
         ex=ex,
-        state=state,
-        pos=pos,
         yaw=yaw,
         q=q,
         cur_yaw=q[3],
-        tcp=env.tcp(state),
-        pa=pa,
-        ha=ha,
-        pb=pos[b],
-        hb=ep.obj_half[b],
-        start_a=info["start_obj_pos"][a],
-        bottom_a=bottom_a,
         zg=zg,
         hang=zg - bottom_a,  # TCP height above the object's bottom while it is held
         gyaw=_grasp_yaw(yaw[a], kind_a),
         grasp_xy=grasp_xy,
         grasp=jnp.concatenate([grasp_xy, zg[None]]),
         above_a=jnp.concatenate([grasp_xy, (pa[2] + ha[2] + 0.06)[None]]),
-        drawer_opening=opening,
-        handle=jnp.array(S.DRAWER_HANDLE) - jnp.array([opening, 0.0, 0.0]),
-        plate_xy=state.data.mocap_pos[jnp.asarray(env.index.plate_mocap)][
-            jnp.maximum(ep.plate, 0), :2
-        ],
+        handle=jnp.array(S.DRAWER_HANDLE) - jnp.array([objects.drawer_opening, 0.0, 0.0]),
     )
 
 

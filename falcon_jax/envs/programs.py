@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from falcon_jax.envs import scene as S
+from falcon_jax.envs.success import SubtaskObjects
 
 N_PHASES = 16
 CARRY_Z = 0.23  # TCP height while carrying (objects then clear the shelf's high tier)
@@ -55,41 +56,27 @@ class Program:
 
 
 @dataclasses.dataclass(frozen=True)
-class ExpertContext:
-    """One world's scene as the expert programs read it (no batch axis).
+class ExpertContext(SubtaskObjects):
+    """One world's scene as the expert programs read it: the ``success.SubtaskObjects`` and
 
     ex: the ``experts.ExpertState`` (per-episode waypoint offsets ``grasp_offset`` /
-    ``place_offset``). pos (N_OBJ, 3), yaw (N_OBJ,): object poses. q (6,): gripper joints (x, y, z
-    offsets, yaw, pitch, roll); cur_yaw = q[3]. tcp (3,). pa / ha, pb / hb: A's and B's position
-    and half extents; start_a: A's position at the subtask start; bottom_a: A's bottom height.
-    zg: TCP height that grasps A; hang: TCP height above A's bottom while A is held; gyaw: the
-    grasp yaw for A; grasp_xy / grasp / above_a: the grasp point (with the per-episode offset)
-    and the point 6 cm above A. drawer_opening (): metres; handle (3,): the drawer knob now.
-    plate_xy (2,): the target cloth. state: the full ``env.State``.
+    ``place_offset``). yaw (N_OBJ,): object yaws. q (6,): gripper joints (x, y, z offsets, yaw,
+    pitch, roll); cur_yaw = q[3]. zg: TCP height that grasps A; hang: TCP height above A's bottom
+    while A is held; gyaw: the grasp yaw for A; grasp_xy / grasp / above_a: the grasp point (with
+    the per-episode offset) and the point 6 cm above A. handle (3,): the drawer knob now.
     """
 
     ex: Any
-    state: Any
-    pos: jax.Array
     yaw: jax.Array
     q: jax.Array
     cur_yaw: jax.Array
-    tcp: jax.Array
-    pa: jax.Array
-    ha: jax.Array
-    pb: jax.Array
-    hb: jax.Array
-    start_a: jax.Array
-    bottom_a: jax.Array
     zg: jax.Array
     hang: jax.Array
     gyaw: jax.Array
     grasp_xy: jax.Array
     grasp: jax.Array
     above_a: jax.Array
-    drawer_opening: jax.Array
     handle: jax.Array
-    plate_xy: jax.Array
 
     def pick_place(self, prog: Program, target_xy, surface_z, lift_only=False) -> Program:
         """Grasp A, carry it above ``target_xy`` and set it down on a surface at ``surface_z``

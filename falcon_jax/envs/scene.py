@@ -67,6 +67,7 @@ CABINET_CENTER = (0.29, 0.31)
 CABINET_HALF = (0.10, 0.13, 0.065)
 DRAWER_FRONT_X = 0.185  # x of the cabinet's front face
 DRAWER_TRAVEL = 0.16
+DRAWER_SLIDE = dict(damping=8.0, armature=0.5, frictionloss=0.3)  # the drawer joint's dynamics
 DRAWER_BOTTOM_Z = 0.02  # top of the drawer's bottom board
 DRAWER_INNER_HALF = (0.085, 0.10)  # interior half extent (x, y)
 DRAWER_HANDLE = (0.158, 0.31, 0.085)  # knob centre, drawer closed
@@ -83,6 +84,7 @@ BUTTON_XY = (-0.20, 0.36)
 BUTTON_BASE_HALF = (0.04, 0.04, 0.012)
 BUTTON_CAP_HALF = (0.022, 0.022, 0.008)
 BUTTON_TRAVEL = 0.012
+BUTTON_SPRING = dict(stiffness=300.0, damping=3.0, armature=0.05)  # pushes the cap back up
 BUTTON_PRESSED = 0.007  # depression that counts as a press
 LAMP_POS = (0.31, 0.31, 0.13 + 0.03)
 LAMP_RADIUS = 0.028
@@ -189,6 +191,18 @@ def _box(
         conaffinity=conaffinity,
         group=group,
         **kw,
+    )
+
+
+def _limited_slide(body, name, axis, lo, hi, **dynamics):
+    """A slide joint along ``axis`` held to [lo, hi] metres; ``dynamics``: damping, armature, ..."""
+    return body.add_joint(
+        name=name,
+        type=mujoco.mjtJoint.mjJNT_SLIDE,
+        axis=list(axis),
+        range=[lo, hi],
+        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+        **dynamics,
     )
 
 
@@ -308,16 +322,7 @@ def build_spec() -> mujoco.MjSpec:
         (0.5, 0.5, 0.45, 1),
     )
     drawer = world.add_body(name="drawer", pos=[0, 0, 0])
-    drawer.add_joint(
-        name="drawer_slide",
-        type=mujoco.mjtJoint.mjJNT_SLIDE,
-        axis=[1, 0, 0],
-        range=[-DRAWER_TRAVEL, 0.0],
-        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-        damping=8.0,
-        armature=0.5,
-        frictionloss=0.3,
-    )
+    _limited_slide(drawer, "drawer_slide", (1, 0, 0), -DRAWER_TRAVEL, 0.0, **DRAWER_SLIDE)
     dcol = (0.55, 0.38, 0.24, 1)
     ix, iy = DRAWER_INNER_HALF
     inner_cx = DRAWER_FRONT_X + 0.005 + ix
@@ -401,16 +406,7 @@ def build_spec() -> mujoco.MjSpec:
         contype=SURF,
     )
     button = world.add_body(name="button", pos=[bx, by, 2 * BUTTON_BASE_HALF[2]])
-    button.add_joint(
-        name="button_press",
-        type=mujoco.mjtJoint.mjJNT_SLIDE,
-        axis=[0, 0, 1],
-        range=[-BUTTON_TRAVEL, 0.0],
-        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-        stiffness=300.0,
-        damping=3.0,
-        armature=0.05,
-    )
+    _limited_slide(button, "button_press", (0, 0, 1), -BUTTON_TRAVEL, 0.0, **BUTTON_SPRING)
     _box(
         button,
         "button_cap",
@@ -512,12 +508,12 @@ def build_spec() -> mujoco.MjSpec:
     )
     for side, sign in (("left", 1.0), ("right", -1.0)):
         f = hand.add_body(name=f"finger_{side}", gravcomp=1.0)
-        f.add_joint(
-            name=f"finger_{side}_slide",
-            type=mujoco.mjtJoint.mjJNT_SLIDE,
-            axis=[0, sign, 0],
-            range=[-FINGER_LIMIT_MARGIN, FINGER_MAX + FINGER_LIMIT_MARGIN],
-            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+        _limited_slide(
+            f,
+            f"finger_{side}_slide",
+            (0, sign, 0),
+            -FINGER_LIMIT_MARGIN,
+            FINGER_MAX + FINGER_LIMIT_MARGIN,
             armature=0.2,
             damping=12.0,
         )

@@ -22,10 +22,30 @@ def press_button(c):
     return prog
 
 
+def _switch_task(name, templates, *, turns_on: bool):
+    """Press the button once to bring the lamp from the other state into ``turns_on``'s."""
+
+    def wanted(light):  # the lamp as this task leaves it: on for light_on, off for light_off
+        return light if turns_on else ~light
+
+    return TaskDef(
+        name=name,
+        templates=templates,
+        time_limit=50,
+        a_kinds=(),
+        placement=Placement(light=not turns_on),
+        success=lambda v: wanted(v.light) & ~wanted(v.start_light),
+        expert=press_button,
+        chain=ChainRule(
+            args=C.no_args, feasible=lambda v: ~wanted(v.light), light_after=turns_on, order=0
+        ),
+    )
+
+
 TASKS = (
-    TaskDef(
-        name="light_on",
-        templates=(
+    _switch_task(
+        "light_on",
+        (
             "turn on the light",
             "switch the light on",
             "press the button to turn on the light",
@@ -33,16 +53,11 @@ TASKS = (
             "make the lamp glow",
             "light up the lamp",
         ),
-        time_limit=50,
-        a_kinds=(),
-        placement=Placement(light=False),
-        success=lambda v: v.light & ~v.start_light,
-        expert=press_button,
-        chain=ChainRule(args=C.no_args, feasible=lambda v: ~v.light, light_after=True, order=0),
+        turns_on=True,
     ),
-    TaskDef(
-        name="light_off",
-        templates=(
+    _switch_task(
+        "light_off",
+        (
             "turn off the light",
             "switch the light off",
             "press the button to turn off the light",
@@ -50,11 +65,6 @@ TASKS = (
             "make the lamp go dark",
             "switch off the lamp",
         ),
-        time_limit=50,
-        a_kinds=(),
-        placement=Placement(light=True),
-        success=lambda v: ~v.light & v.start_light,
-        expert=press_button,
-        chain=ChainRule(args=C.no_args, feasible=lambda v: v.light, light_after=False, order=0),
+        turns_on=False,
     ),
 )

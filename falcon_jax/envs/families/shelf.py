@@ -37,14 +37,24 @@ def place_on(tier):
     return expert
 
 
-def _rule():
-    return ChainRule(args=C.each_object, feasible=lambda v: v.fa, consumes_a=True, order=3)
+def _shelf_task(name, tier, templates):
+    """A (a block or can) set down on ``tier``; any object may be next in a chain."""
+    return TaskDef(
+        name=name,
+        templates=templates,
+        time_limit=120,
+        a_kinds=(KIND_BLOCK, KIND_CAN),
+        success=on_tier(tier),
+        expert=place_on(tier),
+        chain=ChainRule(args=C.each_object, feasible=lambda v: v.fa, consumes_a=True, order=3),
+    )
 
 
 TASKS = (
-    TaskDef(
-        name="shelf_top",
-        templates=(
+    _shelf_task(
+        "shelf_top",
+        S.SHELF_HIGH,
+        (
             "place the {a} on the top shelf",
             "put the {a} on the top shelf",
             "move the {a} onto the top shelf",
@@ -52,15 +62,11 @@ TASKS = (
             "position the {a} on the upper shelf",
             "lift the {a} up onto the highest level of the shelf",
         ),
-        time_limit=120,
-        a_kinds=(KIND_BLOCK, KIND_CAN),
-        success=on_tier(S.SHELF_HIGH),
-        expert=place_on(S.SHELF_HIGH),
-        chain=_rule(),
     ),
-    TaskDef(
-        name="shelf_bottom",
-        templates=(
+    _shelf_task(
+        "shelf_bottom",
+        S.SHELF_LOW,
+        (
             "place the {a} on the bottom shelf",
             "put the {a} on the bottom shelf",
             "move the {a} onto the bottom shelf",
@@ -68,10 +74,5 @@ TASKS = (
             "put the {a} on the lower shelf",
             "position the {a} on the lowest level of the shelf",
         ),
-        time_limit=120,
-        a_kinds=(KIND_BLOCK, KIND_CAN),
-        success=on_tier(S.SHELF_LOW),
-        expert=place_on(S.SHELF_LOW),
-        chain=_rule(),
     ),
 )
