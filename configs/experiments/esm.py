@@ -22,9 +22,7 @@ def get_config(size: str = "tiny") -> ConfigDict:
     c.claim = "A longer-trained ESM gives a more successful FALCON; no pre-training gives less."
     c.base = "demo"
     c.sizes = suite.sizes()
-    c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
-    c.measure = "success"
     c.esm_quality = dict(suite.ESM_QUALITY)
     no_pretraining = merge(
         at("run_stages", ("vla_2d", "stage1", "stage2")),

@@ -16,10 +16,7 @@ def get_config() -> ConfigDict:
     c = ConfigDict()
     c.name = "fusion"
     c.claim = "Element-wise addition fuses at least as well as FiLM, cross-attention or VLM tokens."
-    c.base = "demo"
     c.sizes = suite.sizes()
-    c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
-    c.measure = "success"
     c.arms = [dict(name=f, overrides=at("model.head.fusion", f)) for f in FUSIONS]
     return c

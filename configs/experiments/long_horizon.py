@@ -12,9 +12,7 @@ def get_config() -> ConfigDict:
     c = ConfigDict()
     c.name = "long_horizon"
     c.claim = "FALCON completes longer instruction chains than the 2D baseline."
-    c.base = "demo"
     c.sizes = suite.sizes(chains=True)
-    c.common = {}
     c.eval = dict(suite.EVAL, episodes=4, chains=32)
     c.measure = "chains"
     c.arms = [

@@ -17,11 +17,8 @@ def get_config() -> ConfigDict:
         "FALCON is equal to or better than the 2D baseline in distribution and clearly better on "
         "the spatial axes (object scale, support height)."
     )
-    c.base = "demo"
     c.sizes = suite.sizes()
-    c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.AXES))
-    c.measure = "success"
     c.esm_quality = dict(suite.ESM_QUALITY)  # the FALCON arm's pre-trained ESM
     c.arms = [
         dict(name="falcon", overrides={}),

@@ -23,11 +23,8 @@ def get_config() -> ConfigDict:
         "A FALCON trained with depth still works with RGB only at test, and gains when depth is "
         "present."
     )
-    c.base = "demo"
     c.sizes = suite.sizes()
-    c.common = {}
     c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
-    c.measure = "success"
     c.arms = [
         dict(name=f"train_{train}/test_{test}", overrides=TRAIN[train], test_inputs=test)
         for train, tests in TESTS.items()
