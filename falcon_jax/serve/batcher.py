@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from falcon_jax.data.inputs import OBSERVATION_KEYS
+from falcon_jax.policy.adapters.common import check_text
 
 # What one client sends per step, without a batch axis: key -> (description, shape, dtype).
 # ``H, W`` are the client's image size (the policy resizes to the model's input); depth and its
@@ -219,14 +220,7 @@ class PolicyEngine:
             )
         if len(given) > 1:
             raise RequestError(f"observation has both {given[0]!r} and {given[1]!r}; send one")
-        text = message[given[0]]
-        if not isinstance(text, str):
-            raise RequestError(
-                f"observation[{given[0]!r}] must be a string, got {type(text).__name__}"
-            )
-        if not text.strip():
-            raise RequestError(f"observation[{given[0]!r}] is empty ({text!r})")
-        return text
+        return check_text(message, given[0], RequestError)
 
     def parse(self, client: ClientState, message: Any) -> Request | None:
         """A decoded message → a :class:`Request`, or None for a reset-only control message.

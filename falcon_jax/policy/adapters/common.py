@@ -51,17 +51,23 @@ def check_frame(x: Any, key: str, *, shape: tuple[int, int] | None = None) -> np
     return a
 
 
+def check_text(
+    observation: Mapping[str, Any], key: str, error: type[Exception] = AdapterError
+) -> str:
+    """``observation[key]`` as a non-empty string, else ``error`` naming the key (the adapters' and
+    the policy server's one instruction check)."""
+    text = observation[key]
+    if not isinstance(text, str):
+        raise error(f"observation[{key!r}] must be a string, got {type(text).__name__}")
+    if not text.strip():
+        raise error(f"observation[{key!r}] is empty ({text!r})")
+    return text
+
+
 def check_instruction(raw: Mapping[str, Any]) -> str:
     if "instruction" not in raw:
         raise AdapterError(f"observation has no 'instruction'; got keys {sorted(raw)}")
-    text = raw["instruction"]
-    if not isinstance(text, str):
-        raise AdapterError(
-            f"observation['instruction'] must be a string, got {type(text).__name__}"
-        )
-    if not text.strip():
-        raise AdapterError(f"observation['instruction'] is empty ({text!r})")
-    return text
+    return check_text(raw, "instruction")
 
 
 def action_rows(output: Any, *, rows: int, where: str) -> np.ndarray:
