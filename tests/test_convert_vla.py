@@ -40,36 +40,48 @@ VLM = Kosmos2Config(
 )
 
 
-@pytest.fixture(scope="module")
-def official(fixtures_dir, tmp_path_factory):
-    """A tiny official-layout VLA state dict: HF Kosmos-2 + action token + fixture ESM + fixture FC head."""
+def official_vla_state_dict(fixtures_dir, vlm: Kosmos2Config) -> dict:
+    """A tiny official-layout VLA state dict (torch tensors, seed 0): HF Kosmos-2 of ``vlm`` +
+    action token + the fixture ESM (``model.act_head.vggt_net.*``) + the fixture FC head."""
     torch.manual_seed(0)
     hf = transformers.Kosmos2ForConditionalGeneration(
-        transformers.Kosmos2Config(**VLM.to_hf())
+        transformers.Kosmos2Config(**vlm.to_hf())
     ).eval()
     sd = {f"model.backbone.{k}": v for k, v in hf.state_dict().items()}
     sd["model.action_token"] = torch.randn(32)
-    esm = load_file(str(fixtures_dir / "esm.safetensors"))
-    head = load_file(str(fixtures_dir / "head.safetensors"))
-    for k, v in esm.items():
+    for k, v in load_file(str(fixtures_dir / "esm.safetensors")).items():
         if k.startswith("params."):
             sd["model.act_head.vggt_net." + k[len("params.") :]] = torch.from_numpy(v)
-    for k, v in head.items():
+    for k, v in load_file(str(fixtures_dir / "head.safetensors")).items():
         if k.startswith("params.fc."):
             sd["model.act_head." + k[len("params.fc.") :]] = torch.from_numpy(v)
-    root = tmp_path_factory.mktemp("vla")
-    ckpt = root / "last.pt"
-    # a DeepSpeed-style dump: module. prefix, Lightning client state beside the weights
-    torch.save(
-        {"state_dict": {"module." + k: v for k, v in sd.items()}, "epoch": 3, "global_step": 10},
-        ckpt,
-    )
+    return sd
+
+
+def write_official_run_files(root, fixtures_dir, vlm: Kosmos2Config) -> dict:
+    """What the converter reads beside an official checkpoint, into ``root``: config.json
+    (OFFICIAL_CONFIG), hf_config.json (``vlm``) and esm_hp.json (the fixture ESM's); → the ESM
+    hyperparameters."""
     (root / "config.json").write_text(json.dumps(OFFICIAL_CONFIG))
     (root / "hf_config.json").write_text(
-        json.dumps(transformers.Kosmos2Config(**VLM.to_hf()).to_dict())
+        json.dumps(transformers.Kosmos2Config(**vlm.to_hf()).to_dict())
     )
     esm_hp = json.load(open(fixtures_dir / "esm.json"))["hyperparameters"]
     (root / "esm_hp.json").write_text(json.dumps(esm_hp))
+    return esm_hp
+
+
+@pytest.fixture(scope="module")
+def official(fixtures_dir, tmp_path_factory):
+    """The tiny official VLA as a DeepSpeed-style dump (``module.`` prefix, Lightning client state
+    beside the weights) with its config files and statistics."""
+    sd = official_vla_state_dict(fixtures_dir, VLM)
+    root = tmp_path_factory.mktemp("vla")
+    torch.save(
+        {"state_dict": {"module." + k: v for k, v in sd.items()}, "epoch": 3, "global_step": 10},
+        root / "last.pt",
+    )
+    esm_hp = write_official_run_files(root, fixtures_dir, VLM)
     stats = {
         "action": {
             "q01": [-0.1] * 6 + [0.0],

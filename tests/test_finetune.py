@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from model_helpers import micro_config, train_sentencepiece, write_official_checkpoint
 from test_data_lerobot import LENGTHS, TASKS, episode_of, write_v21
+from test_train_checkpoints import run_toy
 
 from falcon_jax.policy.holdout import ARM_DIMS, GRIPPER, ErrorSums
 from falcon_jax.recipe.configs_lib import (
@@ -350,14 +351,7 @@ def test_init_from_sources_covering_every_parameter_skips_the_random_init(tmp_pa
     }
 
     def run(workdir, sources=None):
-        return run_lib.run_training(
-            config,
-            init_params=toy.toy_init_params,
-            loss_fn=toy.toy_loss_fn,
-            make_train_iterator=lambda **kw: toy.ToyIterator(4, **kw),
-            workdir=str(workdir),
-            param_sources=sources,
-        )
+        return run_toy(config, workdir, batch_size=4, param_sources=sources)
 
     fresh = run(tmp_path / "fresh").state.params  # no sources: the random init
     assert len(inits) == 1

@@ -24,6 +24,7 @@ import pytest
 from model_helpers import init_params, micro_config
 from openpi_client import msgpack_numpy as openpi_msgpack
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from test_policy import STATS  # the in-process policy tests' action statistics
 from websockets.sync.client import connect
 
 from falcon_jax.convert.__main__ import write_checkpoint
@@ -46,14 +47,6 @@ from falcon_jax.serve.client import PolicyClient, ServerError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTRUCTIONS = ["pick up the red block", "open the drawer"]
-STATS = {
-    "action": {
-        "normalization": "bounds_q99",
-        "q01": [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6, 0.0],
-        "q99": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0],
-        "mask": [True] * 6 + [False],
-    }
-}
 MAX_BATCH = 4
 STARTUP_S = 600  # import + checkpoint load on a loaded 2-core CI box; compiles come later
 REPLY_S = 300  # one reply may include a compile of a new batch bucket

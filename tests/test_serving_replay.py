@@ -9,6 +9,7 @@ checkpoint against inputs built by hand under the official conventions. The ``in
 is required and checked field by field.
 """
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -17,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from model_helpers import OFFICIAL_CONFIG
 from PIL import Image
 
 from falcon_jax.convert.common import flatten_tree
@@ -323,45 +323,17 @@ def test_converted_official_checkpoint_serves_with_the_official_conventions(
     fixtures_dir, sp_tokenizer, tmp_path
 ):
     torch = pytest.importorskip("torch")
-    transformers = pytest.importorskip("transformers")
-    from safetensors.numpy import load_file
+    # the converter tests' tiny official VLA (torch + transformers, else a skip)
+    from test_convert_vla import VLM, official_vla_state_dict, write_official_run_files
 
     from falcon_jax.convert.__main__ import main as convert_main
-    from falcon_jax.models.vlm.config import (
-        Kosmos2Config,
-        Kosmos2TextConfig,
-        Kosmos2VisionConfig,
-    )
     from falcon_jax.models.vlm.tokenizer import Kosmos2Tokenizer
 
     tok = Kosmos2Tokenizer.from_file(str(sp_tokenizer))
-    vlm = Kosmos2Config(
-        vision=Kosmos2VisionConfig(
-            width=32, layers=1, heads=4, mlp_dim=64, image_size=56, patch_size=14
-        ),
-        text=Kosmos2TextConfig(vocab_size=tok.vocab_size, width=32, layers=1, heads=4, ffn_dim=64),
-        latent_query_num=4,
-    )
-    official = OFFICIAL_CONFIG
-    torch.manual_seed(0)
-    hf = transformers.Kosmos2ForConditionalGeneration(
-        transformers.Kosmos2Config(**vlm.to_hf())
-    ).eval()
-    sd = {f"model.backbone.{k}": v for k, v in hf.state_dict().items()}
-    sd["model.action_token"] = torch.randn(32)
-    for k, v in load_file(str(fixtures_dir / "esm.safetensors")).items():
-        if k.startswith("params."):
-            sd["model.act_head.vggt_net." + k[len("params.") :]] = torch.from_numpy(v)
-    for k, v in load_file(str(fixtures_dir / "head.safetensors")).items():
-        if k.startswith("params.fc."):
-            sd["model.act_head." + k[len("params.fc.") :]] = torch.from_numpy(v)
+    vlm = dataclasses.replace(VLM, text=dataclasses.replace(VLM.text, vocab_size=tok.vocab_size))
+    sd = official_vla_state_dict(fixtures_dir, vlm)
     torch.save({"state_dict": sd}, tmp_path / "last.pt")
-    (tmp_path / "config.json").write_text(json.dumps(official))
-    (tmp_path / "hf_config.json").write_text(
-        json.dumps(transformers.Kosmos2Config(**vlm.to_hf()).to_dict())
-    )
-    esm_hp = json.load(open(fixtures_dir / "esm.json"))["hyperparameters"]
-    (tmp_path / "esm_hp.json").write_text(json.dumps(esm_hp))
+    write_official_run_files(tmp_path, fixtures_dir, vlm)
     q01 = np.array([-0.1, -0.2, -0.3, -0.05, -0.02, -0.4, 0.0])
     q99 = np.array([0.1, 0.3, 0.2, 0.05, 0.06, 0.4, 1.0])
     stats_json = {"action": {"q01": q01.tolist(), "q99": q99.tolist()}, "num_transitions": 10}

@@ -36,12 +36,14 @@ def _config(num_steps, *, lr=1e-2, save_every=N):
     }
 
 
-def _run(config, workdir, **kw):
+def run_toy(config, workdir, *, batch_size: int = 8, **kw):
+    """``run_training`` of the toy model (``falcon_jax.train.testing``) on ``ToyIterator`` batches
+    of ``batch_size`` rows; ``kw``: run_training's options (param_sources, ...)."""
     return T.run_training(
         config,
         init_params=toy.toy_init_params,
         loss_fn=toy.toy_loss_fn,
-        make_train_iterator=lambda **it: toy.ToyIterator(8, **it),
+        make_train_iterator=lambda **it: toy.ToyIterator(batch_size, **it),
         workdir=str(workdir),
         **kw,
     )
@@ -84,9 +86,9 @@ def test_kill_and_resume_equals_an_uninterrupted_run_bit_for_bit(tmp_path):
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
 
-    resumed = _run(_config(2 * N), tmp_path / "killed")
+    resumed = run_toy(_config(2 * N), tmp_path / "killed")
     assert resumed.resumed_from == N
-    reference = _run(_config(2 * N), tmp_path / "reference")
+    reference = run_toy(_config(2 * N), tmp_path / "reference")
     assert reference.resumed_from is None
     assert int(resumed.state.step) == int(reference.state.step) == 2 * N
     toy.assert_trees_bitwise_equal(resumed.state.params, reference.state.params, "params")
@@ -214,14 +216,14 @@ def test_config_mismatch_is_reported_as_a_readable_diff():
 
 
 def test_run_training_resume_checks_the_stored_config(tmp_path):
-    first = _run(_config(2, save_every=1), tmp_path)
+    first = run_toy(_config(2, save_every=1), tmp_path)
     assert int(first.state.step) == 2
     with pytest.raises(
         T.ConfigMismatchError, match="stage/groups/all/lr: checkpoint 0.01 != --config 0.02"
     ):
-        _run(_config(3, lr=2e-2, save_every=1), tmp_path)
+        run_toy(_config(3, lr=2e-2, save_every=1), tmp_path)
     # A longer run is allowed by the config's resume_ignore; a changed lr only when forced.
-    forced = _run(_config(3, lr=2e-2, save_every=1), tmp_path, allow_config_mismatch=True)
+    forced = run_toy(_config(3, lr=2e-2, save_every=1), tmp_path, allow_config_mismatch=True)
     assert forced.resumed_from == 2 and int(forced.state.step) == 3
     # Restoring into another stage's state is refused with the differing trees listed.
     other = T.build_program(
@@ -239,7 +241,7 @@ def test_run_training_resume_checks_the_stored_config(tmp_path):
 
 
 def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog):
-    source_run = _run(_config(2, save_every=2), tmp_path / "stage1")
+    source_run = run_toy(_config(2, save_every=2), tmp_path / "stage1")
     source = jax.device_get(source_run.state.params)
     mesh = T.make_mesh({"fsdp": 4})
     prog = T.build_program(
@@ -287,7 +289,7 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
             "name": "stage1",
         }
     ]
-    stage2 = _run(config, tmp_path / "stage2")
+    stage2 = run_toy(config, tmp_path / "stage2")
     assert stage2.resumed_from is None and stage2.load_report.summary() == report.summary()
     toy.assert_trees_bitwise_equal(stage2.state.params["encoder"], source["encoder"])
     toy.assert_trees_bitwise_equal(stage2.state.params["blocks"], source["blocks"])
@@ -310,7 +312,7 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
 
 
 def test_params_only_loading_is_strict(tmp_path):
-    _run(_config(1, save_every=1), tmp_path / "s1")
+    run_toy(_config(1, save_every=1), tmp_path / "s1")
     ckpt_dir = str(tmp_path / "s1" / "checkpoints")
     wide = jax.eval_shape(lambda k: toy.toy_init_params(k, width=32), jax.random.PRNGKey(0))
     mesh = T.make_mesh({}, jax.devices()[:1])
