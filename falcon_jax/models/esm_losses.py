@@ -276,10 +276,11 @@ def regression_loss(
     return loss_conf, loss_grad, loss_reg
 
 
-def _dense_loss(pred, conf, gt, mask, name, gradient, **kw) -> dict:
+def _dense_loss(pred, conf, gt, mask, name, **options) -> dict:
+    """The ``loss_{conf,reg,grad}_{name}`` terms of :func:`regression_loss` (``options``)."""
     mask = mask.astype(bool)
     gt = fix_inf_nan(gt)
-    loss_conf, loss_grad, loss_reg = regression_loss(pred, gt, mask, conf, gradient=gradient, **kw)
+    loss_conf, loss_grad, loss_reg = regression_loss(pred, gt, mask, conf, **options)
     enough = jnp.sum(mask) >= 100  # the reference skips batches with fewer valid pixels
     zero = jnp.zeros((), pred.dtype)
     return {
@@ -289,53 +290,22 @@ def _dense_loss(pred, conf, gt, mask, name, gradient, **kw) -> dict:
     }
 
 
-def depth_loss(
-    pred_depth: jax.Array,
-    depth_conf: jax.Array,
-    gt_depth: jax.Array,
-    mask: jax.Array,
-    *,
-    gradient: str | None = "grad",
-    gamma: float = 1.0,
-    alpha: float = 0.2,
-    valid_range: float = 0.98,
-) -> dict:
-    """Depth terms: pred_depth (B, S, H, W, 1), depth_conf (B, S, H, W), gt_depth (B, S, H, W), mask (B, S, H, W)."""
-    return _dense_loss(
-        pred_depth,
-        depth_conf,
-        gt_depth[..., None],
-        mask,
-        "depth",
-        gradient,
-        gamma=gamma,
-        alpha=alpha,
-        valid_range=valid_range,
-    )
+def depth_loss(pred_depth, depth_conf, gt_depth, mask, *, gradient="grad", **options) -> dict:
+    """Depth terms: pred_depth (B, S, H, W, 1), depth_conf (B, S, H, W), gt_depth (B, S, H, W), mask (B, S, H, W).
+
+    ``gradient`` and ``options`` (``gamma``, ``alpha``, ``valid_range``) as in :func:`regression_loss`.
+    """
+    gt = gt_depth[..., None]
+    return _dense_loss(pred_depth, depth_conf, gt, mask, "depth", gradient=gradient, **options)
 
 
-def point_loss(
-    pred_points: jax.Array,
-    points_conf: jax.Array,
-    gt_points: jax.Array,
-    mask: jax.Array,
-    *,
-    gradient: str | None = "normal",
-    gamma: float = 1.0,
-    alpha: float = 0.2,
-    valid_range: float = 0.98,
-) -> dict:
-    """World-point terms: pred_points / gt_points (B, S, H, W, 3), points_conf and mask (B, S, H, W)."""
+def point_loss(pred_points, points_conf, gt_points, mask, *, gradient="normal", **options) -> dict:
+    """World-point terms: pred_points / gt_points (B, S, H, W, 3), points_conf and mask (B, S, H, W).
+
+    ``gradient`` and ``options`` (``gamma``, ``alpha``, ``valid_range``) as in :func:`regression_loss`.
+    """
     return _dense_loss(
-        pred_points,
-        points_conf,
-        gt_points,
-        mask,
-        "point",
-        gradient,
-        gamma=gamma,
-        alpha=alpha,
-        valid_range=valid_range,
+        pred_points, points_conf, gt_points, mask, "point", gradient=gradient, **options
     )
 
 

@@ -24,7 +24,13 @@ import numpy as np
 
 from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.dino import DinoPatchEmbed, PatchEmbed
-from falcon_jax.models.esm.layers import Block, dense_init, rope_positions, rope_tables
+from falcon_jax.models.esm.layers import (
+    Block,
+    block_kwargs,
+    dense,
+    rope_positions,
+    rope_tables,
+)
 from falcon_jax.nn.precision import canonical_dtype
 
 
@@ -45,15 +51,9 @@ class AlternatingLayer(nn.Module):
         tokens, kept = carry  # (B, S, T, C), (n_keep, B, S, T, 2C)
         cfg = self.config
         b, s, t, c = tokens.shape
-        kwargs = dict(
-            num_heads=cfg.num_heads,
-            mlp_ratio=cfg.mlp_ratio,
-            eps=1e-5,
-            init_values=cfg.init_values,
-            qk_norm=True,
-            dtype=canonical_dtype(cfg.dtype),
-            param_dtype=canonical_dtype(cfg.param_dtype),
-            attention_impl=cfg.attention_impl,
+        dt = canonical_dtype(cfg.dtype)
+        kwargs = block_kwargs(
+            cfg, cfg.num_heads, cfg.mlp_ratio, cfg.init_values, dtype=dt, qk_norm=True
         )
         cls = nn.remat(Block) if cfg.remat else Block
         frame_out = cls(**kwargs, name="frame_blocks")(tokens.reshape(b * s, t, c), *rope_frame)
@@ -153,9 +153,7 @@ class Aggregator(nn.Module):
         ).astype(jnp.float32)
         camera = expand_first_frame_tokens(camera_token, b, s)
         if pose_encoding is not None:
-            gt = nn.Dense(
-                c, dtype=jnp.float32, param_dtype=pdt, kernel_init=dense_init, name="pose_embedding"
-            )(pose_encoding.astype(jnp.float32))
+            gt = dense(c, jnp.float32, pdt, "pose_embedding")(pose_encoding.astype(jnp.float32))
             self.sow("intermediates", "camera_token_gt", gt)
             camera = jnp.where(camera_frames[:, :, None, None], gt[:, :, None, :], camera)
         registers = expand_first_frame_tokens(register_token, b, s)

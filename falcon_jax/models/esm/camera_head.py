@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from falcon_jax.models.esm.config import ESMConfig
-from falcon_jax.models.esm.layers import Mlp, block_stack, dense_init, layer_norm
+from falcon_jax.models.esm.layers import Mlp, block_kwargs, block_stack, dense, layer_norm
 from falcon_jax.nn.precision import canonical_dtype
 
 
@@ -35,28 +35,12 @@ class CameraHead(nn.Module):
         dt = canonical_dtype(cfg.head_dtype)
         pdt = canonical_dtype(cfg.param_dtype)
         empty = self.param("empty_pose_tokens", nn.initializers.zeros, (1, 1, cfg.pose_dim), pdt)
-        embed_pose = nn.Dense(
-            d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="embed_pose"
+        embed_pose = dense(d, dt, pdt, "embed_pose")
+        modulation = dense(3 * d, dt, pdt, "poseLN_modulation")
+        trunk_blocks = block_kwargs(
+            cfg, cfg.camera_num_heads, cfg.camera_mlp_ratio, cfg.camera_init_values, dtype=dt
         )
-        modulation = nn.Dense(
-            3 * d, dtype=dt, param_dtype=pdt, kernel_init=dense_init, name="poseLN_modulation"
-        )
-        trunk = block_stack(
-            cfg.camera_trunk_depth,
-            dict(
-                num_heads=cfg.camera_num_heads,
-                mlp_ratio=cfg.camera_mlp_ratio,
-                eps=1e-5,
-                init_values=cfg.camera_init_values,
-                qk_norm=False,
-                dtype=dt,
-                param_dtype=pdt,
-                attention_impl=cfg.attention_impl,
-            ),
-            cfg.remat,
-            name="trunk",
-            unroll=cfg.scan_unroll,
-        )
+        trunk = block_stack(cfg, cfg.camera_trunk_depth, trunk_blocks, name="trunk")
         trunk_norm = layer_norm(1e-5, "trunk_norm", pdt)
         pose_branch = Mlp(d // 2, cfg.pose_dim, dt, pdt, name="pose_branch")
 

@@ -2,38 +2,28 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from falcon_jax.models.esm.config import ESMConfig
-from falcon_jax.models.esm.layers import block_stack, layer_norm
+from falcon_jax.models.esm.layers import PatchMatmul, block_kwargs, block_stack, layer_norm
 from falcon_jax.nn.precision import canonical_dtype
 
 
-class PatchConv(nn.Module):
+class PatchConv(PatchMatmul):
     """Non-overlapping p×p patchify convolution as one matmul (official ``PatchEmbed.proj``).
 
     ``kernel`` has the Flax conv layout (p, p, C_in, C_out), so a PyTorch Conv2d weight converts
     with the usual transpose.
     """
 
-    features: int
-    patch_size: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (N, H, W, C_in) → (N, H/p, W/p, features)."""
         n, h, w, c = x.shape
         p = self.patch_size
-        kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (p, p, c, self.features), self.param_dtype
-        )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        kernel, bias = self.kernel_and_bias(c)
         patches = x.reshape(n, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
         patches = patches.reshape(n, h // p, w // p, p * p * c)
         y = jnp.dot(
@@ -42,13 +32,8 @@ class PatchConv(nn.Module):
         return y + bias.astype(self.dtype)
 
 
-class PatchEmbed(nn.Module):
-    """Wrapper with the official sub-module name (``<name>.proj``)."""
-
-    features: int
-    patch_size: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
+class PatchEmbed(PatchMatmul):
+    """:class:`PatchConv` (same fields) under the official sub-module name (``<name>.proj``)."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -115,21 +100,9 @@ class DinoPatchEmbed(nn.Module):
             register_tokens.astype(jnp.float32), (n, cfg.dino_num_register_tokens, c)
         )
         x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
-        x = block_stack(
-            cfg.dino_depth,
-            dict(
-                num_heads=cfg.dino_num_heads,
-                mlp_ratio=cfg.dino_mlp_ratio,
-                eps=1e-6,
-                init_values=cfg.dino_init_values,
-                qk_norm=False,
-                dtype=dt,
-                param_dtype=pdt,
-                attention_impl=cfg.attention_impl,
-            ),
-            cfg.remat,
-            name="blocks",
-            unroll=cfg.scan_unroll,
-        )(x)
+        dino = block_kwargs(
+            cfg, cfg.dino_num_heads, cfg.dino_mlp_ratio, cfg.dino_init_values, eps=1e-6, dtype=dt
+        )
+        x = block_stack(cfg, cfg.dino_depth, dino, name="blocks")(x)
         x = layer_norm(1e-6, "norm", pdt)(x)
         return x[:, 1 + cfg.dino_num_register_tokens :]

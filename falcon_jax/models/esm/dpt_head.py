@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from falcon_jax.models.esm.config import ESMConfig
-from falcon_jax.models.esm.layers import layer_norm
+from falcon_jax.models.esm.layers import PatchMatmul, layer_norm
 from falcon_jax.nn.precision import canonical_dtype
 
 # ----------------------------------------------------------------------------- fixed functions
@@ -125,26 +125,19 @@ def conv(
     )
 
 
-class PatchConvTranspose(nn.Module):
-    """ConvTranspose2d with kernel = stride (no overlap): a per-pixel matmul + depth-to-space.
+class PatchConvTranspose(PatchMatmul):
+    """ConvTranspose2d with kernel = stride = ``patch_size`` (no overlap): a per-pixel matmul +
+    depth-to-space.
 
     ``out[n, s·i + a, s·j + b, o] = bias[o] + Σ_c x[n, i, j, c] · kernel[a, b, c, o]``; ``kernel`` is
     (s, s, C_in, C_out), i.e. the PyTorch weight [C_in, C_out, s, s] transposed by (2, 3, 0, 1).
     """
 
-    features: int
-    stride: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         n, h, w, c = x.shape
-        s = self.stride
-        kernel = self.param(
-            "kernel", nn.initializers.lecun_normal(), (s, s, c, self.features), self.param_dtype
-        )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        s = self.patch_size
+        kernel, bias = self.kernel_and_bias(c)
         y = jnp.einsum("nijc,abco->niajbo", x.astype(self.dtype), kernel.astype(self.dtype))
         return y.reshape(n, h * s, w * s, self.features) + bias.astype(self.dtype)
 

@@ -18,9 +18,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from falcon_jax.nn.attention import dot_product_attention
+from falcon_jax.nn.precision import canonical_dtype
 
 # Official init of Linear layers (timm-style truncated normal); only matters when training from scratch.
 dense_init = nn.initializers.truncated_normal(stddev=0.02)
+
+
+def dense(features: int, dtype: Any, param_dtype: Any, name: str) -> nn.Dense:
+    """A Linear layer with the official init, computing in ``dtype``, stored in ``param_dtype``."""
+    return nn.Dense(
+        features, dtype=dtype, param_dtype=param_dtype, kernel_init=dense_init, name=name
+    )
 
 
 def layer_norm(
@@ -67,21 +75,33 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(
-            self.hidden_dim,
-            dtype=self.dtype,
-            param_dtype=self.param_dtype,
-            kernel_init=dense_init,
-            name="fc1",
-        )(x)
-        x = gelu(x)
-        return nn.Dense(
-            self.out_dim,
-            dtype=self.dtype,
-            param_dtype=self.param_dtype,
-            kernel_init=dense_init,
-            name="fc2",
-        )(x)
+        x = gelu(dense(self.hidden_dim, self.dtype, self.param_dtype, "fc1")(x))
+        return dense(self.out_dim, self.dtype, self.param_dtype, "fc2")(x)
+
+
+class PatchMatmul(nn.Module):
+    """Fields and parameters of a non-overlapping p×p patch (de)convolution computed as a matmul.
+
+    ``kernel`` has the Flax conv layout (p, p, C_in, C_out) (lecun-normal init), ``bias`` is (C_out,)
+    (zeros); subclasses define ``__call__``.
+    """
+
+    features: int
+    patch_size: int
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    def kernel_and_bias(self, in_features: int) -> tuple[jax.Array, jax.Array]:
+        """The ``kernel`` (p, p, in_features, features) and ``bias`` (features,) parameters."""
+        p = self.patch_size
+        kernel = self.param(
+            "kernel",
+            nn.initializers.lecun_normal(),
+            (p, p, in_features, self.features),
+            self.param_dtype,
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        return kernel, bias
 
 
 # ----------------------------------------------------------------------------- 2-D RoPE
@@ -142,10 +162,14 @@ def apply_rope_2d(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- attention and block
 
 
-class Attention(nn.Module):
-    """Multi-head self-attention with fused qkv (rows q | k | v, head-major), optional QK-norm / RoPE.
+class _AttentionFields(nn.Module):
+    """The fields of :class:`Attention`, which a :class:`Block` also has and hands to its attention.
 
-    Param names follow the official module: ``qkv``, ``q_norm``, ``k_norm``, ``proj``.
+    Attributes:
+      num_heads: attention heads.
+      qk_norm: per-head LayerNorm on q and k (aggregator blocks).
+      dtype / param_dtype: compute / storage dtypes.
+      attention_impl: ``falcon_jax.nn.dot_product_attention`` backend.
     """
 
     num_heads: int
@@ -154,6 +178,13 @@ class Attention(nn.Module):
     param_dtype: Any = jnp.float32
     attention_impl: str = "auto"
 
+
+class Attention(_AttentionFields):
+    """Multi-head self-attention with fused qkv (rows q | k | v, head-major), optional QK-norm / RoPE.
+
+    Param names follow the official module: ``qkv``, ``q_norm``, ``k_norm``, ``proj``.
+    """
+
     @nn.compact
     def __call__(
         self, x: jax.Array, rope_cos: jax.Array | None = None, rope_sin: jax.Array | None = None
@@ -161,13 +192,7 @@ class Attention(nn.Module):
         """x: (B, T, C) → (B, T, C); rope tables (T, head_dim) or None."""
         b, t, c = x.shape
         hd = c // self.num_heads
-        qkv = nn.Dense(
-            3 * c,
-            dtype=self.dtype,
-            param_dtype=self.param_dtype,
-            kernel_init=dense_init,
-            name="qkv",
-        )(x)
+        qkv = dense(3 * c, self.dtype, self.param_dtype, "qkv")(x)
         qkv = qkv.reshape(b, t, 3, self.num_heads, hd)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         if self.qk_norm:
@@ -182,29 +207,21 @@ class Attention(nn.Module):
             q.astype(dt), k.astype(dt), v.astype(dt), implementation=self.attention_impl
         )
         out = out.reshape(b, t, c)
-        return nn.Dense(
-            c, dtype=self.dtype, param_dtype=self.param_dtype, kernel_init=dense_init, name="proj"
-        )(out)
+        return dense(c, self.dtype, self.param_dtype, "proj")(out)
 
 
-class Block(nn.Module):
+class Block(_AttentionFields):
     """Pre-norm transformer block: x + ls1·attn(norm1(x)), then x + ls2·mlp(norm2(x)).
 
-    Attributes:
-      num_heads, mlp_ratio: attention heads and MLP expansion.
+    Attributes (besides those of :class:`Attention`):
+      mlp_ratio: MLP expansion.
       eps: LayerNorm eps (1e-6 for DINOv2, 1e-5 for the aggregator and the camera trunk).
       init_values: LayerScale init.
-      qk_norm: per-head LayerNorm on q and k (aggregator blocks).
     """
 
-    num_heads: int
     mlp_ratio: float = 4.0
     eps: float = 1e-5
     init_values: float = 0.01
-    qk_norm: bool = False
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    attention_impl: str = "auto"
 
     @nn.compact
     def __call__(
@@ -231,22 +248,49 @@ def _scan_body(block: nn.Module, x, _, rope_cos, rope_sin):
     return block(x, rope_cos, rope_sin), None
 
 
-def block_stack(num_layers: int, block_kwargs: dict, remat: bool, name: str, unroll: int = 1):
-    """``num_layers`` :class:`Block`s with parameters stacked on a leading layer axis.
+def block_kwargs(
+    config: Any,
+    num_heads: int,
+    mlp_ratio: float,
+    init_values: float,
+    *,
+    dtype: Any,
+    eps: float = 1e-5,
+    qk_norm: bool = False,
+) -> dict:
+    """:class:`Block` fields of one ESM stack; the parameter dtype and the attention backend are
+    the model-wide ``config.param_dtype`` / ``config.attention_impl`` (``config``: an ``ESMConfig``).
+
+    ``eps`` is the LayerNorm eps: 1e-5 (aggregator, camera trunk) unless given (DINOv2: 1e-6)."""
+    return dict(
+        num_heads=num_heads,
+        mlp_ratio=mlp_ratio,
+        eps=eps,
+        init_values=init_values,
+        qk_norm=qk_norm,
+        dtype=dtype,
+        param_dtype=canonical_dtype(config.param_dtype),
+        attention_impl=config.attention_impl,
+    )
+
+
+def block_stack(config: Any, num_layers: int, blocks: dict, name: str):
+    """``num_layers`` copies of ``Block(**blocks)`` with parameters stacked on a leading layer axis.
 
     Returns ``run(x, rope_cos=None, rope_sin=None) -> x``; the stack is one ``nn.scan`` (one compiled
-    body whatever the depth) and each block is rematerialised when ``remat`` is on. Must be called
-    inside a compact method; the parameters live under ``name``.
+    body whatever the depth, ``config.scan_unroll`` layers per iteration) and each block is
+    rematerialised when ``config.remat`` is on. Must be called inside a compact method; the
+    parameters live under ``name``.
     """
-    cls = nn.remat(Block) if remat else Block
-    block = cls(**block_kwargs, name=name)
+    cls = nn.remat(Block) if config.remat else Block
+    block = cls(**blocks, name=name)
     scanned = nn.scan(
         _scan_body,
         variable_axes={"params": 0},
         split_rngs={"params": True},
         in_axes=(0, nn.broadcast, nn.broadcast),
         length=num_layers,
-        unroll=min(max(int(unroll), 1), num_layers),
+        unroll=min(max(int(config.scan_unroll), 1), num_layers),
     )
 
     def run(x, rope_cos=None, rope_sin=None):
