@@ -282,6 +282,19 @@ def _kw(c) -> dict:
     return dict(dtype=c.dtype, param_dtype=c.param_dtype)
 
 
+def _cross_attention_variant(name: str, formula: str, adapter_input: str) -> FusionVariant:
+    """A :class:`CrossAttentionFusion` variant; the two differ only in what the adapter reads."""
+    return FusionVariant(
+        name,
+        formula,
+        adapter_input=adapter_input,
+        module=lambda c: CrossAttentionFusion(c.cross_attention_heads, **_kw(c)),
+        adapter_zero_init=False,
+        cost=cross_attention_cost,
+        check=_check_heads,
+    )
+
+
 register(
     FusionVariant("add", "t_act + D(pool(T_spl))", module=lambda c: AddFusion(), official=True)
 )
@@ -295,24 +308,15 @@ register(
     )
 )
 register(
-    FusionVariant(
-        "cross_attention",
-        "t_act + W_o·MHA(q = t_act, k = v = D(pool(T_spl)))",
-        module=lambda c: CrossAttentionFusion(c.cross_attention_heads, **_kw(c)),
-        adapter_zero_init=False,
-        cost=cross_attention_cost,
-        check=_check_heads,
+    _cross_attention_variant(
+        "cross_attention", "t_act + W_o·MHA(q = t_act, k = v = D(pool(T_spl)))", "pooled"
     )
 )
 register(
-    FusionVariant(
+    _cross_attention_variant(
         "cross_attention_tokens",
         "t_act + W_o·MHA(q = t_act, k = v = D(T_spl)) over all P tokens",
-        adapter_input="tokens",
-        module=lambda c: CrossAttentionFusion(c.cross_attention_heads, **_kw(c)),
-        adapter_zero_init=False,
-        cost=cross_attention_cost,
-        check=_check_heads,
+        "tokens",
     )
 )
 register(
