@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -95,10 +95,23 @@ def check_keys(given: Any, known: Any, where: str, *, error: type[Exception] = V
 
 
 class FromDict:
-    """Mixin for frozen config dataclasses: ``Cls.from_dict(d)`` builds one from a mapping, unknown
-    keys an error of :func:`check_keys` naming ``Cls.from_dict``."""
+    """Mixin for frozen config dataclasses: ``Cls.from_dict(d)`` builds one from a mapping (or an
+    ``ml_collections.ConfigDict``), unknown keys an error of :func:`check_keys` naming
+    ``Cls.config_place`` (default ``"Cls.from_dict"``)."""
+
+    config_place: ClassVar[str] = ""
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]):
-        check_keys(d, cls, f"{cls.__name__}.from_dict")
-        return cls(**dict(d))
+    def from_dict(cls, d: Any):
+        return cls(**checked_mapping(d, cls, cls.config_place or f"{cls.__name__}.from_dict"))
+
+
+def checked_mapping(d: Any, known: Any, where: str) -> dict:
+    """``d`` as a dict (a ConfigDict through its ``to_dict``) whose keys :func:`check_keys` accepts;
+    ``ValueError`` naming ``where`` when it is no mapping."""
+    if not isinstance(d, Mapping) and callable(getattr(d, "to_dict", None)):
+        d = d.to_dict()  # ml_collections.ConfigDict is not a Mapping; its to_dict() is
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
+    check_keys(d, known, where)
+    return dict(d)

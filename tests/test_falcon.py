@@ -133,7 +133,10 @@ def test_bad_batches_are_rejected():
         ValueError, match="head.use_spatial must be True exactly when an ESM is configured"
     ):
         FalconConfig(vlm=mc.vlm, esm=None, head=mc.head)
-    with pytest.raises(ValueError, match="unknown model config keys"):
+    with pytest.raises(
+        ValueError,
+        match=r"^FalconConfig.from_dict: unknown keys \['use_wirst'\] \(closest: 'use_wirst' -> 'use_wrist'\?\)",
+    ):
         FalconConfig.from_dict({"vlm": {}, "head": {}, "use_wirst": True})
 
 

@@ -214,5 +214,8 @@ def test_head_rejects_bad_inputs():
         model.apply(params, feat)
     with pytest.raises(ValueError, match="head.fusion must be one of"):
         HeadConfig.tiny(fusion="concat")
-    with pytest.raises(ValueError, match="unknown head config keys"):
+    with pytest.raises(
+        ValueError,
+        match=r"^HeadConfig.from_dict: unknown keys \['chunck'\] \(closest: 'chunck' -> 'chunk'\?\)",
+    ):
         HeadConfig.from_dict({"chunk": 3, "chunck": 3})

@@ -34,6 +34,7 @@ from falcon_jax.models.head.fusion import ADAPTER_INPUTS
 from falcon_jax.models.vlm.config import Kosmos2Config
 from falcon_jax.models.vlm.kosmos2 import Kosmos2
 from falcon_jax.models.vlm.sequence import build_falcon_sequence
+from falcon_jax.tree import checked_mapping
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
@@ -138,11 +139,7 @@ class FalconConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FalconConfig:
-        d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown model config keys {unknown}; known keys: {sorted(known)}")
+        d = checked_mapping(d, cls, "FalconConfig.from_dict")
         vlm = d.pop("vlm")
         esm = d.pop("esm", None)
         head = d.pop("head")

@@ -7,14 +7,14 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
-from falcon_jax.tree import check_keys
+from falcon_jax.tree import FromDict
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 _CAMERA_NORMS = ("official", "robust")
 
 
 @dataclasses.dataclass(frozen=True)
-class ESMConfig:
+class ESMConfig(FromDict):
     """Sizes and numerics of the ESM (official ``VGGT_Camera_Replace_Depth``).
 
     Attributes:
@@ -172,12 +172,6 @@ class ESMConfig:
         from falcon_jax.models.sizes import ESM_SIZES
 
         return ESM_SIZES["fixture"].config(**overrides)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> ESMConfig:
-        """Builds a config from a plain mapping; unknown keys are an error."""
-        check_keys(d, cls, "ESMConfig.from_dict")
-        return cls(**dict(d))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

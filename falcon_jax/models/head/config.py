@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.models.head import fusion as fusion_registry
+from falcon_jax.tree import FromDict
 
 PREDICTORS = ("mlp", "lstm")
 POOLINGS = ("max", "mean")
 
 
 @dataclasses.dataclass(frozen=True)
-class HeadConfig:
+class HeadConfig(FromDict):
     """Spatial-Enhanced Action Head (official ``FCDecoder_ESM`` / ``LSTMDecoder_ESM``).
 
     Attributes:
@@ -121,12 +121,3 @@ class HeadConfig:
         from falcon_jax.models.sizes import model_configs
 
         return model_configs("fixture", head=overrides)[2]
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> HeadConfig:
-        d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown head config keys {unknown}; known keys: {sorted(known)}")
-        return cls(**d)

@@ -15,26 +15,13 @@ from collections.abc import Mapping
 from typing import Any
 
 from falcon_jax.nn.precision import canonical_dtype
-from falcon_jax.tree import check_keys
+from falcon_jax.tree import FromDict, checked_mapping
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 
 
-def _as_dict(d: Any) -> Any:
-    # ml_collections.ConfigDict is not a Mapping; its to_dict() is.
-    if not isinstance(d, Mapping) and callable(getattr(d, "to_dict", None)):
-        return d.to_dict()
-    return d
-
-
-def _reject_unknown(cls, d: Mapping[str, Any], where: str) -> None:
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
-    check_keys(d, cls, where)
-
-
 @dataclasses.dataclass(frozen=True)
-class Kosmos2VisionConfig:
+class Kosmos2VisionConfig(FromDict):
     """CLIP ViT image tower of Kosmos-2 (pre-LN, quick-GELU MLP, learned absolute positions).
 
     Attributes:
@@ -48,6 +35,8 @@ class Kosmos2VisionConfig:
       layer_norm_eps: epsilon of every vision LayerNorm.
       attention_dropout: dropout on the attention probabilities at train time (HF default 0).
     """
+
+    config_place = "Kosmos2Config.vision"
 
     width: int = 1024
     layers: int = 24
@@ -90,15 +79,9 @@ class Kosmos2VisionConfig:
         """Patch tokens plus the class token (257 at full size)."""
         return self.num_patches + 1
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2VisionConfig:
-        d = _as_dict(d)
-        _reject_unknown(cls, d, "Kosmos2Config.vision")
-        return cls(**d)
-
 
 @dataclasses.dataclass(frozen=True)
-class Kosmos2TextConfig:
+class Kosmos2TextConfig(FromDict):
     """Kosmos-2 text decoder (Magneto-style sub-LN transformer with fairseq sinusoidal positions).
 
     Attributes:
@@ -118,6 +101,8 @@ class Kosmos2TextConfig:
       pad_token_id / bos_token_id / eos_token_id: special ids (1 / 0 / 2); ``pad_token_id`` is also
         the fairseq ``padding_idx`` of the sinusoidal positions (positions start at pad + 1 = 2).
     """
+
+    config_place = "Kosmos2Config.text"
 
     vocab_size: int = 65037
     width: int = 2048
@@ -153,12 +138,6 @@ class Kosmos2TextConfig:
     @property
     def embed_scale(self) -> float:
         return math.sqrt(self.width) if self.scale_embedding else 1.0
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2TextConfig:
-        d = _as_dict(d)
-        _reject_unknown(cls, d, "Kosmos2Config.text")
-        return cls(**d)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -252,9 +231,7 @@ class Kosmos2Config:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Kosmos2Config:
         """From a (possibly nested) dict or ConfigDict; unknown keys at any level raise, naming them."""
-        d = _as_dict(d)
-        _reject_unknown(cls, d, "Kosmos2Config")
-        d = dict(d)
+        d = checked_mapping(d, cls, "Kosmos2Config")
         if "vision" in d and not isinstance(d["vision"], Kosmos2VisionConfig):
             d["vision"] = Kosmos2VisionConfig.from_dict(d["vision"])
         if "text" in d and not isinstance(d["text"], Kosmos2TextConfig):
