@@ -245,22 +245,19 @@ class FALCON(nn.Module):
         img = self.esm_images(batch)
         b, t = img.shape[:2]
         kwargs: dict = {}
-        if c.esm_depth and "depth_primary" in batch:
-            if "depth_mask_primary" not in batch:
-                raise ValueError("batch has 'depth_primary' but no 'depth_mask_primary'")
-            kwargs["depth"] = batch["depth_primary"]
-            kwargs["depth_mask"] = batch["depth_mask_primary"]
-            kwargs["depth_frames"] = batch.get(
-                "depth_frames", official_prefix_mask(t, c.esm_depth_fraction, b)
-            )
-        if c.esm_camera and "extrinsics_primary" in batch:
-            if "intrinsics_primary" not in batch:
-                raise ValueError("batch has 'extrinsics_primary' but no 'intrinsics_primary'")
-            kwargs["extrinsics"] = batch["extrinsics_primary"]
-            kwargs["intrinsics"] = batch["intrinsics_primary"]
-            kwargs["camera_frames"] = batch.get(
-                "camera_frames", official_prefix_mask(t, c.esm_camera_fraction, b)
-            )
+        # (switch, the batch's two arrays → the ESM's arguments, frames option, its fraction)
+        conditions = (
+            (c.esm_depth, ("depth", "depth_mask"), "depth_frames", c.esm_depth_fraction),
+            (c.esm_camera, ("extrinsics", "intrinsics"), "camera_frames", c.esm_camera_fraction),
+        )
+        for on, (first, second), frames, fraction in conditions:
+            if not (on and f"{first}_primary" in batch):
+                continue
+            if f"{second}_primary" not in batch:
+                raise ValueError(f"batch has '{first}_primary' but no '{second}_primary'")
+            kwargs[first] = batch[f"{first}_primary"]
+            kwargs[second] = batch[f"{second}_primary"]
+            kwargs[frames] = batch.get(frames, official_prefix_mask(t, fraction, b))
         out = self.esm(
             self.esm_pixels(img), heads=heads, train=train, dino_tokens=dino_tokens, **kwargs
         )
