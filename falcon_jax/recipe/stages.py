@@ -293,36 +293,17 @@ def run_stage(
     task = build_task(config, name)
     tcfg = trainer_config(config, name, stage, task.model_config)
     data_cfg = stage_data_config(config, name, task.model_config)
-    info_box: dict = {}
+    # The checkpoint's assets; what they record of the data exists only once the iterator is built,
+    # which run_training does before it first saves (a dry run builds neither).
+    assets: dict = {
+        "tokenizer": tokenizer.to_dict(),
+        "model_config": to_jsonable(task.model_config),
+    }
 
     def make_train_iterator(seed, process_index, process_count):
         it, info = make_dataset(
             data_cfg, tokenizer, seed=seed, process_index=process_index, process_count=process_count
         )
-        info_box["info"] = info
-        return it
-
-    stage_dir = os.path.join(workdir, name)
-    sources = None if dry_run else _param_sources(config, name, workdir, task.init_params)
-    if dry_run:
-        return run_training(
-            tcfg,
-            init_params=task.init_params,
-            loss_fn=task.loss_fn,
-            make_train_iterator=make_train_iterator,
-            workdir=stage_dir,
-            dry_run=True,
-        )
-
-    # Filled in two steps: the statistics exist only once the data iterator was built, which
-    # run_training does before it first saves.
-    assets: dict = {}
-    assets["tokenizer"] = tokenizer.to_dict()
-    assets["model_config"] = to_jsonable(task.model_config)
-
-    def iterator_with_assets(**kw):
-        it = make_train_iterator(**kw)
-        info = info_box["info"]
         assets["statistics"] = info.statistics
         assets["data_info"] = {"names": info.names, "weights": info.weights, "report": info.report}
         if stage["kind"] != "esm_pretrain":  # what serving replays (FalconPolicy.from_checkpoint)
@@ -335,10 +316,11 @@ def run_stage(
         tcfg,
         init_params=task.init_params,
         loss_fn=task.loss_fn,
-        make_train_iterator=iterator_with_assets,
-        workdir=stage_dir,
+        make_train_iterator=make_train_iterator,
+        workdir=os.path.join(workdir, name),
         assets=assets,
-        param_sources=sources,
+        param_sources=None if dry_run else _param_sources(config, name, workdir, task.init_params),
+        dry_run=dry_run,
         allow_config_mismatch=allow_config_mismatch,
     )
 
