@@ -41,8 +41,11 @@ lint: install-test
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# Test files run in parallel, one file per worker at a time (`--dist loadfile`: a file's module-scoped
+# compiled fixtures are built once); one worker per core, at most TEST_WORKERS.
+TEST_WORKERS ?= 4
 test: install-test
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto --maxprocesses $(TEST_WORKERS) --dist loadfile
 
 clean-venv:
 	rm -rf $(VENV)
