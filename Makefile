@@ -22,8 +22,11 @@ $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 
+# setuptools' editable build warns, in a boxed banner, that a folder named like the package in the
+# working directory may shadow it -- that folder is the package this editable install points at.
+EDITABLE_QUIET := PYTHONWARNINGS="ignore:Editable installation:UserWarning"
 install: check-lock $(VENV)/bin/python
-	$(PIP) install --quiet -c $(LOCK) -e ".[sim,rlds]"
+	$(EDITABLE_QUIET) $(PIP) install --quiet -c $(LOCK) -e ".[sim,rlds]"
 
 # The lock pins torch to the CPU test version: a bare range would pull a multi-GB CUDA build.
 # openpi-client (the reference client the server tests drive) caps numpy below 2 although its wire
@@ -31,7 +34,7 @@ install: check-lock $(VENV)/bin/python
 # dependencies (websockets, msgpack, dm-tree, pillow) come locked with the test extras.
 OPENPI_CLIENT := openpi-client==0.1.2
 install-test: check-lock $(VENV)/bin/python
-	$(PIP) install --quiet -c $(LOCK) -e ".[test]"
+	$(EDITABLE_QUIET) $(PIP) install --quiet -c $(LOCK) -e ".[test]"
 	$(PIP) install --quiet --no-deps "$(OPENPI_CLIENT)"
 
 demo: install
