@@ -299,6 +299,9 @@ def collect(
             "(pass keep_failures=True to write failures)"
         )
     tfds = _import_tfds()
+    # TFDS draws bars of its own ("Generating splits", "Shuffling") over a write of a few seconds,
+    # in its format, around the collector's: the episodes were counted above.
+    tfds.disable_progress_bar()
     os.makedirs(out_dir, exist_ok=True)
     tfds.dataset_builders.store_as_tfds_dataset(
         name=name,
