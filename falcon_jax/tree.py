@@ -106,12 +106,12 @@ class FromDict:
         return cls(**checked_mapping(d, cls, cls.config_place or f"{cls.__name__}.from_dict"))
 
 
-def checked_mapping(d: Any, known: Any, where: str) -> dict:
+def checked_mapping(d: Any, known: Any, where: str, *, error: type[Exception] = ValueError) -> dict:
     """``d`` as a dict (a ConfigDict through its ``to_dict``) whose keys :func:`check_keys` accepts;
-    ``ValueError`` naming ``where`` when it is no mapping."""
+    ``error`` naming ``where`` when it is no mapping or has unknown keys."""
     if not isinstance(d, Mapping) and callable(getattr(d, "to_dict", None)):
         d = d.to_dict()  # ml_collections.ConfigDict is not a Mapping; its to_dict() is
     if not isinstance(d, Mapping):
-        raise ValueError(f"{where}: expected a mapping, got {type(d).__name__}")
-    check_keys(d, known, where)
+        raise error(f"{where}: expected a mapping, got {type(d).__name__}")
+    check_keys(d, known, where, error=error)
     return dict(d)

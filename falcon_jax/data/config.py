@@ -17,7 +17,7 @@ from falcon_jax.data.stats import NORMALIZATIONS
 
 # The one prompt builder (re-exported here for the data pipeline and ``falcon_jax.data``).
 from falcon_jax.models.vlm.tokenizer import FALCON_PROMPT, falcon_prompt  # noqa: F401
-from falcon_jax.tree import check_keys, plain
+from falcon_jax.tree import check_keys, checked_mapping, plain
 
 # How the ESM's image is made: "stretch" = the VLM's image (resized to image_size, aspect not
 # kept); "pad_square" = the official SimplerEnv ESM input (images.esm_square_pad: black pad to a
@@ -208,11 +208,7 @@ def _plain(d: Any) -> Any:
 def _from_dict(cls, d: Any, where_: str):
     if isinstance(d, cls):
         return d
-    d = _plain(d)
-    if not isinstance(d, Mapping):
-        raise DataValidationError(f"{where_}: expected a mapping, got {type(d).__name__}")
-    check_keys(d, cls, where_, error=DataValidationError)
-    kw = dict(d)
+    kw = checked_mapping(_plain(d), cls, where_, error=DataValidationError)
     for k in (
         "crop_scale",
         "crop_ratio",
