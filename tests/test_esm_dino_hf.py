@@ -22,19 +22,7 @@ def _config():
 
 
 def _hf_model(cfg):
-    hf_cfg = transformers.Dinov2WithRegistersConfig(
-        hidden_size=cfg.embed_dim,
-        num_hidden_layers=cfg.dino_depth,
-        num_attention_heads=cfg.dino_num_heads,
-        mlp_ratio=4,
-        image_size=cfg.img_size,
-        patch_size=cfg.patch_size,
-        num_register_tokens=4,
-        layer_norm_eps=1e-6,
-        hidden_act="gelu",
-        layerscale_value=1.0,
-        use_swiglu_ffn=False,
-    )
+    hf_cfg = transformers.Dinov2WithRegistersConfig(**cfg.dino_to_hf())
     torch.manual_seed(0)
     model = transformers.Dinov2WithRegistersModel(hf_cfg).eval()
     with torch.no_grad():  # every weight random, so a wrong mapping cannot hide behind 0/1 inits

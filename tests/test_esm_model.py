@@ -14,6 +14,7 @@ from falcon_jax.models.esm import (
     sample_condition_masks,
     select_frames_official,
 )
+from falcon_jax.models.esm.model import CONDITIONING, HEADS, validate_esm_inputs
 from falcon_jax.models.sizes import ESM_SIZES
 
 
@@ -45,6 +46,11 @@ def random_inputs(rng, b, s, h, w):
     return images, depth, mask, ext, intr
 
 
+def conditioning(depth, mask, ext, intr, dframes, cframes) -> dict:
+    """The ESM's depth / camera keyword arguments (``CONDITIONING``) from these arrays."""
+    return dict(zip(CONDITIONING, (depth, mask, dframes, intr, ext, cframes), strict=True))
+
+
 def random_params(cfg, seed=0):
     """Fixture-style random weights through the converter (no ``init`` compile on the CPU)."""
     params, _ = convert_esm_state_dict(random_official_esm_state_dict(cfg, seed), cfg)
@@ -59,17 +65,8 @@ def model():
 
     @jax.jit
     def run(variables, images, depth, mask, ext, intr, dframes, cframes):
-        return m.apply(
-            variables,
-            images,
-            depth=depth,
-            depth_mask=mask,
-            extrinsics=ext,
-            intrinsics=intr,
-            depth_frames=dframes,
-            camera_frames=cframes,
-            heads=("camera",),
-        )
+        cond = conditioning(depth, mask, ext, intr, dframes, cframes)
+        return m.apply(variables, images, heads=("camera",), **cond)
 
     @jax.jit
     def run_plain(variables, images):
@@ -382,18 +379,8 @@ def test_forward_backward_finite_with_all_heads():
     )
 
     def loss_fn(params):
-        out = m.apply(
-            {"params": params},
-            images,
-            depth=depth,
-            depth_mask=mask,
-            extrinsics=ext,
-            intrinsics=intr,
-            depth_frames=dframes,
-            camera_frames=cframes,
-            heads=("camera", "depth", "point"),
-            train=True,
-        )
+        cond = conditioning(depth, mask, ext, intr, dframes, cframes)
+        out = m.apply({"params": params}, images, heads=HEADS, train=True, **cond)
         losses = esm_loss(out, batch)
         return losses["objective"], losses
 
@@ -458,3 +445,23 @@ def test_point_head_is_the_dpt_output_under_inverse_log_against_float64():
     got = np.asarray(inverse_log(jnp.asarray(x)), np.float64)
     np.testing.assert_allclose(got[:5], np.sign(x[:5]) * np.expm1(np.abs(x[:5])), rtol=1e-6)
     assert np.isfinite(got[5]) and got[5] > 1e30
+
+
+def test_validator_and_config_helpers_name_what_is_wrong():
+    """The input validator refuses a misspelt conditioning name; the dtype and HF helpers name
+    their bad argument and map the config's own fields."""
+    cfg = small_config(dtype="bfloat16", head_dtype="float32", param_dtype="float32")
+    images = np.zeros((1, 2, 28, 28, 3), np.float32)
+    with pytest.raises(TypeError, match=r"unknown inputs \['dpeth'\]"):
+        validate_esm_inputs(cfg, images, dpeth=np.ones((1, 2, 28, 28), np.float32))
+    assert cfg.dtypes("trunk") == (jnp.bfloat16, jnp.float32)
+    assert cfg.dtypes("head") == (jnp.float32, jnp.float32)
+    with pytest.raises(ValueError, match=r"part must be 'trunk' or 'head', got 'heads'"):
+        cfg.dtypes("heads")
+    hf = cfg.dino_to_hf()
+    assert (hf["hidden_size"], hf["num_hidden_layers"], hf["num_attention_heads"]) == (
+        cfg.embed_dim,
+        cfg.dino_depth,
+        cfg.dino_num_heads,
+    )
+    assert hf["num_register_tokens"] == cfg.dino_num_register_tokens and hf["mlp_ratio"] == 4

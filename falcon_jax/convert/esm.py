@@ -431,28 +431,9 @@ class OfficialESM:
         self.model = EmbodiedSpatialModel(config)
         self._run = jax.jit(self._forward, static_argnames=("debug",))
 
-    def _forward(
-        self,
-        params,
-        images,
-        depth,
-        depth_mask,
-        extrinsics,
-        intrinsics,
-        depth_frames,
-        camera_frames,
-        debug=False,
-    ):
-        kwargs = dict(
-            depth=depth,
-            depth_mask=depth_mask,
-            extrinsics=extrinsics,
-            intrinsics=intrinsics,
-            depth_frames=depth_frames,
-            camera_frames=camera_frames,
-            heads=("camera", "depth"),
-            return_layers=True,
-        )
+    def _forward(self, params, images, conditioning: dict, debug=False):
+        """conditioning: EmbodiedSpatialModel's depth / camera keyword arguments (None = absent)."""
+        kwargs = dict(conditioning, heads=("camera", "depth"), return_layers=True)
         if not debug:
             return self.model.apply({"params": params}, images, **kwargs), {}
         out, state = self.model.apply(
@@ -502,8 +483,10 @@ class OfficialESM:
             cmask = frames_to_mask(idx, b, s, "camera_frames")
         elif camera_frames:
             raise ValueError("camera_frames given without extrinsics / intrinsics")
-        validate_esm_inputs(self.config, imgs, d, dm, k, e, dmask, cmask, ("camera", "depth"))
-        out, inter = self._run(self.params, imgs, d, dm, e, k, dmask, cmask, debug=debug)
+        conditioning = dict(depth=d, depth_mask=dm, depth_frames=dmask)  # None = not given
+        conditioning.update(intrinsics=k, extrinsics=e, camera_frames=cmask)
+        validate_esm_inputs(self.config, imgs, heads=("camera", "depth"), **conditioning)
+        out, inter = self._run(self.params, imgs, conditioning, debug=debug)
         res = {
             "spatial_tokens": out["spatial_tokens"],
             "tokens_last": out["tokens_last"],

@@ -111,8 +111,7 @@ class Aggregator(nn.Module):
         c = cfg.embed_dim
         p = cfg.patch_size
         gh, gw = h // p, w // p
-        dt = canonical_dtype(cfg.dtype)
-        pdt = canonical_dtype(cfg.param_dtype)
+        dt, pdt = cfg.dtypes("trunk")
 
         if dino_tokens is None:
             patch_tokens = DinoPatchEmbed(cfg, name="patch_embed")(images.reshape(b * s, h, w, 3))

@@ -8,7 +8,6 @@ import jax.numpy as jnp
 
 from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.layers import Mlp, block_kwargs, block_stack, dense, layer_norm
-from falcon_jax.nn.precision import canonical_dtype
 
 
 def activate_pose(raw: jax.Array) -> jax.Array:
@@ -32,8 +31,7 @@ class CameraHead(nn.Module):
         """camera_tokens: (B, S, 2C) (token 0 of the last layer) → (iterations, B, S, 9) activated."""
         cfg = self.config
         d = cfg.token_dim
-        dt = canonical_dtype(cfg.head_dtype)
-        pdt = canonical_dtype(cfg.param_dtype)
+        dt, pdt = cfg.dtypes("head")
         empty = self.param("empty_pose_tokens", nn.initializers.zeros, (1, 1, cfg.pose_dim), pdt)
         embed_pose = dense(d, dt, pdt, "embed_pose")
         modulation = dense(3 * d, dt, pdt, "poseLN_modulation")

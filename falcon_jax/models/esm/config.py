@@ -11,6 +11,7 @@ from falcon_jax.tree import FromDict
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 _CAMERA_NORMS = ("official", "robust")
+DINO_LAYER_NORM_EPS = 1e-6  # the DINOv2 blocks' and final norm's eps (official / HF value)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,6 +156,35 @@ class ESMConfig(FromDict):
     def pos_embed_grid(self) -> int:
         """Side of the square DINOv2 pos-embed grid."""
         return self.img_size // self.patch_size
+
+    def dtypes(self, part: str) -> tuple:
+        """(compute, parameter) jnp dtypes of a ``part`` of the ESM: ``"trunk"`` (the DINOv2 patch
+        embed and the aggregator: ``dtype``) or ``"head"`` (camera / DPT heads: ``head_dtype``)."""
+        if part not in ("trunk", "head"):
+            raise ValueError(f"ESMConfig.dtypes: part must be 'trunk' or 'head', got {part!r}")
+        compute = self.head_dtype if part == "head" else self.dtype
+        return canonical_dtype(compute), canonical_dtype(self.param_dtype)
+
+    def dino_to_hf(self) -> dict:
+        """The matching HF ``Dinov2WithRegistersConfig(**d)`` keyword arguments of the DINOv2 patch
+        embed (for building reference models)."""
+        if self.dino_mlp_ratio != int(self.dino_mlp_ratio):
+            raise ValueError(
+                f"dino_to_hf: HF needs an integer mlp_ratio, got {self.dino_mlp_ratio}"
+            )
+        return dict(
+            hidden_size=self.embed_dim,
+            num_hidden_layers=self.dino_depth,
+            num_attention_heads=self.dino_num_heads,
+            mlp_ratio=int(self.dino_mlp_ratio),
+            image_size=self.img_size,
+            patch_size=self.patch_size,
+            num_register_tokens=self.dino_num_register_tokens,
+            layerscale_value=self.dino_init_values,
+            layer_norm_eps=DINO_LAYER_NORM_EPS,
+            hidden_act="gelu",
+            use_swiglu_ffn=False,
+        )
 
     # ------------------------------------------------------------------ constructors
 

@@ -6,9 +6,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from falcon_jax.models.esm.config import ESMConfig
+from falcon_jax.models.esm.config import DINO_LAYER_NORM_EPS, ESMConfig
 from falcon_jax.models.esm.layers import PatchMatmul, block_kwargs, block_stack, layer_norm
-from falcon_jax.nn.precision import canonical_dtype
 
 
 class PatchConv(PatchMatmul):
@@ -76,8 +75,7 @@ class DinoPatchEmbed(nn.Module):
         """images: (N, H, W, 3) ImageNet-normalised → patch tokens (N, H/p · W/p, C) float32."""
         cfg = self.config
         c = cfg.embed_dim
-        dt = canonical_dtype(cfg.dtype)
-        pdt = canonical_dtype(cfg.param_dtype)
+        dt, pdt = cfg.dtypes("trunk")
         x = PatchEmbed(c, cfg.patch_size, dt, pdt, name="patch_embed")(images).astype(jnp.float32)
         n, h, w, _ = x.shape
         x = x.reshape(n, h * w, c)
@@ -101,8 +99,13 @@ class DinoPatchEmbed(nn.Module):
         )
         x = jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
         dino = block_kwargs(
-            cfg, cfg.dino_num_heads, cfg.dino_mlp_ratio, cfg.dino_init_values, eps=1e-6, dtype=dt
+            cfg,
+            cfg.dino_num_heads,
+            cfg.dino_mlp_ratio,
+            cfg.dino_init_values,
+            eps=DINO_LAYER_NORM_EPS,
+            dtype=dt,
         )
         x = block_stack(cfg, cfg.dino_depth, dino, name="blocks")(x)
-        x = layer_norm(1e-6, "norm", pdt)(x)
+        x = layer_norm(DINO_LAYER_NORM_EPS, "norm", pdt)(x)
         return x[:, 1 + cfg.dino_num_register_tokens :]

@@ -22,7 +22,6 @@ import numpy as np
 
 from falcon_jax.models.esm.config import ESMConfig
 from falcon_jax.models.esm.layers import PatchMatmul, layer_norm
-from falcon_jax.nn.precision import canonical_dtype
 
 # ----------------------------------------------------------------------------- fixed functions
 
@@ -234,8 +233,7 @@ class DPTHead(nn.Module):
 
     def setup(self):
         cfg = self.config
-        dt = canonical_dtype(cfg.head_dtype)
-        pdt = canonical_dtype(cfg.param_dtype)
+        dt, pdt = cfg.dtypes("head")
         oc = cfg.dpt_out_channels
         self.norm = layer_norm(1e-5, None, pdt)
         self.projects = [conv(c, 1, None, dtype=dt, param_dtype=pdt) for c in oc]

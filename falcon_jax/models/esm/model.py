@@ -24,27 +24,27 @@ from falcon_jax.tree import count_params
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 HEADS = ("camera", "depth", "point")
+# The optional depth / camera inputs of EmbodiedSpatialModel.__call__.
+CONDITIONING = ("depth", "depth_mask", "depth_frames", "intrinsics", "extrinsics", "camera_frames")
 
 
 def _is_concrete(x) -> bool:
     return x is not None and concrete_value(x) is not None
 
 
-def validate_esm_inputs(
-    config: ESMConfig,
-    images,
-    depth=None,
-    depth_mask=None,
-    intrinsics=None,
-    extrinsics=None,
-    depth_frames=None,
-    camera_frames=None,
-    heads=(),
-) -> None:
+def validate_esm_inputs(config: ESMConfig, images, heads=(), **conditioning) -> None:
     """Raises ValueError (naming the argument, expected vs got) on malformed ESM inputs.
 
-    Shapes are always checked; the rigidity of the selected extrinsics only on concrete values.
+    ``conditioning``: the depth / camera keyword arguments of :meth:`EmbodiedSpatialModel.__call__`
+    (``CONDITIONING``; None = not given). Shapes are always checked; the rigidity of the
+    selected extrinsics only on concrete values.
     """
+    unknown = sorted(set(conditioning) - set(CONDITIONING))
+    if unknown:
+        raise TypeError(f"validate_esm_inputs: unknown inputs {unknown}; expected {CONDITIONING}")
+    depth, depth_mask, depth_frames, intrinsics, extrinsics, camera_frames = (
+        conditioning.get(name) for name in CONDITIONING
+    )
     if getattr(images, "ndim", None) != 5 or images.shape[-1] != 3:
         raise ValueError(
             f"images: expected (B, S, H, W, 3), got shape {getattr(images, 'shape', None)}"
@@ -163,17 +163,11 @@ class EmbodiedSpatialModel(nn.Module):
         del train
         cfg = self.config
         heads = tuple(heads)
-        validate_esm_inputs(
-            cfg,
-            images,
-            depth,
-            depth_mask,
-            intrinsics,
-            extrinsics,
-            depth_frames,
-            camera_frames,
-            heads,
+        conditioning = dict(depth=depth, depth_mask=depth_mask, depth_frames=depth_frames)
+        conditioning.update(
+            intrinsics=intrinsics, extrinsics=extrinsics, camera_frames=camera_frames
         )
+        validate_esm_inputs(cfg, images, heads, **conditioning)
         b, s, h, w, _ = images.shape
         initializing = self.is_initializing()
         if initializing:

@@ -19,6 +19,49 @@ from falcon_jax.tree import FromDict, checked_mapping
 
 _ATTENTION_IMPLS = ("auto", "serve", "xla", "cudnn")
 
+# One map of each tower's fields to HF's names, for both directions (from_hf, to_hf):
+# (our field, HF key, HF's default when the key is absent, type).
+_HF_VISION_FIELDS = (
+    ("width", "hidden_size", 1024, int),
+    ("layers", "num_hidden_layers", 24, int),
+    ("heads", "num_attention_heads", 16, int),
+    ("mlp_dim", "intermediate_size", 4096, int),
+    ("image_size", "image_size", 224, int),
+    ("patch_size", "patch_size", 14, int),
+    ("num_channels", "num_channels", 3, int),
+    ("layer_norm_eps", "layer_norm_eps", 1e-5, float),
+    ("attention_dropout", "attention_dropout", 0.0, float),
+)
+_HF_TEXT_FIELDS = (
+    ("vocab_size", "vocab_size", 65037, int),
+    ("width", "embed_dim", 2048, int),
+    ("layers", "layers", 24, int),
+    ("heads", "attention_heads", 32, int),
+    ("ffn_dim", "ffn_dim", 8192, int),
+    ("max_position_embeddings", "max_position_embeddings", 2048, int),
+    ("layer_norm_eps", "layer_norm_eps", 1e-5, float),
+    ("scale_embedding", "scale_embedding", True, bool),
+    ("dropout", "dropout", 0.1, float),
+    ("attention_dropout", "attention_dropout", 0.1, float),
+    ("activation_dropout", "activation_dropout", 0.0, float),
+    ("pad_token_id", "pad_token_id", 1, int),
+    ("bos_token_id", "bos_token_id", 0, int),
+    ("eos_token_id", "eos_token_id", 2, int),
+)
+# HF switches with the one value falcon_jax implements: from_hf refuses another, to_hf writes it.
+_HF_FIXED = {
+    "vision_config": {"hidden_act": "quick_gelu"},
+    "text_config": {"activation_function": "gelu", "layerdrop": 0.0, "add_cross_attention": False},
+}
+
+
+def _fields_from_hf(fields, hf: Mapping[str, Any]) -> dict:
+    return {ours: cast(hf.get(key, default)) for ours, key, default, cast in fields}
+
+
+def _fields_to_hf(fields, tower) -> dict:
+    return {key: getattr(tower, ours) for ours, key, _, _ in fields}
+
 
 @dataclasses.dataclass(frozen=True)
 class Kosmos2VisionConfig(FromDict):
@@ -257,60 +300,26 @@ class Kosmos2Config:
                 )
         t, v = config_dict["text_config"], config_dict["vision_config"]
 
-        def need(section, d, key, expected):
-            got = d.get(key, expected)
-            if got != expected:
-                raise ValueError(
-                    f"hf config: {section}.{key} = {got!r} is not supported (expected {expected!r})"
-                )
-
-        need("text_config", t, "activation_function", "gelu")
-        need("text_config", t, "layerdrop", 0.0)
-        need("text_config", t, "add_cross_attention", False)
-        need("vision_config", v, "hidden_act", "quick_gelu")
-        image_size, patch_size = v.get("image_size", 224), v.get("patch_size", 14)
-        if isinstance(image_size, (list, tuple)):
-            if len(set(image_size)) != 1:
-                raise ValueError(
-                    f"hf config: vision_config.image_size must be square, got {image_size}"
-                )
-            image_size = image_size[0]
-        if isinstance(patch_size, (list, tuple)):
-            if len(set(patch_size)) != 1:
-                raise ValueError(
-                    f"hf config: vision_config.patch_size must be square, got {patch_size}"
-                )
-            patch_size = patch_size[0]
-        eos = t.get("eos_token_id", 2)
-        if isinstance(eos, (list, tuple)):
-            eos = eos[0]
-        vision = Kosmos2VisionConfig(
-            width=v.get("hidden_size", 1024),
-            layers=v.get("num_hidden_layers", 24),
-            heads=v.get("num_attention_heads", 16),
-            mlp_dim=v.get("intermediate_size", 4096),
-            image_size=int(image_size),
-            patch_size=int(patch_size),
-            num_channels=v.get("num_channels", 3),
-            layer_norm_eps=float(v.get("layer_norm_eps", 1e-5)),
-            attention_dropout=float(v.get("attention_dropout", 0.0)),
-        )
-        text = Kosmos2TextConfig(
-            vocab_size=t.get("vocab_size", 65037),
-            width=t.get("embed_dim", 2048),
-            layers=t.get("layers", 24),
-            heads=t.get("attention_heads", 32),
-            ffn_dim=t.get("ffn_dim", 8192),
-            max_position_embeddings=t.get("max_position_embeddings", 2048),
-            layer_norm_eps=float(t.get("layer_norm_eps", 1e-5)),
-            scale_embedding=bool(t.get("scale_embedding", True)),
-            dropout=float(t.get("dropout", 0.1)),
-            attention_dropout=float(t.get("attention_dropout", 0.1)),
-            activation_dropout=float(t.get("activation_dropout", 0.0)),
-            pad_token_id=int(t.get("pad_token_id", 1)),
-            bos_token_id=int(t.get("bos_token_id", 0)),
-            eos_token_id=int(eos),
-        )
+        for section, d in (("text_config", t), ("vision_config", v)):
+            for key, expected in _HF_FIXED[section].items():
+                got = d.get(key, expected)
+                if got != expected:
+                    raise ValueError(
+                        f"hf config: {section}.{key} = {got!r} is not supported "
+                        f"(expected {expected!r})"
+                    )
+        v = dict(v)
+        for key in ("image_size", "patch_size"):
+            value = v.get(key)
+            if isinstance(value, (list, tuple)):
+                if len(set(value)) != 1:
+                    raise ValueError(f"hf config: vision_config.{key} must be square, got {value}")
+                v[key] = value[0]
+        t = dict(t)
+        if isinstance(t.get("eos_token_id"), (list, tuple)):
+            t["eos_token_id"] = t["eos_token_id"][0]
+        vision = Kosmos2VisionConfig(**_fields_from_hf(_HF_VISION_FIELDS, v))
+        text = Kosmos2TextConfig(**_fields_from_hf(_HF_TEXT_FIELDS, t))
         return cls(
             vision=vision,
             text=text,
@@ -320,37 +329,9 @@ class Kosmos2Config:
 
     def to_hf(self) -> dict:
         """The matching HF ``Kosmos2Config(**d)`` keyword arguments (for building reference models)."""
-        v, t = self.vision, self.text
         return dict(
             latent_query_num=self.latent_query_num,
-            vision_config=dict(
-                hidden_size=v.width,
-                intermediate_size=v.mlp_dim,
-                num_hidden_layers=v.layers,
-                num_attention_heads=v.heads,
-                num_channels=v.num_channels,
-                image_size=v.image_size,
-                patch_size=v.patch_size,
-                hidden_act="quick_gelu",
-                layer_norm_eps=v.layer_norm_eps,
-                attention_dropout=v.attention_dropout,
-            ),
-            text_config=dict(
-                vocab_size=t.vocab_size,
-                embed_dim=t.width,
-                layers=t.layers,
-                attention_heads=t.heads,
-                ffn_dim=t.ffn_dim,
-                max_position_embeddings=t.max_position_embeddings,
-                activation_function="gelu",
-                layer_norm_eps=t.layer_norm_eps,
-                scale_embedding=t.scale_embedding,
-                dropout=t.dropout,
-                attention_dropout=t.attention_dropout,
-                activation_dropout=t.activation_dropout,
-                layerdrop=0.0,
-                pad_token_id=t.pad_token_id,
-                bos_token_id=t.bos_token_id,
-                eos_token_id=t.eos_token_id,
-            ),
+            vision_config=_fields_to_hf(_HF_VISION_FIELDS, self.vision)
+            | _HF_FIXED["vision_config"],
+            text_config=_fields_to_hf(_HF_TEXT_FIELDS, self.text) | _HF_FIXED["text_config"],
         )

@@ -124,18 +124,10 @@ class Kosmos2(nn.Module):
             )
         return self.text_model.embed(input_ids)
 
-    def decode(
-        self,
-        inputs_embeds: jax.Array,
-        attention_mask: jax.Array,
-        position_ids: jax.Array | None = None,
-        *,
-        deterministic: bool = True,
-    ) -> jax.Array:
-        """Text decoder on raw embeddings -> (N, L, D) final hidden states (see ``TextDecoder.decode``)."""
-        return self.text_model.decode(
-            inputs_embeds, attention_mask, position_ids, deterministic=deterministic
-        )
+    def decode(self, inputs_embeds: jax.Array, attention_mask: jax.Array, *args, **kwargs):
+        """Text decoder on raw embeddings -> (N, L, D) final hidden states; the rest of the
+        arguments (``position_ids``, ``deterministic``) and their meaning are ``TextDecoder.decode``'s."""
+        return self.text_model.decode(inputs_embeds, attention_mask, *args, **kwargs)
 
     def logits(self, hidden_states: jax.Array) -> jax.Array:
         """(N, L, D) -> (N, L, vocab) through the LM head tied to ``embed_tokens``."""
