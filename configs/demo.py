@@ -19,9 +19,8 @@ Pipeline (``python train.py --config configs/demo.py --workdir runs/demo``):
 from ml_collections import ConfigDict
 
 from falcon_jax.data import DataConfig
-from falcon_jax.models.components import VLA_2D
 from falcon_jax.models.sizes import model_configs
-from falcon_jax.recipe.configs_lib import data_section, model_section, stage
+from falcon_jax.recipe.configs_lib import data_section, falcon_stages, model_section, run_section
 
 TASKS = ("lift", "light_on", "open_drawer")
 
@@ -51,39 +50,19 @@ def get_config() -> ConfigDict:
         val_fraction=0.0,
         verbose=True,
     )
-    c.loss = dict(arm="huber", gripper_weight=0.01, dropout=False)
-    c.mesh = dict()
-    c.sharding = dict()
-    c.checkpoint = dict(save_every=500, max_to_keep=1, async_save=False)
-    c.log_every = 50
-    c.progress_bar = True
-    c.stages = dict(
-        esm_pretrain=stage(
-            "esm_pretrain",
-            steps=200,
-            batch_size=16,
-            lr=3e-4,
-            component_lr=dict(esm_heads=1e-3),
-            grad_clip=1.0,
+    run_section(
+        c,
+        checkpoint=dict(save_every=500, max_to_keep=1, async_save=False),
+        log_every=50,
+        progress_bar=True,
+    )
+    c.stages = falcon_stages(
+        esm_pretrain=dict(
+            steps=200, batch_size=16, lr=3e-4, component_lr=dict(esm_heads=1e-3), grad_clip=1.0
         ),
-        vla_2d=stage("vla_2d", steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
-        stage1=stage(
-            "stage1",
-            steps=200,
-            batch_size=32,
-            lr=1e-3,
-            init_from=[
-                dict(source="stage:vla_2d", components=VLA_2D),
-                dict(source="stage:esm_pretrain", paths=["esm"]),
-            ],
-        ),
-        stage2=stage(
-            "stage2",
-            steps=400,
-            batch_size=32,
-            lr=3e-4,
-            init_from=[dict(source="stage:stage1", paths=[""])],
-        ),
+        vla_2d=dict(steps=1500, batch_size=32, lr=1e-3, warmup_steps=50),
+        stage1=dict(steps=200, batch_size=32, lr=1e-3),
+        stage2=dict(steps=400, batch_size=32, lr=3e-4),
     )
     c.run_stages = ("esm_pretrain", "vla_2d", "stage1", "stage2")
     c.eval = dict(

@@ -23,7 +23,7 @@ from falcon_jax.data import DataConfig
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.head import HeadConfig
 from falcon_jax.models.vlm import Kosmos2Config
-from falcon_jax.recipe.configs_lib import data_section, model_section, paper_stages
+from falcon_jax.recipe.configs_lib import data_section, model_section, paper_stages, run_section
 
 
 def get_config() -> ConfigDict:
@@ -47,12 +47,14 @@ def get_config() -> ConfigDict:
         read_threads=8,
         skip_unlabeled=True,
     )
-    c.loss = dict(arm="huber", gripper_weight=0.01, dropout=True)
-    c.mesh = dict(fsdp=-1)
-    c.sharding = dict()
-    c.checkpoint = dict(save_every=5000, max_to_keep=3, keep_period=50000, async_save=True)
-    c.log_every = 50
-    c.progress_bar = True
+    run_section(
+        c,
+        checkpoint=dict(save_every=5000, max_to_keep=3, keep_period=50000, async_save=True),
+        log_every=50,
+        progress_bar=True,
+        dropout=True,
+        mesh=dict(fsdp=-1),
+    )
     c.stages = paper_stages(steps=150_000, batch_size=128, warmup_steps=2500)
     c.run_stages = ("vla_2d", "stage1", "stage2")
     return c

@@ -10,23 +10,23 @@ from ml_collections import ConfigDict
 
 from falcon_jax.experiments import suite
 from falcon_jax.experiments.spec import at, base_config, merge
-from falcon_jax.models.components import VLA_2D
+from falcon_jax.recipe.configs_lib import init_from_2d
 
 # Pre-training steps of each arm, as multiples of the size's esm_pretrain steps.
 LENGTHS = {"esm_x0.25": 0.25, "esm_x1": 1.0, "esm_x4": 4.0}
 
 
 def get_config(size: str = "tiny") -> ConfigDict:
-    c = ConfigDict()
-    c.name = "esm"
-    c.claim = "A longer-trained ESM gives a more successful FALCON; no pre-training gives less."
+    c = suite.experiment(
+        "esm",
+        "A longer-trained ESM gives a more successful FALCON; no pre-training gives less.",
+        esm_quality=True,
+        variations=list(suite.SPATIAL_AXES),
+    )
     c.base = "demo"
-    c.sizes = suite.sizes()
-    c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
-    c.esm_quality = dict(suite.ESM_QUALITY)
     no_pretraining = merge(
         at("run_stages", ("vla_2d", "stage1", "stage2")),
-        at("stages.stage1.init_from", [dict(source="stage:vla_2d", components=list(VLA_2D))]),
+        at("stages.stage1.init_from", [init_from_2d()]),
     )
     steps = int(base_config(c.base, size).stages.esm_pretrain.steps)
     c.arms = [dict(name="esm_none", overrides=no_pretraining)] + [

@@ -13,10 +13,10 @@ FUSIONS = ("add", "film", "cross_attention", "cross_attention_tokens", "vlm_toke
 
 
 def get_config() -> ConfigDict:
-    c = ConfigDict()
-    c.name = "fusion"
-    c.claim = "Element-wise addition fuses at least as well as FiLM, cross-attention or VLM tokens."
-    c.sizes = suite.sizes()
-    c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
+    c = suite.experiment(
+        "fusion",
+        "Element-wise addition fuses at least as well as FiLM, cross-attention or VLM tokens.",
+        variations=list(suite.SPATIAL_AXES),
+    )
     c.arms = [dict(name=f, overrides=at("model.head.fusion", f)) for f in FUSIONS]
     return c

@@ -9,11 +9,13 @@ from falcon_jax.experiments.spec import at
 
 
 def get_config() -> ConfigDict:
-    c = ConfigDict()
-    c.name = "long_horizon"
-    c.claim = "FALCON completes longer instruction chains than the 2D baseline."
-    c.sizes = suite.sizes(chains=True)
-    c.eval = dict(suite.EVAL, episodes=4, chains=32)
+    c = suite.experiment(
+        "long_horizon",
+        "FALCON completes longer instruction chains than the 2D baseline.",
+        chainable=True,
+        episodes=4,
+        chains=32,
+    )
     c.measure = "chains"
     c.arms = [
         dict(name="falcon", overrides={}),

@@ -11,15 +11,13 @@ from falcon_jax.experiments.spec import at
 
 
 def get_config() -> ConfigDict:
-    c = ConfigDict()
-    c.name = "main"
-    c.claim = (
+    c = suite.experiment(
+        "main",
         "FALCON is equal to or better than the 2D baseline in distribution and clearly better on "
-        "the spatial axes (object scale, support height)."
+        "the spatial axes (object scale, support height).",
+        esm_quality=True,  # the FALCON arm's pre-trained ESM
+        variations=list(suite.AXES),
     )
-    c.sizes = suite.sizes()
-    c.eval = dict(suite.EVAL, variations=list(suite.AXES))
-    c.esm_quality = dict(suite.ESM_QUALITY)  # the FALCON arm's pre-trained ESM
     c.arms = [
         dict(name="falcon", overrides={}),
         dict(name="vla_2d", overrides=at("run_stages", ("vla_2d",))),

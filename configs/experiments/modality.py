@@ -17,14 +17,12 @@ TESTS = {"rgb": ("rgb",), "depth": ("rgb", "depth"), "depth_pose": ("rgb", "dept
 
 
 def get_config() -> ConfigDict:
-    c = ConfigDict()
-    c.name = "modality"
-    c.claim = (
+    c = suite.experiment(
+        "modality",
         "A FALCON trained with depth still works with RGB only at test, and gains when depth is "
-        "present."
+        "present.",
+        variations=list(suite.SPATIAL_AXES),
     )
-    c.sizes = suite.sizes()
-    c.eval = dict(suite.EVAL, variations=list(suite.SPATIAL_AXES))
     c.arms = [
         dict(name=f"train_{train}/test_{test}", overrides=TRAIN[train], test_inputs=test)
         for train, tests in TESTS.items()

@@ -6,6 +6,8 @@ the demonstrations are collected once (``falcon_jax.recipe.sim_data`` caches the
 
 from __future__ import annotations
 
+from ml_collections import ConfigDict
+
 from falcon_jax.experiments.spec import at, merge
 
 # The CPU size trains on the demo's three tasks (configs/demo.py); the GPU size on every family.
@@ -81,3 +83,20 @@ EVAL = dict(
     seed=1234,
     force=False,
 )
+
+
+def experiment(
+    name: str, claim: str, *, chainable: bool = False, esm_quality: bool = False, **eval_fields
+) -> ConfigDict:
+    """The part every experiment config (configs/experiments/*.py) shares: its ``name``, the
+    paper's ``claim`` it tests, the standard sizes (``chainable``: of the chainable families), the
+    shared evaluation ``EVAL`` with ``eval_fields`` (e.g. ``variations``) and, with
+    ``esm_quality``, the ESM's quality measurement. The caller adds the ``arms``."""
+    c = ConfigDict()
+    c.name = name
+    c.claim = claim
+    c.sizes = sizes(chains=chainable)
+    c.eval = dict(EVAL, **eval_fields)
+    if esm_quality:
+        c.esm_quality = dict(ESM_QUALITY)
+    return c

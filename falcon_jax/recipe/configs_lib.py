@@ -77,6 +77,26 @@ def data_section(preset: Any, **fields) -> dict:
     return {k: v for k, v in section.items() if k not in DERIVED_DATA_FIELDS}
 
 
+def run_section(
+    c: ml_collections.ConfigDict,
+    *,
+    checkpoint: dict,
+    log_every: int,
+    progress_bar: bool,
+    dropout: bool = False,
+    mesh: dict | None = None,
+) -> None:
+    """Sets the run settings of a training config ``c``: the loss (the paper's Huber arm loss and
+    gripper weight 0.01; ``dropout`` in the VLM), ``mesh`` axes (default: one data axis over every
+    device), sharding rules, ``checkpoint`` (``CheckpointConfig`` fields) and logging."""
+    c.loss = dict(arm="huber", gripper_weight=0.01, dropout=dropout)
+    c.mesh = dict(mesh or {})
+    c.sharding = dict()
+    c.checkpoint = dict(checkpoint)
+    c.log_every = log_every
+    c.progress_bar = progress_bar
+
+
 # A ConfigDict (or any config tree) as JSON-serialisable plain data (saved in checkpoints).
 to_jsonable = plain
 
@@ -131,6 +151,37 @@ def stage(
 # ----------------------------------------------------------------------------- command line
 
 
+def init_from_2d(source: str = "stage:vla_2d") -> dict:
+    """Stage 1's start: the Kosmos-VLA-2D model's VLM and action token (``components.VLA_2D``)."""
+    return dict(source=source, components=components.VLA_2D)
+
+
+def init_from_esm(source: str = "stage:esm_pretrain") -> dict:
+    """Stage 1's pre-trained ESM."""
+    return dict(source=source, paths=["esm"])
+
+
+def init_from_stage1() -> dict:
+    """Stage 2's start: every parameter of stage 1."""
+    return dict(source="stage:stage1", paths=[""])
+
+
+def falcon_stages(
+    *, esm_pretrain: dict, vla_2d: dict, stage1: dict, stage2: dict, esm_init: bool = True
+) -> dict:
+    """``config.stages`` of the four FALCON stages from each one's :func:`stage` keyword arguments
+    (steps, batch_size, lr, ...) and the recipe's stage graph: stage 1 starts from the 2D model
+    (:func:`init_from_2d`) and, with ``esm_init``, this run's pre-trained ESM; stage 2 from all of
+    stage 1."""
+    esm = [init_from_esm()] if esm_init else []
+    return dict(
+        esm_pretrain=stage("esm_pretrain", **esm_pretrain),
+        vla_2d=stage("vla_2d", **vla_2d),
+        stage1=stage("stage1", init_from=[init_from_2d(), *esm], **stage1),
+        stage2=stage("stage2", init_from=[init_from_stage1()], **stage2),
+    )
+
+
 def paper_stages(*, steps: int, batch_size: int, warmup_steps: int) -> dict:
     """The paper's full-size stage recipe (App. B), as ``config.stages``.
 
@@ -155,8 +206,8 @@ def paper_stages(*, steps: int, batch_size: int, warmup_steps: int) -> dict:
             batch_size=batch_size,
             lr=1e-4,
             init_from=[
-                dict(source="$vla_init|stage:vla_2d", components=components.VLA_2D),
-                dict(source="$esm_checkpoint", paths=["esm"]),
+                init_from_2d("$vla_init|stage:vla_2d"),
+                init_from_esm("$esm_checkpoint"),
             ],
             **frozen,
         ),
@@ -165,7 +216,7 @@ def paper_stages(*, steps: int, batch_size: int, warmup_steps: int) -> dict:
             steps=steps,
             batch_size=batch_size,
             lr=2e-5,
-            init_from=[dict(source="stage:stage1", paths=[""])],
+            init_from=[init_from_stage1()],
             **frozen,
         ),
     )
@@ -343,6 +394,9 @@ CONFIG_HELP = """Config:
                            --config.eval.baselines='[]' --config.run_stages='("stage2",)'"""
 
 
+VERBOSE_HELP = "every library's log lines (default: only the project's own)"
+
+
 def _flag_on(argv: Sequence[str], name: str) -> bool:
     """The value of the absl bool flag ``--name`` in ``argv`` (last one wins), before absl parses."""
     on = False
@@ -368,6 +422,9 @@ def cli_main(main, *, doc: str, default_config: str, argv: Sequence[str] | None 
 
     argv = list(sys.argv if argv is None else argv)
     prog = os.path.basename(argv[0]) if argv else "falcon_jax"
+    if "verbose" not in flags.FLAGS:  # every entry point's; listed with the script's own flags
+        main_module = sys.argv[0] if main.__module__ == "__main__" else main.__module__
+        flags.DEFINE_bool("verbose", False, VERBOSE_HELP, module_name=main_module)
     if any(a in HELP_ARGS for a in argv[1:]):
         print(doc.strip() + "\n")
         print(CONFIG_HELP.format(default=default_config) + "\n")
