@@ -20,7 +20,6 @@ flags.DEFINE_string(
 )
 flags.DEFINE_string("workdir", None, "run directory, used to find the default checkpoint")
 flags.DEFINE_string("out", None, "where results go (default: <checkpoint>/../../eval)")
-flags.DEFINE_bool("verbose", False, "show every library's log lines")
 flags.DEFINE_string(
     "server", None, "ws://host:port of a policy server (docs/serving.md): evaluate it instead"
 )

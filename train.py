@@ -15,7 +15,8 @@ Flags:
                --dry_run_devices devices (default 8, one GPU host), as the config's mesh lays
                them out.
   --stages     comma-separated subset of stages to run (default: config.run_stages).
-  --verbose    every library's log lines (default: only the project's own).
+  --verbose    every library's log lines (default: only the project's own) and, with
+               --dry_run, the per-array table.
 """
 
 import os
@@ -32,9 +33,6 @@ flags.DEFINE_integer(
 flags.DEFINE_string("stages", "", "comma-separated stages to run (default: config.run_stages)")
 flags.DEFINE_bool("eval", True, "evaluate the final stage when the config has an 'eval' section")
 flags.DEFINE_bool("allow_config_mismatch", False, "resume even if the stored config differs")
-flags.DEFINE_bool(
-    "verbose", False, "show every library's log lines and the per-array dry-run table"
-)
 FLAGS = flags.FLAGS
 
 

@@ -45,6 +45,7 @@ import common  # noqa: E402
 import profiling  # noqa: E402
 from common import BenchmarkError  # noqa: E402
 
+from falcon_jax.models.cost import training_sample_cost  # noqa: E402
 from falcon_jax.models.example import batch_spec, example_batch  # noqa: E402
 from falcon_jax.recipe.stages import trainer_config  # noqa: E402
 from falcon_jax.recipe.task import build_task  # noqa: E402
@@ -257,17 +258,8 @@ def run_one(name: str, args, device, iters: int, warmup: int) -> dict:
     result.update(common.attention_fields(audit, simulated=simulate))
 
     def flops_for(b):
-        costs = common.falcon_forward_cost(
-            mc,
-            batch=b,
-            window=mc.window,
-            text_len=text_len,
-            depth=mc.esm_depth,
-            camera=mc.esm_camera,
-        )
-        f = common.train_step_flops(
-            costs, st, remat=remat, spatial_into_vlm=mc.extra_vlm_tokens > 0
-        )
+        costs = training_sample_cost(mc, batch=b, text_len=text_len)
+        f = common.train_step_flops(costs, st, remat=remat, spatial_into_vlm=mc.spatial_into_vlm)
         f["components"] = {
             k: {"forward_flops": c.flops, "params": c.params} for k, c in costs.items()
         }

@@ -191,28 +191,20 @@ def main(argv=None) -> int:
     p.add_argument(
         "--checkpoint", required=True, help=".pt / .ckpt (state_dict or model_state_dict)"
     )
-    p.add_argument("--config", help="the experiment JSON shipped with the checkpoint")
-    p.add_argument(
-        "--esm", help="esm-1b safetensors, used when the checkpoint has no vggt_net tensors"
-    )
-    p.add_argument(
-        "--hf_config", help="Kosmos-2 config.json (default: microsoft/kosmos-2-patch14-224 sizes)"
-    )
-    p.add_argument(
-        "--esm_hyperparameters",
-        help="JSON of official ESM constructor arguments (default: the release's)",
-    )
+    for flag, text in (
+        ("--config", "the experiment JSON shipped with the checkpoint"),
+        ("--esm", "esm-1b safetensors, used when the checkpoint has no vggt_net tensors"),
+        ("--hf_config", "Kosmos-2 config.json (default: microsoft/kosmos-2-patch14-224 sizes)"),
+        ("--esm_hyperparameters", "JSON of official ESM constructor arguments (default: release)"),
+        ("--tokenizer", "Kosmos-2 sentencepiece.bpe.model"),
+        ("--statistics", "official dataset_statistics_*.json (SimplerEnv un-normalisation)"),
+        ("--dataset", "name under which the statistics are stored (default: the benchmark)"),
+    ):
+        p.add_argument(flag, help=text)
     p.add_argument(
         "--benchmark",
         choices=("calvin", "simpler", "real"),
         help="default: guessed from config/path",
-    )
-    p.add_argument("--tokenizer", help="Kosmos-2 sentencepiece.bpe.model")
-    p.add_argument(
-        "--statistics", help="official dataset_statistics_*.json (SimplerEnv un-normalisation)"
-    )
-    p.add_argument(
-        "--dataset", help="name under which the statistics are stored (default: the benchmark)"
     )
     p.add_argument(
         "--text_length", type=int, default=64, help="prompt token budget stored in the inputs asset"

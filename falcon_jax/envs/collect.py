@@ -353,17 +353,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     tasks = [t for arg in args.task for t in arg.split(",") if t]
     variations = [v for arg in args.variation for v in arg.split(",") if v]
+    options = ("resolution", "seed", "name", "batch_size", "keep_failures")  # flag = keyword
     try:
         s = collect(
             tasks,
             args.episodes,
             args.out,
-            resolution=args.resolution,
-            seed=args.seed,
             variations=variations,
-            name=args.name,
-            batch_size=args.batch_size,
-            keep_failures=args.keep_failures,
+            **{k: getattr(args, k) for k in options},
         )
     except ValueError as e:
         p.error(str(e))

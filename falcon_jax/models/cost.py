@@ -283,6 +283,23 @@ def train_step_flops(
     }
 
 
+def training_sample_cost(
+    model_config, *, batch: int, text_len: int, with_params: bool = True
+) -> dict[str, Cost]:
+    """``falcon_forward_cost`` of ``batch`` training samples in the model's own layout: its window
+    and the depth / camera inputs its ESM is trained with."""
+    mc = model_config
+    return falcon_forward_cost(
+        mc,
+        batch=batch,
+        window=mc.window,
+        text_len=text_len,
+        depth=mc.esm_depth,
+        camera=mc.esm_camera,
+        with_params=with_params,
+    )
+
+
 def stage_model_flops(
     model_config, stage: Mapping[str, Any], *, batch: int, text_len: int
 ) -> float | None:
@@ -294,15 +311,7 @@ def stage_model_flops(
     mc = model_config
     if kind == "vla_2d":  # the 2D VLA has no ESM
         mc = dataclasses.replace(mc, esm=None)
-    costs = falcon_forward_cost(
-        mc,
-        batch=batch,
-        window=mc.window,
-        text_len=text_len,
-        depth=mc.esm_depth,
-        camera=mc.esm_camera,
-        with_params=False,
-    )
+    costs = training_sample_cost(mc, batch=batch, text_len=text_len, with_params=False)
     return train_step_flops(costs, stage, remat=False, spatial_into_vlm=mc.spatial_into_vlm)[
         "model_flops"
     ]

@@ -26,14 +26,17 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=2.0,
         help="how long the oldest request waits for others to share its call",
     )
+    # The execution flags' defaults and modes are ExecutionConfig's (policy.executor).
+    from falcon_jax.policy.executor import MODES, ExecutionConfig
+
+    default = ExecutionConfig()
+    p.add_argument("--execution", default=default.mode, choices=MODES, help="chunk execution mode")
     p.add_argument(
-        "--execution",
-        default="ensemble",
-        choices=("chunk", "receding", "ensemble"),
-        help="chunk execution mode (see falcon_jax.policy.executor)",
+        "--replan_every", type=int, default=default.replan_every, help="k of the 'receding' mode"
     )
-    p.add_argument("--replan_every", type=int, default=1, help="k of the 'receding' mode")
-    p.add_argument("--ensemble_size", type=int, default=5, help="E of the 'ensemble' mode")
+    p.add_argument(
+        "--ensemble_size", type=int, default=default.ensemble_size, help="E of the 'ensemble' mode"
+    )
     p.add_argument("--max_message_mb", type=float, default=64.0, help="largest accepted message")
     args = p.parse_args(argv)
     if args.max_batch < 1:

@@ -40,15 +40,8 @@ from typing import Any
 import numpy as np
 
 from falcon_jax.data.inputs import OBSERVATION_KEYS, ModelInputs, view_pixels
-from falcon_jax.policy.adapters.common import (
-    AdaptedPolicy,
-    AdapterCLI,
-    AdapterError,
-    action_rows,
-    check_execution,
-    check_frame,
-    check_instruction,
-)
+from falcon_jax.policy.adapters import common
+from falcon_jax.policy.adapters.common import AdapterError
 from falcon_jax.policy.executor import ExecutionConfig
 
 EP_LEN = 360  # env steps per sub-task, one policy call per step
@@ -104,7 +97,7 @@ class CalvinAdapter:
         return ExecutionConfig(mode="ensemble", ensemble_size=1)  # B10: a 1-chunk "ensemble"
 
     def check_policy(self, policy: Any) -> None:
-        check_execution(policy, self.execution_config(), "CALVIN")
+        common.check_execution(policy, self.execution_config(), "CALVIN")
 
     def reset(self) -> None:
         self._instruction: str | None = None
@@ -113,7 +106,7 @@ class CalvinAdapter:
     def observation(self, raw: Mapping[str, Any]) -> tuple[dict, str]:
         if not isinstance(raw, Mapping):
             raise AdapterError(f"observation: expected a mapping, got {type(raw).__name__}")
-        instruction = check_instruction(raw)
+        instruction = common.check_instruction(raw)
         rgb = raw.get("rgb_obs")
         if not isinstance(rgb, Mapping):
             raise AdapterError(
@@ -127,7 +120,7 @@ class CalvinAdapter:
                     f"this checkpoint reads the {view!r} view: observation['rgb_obs'] needs "
                     f"{key!r}; got {sorted(rgb)}"
                 )
-            frame = check_frame(rgb[key], f"observation['rgb_obs'][{key!r}]")
+            frame = common.check_frame(rgb[key], f"observation['rgb_obs'][{key!r}]")
             obs[OBSERVATION_KEYS[view]] = view_pixels(frame, self.inputs.image_sizes[view])[None]
         if self.inputs.use_depth:
             depth_obs = raw.get("depth_obs")
@@ -157,14 +150,14 @@ class CalvinAdapter:
 
     def action(self, policy_output: Any) -> np.ndarray:
         rows = self.inputs.chunk if self.act_chunk else 1
-        a = action_rows(policy_output, rows=rows, where="CalvinAdapter.action")
+        a = common.action_rows(policy_output, rows=rows, where="CalvinAdapter.action")
         return a if self.act_chunk else a[0]
 
 
 # ----------------------------------------------------------------------------- rollouts
 
 
-def rollout(env, agent: AdaptedPolicy, instruction: str, task_oracle, subtask: str) -> bool:
+def rollout(env, agent: common.AdaptedPolicy, instruction: str, task_oracle, subtask: str) -> bool:
     """One sub-task in the official order (``rollout`` / ``rollout_act_chunk``): reset the agent,
     then act from the current observation until the oracle reports ``subtask`` solved (checked
     after every env step) or the step budget (360 steps, or 36 chunks) runs out."""
@@ -194,7 +187,7 @@ def evaluate_sequence(env, agent, task_oracle, initial_state, sequence, instruct
     return solved
 
 
-CLI = AdapterCLI(
+CLI = common.AdapterCLI(
     module="falcon_jax.policy.adapters.calvin",
     benchmark="CALVIN",
     description="Evaluate a FALCON checkpoint on CALVIN chains with the official wrapper's semantics.",

@@ -46,15 +46,8 @@ from typing import Any
 import numpy as np
 
 from falcon_jax.data.inputs import ModelInputs
-from falcon_jax.policy.adapters.common import (
-    AdaptedPolicy,
-    AdapterCLI,
-    AdapterError,
-    action_rows,
-    check_execution,
-    check_frame,
-    check_instruction,
-)
+from falcon_jax.policy.adapters import common
+from falcon_jax.policy.adapters.common import AdapterError
 from falcon_jax.policy.executor import ExecutionConfig
 
 # robot (official ``policy_setup``) → the dataset whose statistics un-normalise its actions
@@ -187,7 +180,7 @@ class SimplerAdapter:
 
     def check_policy(self, policy: Any) -> None:
         """AdapterError when ``policy`` (a FalconPolicy) is not set up as the official wrapper."""
-        check_execution(policy, self.execution_config(), "SimplerEnv")
+        common.check_execution(policy, self.execution_config(), "SimplerEnv")
         got = getattr(policy, "dataset", self.dataset)
         if got != self.dataset:
             raise AdapterError(
@@ -223,8 +216,8 @@ class SimplerAdapter:
             )
         if "image" not in raw:
             raise AdapterError(f"observation has no 'image'; got keys {sorted(raw)}")
-        image = check_frame(raw["image"], "observation['image']")
-        instruction = check_instruction(raw)
+        image = common.check_frame(raw["image"], "observation['image']")
+        instruction = common.check_instruction(raw)
         # the evaluator resets the model whenever the environment's instruction changes
         self.new_episode = self._instruction is None or instruction != self._instruction
         if self.new_episode and self._instruction is not None:
@@ -233,7 +226,7 @@ class SimplerAdapter:
         return {"image": image[None]}, instruction
 
     def action(self, policy_output: Any) -> dict:
-        a = action_rows(policy_output, rows=1, where="SimplerAdapter.action")[0]
+        a = common.action_rows(policy_output, rows=1, where="SimplerAdapter.action")[0]
         lo, hi = self._gripper_bounds
         opened = 0.5 * (a[6] + 1.0) * (hi - lo) + lo > 0.5
         command = 1.0 if opened else -1.0
@@ -265,7 +258,7 @@ class SimplerAdapter:
 # ----------------------------------------------------------------------------- episode loop
 
 
-def run_episode(env, agent: AdaptedPolicy, get_image, reset_kwargs: Mapping | None = None):
+def run_episode(env, agent: common.AdaptedPolicy, get_image, reset_kwargs: Mapping | None = None):
     """One episode in the official evaluator's order (``maniskill2_evaluator.py``): reset the
     env and the agent; until truncation: act on the current frame and instruction, step, take
     the env's (possibly new) instruction — the adapter restarts the policy when it changed —
@@ -303,7 +296,7 @@ def robot_of_task(task: str) -> str:
     )
 
 
-CLI = AdapterCLI(
+CLI = common.AdapterCLI(
     module="falcon_jax.policy.adapters.simpler",
     benchmark="SimplerEnv",
     description="Evaluate a FALCON checkpoint in SimplerEnv with the official wrapper's semantics.",
