@@ -31,12 +31,28 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--size", choices=list(SIZES), default="tiny")
     run.add_argument("--workdir", default="runs/experiments")
     run.add_argument("--verbose", action="store_true", help="every library's log lines")
+    run.add_argument(
+        "--compilation_cache",
+        default=None,
+        help="JAX's persistent compilation cache (default <workdir>/jax_cache; 'off' for none): every "
+        "arm and seed compiles the same training and evaluation programs, so later ones load them",
+    )
     rep = sub.add_parser("report", help="rebuild docs/results.md from the stored results")
     rep.add_argument("--workdir", default="runs/experiments")
     rep.add_argument("--doc", default=None, help="the Markdown file (default docs/results.md)")
     ls = sub.add_parser("list", help="the experiments and their arms")
     ls.add_argument("--size", choices=list(SIZES), default="tiny")
     return p
+
+
+def _use_compilation_cache(choice: str | None, workdir: str) -> None:
+    """Points JAX's persistent compilation cache at ``choice`` (or ``<workdir>/jax_cache``) unless
+    it is 'off' or the user already set ``JAX_COMPILATION_CACHE_DIR``."""
+    if choice == "off" or (choice is None and os.environ.get("JAX_COMPILATION_CACHE_DIR")):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", choice or os.path.join(workdir, "jax_cache"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             from falcon_jax.experiments.runner import run_experiment
+
+            _use_compilation_cache(args.compilation_cache, args.workdir)
 
             experiment = spec.load_experiment(args.name, args.size)
             run_experiment(experiment, args.seeds, args.workdir)
