@@ -2,16 +2,28 @@
 
 - Four simulated CPU devices, so sharding tests can compare 1 device with N devices in one process.
   (XLA reads the flag when JAX first initialises, hence before any jax import.)
+- One JAX persistent compilation cache for the whole run (below).
 - ``fixtures_dir``: the official golden fixtures (``../shared/fixtures`` beside the checkout when
   present, else the copy committed under ``tests/fixtures/official``; ``FALCON_FIXTURES`` overrides).
 """
 
+import atexit
 import os
 import pathlib
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One persistent compilation cache per run, shared by the xdist workers (they inherit the variable
+# from the controller, which loads this file first) and by the train.py / eval.py subprocesses tests
+# start: many tests compile the same tiny-model programs from fresh closures, and a cache hit costs
+# milliseconds where the compile costs seconds. A user's own JAX_COMPILATION_CACHE_DIR is kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _JIT_CACHE = tempfile.mkdtemp(prefix="falcon_jax-tests-jit-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _JIT_CACHE
+    atexit.register(shutil.rmtree, _JIT_CACHE, ignore_errors=True)
 
 import pytest  # noqa: E402
 
