@@ -346,6 +346,38 @@ def test_chain_intervals_on_scripted_outcomes():
     assert "pooled" not in length
 
 
+def test_chain_plot_draws_pooled_rates_wilson_bars_and_the_average_length(tmp_path):
+    from falcon_jax.policy.metrics import chain_metrics, wilson_interval
+
+    falcon = {
+        0: dict(chains=chain_metrics(np.array([0, 1, 2, 5]))),
+        1: dict(chains=chain_metrics(np.array([1, 1, 3, 3]))),
+    }
+    flat = {s: dict(chains=chain_metrics(np.array([1, 1, 1, 1]))) for s in (0, 1)}
+    fig = report.chain_figure(
+        {"falcon": stats.summarise_chains(falcon), "vla_2d": stats.summarise_chains(flat)}, "t"
+    )
+    ax = fig.axes[0]
+    # pooled over both seeds' 8 chains: 7, 4, 3, 1, 1 reach k = 1..5; the flat arm 8, 0, 0, 0, 0
+    for container, counts in zip(ax.containers, ([7, 4, 3, 1, 1], [8, 0, 0, 0, 0])):
+        line, _, (bars,) = container
+        np.testing.assert_allclose(line.get_ydata(), [100 * c / 8 for c in counts])
+        for segment, c in zip(bars.get_segments(), counts):
+            low, high = wilson_interval(c, 8)
+            np.testing.assert_allclose(segment[:, 1], [100 * low, 100 * high], atol=1e-9)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[0].endswith("(avg. len 2.00 ± 0.00)") and labels[1].endswith(
+        "(avg. len 1.00 ± 0.00)"
+    )
+    # a chain experiment's results come with the plot
+    e = spec.load_experiment("long_horizon", "tiny")
+    per_arm = {"falcon": falcon, "vla_2d": flat}
+    keys = {a: {0: {}, 1: {}} for a in per_arm}
+    report.write_experiment_results(e, [0, 1], per_arm, keys, str(tmp_path), seconds=1.0)
+    assert (tmp_path / "long_horizon" / "success.png").stat().st_size > 0
+    assert "![long_horizon](success.png)" in (tmp_path / "long_horizon" / "results.md").read_text()
+
+
 # ----------------------------------------------------------------------------- reports
 
 

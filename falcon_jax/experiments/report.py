@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from falcon_jax.experiments import store
 from falcon_jax.experiments.spec import EXPERIMENTS, REPO
 from falcon_jax.experiments.stats import seed_interval, summarise_chains, summarise_success
-from falcon_jax.policy.metrics import plot_success
+from falcon_jax.policy.metrics import plot_success, policy_label
 
 RESULTS_DOC = os.path.join(REPO, "docs", "results.md")
 FIGURE_DIR = os.path.join(REPO, "docs", "results")
@@ -148,6 +148,49 @@ def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
     return "\n".join(lines)
 
 
+def chain_figure(summaries: Mapping[str, Sequence[Mapping]], title: str):
+    """Success of k instructions in a row (k = 1..5), one line per arm: the pooled rate with its
+    95 % Wilson interval as error bars (each k's share of all chains of all seeds); the legend
+    gives the average length, mean ± 95 % t-interval over seeds.
+
+    Args:
+      summaries: ``{arm: summarise_chains rows}`` in legend order.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    names = list(summaries)
+    for j, name in enumerate(names):
+        rows = [r for r in summaries[name] if "pooled" in r]
+        length = next(r for r in summaries[name] if r["task"] == "avg. len")["seeds"]
+        k = np.arange(1, len(rows) + 1) + (j - (len(names) - 1) / 2) * 0.06
+        rate = np.array([100 * r["pooled"]["rate"] for r in rows])
+        low = np.array([100 * r["pooled"]["low"] for r in rows])
+        high = np.array([100 * r["pooled"]["high"] for r in rows])
+        half = "" if length["half_width"] is None else f" ± {length['half_width']:.2f}"
+        ax.errorbar(
+            k,
+            rate,
+            yerr=np.stack([rate - low, high - rate]),
+            marker="o",
+            capsize=3,
+            label=f"{policy_label(name)} (avg. len {length['mean']:.2f}{half})",
+        )
+    ax.set_xticks(range(1, len(rows) + 1))
+    ax.set_xlabel("instructions completed in a row")
+    ax.set_ylabel("chains (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def write_experiment_results(
     experiment,
     seeds: Sequence[int],
@@ -195,7 +238,15 @@ def write_experiment_results(
             for a, r in measured.items()
         }
     png = None
-    if experiment.measure == "success":
+    title = f"{experiment.name}: pooled over seeds {', '.join(map(str, seeds))}"
+    if experiment.measure == "chains":
+        import matplotlib.pyplot as plt
+
+        fig = chain_figure({a: arms[a]["summary"] for a in experiment.arm_names}, title)
+        png = os.path.join(out, "success.png")
+        fig.savefig(png, dpi=120)
+        plt.close(fig)
+    else:
         series = {
             a: [
                 dict(
@@ -209,11 +260,7 @@ def write_experiment_results(
             ]
             for a in experiment.arm_names
         }
-        png = plot_success(
-            series,
-            os.path.join(out, "success.png"),
-            title=f"{experiment.name}: pooled over seeds {', '.join(map(str, seeds))}",
-        )
+        png = plot_success(series, os.path.join(out, "success.png"), title=title)
     text = f"## {experiment.name}\n\n" + experiment_markdown(
         doc, plot=os.path.basename(png) if png else None
     )
