@@ -71,6 +71,7 @@ def get_config() -> ConfigDict:
         episodes=16,
         batch_size=16,
         chains=0,
+        chain_tasks=[],  # the families chains draw from (empty: every chainable family)
         resolution=resolution,
         execution=dict(mode="receding", replan_every=2),
         compare_stages=["vla_2d"],  # the Kosmos-VLA-2D baseline FALCON starts from

@@ -114,12 +114,20 @@ class ChainMove:
     plate_xy: jax.Array
 
 
-def sample_chain(registry, rng, free, plate_free, xy, plate_xy, drawer_open, light):
+# The row of a chain step at which no sub-task of the allowed families was feasible.
+NO_FEASIBLE_ROW = (-1, -1, -1, -1)
+
+
+def sample_chain(registry, rng, free, plate_free, xy, plate_xy, drawer_open, light, families=None):
     """(CHAIN_LEN, 4) int32 rows (task, obj_a, obj_b, plate) feasible in sequence (jittable).
 
     free (N_OBJ,) / plate_free (N_PLATES,): objects / cloths on the table and not yet used; xy
     (N_OBJ, 2), plate_xy (N_PLATES, 2): positions; drawer_open, light (): the start state.
+    families: the family names sub-tasks are drawn from (static; ``None``: every chainable one,
+    ``Registry.chain_family_mask``). A step where none of them is feasible gets
+    :data:`NO_FEASIBLE_ROW` (and so does every later step), which evaluators refuse.
     """
+    allowed = jnp.asarray(registry.chain_family_mask(families))
     cand = jnp.asarray(registry.chain_candidates(CHAIN_OBJECTS))
     chainable = [i for i, t in enumerate(registry.tasks) if t.chain is not None]
     rules = {i: registry.tasks[i].chain for i in chainable}
@@ -143,6 +151,7 @@ def sample_chain(registry, rng, free, plate_free, xy, plate_xy, drawer_open, lig
     keys = jax.random.split(rng, CHAIN_LEN)
     rows = []
     prev_task = jnp.int32(-1)
+    valid = jnp.bool_(True)
     for i in range(CHAIN_LEN):
         t, oa, ob, pl = cand[:, 0], cand[:, 1], cand[:, 2], cand[:, 3]
         view = ChainView(
@@ -160,10 +169,11 @@ def sample_chain(registry, rng, free, plate_free, xy, plate_xy, drawer_open, lig
         feasible = jnp.select(
             [t == k for k in chainable], [rules[k].feasible(view) for k in chainable], False
         )
-        feasible &= t != prev_task
+        feasible &= (t != prev_task) & allowed[t]
         logits = jnp.where(feasible, 0.0, -jnp.inf)
         k = jax.random.categorical(keys[i], logits)
-        row = cand[k]
+        valid = valid & feasible.any()
+        row = jnp.where(valid, cand[k], jnp.asarray(NO_FEASIBLE_ROW, cand.dtype))
         rows.append(row)
         ti, ai, bi, pi = (
             row[0],

@@ -884,10 +884,11 @@ class TabletopEnv:
         state = self._mark_start(state)
         return state.replace(obs=self.observe(state))
 
-    def reset_chain(self, rng: jax.Array, variation=0, paraphrase=-1) -> State:
+    def reset_chain(self, rng: jax.Array, variation=0, paraphrase=-1, families=None) -> State:
         """Starts a CALVIN-style chain: a scene with three blocks, a can, two cloths, the drawer,
         shelf and lamp, a sampled feasible sequence of 5 subtasks in ``info["chain"]`` (rows: task,
-        obj_a, obj_b, plate) and the first subtask active. Advance with :meth:`next_subtask`."""
+        obj_a, obj_b, plate) and the first subtask active. Advance with :meth:`next_subtask`.
+        ``families`` (static): the family names the subtasks are drawn from (:meth:`sample_chain`)."""
         if isinstance(variation, str) or _is_concrete(variation):
             variation = T.variation_id(variation)
         variation = jnp.asarray(variation, jnp.int32)
@@ -904,7 +905,7 @@ class TabletopEnv:
             jnp.int32(0),
             chain=True,
         )
-        chain = self.sample_chain(k_chain, state)
+        chain = self.sample_chain(k_chain, state, families)
         info = dict(state.info)
         info["chain"] = chain
         info["chain_index"] = jnp.int32(0)
@@ -926,13 +927,15 @@ class TabletopEnv:
         objects (box slots 0–2, can slot 4) and cloths 0–1 (registry.Registry.chain_candidates)."""
         return self.registry.chain_candidates(C.CHAIN_OBJECTS)
 
-    def sample_chain(self, rng: jax.Array, state: State) -> jax.Array:
+    def sample_chain(self, rng: jax.Array, state: State, families=None) -> jax.Array:
         """Samples CHAIN_LEN subtasks that are feasible in sequence from ``state`` (jittable).
 
         An abstract scene state is rolled forward (chains.sample_chain): drawer open/closed, light
         on/off, and for each object whether it is still free on the table (not placed, stacked,
         shelved or in the drawer) and its approximate position; each step picks uniformly among
-        the feasible candidates, never repeating the previous task family.
+        the feasible candidates of ``families`` (static names; ``None``: every chainable family),
+        never repeating the previous task family. A step with no feasible candidate, and every
+        step after it, is ``chains.NO_FEASIBLE_ROW``.
         """
         pos, _ = self.object_poses(state)
         return C.sample_chain(
@@ -944,6 +947,7 @@ class TabletopEnv:
             plate_xy=state.data.mocap_pos[jnp.asarray(self.index.plate_mocap)][:, :2],
             drawer_open=self._drawer_opening(state.data) > 0.05,
             light=state.info["light_on"],
+            families=families,
         )
 
 

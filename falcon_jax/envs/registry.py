@@ -232,6 +232,27 @@ class Registry:
                         index[t, p, a, b] = ids[text]
         return tuple(strings), index, np.array(held)
 
+    def chain_family_mask(self, families: Sequence[str] | None = None) -> np.ndarray:
+        """(n,) bool: the families a chain may draw sub-tasks from (``None``: every chainable one).
+
+        Raises:
+          ValueError: a name that is no family of this registry, or a family without a chain rule.
+        """
+        chainable = [t.name for t in self.tasks if t.chain is not None]
+        if families is None:
+            families = chainable
+        unknown = [f for f in families if f not in self.names]
+        if unknown:
+            raise ValueError(f"chain families {unknown} are not task families; known: {self.names}")
+        unchained = [f for f in families if f not in chainable]
+        if unchained:
+            raise ValueError(
+                f"task families {unchained} take no part in chains; chainable: {chainable}"
+            )
+        if not families:
+            raise ValueError("chain families: expected at least one family, got none")
+        return np.array([t.name in families for t in self.tasks])
+
     def chain_candidates(self, objects: ChainObjects) -> np.ndarray:
         """(K, 4) every (task, obj_a, obj_b, plate) a chain may contain: the chainable families'
         argument rows, grouped by ``ChainRule.order`` then registry order."""

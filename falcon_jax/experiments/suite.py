@@ -62,9 +62,15 @@ def sizes(*, chains: bool = False) -> dict:
     else:
         tiny, small = TINY_TASKS, all_tasks()
         names = ("exp_tiny", "exp_small")
+
+    def evaluation(tasks) -> dict:
+        e = at("eval.tasks", list(tasks))
+        # chains draw from the families the arms train on, as CALVIN's sequences do
+        return merge(e, at("eval.chain_tasks", list(tasks))) if chains else e
+
     return dict(
-        tiny=merge(data(names[0], tiny, 40), at("eval.tasks", list(tiny))),
-        small=merge(data(names[1], small, 100), at("eval.tasks", list(small))),
+        tiny=merge(data(names[0], tiny, 40), evaluation(tiny)),
+        small=merge(data(names[1], small, 100), evaluation(small)),
     )
 
 

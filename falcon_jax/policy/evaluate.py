@@ -14,6 +14,7 @@ videos ``<out>/videos/*.gif`` (side view | depth | wrist).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import os
@@ -52,6 +53,9 @@ class EvalConfig:
       batch_size: simulated worlds per jitted batch.
       chains: number of 5-instruction sequences (0 = no chain evaluation).
       chain_variation: variation of the chain scenes.
+      chain_tasks: the task families chains draw their sub-tasks from (empty = every chainable
+        family); an evaluation of a policy trained on some families should name them, as CALVIN
+        draws its sequences from the tasks it trains on.
       resolution: rendered image size (the policy resizes to its own input size otherwise).
       execution: chunk execution mode of the policy.
       baselines: subset of ("noop", "random") evaluated on the same grid for comparison.
@@ -71,6 +75,7 @@ class EvalConfig:
     batch_size: int = 16
     chains: int = 0
     chain_variation: str = "default"
+    chain_tasks: tuple = ()
     resolution: int = 224
     execution: ExecutionConfig = ExecutionConfig()
     baselines: tuple = ("noop",)
@@ -86,6 +91,7 @@ class EvalConfig:
         object.__setattr__(self, "variations", tuple(self.variations))
         object.__setattr__(self, "baselines", tuple(self.baselines))
         object.__setattr__(self, "compare_stages", tuple(self.compare_stages))
+        object.__setattr__(self, "chain_tasks", tuple(self.chain_tasks))
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise ValueError(f"unknown baselines {bad}; expected a subset of {BASELINES}")
@@ -233,20 +239,50 @@ def make_episode_rollout(env, actor, text_table, *, num_calls: int, record: int)
     return rollout
 
 
-def make_chain_segments(env, actor, text_table, *, calls_per_subtask: int, chain_len: int):
+def chain_reset(env, families: Sequence[str] = ()):
+    """``env.reset_chain`` drawing sub-tasks from ``families`` (empty: every chainable family)."""
+    if not families:
+        return env.reset_chain
+    env.registry.chain_family_mask(families)  # a bad name fails here, naming it
+    return functools.partial(env.reset_chain, families=tuple(families))
+
+
+def check_chains_feasible(chains: np.ndarray, families: Sequence[str] = ()) -> None:
+    """Refuses chain scenes (``info["chain"]``, (B, CHAIN_LEN, 4)) in which some step found no
+    feasible sub-task among ``families`` (``chains.NO_FEASIBLE_ROW``).
+
+    Raises:
+      ValueError: naming the families, how many chains failed and at which step first.
+    """
+    bad = np.asarray(chains)[..., 0] < 0
+    if bad.any():
+        step = int(np.argmax(bad.any(0)))
+        raise ValueError(
+            f"eval.chain_tasks {list(families) or 'every chainable family'}: {int(bad.any(1).sum())}"
+            f" of {bad.shape[0]} chains found no feasible sub-task (first at step {step + 1} of "
+            f"{bad.shape[1]}); add families that are always feasible in turn, e.g. both light_on and "
+            "light_off, or both open_drawer and close_drawer"
+        )
+
+
+def make_chain_segments(
+    env, actor, text_table, *, calls_per_subtask: int, chain_len: int, families=()
+):
     """CALVIN-style chains as ``start`` + one ``subtask`` call per instruction (both jittable), so
     the host can report progress per sub-task.
 
     ``start(params, rng, variation) -> (carry, keys)`` resets ``B`` chain scenes (``keys``:
-    (chain_len,) one per sub-task); ``subtask(params, carry, key) -> carry`` runs one sub-task;
-    ``completed(carry)`` (B,) counts the sub-tasks done in a row.
+    (chain_len,) one per sub-task) drawing sub-tasks from ``families`` (:func:`chain_reset`);
+    ``subtask(params, carry, key) -> carry`` runs one sub-task; ``completed(carry)`` (B,) counts
+    the sub-tasks done in a row.
     """
+    reset_chain = chain_reset(env, families)
 
     def start(params, rng, variation):
         del params
         b = variation.shape[0]
         k_reset, k_act = jax.random.split(rng)
-        es = jax.vmap(env.reset_chain)(
+        es = jax.vmap(reset_chain)(
             jax.random.split(k_reset, b), variation, jnp.full((b,), -1, jnp.int32)
         )
         carry = (es, jnp.zeros((b,), jnp.int32), jnp.ones((b,), bool))
@@ -626,6 +662,7 @@ def evaluate(
             text,
             calls_per_subtask=_num_calls(chain_time_limit(), k),
             chain_len=CHAIN_LENGTH,
+            families=config.chain_tasks,
         )
         var = env.variation_id(config.chain_variation)
         variation = jnp.full((bs,), var, jnp.int32)
@@ -639,6 +676,7 @@ def evaluate(
         done = []
         for i in range(n_chain_batches):
             carry, keys = start_c(params, chain_batch_rng(config.seed, i), variation)
+            check_chains_feasible(carry[0].info["chain"], config.chain_tasks)
             for j in range(CHAIN_LENGTH):
                 carry = subtask_c(params, carry, keys[j])
                 if cbar is not None:

@@ -29,7 +29,9 @@ from falcon_jax.policy.evaluate import (
     CHAIN_LENGTH,
     EpisodeGrid,
     chain_batch_rng,
+    chain_reset,
     chain_time_limit,
+    check_chains_feasible,
     episode_batch_rng,
     where_done,
 )
@@ -38,20 +40,24 @@ from falcon_jax.serve.client import PolicyClient
 _PROGRAMS: dict = {}
 
 
-def env_programs(env) -> dict:
+def env_programs(env, chain_tasks: tuple = ()) -> dict:
     """The jitted vmapped simulator functions of ``env`` (compiled once per env object):
-    ``reset(keys, task, variation, minus_one)``, ``reset_chain(keys, variation, minus_one)``,
-    ``step(state, actions (B, 7))`` (finished worlds frozen), ``next_subtask(state)``."""
+    ``reset(keys, task, variation, minus_one)``, ``step(state, actions (B, 7))`` (finished worlds
+    frozen), ``next_subtask(state)``, and ``reset_chain(keys, variation, minus_one)`` drawing
+    sub-tasks from ``chain_tasks`` (evaluate.chain_reset; one program per family set)."""
     key = id(env)
     if key not in _PROGRAMS or _PROGRAMS[key][0] is not env:
         programs = {
             "reset": jax.jit(jax.vmap(env.reset)),
-            "reset_chain": jax.jit(jax.vmap(env.reset_chain)),
             "step": jax.jit(lambda es, a: where_done(es.done, es, jax.vmap(env.step)(es, a))),
             "next_subtask": jax.jit(jax.vmap(env.next_subtask)),
         }
-        _PROGRAMS[key] = (env, programs)
-    return _PROGRAMS[key][1]
+        _PROGRAMS[key] = (env, programs, {})
+    _, programs, chain_resets = _PROGRAMS[key]
+    families = tuple(chain_tasks)
+    if families not in chain_resets:
+        chain_resets[families] = jax.jit(jax.vmap(chain_reset(env, families)))
+    return {**programs, "reset_chain": chain_resets[families]}
 
 
 class RemoteWorlds:
@@ -184,11 +190,12 @@ def _chains(env, worlds, config, bs: int) -> np.ndarray:
     calls = int(math.ceil(chain_time_limit() / worlds.steps_per_call))
     var = jnp.full((bs,), env.variation_id(config.chain_variation), jnp.int32)
     minus_one = jnp.full((bs,), -1, jnp.int32)
-    programs = env_programs(env)
+    programs = env_programs(env, config.chain_tasks)
     done = []
     for i in range(int(math.ceil(config.chains / bs))):
         k_reset, _ = jax.random.split(chain_batch_rng(config.seed, i))
         es = programs["reset_chain"](jax.random.split(k_reset, bs), var, minus_one)
+        check_chains_feasible(es.info["chain"], config.chain_tasks)
         completed = np.zeros(bs, np.int32)
         alive = np.ones(bs, bool)
         for _ in range(CHAIN_LENGTH):
