@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from falcon_jax.experiments import store
 from falcon_jax.experiments.spec import EXPERIMENTS, REPO
 from falcon_jax.experiments.stats import seed_interval, summarise_chains, summarise_success
-from falcon_jax.policy.metrics import plot_success, policy_label
+from falcon_jax.policy.metrics import plot_success, policy_label, save_figure
 
 RESULTS_DOC = os.path.join(REPO, "docs", "results.md")
 FIGURE_DIR = os.path.join(REPO, "docs", "results")
@@ -240,12 +240,8 @@ def write_experiment_results(
     png = None
     title = f"{experiment.name}: pooled over seeds {', '.join(map(str, seeds))}"
     if experiment.measure == "chains":
-        import matplotlib.pyplot as plt
-
         fig = chain_figure({a: arms[a]["summary"] for a in experiment.arm_names}, title)
-        png = os.path.join(out, "success.png")
-        fig.savefig(png, dpi=120)
-        plt.close(fig)
+        png = save_figure(fig, os.path.join(out, "success.png"))
     else:
         series = {
             a: [

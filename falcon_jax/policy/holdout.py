@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from falcon_jax.policy.metrics import write_json
+from falcon_jax.policy.metrics import save_figure, write_json
 
 ARM_DIMS = ("x", "y", "z", "roll", "pitch", "yaw")
 GRIPPER = "gripper"
@@ -286,10 +286,7 @@ def plot_holdout(result: Mapping, path: str) -> str:
         ax.legend(fontsize=8)
     fig.suptitle(f"held-out evaluation, checkpoint step {result['step']}")
     fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def holdout_from_config(config: Any, workdir: str) -> dict:

@@ -202,9 +202,14 @@ def plot_success(
     series: Mapping[str, Sequence[Mapping]], path: str, title: str = "success rate"
 ) -> str:
     """:func:`success_figure` saved as a PNG at ``path``; returns ``path``."""
+    return save_figure(success_figure(series, title), path)
+
+
+def save_figure(fig, path: str) -> str:
+    """Saves a matplotlib figure as a 120-dpi PNG at ``path`` (its folder made) and closes it;
+    returns ``path``."""
     import matplotlib.pyplot as plt
 
-    fig = success_figure(series, title)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
