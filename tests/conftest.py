@@ -1,7 +1,8 @@
 """Test-suite configuration.
 
-- Four simulated CPU devices, so sharding tests can compare 1 device with N devices in one process.
-  (XLA reads the flag when JAX first initialises, hence before any jax import.)
+- XLA flags (tests/jax_env.py): four simulated CPU devices, so sharding tests can compare 1 device
+  with N devices in one process. (XLA reads them when JAX first initialises, hence before any jax
+  import; a user's XLA_FLAGS wins.)
 - One JAX persistent compilation cache for the whole run (below).
 - ``fixtures_dir``: the official golden fixtures (``../shared/fixtures`` beside the checkout when
   present, else the copy committed under ``tests/fixtures/official``; ``FALCON_FIXTURES`` overrides).
@@ -13,7 +14,9 @@ import pathlib
 import shutil
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+from jax_env import TEST_XLA_FLAGS
+
+os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 os.environ.setdefault("MUJOCO_GL", "egl")
 # One persistent compilation cache per run, shared by the xdist workers (they inherit the variable

@@ -17,6 +17,7 @@ import jax
 import ml_collections
 import numpy as np
 import pytest
+from jax_env import FAST_COMPILE, xla_flags_with_devices
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 BENCH = REPO / "benchmarks"
@@ -33,7 +34,6 @@ from falcon_jax.models.vlm.config import Kosmos2Config, Kosmos2TextConfig, Kosmo
 from falcon_jax.recipe.configs_lib import model_section  # noqa: E402
 from falcon_jax.recipe.summary import abstract_params  # noqa: E402
 
-FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 POLICY_VARIANTS = {"fc_rgb", "fc_rgbd_pose", "calvin_lstm", "fc_rgb_b8", "fc_rgb_b64"}
 TRAIN_RUNS = {"stage2", "stage2_noremat", "stage1", "stage1_noremat"}
 # The policy's attention layers that take jax's cuDNN path on a GPU (the text model's does not: its
@@ -52,7 +52,7 @@ def run_script(
 ) -> subprocess.CompletedProcess:
     env = dict(
         os.environ,
-        XLA_FLAGS=FAST_COMPILE,
+        XLA_FLAGS=xla_flags_with_devices(1, FAST_COMPILE),
         JAX_PLATFORMS="cpu",
         PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
     )

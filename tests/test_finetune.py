@@ -19,6 +19,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from jax_env import xla_flags_with_devices
 from model_helpers import micro_config, train_sentencepiece, write_official_checkpoint
 from test_data_lerobot import LENGTHS, TASKS, episode_of, write_v21
 from test_train_checkpoints import run_toy
@@ -253,7 +254,7 @@ def test_finetune_statistics_held_out_evaluation_and_serving(
         "--config.data.num_workers=0",
         "--config.progress_bar=false",
     ]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=xla_flags_with_devices(1))
     proc = subprocess.run(
         [sys.executable, *_argv(official, store_dir, workdir, *tiny)],
         cwd=REPO,

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
+from jax_env import xla_flags_with_devices
 
 from falcon_jax import train as T
 from falcon_jax.train import sharding as S
@@ -277,9 +278,7 @@ def test_two_processes_train_like_one(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=str(repo)
-    )
+    env = dict(os.environ, XLA_FLAGS=xla_flags_with_devices(2), PYTHONPATH=str(repo))
     procs = [
         subprocess.Popen(
             [
