@@ -1,6 +1,10 @@
 """Model configs shared by the model, policy and evaluation tests (no tests here)."""
 
+import math
+
 import jax
+import jax.numpy as jnp
+from jax.extend.random import define_prng_impl
 
 from falcon_jax.models.esm import ESMConfig
 from falcon_jax.models.falcon import FalconConfig
@@ -23,14 +27,61 @@ def micro_config(
     )
 
 
-def init_params(model, batch, seed: int = 0):
-    """``model.init(...)["params"]``, jitted, from an ``rbg`` key.
+def _mix32(x):
+    """murmur3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * jnp.uint32(0xC2B2AE35)
+    return x ^ (x >> 16)
 
-    Why rbg: XLA's CPU backend compiles every parameter's threefry hash as its own kernel (about
-    50 ms each, 12 s for a micro FALCON's 243 leaves); the RngBitGenerator-based keys halve the
-    compile. Only test initialisation uses them; the library's init and dropout keep threefry.
-    """
-    key = jax.random.key(seed, impl="rbg")
+
+def _counter_seed(seed):
+    s = jnp.asarray(seed).astype(jnp.uint32)
+    return jnp.stack([_mix32(s), _mix32(s ^ jnp.uint32(0x9E3779B9))])
+
+
+def _counter_fold_in(key, data):
+    d = _mix32(jnp.asarray(data).astype(jnp.uint32) + jnp.uint32(0x632BE5AB))
+    return jnp.stack([_mix32(key[0] ^ d), _mix32(key[1] + d)])
+
+
+def _counter_split(key, shape):
+    i = jax.lax.iota(jnp.uint32, math.prod(shape))
+    halves = [_mix32(key[h] ^ _mix32(2 * i + jnp.uint32(h + 1))) for h in (0, 1)]
+    return jnp.stack(halves, axis=-1).reshape(*shape, 2)
+
+
+def _counter_bits(key, bit_width, shape):
+    n = math.prod(shape)
+    i = jax.lax.iota(jnp.uint32, n * (2 if bit_width == 64 else 1))
+    words = _mix32(_mix32(i ^ key[0]) + key[1])
+    if bit_width == 64:
+        pairs = words.reshape(n, 2).astype(jnp.uint64)
+        return ((pairs[:, 0] << 32) | pairs[:, 1]).reshape(shape)
+    if bit_width < 32:
+        return words.astype(jnp.dtype(f"uint{bit_width}")).reshape(shape)
+    return words.reshape(shape)
+
+
+# Test initialisation only. XLA's CPU backend expands every random draw into its own hash kernel
+# (threefry: ~20 rounds; rbg's RngBitGenerator is expanded the same way), so initialising a micro
+# FALCON's ~250 leaves took ~15 s of compilation, more than its forward + backward. A counter hash
+# (two murmur3 finalisers, about a dozen integer ops per word) halves that. Statistical quality
+# is irrelevant to a random init; the library's own init and dropout keep the default threefry.
+COUNTER_HASH_PRNG = define_prng_impl(
+    key_shape=(2,),
+    seed=_counter_seed,
+    split=_counter_split,
+    random_bits=_counter_bits,
+    fold_in=_counter_fold_in,
+    name="counter_hash_test_init",
+)
+
+
+def init_params(model, batch, seed: int = 0):
+    """``model.init(...)["params"]``, jitted, from a :data:`COUNTER_HASH_PRNG` key."""
+    key = jax.random.key(seed, impl=COUNTER_HASH_PRNG)
     return jax.jit(lambda k: model.init({"params": k}, batch))(key)["params"]
 
 

@@ -393,9 +393,9 @@ def test_forward_backward_finite_with_all_heads():
         "loss_grad_depth",
         "loss_conf_point",
     } <= set(losses)
-    leaves = jax.tree_util.tree_leaves_with_path(grads)
-    assert all(bool(jnp.all(jnp.isfinite(g))) for _, g in leaves)
-    norms = {jax.tree_util.keystr(p): float(jnp.abs(g).max()) for p, g in leaves}
+    leaves = jax.tree_util.tree_leaves_with_path(jax.device_get(grads))  # host: no per-leaf compile
+    assert all(np.isfinite(g).all() for _, g in leaves)
+    norms = {jax.tree_util.keystr(p): float(np.abs(g).max()) for p, g in leaves}
     # The whole ESM trains: DINO, aggregator blocks and all three heads receive gradient.
     for part in ("'patch_embed'", "'aa_layers'", "'camera_head'", "'depth_head'", "'point_head'"):
         assert max(v for k, v in norms.items() if part in k) > 0, part

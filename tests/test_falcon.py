@@ -73,17 +73,16 @@ def test_every_variant_forward_backward(variant):
     assert out["arm"].shape == (2, t, 2, 6) and out["gripper"].shape == (2, t, 2, 1)
     assert out["action_feature"].shape == (2, t, 16)
     assert np.isfinite(float(loss))
-    flat = jax.tree_util.tree_leaves(grads)
-    assert all(bool(jnp.all(jnp.isfinite(g))) for g in flat)
+    # On the host: an eager jnp reduction per leaf compiles a kernel per leaf shape (~7 s here).
+    grads = jax.device_get(grads)
+    assert all(np.isfinite(g).all() for g in jax.tree_util.tree_leaves(grads))
     # The VLM always receives gradient (it produces the action feature).
-    assert float(jnp.max(jnp.abs(grads["vlm"]["text_model"]["layer_norm"]["scale"]))) > 0
-    assert float(jnp.max(jnp.abs(grads["action_token"]))) > 0
+    assert np.abs(grads["vlm"]["text_model"]["layer_norm"]["scale"]).max() > 0
+    assert np.abs(grads["action_token"]).max() > 0
     if mc.esm is not None:
         assert out["spatial_tokens"].shape == (2, t, 4, 32)
         # The ESM is frozen inside FALCON (stop_gradient): exactly zero gradient.
-        assert all(
-            float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree_util.tree_leaves(grads["esm"])
-        )
+        assert all(not g.any() for g in jax.tree_util.tree_leaves(grads["esm"]))
 
 
 def test_zero_init_adapter_gives_the_2d_actions_and_learns():
