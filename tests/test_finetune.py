@@ -361,7 +361,9 @@ def test_init_from_sources_covering_every_parameter_skips_the_random_init(tmp_pa
     assert len(inits) == 1 and whole.load_report.fresh == []
     toy.assert_trees_bitwise_equal(jax.device_get(whole.state.params), source)
     part = run(tmp_path / "part", [ParamSource({"head": "head"}, params=source)])
-    assert len(inits) == 2 and part.load_report.fresh[0].startswith("blocks/")
+    # a partial source: the missing leaves get init(rng)'s values, drawn by init_from_params
+    # without the whole init program
+    assert len(inits) == 1 and part.load_report.fresh[0].startswith("blocks/")
     got = jax.device_get(part.state.params)
     toy.assert_trees_bitwise_equal(got["head"], source["head"])
     toy.assert_trees_bitwise_equal(got["encoder"], jax.device_get(fresh["encoder"]))

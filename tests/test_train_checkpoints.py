@@ -279,6 +279,21 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
     assert int(state.step) == 0
     toy.assert_trees_bitwise_equal(state.params["encoder"], source["encoder"])
 
+    # Into the abstract tree (what train.py does): the head no source holds gets the values
+    # init(rng) draws for it, the loaded leaves are kept, the optimizer state is the same.
+    source_spec = [
+        T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"})
+    ]
+    holes, _ = T.load_params(prog.abstract_state.params, source_spec)
+    assert isinstance(holes["head"]["kernel"], jax.ShapeDtypeStruct)
+    completed = prog.init_from_params(holes, jax.random.PRNGKey(7))
+    toy.assert_trees_bitwise_equal(completed.params["head"], fresh_head)
+    toy.assert_trees_bitwise_equal(completed.params["blocks"], source["blocks"])
+    toy.assert_trees_bitwise_equal(completed.opt_state, state.opt_state)
+    assert completed.params["head"]["kernel"].sharding == fresh.params["head"]["kernel"].sharding
+    with pytest.raises(ValueError, match="the stage's parameter tree"):
+        prog.init_from_params({"head": completed.params["head"]}, jax.random.PRNGKey(7))
+
     # The same through a config: stage 2 starts from stage 1, trains its head, keeps the rest.
     config = _config(2, save_every=2)
     config["stage"] = toy.toy_stage_head_only().to_dict()

@@ -8,6 +8,7 @@ full model ever exists) -> ``jax.jit(step, in_shardings, out_shardings, donate_a
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -21,6 +22,8 @@ from falcon_jax.train.optim import StageConfig, StageOptimizer
 from falcon_jax.train.step import LossFn, TrainState, init_state, make_train_step
 
 InitParamsFn = Callable[[jax.Array], Any]
+# XLA options of the init programs on the CPU backend (build_program says why).
+INIT_CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
 def _with_sharding(abstract: Any, shardings: Any) -> Any:
@@ -65,7 +68,10 @@ class TrainProgram:
       batch_sharding: the sharding of every batch leaf (leading axis over ``("data", "fsdp")``).
       init: ``rng -> TrainState``, jitted, born sharded (fresh parameters from ``init_params``).
       init_from_params: ``(params, rng) -> TrainState``, jitted; the params (e.g. loaded from
-        another stage) are donated and cast to the stage's dtypes; fresh optimizer state.
+        another stage) are donated and cast to the stage's dtypes; fresh optimizer state. A
+        ``jax.ShapeDtypeStruct`` leaf (a parameter no source held) gets the value ``init(rng)``
+        gives it; the random init of the given leaves is never computed (one program per set of
+        missing leaves).
       step: ``(state, global_batch) -> (state, metrics)``, jitted, state donated.
     """
 
@@ -122,15 +128,50 @@ def build_program(
         params_key, state_key = jax.random.split(key)
         return init_state(init_params(params_key), optimizer, state_key)
 
-    def init_from_params_fn(params, rng):
-        key = jax.random.wrap_key_data(rng) if rng.dtype == jnp.uint32 else rng
-        _, state_key = jax.random.split(key)  # the same state key as init(rng)
-        return init_state(params, optimizer, state_key)
-
     abstract = jax.eval_shape(init_fn, rng_shape)
     shardings = state_shardings(abstract, mesh, sharding)
     repl = sharding_lib.replicated(mesh)
     batch_sharding = sharding_lib.batch_sharding(mesh)
+    param_shardings, params_def = jax.tree.flatten(shardings.params)
+    # The init programs run once. On the CPU backend LLVM's default -O2 spends most of their
+    # compile on the unrolled threefry rounds of every draw (a micro FALCON: 24 s at -O2, 10 s at
+    # -O1, the parameters bitwise the same); accelerator backends keep their defaults.
+    init_options = INIT_CPU_COMPILER_OPTIONS if mesh.devices.flat[0].platform == "cpu" else None
+
+    @functools.cache
+    def completing_init(missing: tuple[int, ...]):
+        """The jitted ``(given leaves, rng) -> TrainState`` for the leaf indices ``missing``."""
+
+        def fn(given, rng):
+            key = jax.random.wrap_key_data(rng) if rng.dtype == jnp.uint32 else rng
+            params_key, state_key = jax.random.split(key)  # the keys init(rng) uses
+            # Only the missing leaves' draws survive: XLA removes the unused rest.
+            fresh = params_def.flatten_up_to(init_params(params_key)) if missing else None
+            given = iter(given)
+            leaves = [
+                fresh[i] if i in missing else next(given) for i in range(params_def.num_leaves)
+            ]
+            return init_state(params_def.unflatten(leaves), optimizer, state_key)
+
+        given_shardings = [s for i, s in enumerate(param_shardings) if i not in missing]
+        return jax.jit(
+            fn,
+            in_shardings=(given_shardings, repl),
+            out_shardings=shardings,
+            donate_argnums=0,
+            compiler_options=init_options,
+        )
+
+    def init_from_params(params, rng):
+        try:
+            leaves = params_def.flatten_up_to(params)
+        except (ValueError, TypeError) as e:
+            raise ValueError(
+                f"init_from_params: the params do not have the stage's parameter tree: {e}"
+            ) from None
+        missing = tuple(i for i, x in enumerate(leaves) if isinstance(x, jax.ShapeDtypeStruct))
+        given = [x for i, x in enumerate(leaves) if i not in missing]
+        return completing_init(missing)(given, rng)
 
     return TrainProgram(
         mesh=mesh,
@@ -138,13 +179,10 @@ def build_program(
         abstract_state=_with_sharding(abstract, shardings),
         state_shardings=shardings,
         batch_sharding=batch_sharding,
-        init=jax.jit(init_fn, in_shardings=repl, out_shardings=shardings),
-        init_from_params=jax.jit(
-            init_from_params_fn,
-            in_shardings=(shardings.params, repl),
-            out_shardings=shardings,
-            donate_argnums=0,
+        init=jax.jit(
+            init_fn, in_shardings=repl, out_shardings=shardings, compiler_options=init_options
         ),
+        init_from_params=init_from_params,
         step=jax.jit(
             make_train_step(loss_fn, optimizer, mesh=mesh),
             in_shardings=(shardings, batch_sharding),

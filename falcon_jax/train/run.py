@@ -167,15 +167,9 @@ def run_training(
         if sources is None:
             sources = [ParamSource.from_dict(d) for d in cfg.get("init", ())]
         if sources:
-            # Loaded into the abstract tree first: when the sources fill every parameter (a
-            # fine-tune from a full checkpoint) the random init is never compiled nor run; the
-            # parameters they leave are the fresh init(rng) ones, as without sources.
+            # Loaded into the abstract tree first; the parameters the sources leave are the fresh
+            # init(rng) ones, as without sources, and only their draws are compiled and run.
             params, report = load_params(program.abstract_state.params, sources)
-            if report.fresh:
-                fresh = program.init(rng).params
-                params = jax.tree.map(
-                    lambda p, f: f if isinstance(p, jax.ShapeDtypeStruct) else p, params, fresh
-                )
             state = program.init_from_params(params, rng)
             result.load_report = report
             log.info(report.summary())
