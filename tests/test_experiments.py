@@ -470,21 +470,23 @@ def test_the_docs_page_has_a_section_per_experiment_written_by_the_report():
 
 
 def _tiny_arm_config(tmp_path):
-    """configs/demo.py at configs/tiny.py's widths, 28² images, one step per stage, on a tiny
+    """configs/demo.py at the micro size of falcon_jax.models.sizes, 28² images, one step per stage, on a tiny
     random store (no simulator collection: its expert compile alone takes minutes)."""
     from test_train_falcon import load_config, make_store
 
     from falcon_jax.models.components import VLA_2D
-    from falcon_jax.recipe.configs_lib import load_config_file
+    from falcon_jax.models.sizes import model_configs
+    from falcon_jax.recipe.configs_lib import load_config_file, model_section
 
     make_store(tmp_path / "data" / "store")  # where runner.seeded points data.data_dir
     tiny = load_config("tiny")
     demo = load_config_file(os.path.join(spec.CONFIG_DIR, "demo.py"))
     c = copy.deepcopy(demo)
     del c["prepare"]
-    c.model = tiny.model
-    c.model.esm_depth = True
-    c.model.esm_camera = True
+    # the micro size (one layer per stack): what is tested is the runner, and compiling is most
+    # of this test's time
+    vlm, esm, head = model_configs("micro", head=dict(chunk=demo.model.head.chunk))
+    c.model = model_section(vlm, esm, head, esm_depth=True, esm_camera=True)
     c.data = tiny.data  # depth and cameras load because the model reads them
     c.data.text_length = 24  # the suite's prompts (configs/tiny.py's 16 fits its store only)
     c.tokenizer.corpus = ["pick up the red block"]
