@@ -470,8 +470,9 @@ def test_the_docs_page_has_a_section_per_experiment_written_by_the_report():
 
 
 def _tiny_arm_config(tmp_path):
-    """configs/demo.py at the micro size of falcon_jax.models.sizes, 28² images, one step per stage, on a tiny
-    random store (no simulator collection: its expert compile alone takes minutes)."""
+    """configs/demo.py at the micro size of falcon_jax.models.sizes, 28² images, one step per
+    stage, on a tiny random store (no simulator collection: its expert compile alone takes
+    minutes)."""
     from test_train_falcon import load_config, make_store
 
     from falcon_jax.models.components import VLA_2D

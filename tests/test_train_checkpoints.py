@@ -250,17 +250,11 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
     fresh = prog.init(jax.random.PRNGKey(7))
     fresh_head = jax.device_get(fresh.params["head"])
     ckpt_dir = str(tmp_path / "stage1" / "checkpoints")
+    stage1_source = T.ParamSource(
+        checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"}, name="stage1"
+    )
     with caplog.at_level(logging.WARNING):
-        params, report = T.load_params(
-            fresh.params,
-            [
-                T.ParamSource(
-                    checkpoint=ckpt_dir,
-                    subtrees={"encoder": "encoder", "blocks": "blocks"},
-                    name="stage1",
-                )
-            ],
-        )
+        params, report = T.load_params(fresh.params, [stage1_source])
     # a clean read warns about nothing (orbax by default warns on a read-only manager and on an
     # item directory read without its step's metadata file)
     assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
@@ -281,10 +275,7 @@ def test_params_only_loading_from_another_stage_and_from_memory(tmp_path, caplog
 
     # Into the abstract tree (what train.py does): the head no source holds gets the values
     # init(rng) draws for it, the loaded leaves are kept, the optimizer state is the same.
-    source_spec = [
-        T.ParamSource(checkpoint=ckpt_dir, subtrees={"encoder": "encoder", "blocks": "blocks"})
-    ]
-    holes, _ = T.load_params(prog.abstract_state.params, source_spec)
+    holes, _ = T.load_params(prog.abstract_state.params, [stage1_source])
     assert isinstance(holes["head"]["kernel"], jax.ShapeDtypeStruct)
     completed = prog.init_from_params(holes, jax.random.PRNGKey(7))
     toy.assert_trees_bitwise_equal(completed.params["head"], fresh_head)

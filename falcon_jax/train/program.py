@@ -26,6 +26,14 @@ InitParamsFn = Callable[[jax.Array], Any]
 INIT_CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 
 
+def _params_and_state_keys(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The parameter and train-state keys of ``rng`` (raw uint32 key data or a typed key): every
+    init program derives them this way, so a completed tree matches ``init(rng)``."""
+    key = jax.random.wrap_key_data(rng) if rng.dtype == jnp.uint32 else rng
+    params_key, state_key = jax.random.split(key)
+    return params_key, state_key
+
+
 def _with_sharding(abstract: Any, shardings: Any) -> Any:
     return jax.tree.map(
         lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
@@ -124,8 +132,7 @@ def build_program(
     optimizer = optim.make_optimizer(stage, abstract_params)
 
     def init_fn(rng):
-        key = jax.random.wrap_key_data(rng) if rng.dtype == jnp.uint32 else rng
-        params_key, state_key = jax.random.split(key)
+        params_key, state_key = _params_and_state_keys(rng)
         return init_state(init_params(params_key), optimizer, state_key)
 
     abstract = jax.eval_shape(init_fn, rng_shape)
@@ -139,12 +146,11 @@ def build_program(
     init_options = INIT_CPU_COMPILER_OPTIONS if mesh.devices.flat[0].platform == "cpu" else None
 
     @functools.cache
-    def completing_init(missing: tuple[int, ...]):
+    def completing_init(missing: frozenset[int]):
         """The jitted ``(given leaves, rng) -> TrainState`` for the leaf indices ``missing``."""
 
         def fn(given, rng):
-            key = jax.random.wrap_key_data(rng) if rng.dtype == jnp.uint32 else rng
-            params_key, state_key = jax.random.split(key)  # the keys init(rng) uses
+            params_key, state_key = _params_and_state_keys(rng)
             # Only the missing leaves' draws survive: XLA removes the unused rest.
             fresh = params_def.flatten_up_to(init_params(params_key)) if missing else None
             given = iter(given)
@@ -169,7 +175,7 @@ def build_program(
             raise ValueError(
                 f"init_from_params: the params do not have the stage's parameter tree: {e}"
             ) from None
-        missing = tuple(i for i, x in enumerate(leaves) if isinstance(x, jax.ShapeDtypeStruct))
+        missing = frozenset(i for i, x in enumerate(leaves) if isinstance(x, jax.ShapeDtypeStruct))
         given = [x for i, x in enumerate(leaves) if i not in missing]
         return completing_init(missing)(given, rng)
 
