@@ -3,6 +3,7 @@
     python benchmarks/bench_rollouts.py --batch 1024                 # GPU: tiny policy + sim, sim only
     python benchmarks/bench_rollouts.py --size full --batch 1024 --calls 2 --runs policy
     python benchmarks/bench_rollouts.py --runs sim --resolution 224  # simulator + renderer only
+    python benchmarks/bench_rollouts.py --checkpoint runs/demo/stage2/checkpoints  # a trained policy
     python benchmarks/bench_rollouts.py --quick                      # CI smoke run (B = 2, 1 call)
 
 Each run jits ``falcon_jax.policy.evaluate.make_episode_rollout`` — exactly what ``eval.py``
@@ -14,13 +15,19 @@ compiling one. Runs:
 ==============  ==================================================================================
 policy          ``--size tiny``: the ``configs/demo.py`` FALCON (tiny ESM + Kosmos + FC head,
                 random weights, chunk 4) at 56²; ``--size full``: the ``configs/oxe.py`` FALCON
-                (full ESM + Kosmos-2 + FC head, random bf16 weights, layer stacks scanned) at 224²
+                (full ESM + Kosmos-2 + FC head, random bf16 weights, layer stacks scanned) at 224²;
+                ``--checkpoint DIR``: the trained policy of a stage's ``checkpoints/`` directory
+                (what ``eval.py --checkpoint`` loads) at its own resolution, its tokenizer
+                encoding the suite's instructions
 sim             the same loop with the uniform-random baseline actor (no model) reading the rendered
                 images: the simulator and renderer alone, one action per step; alone
                 (``--runs sim``) at any ``--resolution``
 ==============  ==================================================================================
 
-env-steps/s = B × executed control steps / seconds of the timed call. Writes JSON (``--out``).
+env-steps/s = B × executed control steps / seconds of the timed call. Untrained weights emit
+nearly constant actions that leave the arm still, which the constraint solver converges on at
+once; a trained policy's moving, grasping arm is what an evaluation pays for (``--checkpoint``).
+Writes JSON (``--out``).
 """
 
 from __future__ import annotations
@@ -42,6 +49,26 @@ from falcon_jax.policy import ExecutionConfig  # noqa: E402
 from falcon_jax.policy.evaluate import BaselineActor, PolicyActor, make_episode_rollout  # noqa: E402
 
 NAME = "rollouts"
+
+
+def checkpoint_policy(checkpoint: str, resolution: int | None):
+    """(policy, model config) of a trained checkpoint; the rendered images must be the ones its
+    model reads."""
+    from falcon_jax.policy import FalconPolicy
+
+    if not os.path.isdir(checkpoint):
+        raise BenchmarkError(f"--checkpoint {checkpoint}: no such directory")
+    # scanned stacks as for the random-weight policies: throughput, not launches, at B = 1024
+    policy = FalconPolicy.from_checkpoint(
+        checkpoint, execution=ExecutionConfig(mode="chunk"), unroll_scans=False
+    )
+    mc = policy.model_config
+    if resolution is not None and resolution != mc.image_size:
+        raise BenchmarkError(
+            f"--resolution {resolution}: the checkpoint's policy reads {mc.image_size}² images "
+            f"(drop --resolution)"
+        )
+    return policy, mc
 
 
 def build_policy(size: str, resolution: int, seed: int):
@@ -145,6 +172,12 @@ def main() -> int:
         help="rendered image side (default: the policy's input, 56 tiny / 224 full)",
     )
     p.add_argument("--runs", default="policy,sim", help="comma list of policy, sim")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="the policy run uses this trained checkpoint (a stage's checkpoints/ directory) "
+        "instead of random weights; its model sets the resolution",
+    )
     args = p.parse_args()
     runs = [r for r in args.runs.split(",") if r]
     unknown = [r for r in runs if r not in ("policy", "sim")]
@@ -152,14 +185,24 @@ def main() -> int:
         raise SystemExit(f"--runs: unknown {unknown}; choose from policy, sim")
     if args.quick and args.size == "full":
         raise SystemExit("--quick: the smoke run uses the tiny policy; drop --size full")
+    if args.checkpoint and args.size == "full":
+        raise SystemExit("--checkpoint: the checkpoint's model sets the size; drop --size full")
     batches = args.batch or ([2] if args.quick else [1024])
     calls = args.calls or (1 if args.quick else 10)
-    resolution = args.resolution or (56 if args.size == "tiny" else 224)
 
     from falcon_jax.envs.env import EnvConfig, make_env
 
+    policy = None
+    if args.checkpoint:
+        policy, mc = checkpoint_policy(args.checkpoint, args.resolution)
+        resolution = mc.image_size
+    else:
+        resolution = args.resolution or (56 if args.size == "tiny" else 224)
     env = make_env(EnvConfig(resolution=resolution))
-    if "policy" in runs:
+    if policy is not None:
+        steps_per_call = policy.steps_per_call
+        model = dataclasses.asdict(mc.head) | {"image_size": mc.image_size}
+    elif "policy" in runs:
         policy, text_len, mc = build_policy(args.size, resolution, args.seed)
         steps_per_call, vocab = policy.steps_per_call, mc.vlm.text.vocab_size
         model = dataclasses.asdict(mc.head) | {"image_size": mc.image_size}
@@ -167,14 +210,19 @@ def main() -> int:
         demo, text_len = common.policy_model("demo")
         vocab, model = 1000, None
         steps_per_call = ExecutionConfig(mode="chunk").steps_per_call(demo.head.chunk)
-    n_instr = len(env.instructions)
-    # token ids past the embedding table would embed as NaN
-    ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(
-        np.int32
-    )
-    text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
+    if args.checkpoint:  # the instructions as the trained policy reads them (eval.py's table)
+        ids, mask = policy.tokenize(list(env.instructions))
+        text_table = (jnp.asarray(ids), jnp.asarray(mask))
+    else:
+        n_instr = len(env.instructions)
+        # token ids past the embedding table would embed as NaN
+        ids = (np.arange(n_instr * text_len).reshape(n_instr, text_len) % (vocab - 3) + 3).astype(
+            np.int32
+        )
+        text_table = (jnp.asarray(ids), jnp.ones((n_instr, text_len), bool))
     payload = {
         **common.payload_header(NAME, args, common.environment()),
+        "checkpoint": os.path.abspath(args.checkpoint) if args.checkpoint else None,
         "resolution": resolution,
         "model": model,
         "runs": [],

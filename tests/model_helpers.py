@@ -213,3 +213,25 @@ def write_official_checkpoint(directory, fixtures_dir, tokenizer_path, *, seed=0
     args += ["--hf_config", str(directory / "hf_config.json")]
     args += ["--esm_hyperparameters", str(directory / "esm_hp.json")]
     return args + ["--tokenizer", str(tokenizer_path)]
+
+
+def write_micro_checkpoint(out, mc: FalconConfig, *, instructions, stats, seed=0):
+    """A servable checkpoint of ``mc`` (random params + the model_config / tokenizer / statistics
+    / inputs assets ``FalconPolicy.from_checkpoint`` reads); ``stats``: one dataset's (``sim``)
+    statistics, the tokenizer's vocabulary from ``instructions``. Returns the checkpoint dir."""
+    from falcon_jax.convert.__main__ import write_checkpoint
+    from falcon_jax.data.inputs import ModelInputs
+    from falcon_jax.models.example import example_batch
+    from falcon_jax.models.falcon import FALCON
+    from falcon_jax.models.vlm.tokenizer import WordTokenizer
+    from falcon_jax.recipe.configs_lib import to_jsonable
+
+    batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
+    params = init_params(FALCON(mc), batch, seed)
+    assets = {
+        "model_config": to_jsonable(mc),
+        "tokenizer": WordTokenizer.from_instructions(list(instructions)).to_dict(),
+        "statistics": {"sim": stats},
+        "inputs": ModelInputs.for_model(mc, {"sim": stats}, text_length=32).to_dict(),
+    }
+    return write_checkpoint(str(out), params, assets)

@@ -285,6 +285,50 @@ def test_bench_rollouts_quick(tmp_path):
 
 
 @pytest.mark.slow
+def test_bench_rollouts_trained_checkpoint(tmp_path):
+    """--checkpoint: the policy run loads what eval.py loads (a stage's checkpoints/ directory),
+    renders at that model's resolution (28² for the micro model, not the demo's 56²) and executes
+    its chunk; a resolution the model does not read, and a missing directory, are named errors."""
+    from model_helpers import micro_config, write_micro_checkpoint
+    from test_policy import STATS
+
+    mc = micro_config()
+    ckpt = write_micro_checkpoint(
+        tmp_path / "ckpt", mc, instructions=["pick up the red block"], stats=STATS
+    )
+    out = tmp_path / "rollouts.json"
+    run_script(
+        "bench_rollouts.py",
+        "--quick",
+        "--runs",
+        "policy",
+        "--checkpoint",
+        str(ckpt),
+        "--out",
+        str(out),
+    )
+    data = json.loads(out.read_text())
+    assert data["checkpoint"] == os.path.abspath(ckpt)
+    assert data["resolution"] == mc.image_size == 28
+    (r,) = data["runs"]
+    assert r["run"] == "policy" and r["control_steps"] == mc.head.chunk
+    assert_positive(r, "env_steps_per_s", "seconds", "first_call_s", where="policy")
+    proc = run_script(
+        "bench_rollouts.py",
+        "--quick",
+        "--checkpoint",
+        str(ckpt),
+        "--resolution",
+        "56",
+        expect_ok=False,
+    )
+    assert "--resolution 56: the checkpoint's policy reads 28² images" in proc.stderr
+    missing = tmp_path / "nope"
+    proc = run_script("bench_rollouts.py", "--quick", "--checkpoint", str(missing), expect_ok=False)
+    assert f"--checkpoint {missing}: no such directory" in proc.stderr
+
+
+@pytest.mark.slow
 def test_bench_serve_quick(tmp_path):
     """The policy server on loopback (tiny policy): in-process vs round-trip latency and throughput
     for 1 and 2 clients, with the invariants of its JSON."""
@@ -452,6 +496,10 @@ def test_bad_arguments_and_failures_exit_non_zero(tmp_path):
     )
     proc = run_script("bench_rollouts.py", "--size", "full", "--quick", expect_ok=False)
     assert proc.returncode != 0 and "--quick: the smoke run uses the tiny policy" in proc.stderr
+    proc = run_script(
+        "bench_rollouts.py", "--size", "full", "--checkpoint", str(tmp_path), expect_ok=False
+    )
+    assert "--checkpoint: the checkpoint's model sets the size; drop --size full" in proc.stderr
 
     def fails():
         common.check_finite("actions", {"arm": np.array([0.0, np.nan])})

@@ -21,19 +21,15 @@ import jax.numpy as jnp
 import msgpack
 import numpy as np
 import pytest
-from model_helpers import init_params, micro_config
+from model_helpers import micro_config, write_micro_checkpoint
 from openpi_client import msgpack_numpy as openpi_msgpack
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from test_policy import STATS  # the in-process policy tests' action statistics
 from websockets.sync.client import connect
 
-from falcon_jax.convert.__main__ import write_checkpoint
 from falcon_jax.data.inputs import ModelInputs
-from falcon_jax.models.example import example_batch
-from falcon_jax.models.falcon import FALCON
 from falcon_jax.models.vlm.tokenizer import WordTokenizer
 from falcon_jax.policy import FalconPolicy
-from falcon_jax.recipe.configs_lib import to_jsonable
 from falcon_jax.serve import wire
 from falcon_jax.serve.batcher import (
     Batcher,
@@ -50,20 +46,6 @@ INSTRUCTIONS = ["pick up the red block", "open the drawer"]
 MAX_BATCH = 4
 STARTUP_S = 600  # import + checkpoint load on a loaded 2-core CI box; compiles come later
 REPLY_S = 300  # one reply may include a compile of a new batch bucket
-
-
-def write_micro_checkpoint(out, mc, seed=0):
-    """A servable checkpoint (params + model_config / tokenizer / inputs assets) of ``mc``."""
-    batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
-    params = init_params(FALCON(mc), batch, seed)
-    tok = WordTokenizer.from_instructions(INSTRUCTIONS)
-    assets = {
-        "model_config": to_jsonable(mc),
-        "tokenizer": tok.to_dict(),
-        "statistics": {"sim": STATS},
-        "inputs": ModelInputs.for_model(mc, {"sim": STATS}, text_length=32).to_dict(),
-    }
-    return write_checkpoint(str(out), params, assets)
 
 
 def free_port() -> int:
@@ -138,7 +120,12 @@ class Server:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("serve")
-    return write_micro_checkpoint(root / "ckpt", micro_config(esm=True, predictor="lstm"))
+    return write_micro_checkpoint(
+        root / "ckpt",
+        micro_config(esm=True, predictor="lstm"),
+        instructions=INSTRUCTIONS,
+        stats=STATS,
+    )
 
 
 @pytest.fixture(scope="module")
