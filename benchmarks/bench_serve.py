@@ -188,8 +188,24 @@ def main() -> int:
     batched = {"image": obs["image"][None]}
 
     srv = ServerThread(policy, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms)
+    payload = {
+        **common.payload_header(NAME, args, common.environment()),
+        "model": {
+            "image_size": policy.model_config.image_size,
+            "window": policy.window,
+            "chunk": policy.chunk,
+            "execution": policy.execution.mode,
+        },
+        "server": {
+            "max_batch": args.max_batch,
+            "batch_wait_ms": args.batch_wait_ms,
+            "buckets": list(srv.server.engine.buckets),
+        },
+        "throughput": [],
+    }
     try:
-        compile_s = compile_programs(policy, srv.server, obs, batched)
+        payload["server"]["compile_s"] = compile_programs(policy, srv.server, obs, batched)
+        print(f"compiled every program in {payload['server']['compile_s']:.1f} s", flush=True)
         # in-process: the robot API on one environment
         _, times = common.time_calls(
             lambda c: policy(batched, [INSTRUCTION]),
@@ -215,33 +231,24 @@ def main() -> int:
         loopback["overhead_ms"] = (
             loopback["latency"]["median_ms"] - in_process["latency"]["median_ms"]
         )
-        throughput = []
+        payload.update(in_process=in_process, loopback=loopback)
+        print(
+            f"in-process {in_process['latency']['median_ms']:.3f} ms, loopback "
+            f"{loopback['latency']['median_ms']:.3f} ms (overhead {loopback['overhead_ms']:.3f} ms)",
+            flush=True,
+        )
+        # each part as it ends: a long GPU job killed later keeps what it measured
+        common.write_json(out_path, payload)
         for n in clients:
             print(f"[{n} clients] ...", flush=True)
-            throughput.append(drive(srv.uri, obs, n, iters, warmup, args.timeout_s))
+            r = drive(srv.uri, obs, n, iters, warmup, args.timeout_s)
+            if not all(np.isfinite([r["requests_per_s"], r["latency"]["median_ms"]])):
+                raise BenchmarkError(f"non-finite throughput result {r}")
+            payload["throughput"].append(r)
+            print(f"[{n} clients] {r['requests_per_s']:.1f} requests/s", flush=True)
+            common.write_json(out_path, payload)
     finally:
         srv.close()
-    for r in throughput:
-        if not all(np.isfinite([r["requests_per_s"], r["latency"]["median_ms"]])):
-            raise BenchmarkError(f"non-finite throughput result {r}")
-    payload = {
-        **common.payload_header(NAME, args, common.environment()),
-        "model": {
-            "image_size": policy.model_config.image_size,
-            "window": policy.window,
-            "chunk": policy.chunk,
-            "execution": policy.execution.mode,
-        },
-        "server": {
-            "max_batch": args.max_batch,
-            "batch_wait_ms": args.batch_wait_ms,
-            "buckets": list(srv.server.engine.buckets),
-            "compile_s": compile_s,
-        },
-        "in_process": in_process,
-        "loopback": loopback,
-        "throughput": throughput,
-    }
     return common.finish(out_path, payload, print_report)
 
 
