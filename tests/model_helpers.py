@@ -215,10 +215,13 @@ def write_official_checkpoint(directory, fixtures_dir, tokenizer_path, *, seed=0
     return args + ["--tokenizer", str(tokenizer_path)]
 
 
-def write_micro_checkpoint(out, mc: FalconConfig, *, instructions, stats, seed=0):
-    """A servable checkpoint of ``mc`` (random params + the model_config / tokenizer / statistics
-    / inputs assets ``FalconPolicy.from_checkpoint`` reads); ``stats``: one dataset's (``sim``)
-    statistics, the tokenizer's vocabulary from ``instructions``. Returns the checkpoint dir."""
+def write_micro_checkpoint(
+    out, mc: FalconConfig, *, instructions, stats, seed=0, dataset="sim", params=None
+):
+    """A servable checkpoint of ``mc`` (``params``, default random, + the model_config /
+    tokenizer / statistics / inputs assets ``FalconPolicy.from_checkpoint`` reads); ``stats``: the
+    statistics of one dataset (``dataset``), the tokenizer's vocabulary from ``instructions``.
+    Returns the checkpoint dir."""
     from falcon_jax.convert.__main__ import write_checkpoint
     from falcon_jax.data.inputs import ModelInputs
     from falcon_jax.models.example import example_batch
@@ -226,12 +229,13 @@ def write_micro_checkpoint(out, mc: FalconConfig, *, instructions, stats, seed=0
     from falcon_jax.models.vlm.tokenizer import WordTokenizer
     from falcon_jax.recipe.configs_lib import to_jsonable
 
-    batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
-    params = init_params(FALCON(mc), batch, seed)
+    if params is None:
+        batch = {k: jnp.asarray(v) for k, v in example_batch(mc, 1, text_len=16).items()}
+        params = init_params(FALCON(mc), batch, seed)
     assets = {
         "model_config": to_jsonable(mc),
         "tokenizer": WordTokenizer.from_instructions(list(instructions)).to_dict(),
-        "statistics": {"sim": stats},
-        "inputs": ModelInputs.for_model(mc, {"sim": stats}, text_length=32).to_dict(),
+        "statistics": {dataset: stats},
+        "inputs": ModelInputs.for_model(mc, {dataset: stats}, text_length=32).to_dict(),
     }
     return write_checkpoint(str(out), params, assets)

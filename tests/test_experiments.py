@@ -232,6 +232,41 @@ def test_modality_arms_that_train_alike_share_every_stage_and_differ_at_test(tmp
     assert ("train_depth_pose/test_rgb", "rgb") in tests and len(tests) == 6
 
 
+def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_path):
+    """``spatial`` on a finished run: every FALCON arm and seed gets its last stage's measurement,
+    arms sharing that stage share it (modality: 6 arms, 3 policies per seed), a rerun reads the
+    stored ones, the table has each arm's seed interval; an untrained stage is a named error."""
+    from falcon_jax.experiments import spatial_use
+
+    e = spec.load_experiment("modality", "tiny")
+    runner.run_experiment(e, [0, 1], str(tmp_path), backend=ScriptedBackend())
+    calls = []
+
+    def measure(checkpoint, config, stage):
+        assert stage == "stage2" and os.path.isdir(checkpoint)
+        calls.append(checkpoint)
+        seed = int(config.seed)
+        metrics = dict.fromkeys(spatial_use.METRICS, 0.5)
+        return {**metrics, "mse": 0.1 * (seed + 1), "feature_ratio": None}
+
+    doc = spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
+    assert len(calls) == 6 and len(set(calls)) == 6  # 3 training conditions x 2 seeds
+    assert sorted(doc["per_seed"]) == sorted(a.name for a in e.arms)
+    mse = doc["summary"]["train_depth/test_rgb"]["mse"]
+    assert mse["mean"] == pytest.approx(0.15) and mse["seeds"] == 2
+    # two seeds: t(0.975, 1) = 12.706, s = 0.0707, half width 12.706 * 0.0707 / sqrt(2)
+    assert mse["half_width"] == pytest.approx(12.706 * 0.05, rel=1e-4)
+    assert "feature_ratio" not in doc["summary"]["train_rgb/test_rgb"]  # None: no pooled feature
+    table = (tmp_path / "modality" / "spatial.md").read_text()
+    assert "| train_depth/test_rgb | – | 0.1500 ± 0.6353 |" in table
+    spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
+    assert len(calls) == 6  # stored measurements are reused
+    with pytest.raises(
+        ValueError, match=r"arm 'train_rgb/test_rgb' seed 2: stage stage2 .* is not trained"
+    ):
+        spatial_use.measure_experiment(e, [2], str(tmp_path), measure=measure)
+
+
 # ----------------------------------------------------------------------------- resume
 
 

@@ -2,7 +2,10 @@
 [--workdir runs/experiments]`` trains and evaluates every arm of ``configs/experiments/NAME.py``
 (resuming what an earlier run finished); ``python -m falcon_jax.experiments report [--workdir ...]``
 rebuilds the experiment sections of docs/results.md from the stored results;
-``python -m falcon_jax.experiments list`` names the experiments and their arms."""
+``python -m falcon_jax.experiments spatial NAME [--seeds ...] [--size ...] [--workdir ...]``
+measures how much the trained FALCON arms of a finished run use their spatial path
+(:mod:`falcon_jax.experiments.spatial_use`); ``python -m falcon_jax.experiments list`` names the
+experiments and their arms."""
 
 from __future__ import annotations
 
@@ -37,6 +40,13 @@ def parser() -> argparse.ArgumentParser:
         help="JAX's persistent compilation cache (default <workdir>/jax_cache; 'off' for none): every "
         "arm and seed compiles the same training and evaluation programs, so later ones load them",
     )
+    spatial = sub.add_parser(
+        "spatial", help="how much the trained FALCON arms of a finished run use the spatial path"
+    )
+    spatial.add_argument("name", help="configs/experiments/<name>.py")
+    spatial.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="comma-separated seeds")
+    spatial.add_argument("--size", choices=list(SIZES), default="tiny")
+    spatial.add_argument("--workdir", default="runs/experiments")
     rep = sub.add_parser("report", help="rebuild docs/results.md from the stored results")
     rep.add_argument("--workdir", default="runs/experiments")
     rep.add_argument("--doc", default=None, help="the Markdown file (default docs/results.md)")
@@ -72,6 +82,15 @@ def main(argv: list[str] | None = None) -> int:
             run_experiment(experiment, args.seeds, args.workdir)
             with open(os.path.join(args.workdir, experiment.name, "results.md")) as f:
                 print(f.read())
+        elif args.command == "spatial":
+            from falcon_jax.experiments.spatial_use import measure_experiment, spatial_table
+
+            experiment = spec.load_experiment(args.name, args.size)
+            try:
+                doc = measure_experiment(experiment, args.seeds, args.workdir)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+            print(spatial_table(doc))
         elif args.command == "report":
             report.rebuild_docs(args.workdir, args.doc or report.RESULTS_DOC)
             print(f"rebuilt {args.doc or report.RESULTS_DOC} from {args.workdir}")

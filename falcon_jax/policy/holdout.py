@@ -104,7 +104,7 @@ class ErrorSums:
         return out
 
 
-def _load(checkpoint: str, step: int | None):
+def load_checkpoint(checkpoint: str, step: int | None = None):
     """(step, assets, model config, params) of a checkpoint, in the model's plain layout."""
     import jax
     import jax.numpy as jnp
@@ -167,7 +167,7 @@ def evaluate_holdout(
             f"evaluate_holdout: expected batch_size >= 1 and max_samples >= 0, got "
             f"{batch_size}, {max_samples}"
         )
-    step, assets, mc, params = _load(checkpoint, step)
+    step, assets, mc, params = load_checkpoint(checkpoint, step)
     statistics = assets["statistics"]
     # one sample per pipeline batch; the forward batches them itself (no sample dropped)
     cfg = dataclasses.replace(
