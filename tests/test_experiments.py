@@ -66,7 +66,7 @@ class ScriptedBackend(runner.Backend):
             (os.path.basename(os.path.dirname(os.path.dirname(checkpoint))), int(config.seed))
         )
         base = 0.1 * (int(config.seed) + 1)
-        return {
+        out = {
             i: dict(
                 abs_rel=base / (2 if i != "rgb" else 1),
                 delta_1_25=0.9,
@@ -76,6 +76,9 @@ class ScriptedBackend(runner.Backend):
             )
             for i in section["inputs"]
         }
+        if section["prior"]:  # the depth prior: the same data whatever the seed, no camera
+            out["prior"] = dict(abs_rel=0.02, delta_1_25=0.99, fov_deg=None, pixels=100)
+        return out
 
 
 def _trained_stages(backend):
@@ -455,7 +458,12 @@ def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_pat
 def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
     e = spec.load_experiment("esm", "tiny")
     assert e.esm_quality == dict(
-        episodes=4, seed=1000, batch_size=16, batches=4, inputs=["rgb", "depth", "depth_pose"]
+        episodes=4,
+        seed=1000,
+        batch_size=16,
+        batches=4,
+        inputs=["rgb", "depth", "depth_pose"],
+        prior=True,
     )
     backend = ScriptedBackend()
     counts = runner.RunCounts()
@@ -471,6 +479,8 @@ def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
     md = (tmp_path / "esm" / "results.md").read_text()
     assert "| esm_x1 | rgb | 0.150 ± 0.635 | 90.0 ± 0.0 | 2.00 ± 0.00 |" in md
     assert "| esm_x1 | depth | 0.075 ± 0.318 |" in md and "| esm_none | rgb |" not in md
+    assert f"| esm_x1 | {report.PRIOR_LABEL} | 0.020 ± 0.000 | 99.0 ± 0.0 | – |" in md
+    assert "one constant prediction, the per-pixel mean" in md
     # a rerun measures nothing again; main's FALCON arm has the very ESM of esm_x1
     again = ScriptedBackend()
     runner.run_experiment(e, [0, 1], str(tmp_path), backend=again)
@@ -485,6 +495,24 @@ def test_the_esm_is_measured_once_per_pretrained_esm_and_tabled(tmp_path):
             "probe",
             config_dir=_experiment_file(tmp_path, [dict(name="a")], esm_quality=dict(frames=3)),
         )
+    with pytest.raises(ConfigError, match=r"esm_quality.prior must be true or false, got 'yes'"):
+        spec.load_experiment(
+            "probe",
+            config_dir=_experiment_file(tmp_path, [dict(name="a")], esm_quality=dict(prior="yes")),
+        )
+
+
+def test_the_depth_prior_is_the_per_pixel_mean_of_valid_depth():
+    from falcon_jax.experiments.esm_quality import mean_depth_map
+
+    depths = [np.array([[[1.0, 2.0]], [[3.0, 9.0]]]), np.array([[[5.0, 4.0]]])]
+    masks = [np.array([[[True, False]], [[True, False]]]), np.array([[[True, False]]])]
+    # pixel 0: (1 + 3 + 5) / 3; pixel 1 never valid: the mean of every valid pixel, also 3
+    np.testing.assert_allclose(mean_depth_map(depths, masks), [[3.0, 3.0]])
+    masks[1] = np.array([[[True, True]]])
+    np.testing.assert_allclose(mean_depth_map(depths, masks), [[3.0, 4.0]])
+    with pytest.raises(ValueError, match="no valid depth pixel"):
+        mean_depth_map(depths, [np.zeros_like(m) for m in masks])
 
 
 def test_the_docs_page_has_a_section_per_experiment_written_by_the_report():

@@ -9,6 +9,11 @@ cameras), in order and without augmentation (``make_eval_dataset``). Depth is co
 frame VGGT's losses train the head for: the first camera's, at unit scale
 (``esm_losses.normalize_ground_truth``), with no further alignment.
 
+The depth prior (``prior``): one constant prediction for every held-out frame, the per-pixel mean
+depth map of the training collection's frames in the same normalised frame — what a model that
+ignores its input can reach; an ESM whose AbsRel is not below it has learned no scene-specific
+depth.
+
 Why no rotation / translation error: the suite's side camera does not move within an episode, and
 the ESM pre-trains on windows of the model's history (one frame in the standard configs), so the
 pose the camera head predicts relative to the first frame is the identity by construction; the
@@ -18,14 +23,21 @@ field of view is the camera quantity left to measure.
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
+
+import numpy as np
 
 from falcon_jax.tree import check_keys
 
 # test-time ESM inputs: name -> (depth, camera)
 ESM_INPUTS = {"rgb": (False, False), "depth": (True, False), "depth_pose": (True, True)}
-DEFAULTS = dict(episodes=4, seed=1000, batch_size=16, batches=4, inputs=list(ESM_INPUTS))
+DEFAULTS = dict(
+    episodes=4, seed=1000, batch_size=16, batches=4, inputs=list(ESM_INPUTS), prior=True
+)
+# Frames of the training collection the depth prior (its per-pixel mean depth map) is taken from,
+# in batches of the section's batch size.
+PRIOR_BATCHES = 16
 # the share of the held-out collection's episodes read (the pipeline's held-out tail; the rest
 # only feeds the action statistics the pipeline computes and this evaluation ignores)
 HELD_OUT_FRACTION = 0.9
@@ -51,8 +63,21 @@ def check_section(section: Mapping[str, Any] | None, where: str) -> dict | None:
     for key in ("episodes", "batch_size", "batches"):
         if int(out[key]) < 1:
             raise ValueError(f"{where}: esm_quality.{key} must be >= 1, got {out[key]}")
+    if not isinstance(out["prior"], bool):
+        raise ValueError(f"{where}: esm_quality.prior must be true or false, got {out['prior']!r}")
     out["inputs"] = list(out["inputs"])
     return out
+
+
+def mean_depth_map(depths: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> np.ndarray:
+    """The per-pixel mean of valid depth over frames: (N_i, H, W) arrays → (H, W); a pixel never
+    valid gets the mean of all valid pixels."""
+    total = sum(np.where(m, d, 0.0).sum(0) for d, m in zip(depths, masks, strict=True))
+    count = sum(np.asarray(m, np.float64).sum(0) for m in masks)
+    if not np.any(count):
+        raise ValueError("mean_depth_map: no valid depth pixel")
+    fallback = total.sum() / count.sum()
+    return np.where(count > 0, total / np.maximum(count, 1), fallback)
 
 
 def heldout_prepare(prepare: Mapping[str, Any], section: Mapping[str, Any]) -> dict:
@@ -79,11 +104,11 @@ def evaluate_esm_quality(
 
     Returns:
       ``{input: {"abs_rel", "delta_1_25", "fov_deg", "pixels", "frames"}}``
-      (:func:`falcon_jax.models.esm_metrics.finish`).
+      (:func:`falcon_jax.models.esm_metrics.finish`), and with ``section['prior']`` the depth
+      prior's ``{"prior": {"abs_rel", "delta_1_25", "fov_deg": None, "pixels"}}``.
     """
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from falcon_jax.data import make_eval_dataset
     from falcon_jax.models import esm_losses, esm_metrics
@@ -142,8 +167,24 @@ def evaluate_esm_quality(
             ),
         }
 
+    @jax.jit
+    def normalized_depth(batch):
+        """(B, S, H, W) ground-truth depth in the first camera's unit scale, and its validity."""
+        valid = (
+            batch["depth_mask_primary"].astype(bool)
+            & batch["frame_mask"].astype(bool)[:, :, None, None]
+        )
+        gt = esm_losses.normalize_ground_truth(
+            batch["extrinsics_primary"],
+            batch["depth_primary"],
+            valid,
+            intrinsics=batch["intrinsics_primary"],
+        )
+        return gt["depth"], valid
+
+    tokenizer = tokenizer_from_dict(assets["tokenizer"])
     # the held-out frames are read once; every ESM input runs on the same batches
-    iterator, _ = make_eval_dataset(data, tokenizer_from_dict(assets["tokenizer"]))
+    iterator, _ = make_eval_dataset(data, tokenizer)
     batches = list(iterator)
     results = {}
     for name in section["inputs"]:
@@ -154,4 +195,24 @@ def evaluate_esm_quality(
             for k, v in sums.items():
                 totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
         results[name] = esm_metrics.finish(totals)
+    if section["prior"]:
+        train = dict(data, datasets=list(config.data.datasets), eval_num_batches=PRIOR_BATCHES)
+        train_iterator, _ = make_eval_dataset(train, tokenizer)
+        seen = [jax.device_get(normalized_depth(b)) for b in train_iterator]
+        prior = mean_depth_map(
+            [d.reshape((-1,) + d.shape[-2:]) for d, _ in seen],
+            [m.reshape((-1,) + m.shape[-2:]) for _, m in seen],
+        )
+        totals = {}
+        for batch in batches:
+            gt, valid = normalized_depth(batch)
+            pred = jnp.broadcast_to(jnp.asarray(prior, gt.dtype), gt.shape)
+            for k, v in esm_metrics.depth_error_sums(pred, gt, valid).items():
+                totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
+        results["prior"] = dict(
+            abs_rel=totals["abs_rel"] / totals["pixels"],
+            delta_1_25=totals["delta"] / totals["pixels"],
+            fov_deg=None,
+            pixels=int(totals["pixels"]),
+        )
     return results

@@ -89,14 +89,21 @@ ESM_METRICS = (
 )
 
 
+# The depth prior's row (esm_quality: the training frames' mean depth map for every frame).
+PRIOR_LABEL = "none: the training frames' mean depth map"
+
+
 def summarise_esm(per_seed: Mapping[int, Mapping[str, Mapping]]) -> dict:
-    """seed → ``{input: metrics}`` → ``{input: {metric: seed_interval}}``."""
+    """seed → ``{input: metrics}`` → ``{input: {metric: seed_interval or None}}`` (None: a metric
+    the row does not have, e.g. the depth prior's field of view)."""
     seeds = sorted(per_seed)
     inputs = list(per_seed[seeds[0]])
-    return {
-        i: {m: seed_interval([per_seed[s][i][m] for s in seeds]) for m, *_ in ESM_METRICS}
-        for i in inputs
-    }
+
+    def interval(i, m):
+        values = [per_seed[s][i].get(m) for s in seeds]
+        return None if any(v is None for v in values) else seed_interval(values)
+
+    return {i: {m: interval(i, m) for m, *_ in ESM_METRICS} for i in inputs}
 
 
 def esm_table(doc: Mapping) -> str:
@@ -109,10 +116,14 @@ def esm_table(doc: Mapping) -> str:
         for inputs, metrics in entry["summary"].items():
             cells = []
             for m, _, scale, digits in ESM_METRICS:
-                s = metrics[m]
+                s = metrics.get(m)
+                if s is None:
+                    cells.append("–")
+                    continue
                 half = "n/a" if s["half_width"] is None else f"{scale * s['half_width']:.{digits}f}"
                 cells.append(f"{scale * s['mean']:.{digits}f} ± {half}")
-            lines.append(f"| {arm} | {inputs} | " + " | ".join(cells) + " |")
+            label = PRIOR_LABEL if inputs == "prior" else inputs
+            lines.append(f"| {arm} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -141,7 +152,13 @@ def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
             f"variation, collection seed {section['seed']}, {section['batches']} batches of "
             f"{section['batch_size']} frames; `falcon_jax/experiments/esm_quality.py`): depth "
             "against the simulator's exact depth in the first camera's unit scale, the camera "
-            "head's field of view against the true intrinsics; mean ± 95 % t-interval over seeds.",
+            "head's field of view against the true intrinsics; mean ± 95 % t-interval over seeds."
+            + (
+                f" The row *{PRIOR_LABEL}* is no model: one constant prediction, the per-pixel "
+                "mean of the training collection's depth in the same frame."
+                if section.get("prior")
+                else ""
+            ),
             "",
             esm_table(doc),
         ]
