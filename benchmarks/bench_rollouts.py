@@ -226,6 +226,7 @@ def main() -> int:
         "resolution": resolution,
         "model": model,
         "runs": [],
+        "complete": False,
     }
     for b in batches:
         for name in runs:
@@ -261,6 +262,7 @@ def main() -> int:
                 flush=True,
             )
             common.write_json(args.out, payload)
+    payload["complete"] = True  # the partial files written on the way say false
     return common.finish(args.out, payload, print_report)
 
 

@@ -202,6 +202,7 @@ def main() -> int:
             "buckets": list(srv.server.engine.buckets),
         },
         "throughput": [],
+        "complete": False,
     }
     try:
         payload["server"]["compile_s"] = compile_programs(policy, srv.server, obs, batched)
@@ -249,6 +250,7 @@ def main() -> int:
             common.write_json(out_path, payload)
     finally:
         srv.close()
+    payload["complete"] = True  # the partial files written on the way say false
     return common.finish(out_path, payload, print_report)
 
 

@@ -308,7 +308,7 @@ def test_bench_rollouts_trained_checkpoint(tmp_path):
         str(out),
     )
     data = json.loads(out.read_text())
-    assert data["checkpoint"] == os.path.abspath(ckpt)
+    assert data["checkpoint"] == os.path.abspath(ckpt) and data["complete"] is True
     assert data["resolution"] == mc.image_size == 28
     (r,) = data["runs"]
     assert r["run"] == "policy" and r["control_steps"] == mc.head.chunk
@@ -337,6 +337,7 @@ def test_bench_serve_quick(tmp_path):
     assert "requests/s" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "serve" and data["size"] == "tiny" and data["quick"]
+    assert data["complete"] is True  # the partial files written on the way say False
     assert data["env"]["backend"] == "cpu"
     assert data["server"]["buckets"] == [1, 2] and data["server"]["max_batch"] == 2
     assert_timing(data["in_process"]["latency"], "in_process.latency")

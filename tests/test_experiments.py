@@ -236,24 +236,27 @@ def test_modality_arms_that_train_alike_share_every_stage_and_differ_at_test(tmp
 
 
 def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_path):
-    """``spatial`` on a finished run: every FALCON arm and seed gets its last stage's measurement,
-    arms sharing that stage share it (modality: 6 arms, 3 policies per seed), a rerun reads the
-    stored ones, the table has each arm's seed interval; an untrained stage is a named error."""
+    """``spatial`` on a finished run: every FALCON arm and seed gets its last stage's measurement
+    with its own test inputs (modality: 6 arms, 3 policies per seed), a rerun reads the stored
+    ones, the table has each arm's seed interval; an untrained stage is a named error."""
     from falcon_jax.experiments import spatial_use
 
     e = spec.load_experiment("modality", "tiny")
     runner.run_experiment(e, [0, 1], str(tmp_path), backend=ScriptedBackend())
     calls = []
 
-    def measure(checkpoint, config, stage):
+    def measure(checkpoint, config, stage, test_inputs):
         assert stage == "stage2" and os.path.isdir(checkpoint)
-        calls.append(checkpoint)
+        calls.append((checkpoint, test_inputs))
         seed = int(config.seed)
         metrics = dict.fromkeys(spatial_use.METRICS, 0.5)
         return {**metrics, "mse": 0.1 * (seed + 1), "feature_ratio": None}
 
     doc = spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
-    assert len(calls) == 6 and len(set(calls)) == 6  # 3 training conditions x 2 seeds
+    # 3 policies per seed, each with the test inputs of its arms: 6 (policy, inputs) per seed
+    assert len(calls) == 12 and len(set(calls)) == 12
+    assert len({c for c, _ in calls}) == 6
+    assert {t for _, t in calls} == {"rgb", "depth", "depth_pose"}
     assert sorted(doc["per_seed"]) == sorted(a.name for a in e.arms)
     mse = doc["summary"]["train_depth/test_rgb"]["mse"]
     assert mse["mean"] == pytest.approx(0.15) and mse["seeds"] == 2
@@ -263,7 +266,7 @@ def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_pat
     table = (tmp_path / "modality" / "spatial.md").read_text()
     assert "| train_depth/test_rgb | – | 0.1500 ± 0.6353 |" in table
     spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
-    assert len(calls) == 6  # stored measurements are reused
+    assert len(calls) == 12  # stored measurements are reused
     with pytest.raises(
         ValueError, match=r"arm 'train_rgb/test_rgb' seed 2: stage stage2 .* is not trained"
     ):

@@ -55,15 +55,30 @@ def test_without_spatial_path_zeroes_the_adapter_output_and_fuses_the_action_fea
 
 
 def test_shuffled_inputs_roll_the_esm_inputs_by_half_a_batch_and_keep_the_vlm_inputs():
-    images = np.arange(4)[:, None, None] * np.ones((4, 1, 2), np.uint8)
-    depth = np.arange(4, dtype=np.float32)[:, None]
-    batch = {"image_primary": images, "depth_primary": depth, "text_ids": np.arange(4)}
+    n = 4
+    col = np.arange(n)
+    batch = {
+        "image_primary": np.full((n, 1, 2), 9, np.uint8),  # what the VLM reads: kept
+        ESM_IMAGE_KEY: col[:, None, None] * np.ones((n, 1, 2), np.uint8),  # the ESM's own view
+        "depth_primary": col.astype(np.float32)[:, None],
+        "extrinsics_primary": col.astype(np.float32)[:, None] + 10,
+        "intrinsics_primary": col.astype(np.float32)[:, None] + 20,
+        "text_ids": col,
+    }
     out = spatial_use.shuffle_spatial_inputs(batch)
     assert out[ESM_IMAGE_KEY][:, 0, 0].tolist() == [2, 3, 0, 1]
     assert out["depth_primary"][:, 0].tolist() == [2, 3, 0, 1]
-    assert out["image_primary"] is images and out["text_ids"] is batch["text_ids"]
+    assert out["extrinsics_primary"][:, 0].tolist() == [12, 13, 10, 11]
+    assert out["intrinsics_primary"][:, 0].tolist() == [22, 23, 20, 21]
+    assert out["image_primary"] is batch["image_primary"] and out["text_ids"] is batch["text_ids"]
+    # without a separate ESM view the ESM's image is the primary one, rolled
+    del batch[ESM_IMAGE_KEY]
+    batch["image_primary"] = col[:, None, None] * np.ones((n, 1, 2), np.uint8)
+    out = spatial_use.shuffle_spatial_inputs(batch)
+    assert out[ESM_IMAGE_KEY][:, 0, 0].tolist() == [2, 3, 0, 1]
+    assert out["image_primary"][:, 0, 0].tolist() == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="needs a batch of >= 2 samples, got 1"):
-        spatial_use.shuffle_spatial_inputs({"image_primary": images[:1]})
+        spatial_use.shuffle_spatial_inputs({"image_primary": batch["image_primary"][:1]})
 
 
 def test_use_sums_on_hand_computed_outputs():

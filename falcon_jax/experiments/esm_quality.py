@@ -10,7 +10,8 @@ frame VGGT's losses train the head for: the first camera's, at unit scale
 (``esm_losses.normalize_ground_truth``), with no further alignment.
 
 The depth prior (``prior``): one constant prediction for every held-out frame, the per-pixel mean
-depth map of the training collection's frames in the same normalised frame — what a model that
+depth map of training-collection frames (256, strided over its last 90 % of episodes) in the same
+normalised frame — what a model that
 ignores its input can reach; an ESM whose AbsRel is not below it has learned no scene-specific
 depth.
 
@@ -196,12 +197,17 @@ def evaluate_esm_quality(
                 totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
         results[name] = esm_metrics.finish(totals)
     if section["prior"]:
-        train = dict(data, datasets=list(config.data.datasets), eval_num_batches=PRIOR_BATCHES)
+        # the training collection's frames, read as its held-out tail is (its last 90 % of
+        # episodes, strided)
+        train = dict(
+            data, datasets=list(to_jsonable(config.data.datasets)), eval_num_batches=PRIOR_BATCHES
+        )
         train_iterator, _ = make_eval_dataset(train, tokenizer)
         seen = [jax.device_get(normalized_depth(b)) for b in train_iterator]
+        # the pixels depth_error_sums counts: valid and of positive depth
         prior = mean_depth_map(
             [d.reshape((-1,) + d.shape[-2:]) for d, _ in seen],
-            [m.reshape((-1,) + m.shape[-2:]) for _, m in seen],
+            [(m & (d > 0)).reshape((-1,) + m.shape[-2:]) for d, m in seen],
         )
         totals = {}
         for batch in batches:
@@ -209,6 +215,8 @@ def evaluate_esm_quality(
             pred = jnp.broadcast_to(jnp.asarray(prior, gt.dtype), gt.shape)
             for k, v in esm_metrics.depth_error_sums(pred, gt, valid).items():
                 totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
+        if not totals.get("pixels"):
+            raise ValueError("esm_quality: the depth prior saw no valid held-out depth pixel")
         results["prior"] = dict(
             abs_rel=totals["abs_rel"] / totals["pixels"],
             delta_1_25=totals["delta"] / totals["pixels"],

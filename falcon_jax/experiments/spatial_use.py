@@ -1,8 +1,12 @@
 """Does a trained FALCON use its spatial path? The same held-out frames through the trained policy
 three times: as trained; *without* the path, the adapter's output layer zeroed (``t~ = 0``: for
-``add`` and the gated FiLM the fused feature is then exactly the action feature, the
-Kosmos-VLA-2D path inside the same weights); and *shuffled*, the ESM reading another held-out
-frame (its image, depth and cameras rolled by half a batch) while the VLM reads the right one.
+the ``add`` fusion the fused feature is then exactly the action feature, the Kosmos-VLA-2D path
+inside the same weights; the other fusions have trained parameters of their own that act on
+``t~ = 0`` too — FiLM's and the gate's biases, cross-attention's value / output biases, the
+VLM-token variant's inserted tokens — so for them *without* is not measured); and *shuffled*, the
+ESM reading another held-out frame (its image, depth and cameras taken from the sample half the
+measured set away: the samples are evenly strided over the held-out episodes, so another
+episode's scene) while the VLM reads the right one.
 *without* says whether the head depends on the spatial feature at all — but it also moves the
 head's input off the distribution it was trained on; *shuffled* keeps that distribution and
 removes only what the spatial feature says about this frame.
@@ -23,8 +27,9 @@ policy acts on; ``action_mask``), in the model's normalised [-1, 1] action space
 In an experiment (``python -m falcon_jax.experiments spatial NAME``) the frames are the held-out
 collection the ESM-quality measurement reads (:mod:`falcon_jax.experiments.esm_quality`: the
 training collection's tasks and variations, another name and seed), read through the data
-pipeline as the policy's last stage read its training windows, normalised with the checkpoint's
-own statistics. One measurement per trained policy is stored under ``evals/spatial-<key>.json``.
+pipeline as the policy's last stage read its training windows — with the depth / camera inputs
+the arm's ``test_inputs`` names — and normalised with the checkpoint's own statistics. One
+measurement per (trained policy, test inputs) is stored under ``evals/spatial-<key>.json``.
 """
 
 from __future__ import annotations
@@ -84,8 +89,11 @@ def without_spatial_path(params: Mapping) -> dict:
 
 
 # The counterfactual policies: the spatial path removed (t~ = 0), and the spatial tokens of
-# another held-out frame (the ESM's inputs rolled by half a batch: mostly another episode's scene).
+# another held-out frame (the ESM's inputs of the sample half the measured set away).
 COUNTERFACTUALS = ("without", "shuffled")
+# The fusions for which t~ = 0 gives exactly the action feature whatever was trained: only the
+# parameter-free add (FiLM, cross-attention and VLM tokens keep trained terms that act on zero).
+EXACT_WITHOUT = ("add",)
 
 
 @dataclasses.dataclass
@@ -98,16 +106,15 @@ class UseSums:
     ratio: float = 0.0
     ratio_samples: int = 0
     arms: list = dataclasses.field(default_factory=list)  # (steps, 6) per batch, for the spread
-    change: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(COUNTERFACTUALS, 0.0))
-    squared_cf: dict = dataclasses.field(
-        default_factory=lambda: dict.fromkeys(COUNTERFACTUALS, 0.0)
-    )
-    correct_cf: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(COUNTERFACTUALS, 0))
-    flips: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(COUNTERFACTUALS, 0))
+    # per counterfactual measured
+    change: dict = dataclasses.field(default_factory=dict)
+    squared_cf: dict = dataclasses.field(default_factory=dict)
+    correct_cf: dict = dataclasses.field(default_factory=dict)
+    flips: dict = dataclasses.field(default_factory=dict)
 
     def add(self, full: Mapping, others: Mapping[str, Mapping], target, mask) -> None:
-        """One batch: ``full`` and each of :data:`COUNTERFACTUALS` ``others`` model outputs of the
-        newest frame (``arm`` (N, C, 6), ``gripper`` (N, C, 1); ``full`` also ``action_feature``
+        """One batch: ``full`` and the ``others`` (a subset of :data:`COUNTERFACTUALS`, the same
+        in every batch) model outputs of the newest frame (``arm`` (N, C, 6), ``gripper`` (N, C, 1); ``full`` also ``action_feature``
         (N, D) and optionally ``spatial_feat_adapted`` (N, D)); ``target`` (N, C, 7) normalised
         demonstrations; ``mask`` (N, C)."""
         mask = np.asarray(mask, bool)
@@ -118,13 +125,17 @@ class UseSums:
         vote = np.asarray(full["gripper"]).reshape(mask.shape) > 0
         self.squared += float(np.where(m, (arm - target[..., :6]) ** 2, 0.0).sum())
         self.gripper_correct += int((vote == demo)[mask].sum())
-        for name in COUNTERFACTUALS:
+        for name in others:
             arm_cf = np.asarray(others[name]["arm"], np.float64)
             vote_cf = np.asarray(others[name]["gripper"]).reshape(mask.shape) > 0
-            self.change[name] += float(np.where(m, (arm - arm_cf) ** 2, 0.0).sum())
-            self.squared_cf[name] += float(np.where(m, (arm_cf - target[..., :6]) ** 2, 0.0).sum())
-            self.correct_cf[name] += int((vote_cf == demo)[mask].sum())
-            self.flips[name] += int((vote != vote_cf)[mask].sum())
+            change = float(np.where(m, (arm - arm_cf) ** 2, 0.0).sum())
+            squared = float(np.where(m, (arm_cf - target[..., :6]) ** 2, 0.0).sum())
+            self.change[name] = self.change.get(name, 0.0) + change
+            self.squared_cf[name] = self.squared_cf.get(name, 0.0) + squared
+            self.correct_cf[name] = self.correct_cf.get(name, 0) + int(
+                (vote_cf == demo)[mask].sum()
+            )
+            self.flips[name] = self.flips.get(name, 0) + int((vote != vote_cf)[mask].sum())
         self.steps += int(mask.sum())
         self.arms.append(arm[mask])
         if full.get("spatial_feat_adapted") is not None:
@@ -146,17 +157,24 @@ class UseSums:
             gripper_accuracy=self.gripper_correct / self.steps,
             action_steps=self.steps,
         )
-        for name in COUNTERFACTUALS:
-            out[f"arm_change_{name}"] = float(np.sqrt(self.change[name] / values))
-            out[f"mse_{name}"] = self.squared_cf[name] / values
-            out[f"gripper_accuracy_{name}"] = self.correct_cf[name] / self.steps
-            out[f"gripper_flips_{name}"] = self.flips[name] / self.steps
+        for name in COUNTERFACTUALS:  # None: not measured for this policy
+            measured = name in self.change
+            out[f"arm_change_{name}"] = (
+                float(np.sqrt(self.change[name] / values)) if measured else None
+            )
+            out[f"mse_{name}"] = self.squared_cf[name] / values if measured else None
+            out[f"gripper_accuracy_{name}"] = (
+                self.correct_cf[name] / self.steps if measured else None
+            )
+            out[f"gripper_flips_{name}"] = self.flips[name] / self.steps if measured else None
         return out
 
 
 def shuffle_spatial_inputs(batch: Mapping) -> dict:
     """``batch`` with the ESM's inputs (its image and, where present, depth and camera keys) of
-    another sample: rolled by half the batch along the batch axis. The VLM's inputs are kept."""
+    another sample: rolled by half the batch along the batch axis (pass the whole measured set
+    as one batch: its samples are in collection order, so half of it away is another episode).
+    The VLM's inputs are kept."""
     from falcon_jax.batch_keys import ESM_IMAGE_KEY
 
     b = len(batch["image_primary"])
@@ -211,7 +229,7 @@ def measure_spatial_use(
             f"spatial use: data window / chunk ({cfg.window}, {cfg.chunk}) differ from the "
             f"model's ({mc.window}, {mc.head.chunk}) in {checkpoint!r}"
         )
-    ablated_params = without_spatial_path(params)
+    ablated_params = without_spatial_path(params)  # also: a model without the adapter is named
     iterator, _ = make_eval_dataset(
         cfg, tokenizer_from_dict(assets["tokenizer"]), statistics=statistics or assets["statistics"]
     )
@@ -228,12 +246,25 @@ def measure_spatial_use(
     def run(p, batch):
         return jax.device_get(newest(p, {k: jnp.asarray(v) for k, v in batch.items()}))
 
+    batches = list(iterator)
+    if not batches:
+        raise ValueError(
+            f"spatial use: the held-out split of {[e.name for e in cfg.datasets]} is empty"
+        )
+    # the shuffle pairs samples across the whole measured set, then runs in the same batches
+    merged = {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+    rolled = shuffle_spatial_inputs(merged)
+    sizes = np.cumsum([len(b["image_primary"]) for b in batches])[:-1]
+    shuffled = [
+        dict(zip(rolled, parts, strict=True))
+        for parts in zip(*(np.split(rolled[k], sizes) for k in rolled), strict=True)
+    ]
+    exact = mc.head.fusion in EXACT_WITHOUT
     sums = UseSums()
-    for batch in iterator:
-        others = {
-            "without": run(ablated_params, batch),
-            "shuffled": run(params, shuffle_spatial_inputs(batch)),
-        }
+    for batch, other in zip(batches, shuffled, strict=True):
+        others = {"shuffled": run(params, other)}
+        if exact:
+            others["without"] = run(ablated_params, batch)
         mask = batch["action_mask"][:, -1] & batch["frame_mask"][:, -1:]
         sums.add(run(params, batch), others, batch["action"][:, -1], mask)
     return sums.metrics()
@@ -249,10 +280,13 @@ def uses_spatial_path(config: Any) -> bool:
     return mc.esm is not None and mc.head.use_spatial
 
 
-def measure_stage(checkpoint: str, config: Any, stage: str) -> dict:
+def measure_stage(checkpoint: str, config: Any, stage: str, test_inputs: str) -> dict:
     """:func:`measure_spatial_use` of one experiment policy on the held-out collection of
-    ``config.prepare`` (made when missing), read as ``stage`` read its training data."""
+    ``config.prepare`` (made when missing), read as ``stage`` read its training data, with the
+    ESM inputs ``test_inputs`` names (:data:`falcon_jax.experiments.spec.TEST_INPUTS`: an input
+    left out is not loaded, and the model runs without it)."""
     from falcon_jax.experiments.esm_quality import HELD_OUT_FRACTION, heldout_prepare
+    from falcon_jax.experiments.spec import TEST_INPUTS
     from falcon_jax.recipe import sim_data
     from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
     from falcon_jax.recipe.stages import stage_data_config
@@ -273,6 +307,12 @@ def measure_stage(checkpoint: str, config: Any, stage: str) -> dict:
         batch_size=int(SECTION["batch_size"]),
         eval_num_batches=int(SECTION["batches"]),
     )
+    wanted = TEST_INPUTS[test_inputs]
+    if wanted is not None:
+        data.update(
+            load_depth=bool(data["load_depth"]) and wanted[0],
+            load_camera=bool(data["load_camera"]) and wanted[1],
+        )
     sim_data.prepare(prepare, data)
     _, assets = checkpoint_assets(checkpoint)
     trained_on = list(assets["statistics"])
@@ -290,11 +330,11 @@ def measure_experiment(
     seeds: Sequence[int],
     workdir: str,
     *,
-    measure: Callable[[str, Any, str], dict] = measure_stage,
+    measure: Callable[[str, Any, str, str], dict] = measure_stage,
 ) -> dict:
-    """Measures the last stage of every FALCON arm and seed of a finished ``experiment`` run (arms
-    whose policies are the same trained stage are measured once); writes
-    ``<workdir>/<name>/spatial.{json,md}``.
+    """Measures the last stage of every FALCON arm and seed of a finished ``experiment`` run, with
+    the arm's test inputs (arms with the same trained stage and test inputs are measured once);
+    writes ``<workdir>/<name>/spatial.{json,md}``.
 
     Raises:
       ValueError: an arm's last stage has not been trained (run the experiment first), naming it.
@@ -317,13 +357,15 @@ def measure_experiment(
                     f"{plan.name} ({plan.key}) is not trained; run `python -m "
                     f"falcon_jax.experiments run {experiment.name}` first"
                 )
-            key = store.digest(dict(policy=plan.key, spatial_use=SECTION))
+            key = store.digest(
+                dict(policy=plan.key, test_inputs=arm.test_inputs, spatial_use=SECTION)
+            )
             path = os.path.join(workdir, "evals", f"spatial-{key}.json")
             stored = store.read_json(path)
             if stored is None or stored.get("key") != key:
                 log.info("[experiments] %s seed %d: measuring the spatial path", arm.name, seed)
-                result = measure(plan.checkpoints, plan.config, plan.name)
-                stored = dict(key=key, policy=plan.key, result=result)
+                result = measure(plan.checkpoints, plan.config, plan.name, arm.test_inputs)
+                stored = dict(key=key, policy=plan.key, test_inputs=arm.test_inputs, result=result)
                 store.write_json_atomic(stored, path)
             per_arm[arm.name][int(seed)] = stored["result"]
     if not per_arm:
@@ -366,8 +408,8 @@ def spatial_table(doc: Mapping) -> str:
         f"Spatial path of `{doc['experiment']}` (seeds {', '.join(map(str, doc['seeds']))}; "
         f"{doc['section']['batches']} batches of {doc['section']['batch_size']} held-out frames; "
         "arm values in the normalised action space; mean ± 95 % t-interval over seeds). "
-        "*without*: the adapter's output zeroed (t~ = 0); *shuffled*: the ESM reads another "
-        "held-out frame.",
+        "*without*: the adapter's output zeroed (t~ = 0; measured for the add fusion only, '–' "
+        "otherwise); *shuffled*: the ESM reads another held-out episode's frame.",
         "",
         "| arm | ‖t~‖ / ‖t_act‖ | arm MSE | without | shuffled | arm change without (RMS) "
         "| shuffled | arm spread (RMS) | gripper acc. (%) | without | shuffled |",
