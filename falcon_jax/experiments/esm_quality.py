@@ -91,6 +91,29 @@ def heldout_prepare(prepare: Mapping[str, Any], section: Mapping[str, Any]) -> d
     return p
 
 
+def heldout_data(config: Any, stage: str, section: Mapping[str, Any], **fields) -> tuple:
+    """(held-out ``prepare``, data config): the held-out collection of ``config.prepare``, made
+    when missing, read as ``stage`` reads its training data (``stage_data_config``), in order and
+    without augmentation, ``section['batches']`` batches of ``section['batch_size']``; ``fields``
+    override the data config further (e.g. ``load_depth``)."""
+    from falcon_jax.recipe import sim_data
+    from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
+    from falcon_jax.recipe.stages import stage_data_config
+
+    prepare = heldout_prepare(to_jsonable(config.prepare), section)
+    data = stage_data_config(config, stage, model_config_from(config))
+    data.update(
+        datasets=[prepare["name"]],
+        mix="",
+        val_fraction=HELD_OUT_FRACTION,
+        batch_size=int(section["batch_size"]),
+        eval_num_batches=int(section["batches"]),
+        **fields,
+    )
+    sim_data.prepare(prepare, data)
+    return prepare, data
+
+
 def evaluate_esm_quality(
     checkpoint: str, config: Any, stage: str, section: Mapping[str, Any]
 ) -> dict[str, dict]:
@@ -115,26 +138,13 @@ def evaluate_esm_quality(
     from falcon_jax.models import esm_losses, esm_metrics
     from falcon_jax.models.esm import EmbodiedSpatialModel, esm_param_shapes
     from falcon_jax.models.vlm.tokenizer import tokenizer_from_dict
-    from falcon_jax.recipe import sim_data
     from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
-    from falcon_jax.recipe.stages import stage_data_config
     from falcon_jax.train.checkpoints import ParamSource, checkpoint_assets, load_params
 
     mc = model_config_from(config)
     if mc.esm is None:
         raise ValueError(f"esm_quality: the model of {checkpoint!r} has no ESM")
-    prepare = heldout_prepare(to_jsonable(config.prepare), section)
-    data = stage_data_config(config, stage, mc)
-    data.update(
-        datasets=[prepare["name"]],
-        mix="",
-        val_fraction=HELD_OUT_FRACTION,
-        batch_size=int(section["batch_size"]),
-        eval_num_batches=int(section["batches"]),
-        load_depth=True,
-        load_camera=True,
-    )
-    sim_data.prepare(prepare, data)
+    _, data = heldout_data(config, stage, section, load_depth=True, load_camera=True)
     _, assets = checkpoint_assets(checkpoint)
     zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), esm_param_shapes(mc.esm))
     params, _ = load_params({"esm": zeros}, [ParamSource({"esm": "esm"}, checkpoint=checkpoint)])

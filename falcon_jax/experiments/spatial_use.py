@@ -285,10 +285,9 @@ def measure_stage(checkpoint: str, config: Any, stage: str, test_inputs: str) ->
     ``config.prepare`` (made when missing), read as ``stage`` read its training data, with the
     ESM inputs ``test_inputs`` names (:data:`falcon_jax.experiments.spec.TEST_INPUTS`: an input
     left out is not loaded, and the model runs without it)."""
-    from falcon_jax.experiments.esm_quality import HELD_OUT_FRACTION, heldout_prepare
+    from falcon_jax.experiments.esm_quality import heldout_data
     from falcon_jax.experiments.spec import TEST_INPUTS
-    from falcon_jax.recipe import sim_data
-    from falcon_jax.recipe.configs_lib import model_config_from, to_jsonable
+    from falcon_jax.recipe.configs_lib import model_config_from
     from falcon_jax.recipe.stages import stage_data_config
     from falcon_jax.train.checkpoints import checkpoint_assets
 
@@ -297,23 +296,15 @@ def measure_stage(checkpoint: str, config: Any, stage: str, test_inputs: str) ->
             "spatial use: the experiment's data is not simulated (no 'prepare' section), so "
             "there is no held-out collection to measure on"
         )
-    mc = model_config_from(config)
-    prepare = heldout_prepare(to_jsonable(config.prepare), SECTION)
-    data = stage_data_config(config, stage, mc)
-    data.update(
-        datasets=[prepare["name"]],
-        mix="",
-        val_fraction=HELD_OUT_FRACTION,
-        batch_size=int(SECTION["batch_size"]),
-        eval_num_batches=int(SECTION["batches"]),
-    )
     wanted = TEST_INPUTS[test_inputs]
-    if wanted is not None:
-        data.update(
-            load_depth=bool(data["load_depth"]) and wanted[0],
-            load_camera=bool(data["load_camera"]) and wanted[1],
+    fields = {}
+    if wanted is not None:  # what the stage loads, less what the test leaves out
+        loads = stage_data_config(config, stage, model_config_from(config))
+        fields = dict(
+            load_depth=bool(loads["load_depth"]) and wanted[0],
+            load_camera=bool(loads["load_camera"]) and wanted[1],
         )
-    sim_data.prepare(prepare, data)
+    prepare, data = heldout_data(config, stage, SECTION, **fields)
     _, assets = checkpoint_assets(checkpoint)
     trained_on = list(assets["statistics"])
     if len(trained_on) != 1:
