@@ -10,10 +10,10 @@ frame VGGT's losses train the head for: the first camera's, at unit scale
 (``esm_losses.normalize_ground_truth``), with no further alignment.
 
 The depth prior (``prior``): one constant prediction for every held-out frame, the per-pixel mean
-depth map of training-collection frames (256, strided over its last 90 % of episodes) in the same
-normalised frame — what a model that
-ignores its input can reach; an ESM whose AbsRel is not below it has learned no scene-specific
-depth.
+depth map of training-collection frames (:data:`PRIOR_BATCHES` batches of the section's batch
+size, 256 frames at the defaults, strided over its last 90 % of episodes) in the same normalised
+frame — what a model that ignores its input can reach; an ESM whose AbsRel is not below it has
+learned no scene-specific depth.
 
 Why no rotation / translation error: the suite's side camera does not move within an episode, and
 the ESM pre-trains on windows of the model's history (one frame in the standard configs), so the
@@ -68,6 +68,12 @@ def check_section(section: Mapping[str, Any] | None, where: str) -> dict | None:
         raise ValueError(f"{where}: esm_quality.prior must be true or false, got {out['prior']!r}")
     out["inputs"] = list(out["inputs"])
     return out
+
+
+def _accumulate(totals: dict, sums: Mapping) -> None:
+    """Adds one batch's metric sums (device scalars) into ``totals`` (floats)."""
+    for k, v in sums.items():
+        totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
 
 
 def mean_depth_map(depths: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> np.ndarray:
@@ -203,8 +209,7 @@ def evaluate_esm_quality(
         totals: dict[str, float] = {}
         for batch in batches:
             sums = batch_sums(params["esm"], batch, use_depth=use_depth, use_camera=use_camera)
-            for k, v in sums.items():
-                totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
+            _accumulate(totals, sums)
         results[name] = esm_metrics.finish(totals)
     if section["prior"]:
         # the training collection's frames, read as its held-out tail is (its last 90 % of
@@ -223,8 +228,7 @@ def evaluate_esm_quality(
         for batch in batches:
             gt, valid = normalized_depth(batch)
             pred = jnp.broadcast_to(jnp.asarray(prior, gt.dtype), gt.shape)
-            for k, v in esm_metrics.depth_error_sums(pred, gt, valid).items():
-                totals[k] = totals.get(k, 0.0) + float(np.asarray(v))
+            _accumulate(totals, esm_metrics.depth_error_sums(pred, gt, valid))
         if not totals.get("pixels"):
             raise ValueError("esm_quality: the depth prior saw no valid held-out depth pixel")
         results["prior"] = dict(

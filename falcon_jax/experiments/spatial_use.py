@@ -43,15 +43,18 @@ from typing import Any
 
 import numpy as np
 
-from falcon_jax.experiments import store
+from falcon_jax.experiments import esm_quality, store
 
 log = logging.getLogger("falcon_jax.experiments")
 
 # The adapter's last Dense (official ``spatial_injector.proj1.0``): zeroed, t~ = 0.
 ADAPTER_OUTPUT = ("head", "spatial_injector", "proj1_0")
-# How many held-out frames a policy is measured on, and the held-out collection's settings
-# (the ESM-quality measurement's defaults: its collection is shared).
-SECTION = dict(episodes=4, seed=1000, batch_size=16, batches=4)
+# How many held-out frames a policy is measured on, and the held-out collection's settings:
+# the ESM-quality measurement's defaults, so the two share one collection.
+SECTION = {k: esm_quality.DEFAULTS[k] for k in ("episodes", "seed", "batch_size", "batches")}
+# The counterfactual policies: the spatial path removed (t~ = 0), and the spatial tokens of
+# another held-out frame (the ESM's inputs of the sample half the measured set away).
+COUNTERFACTUALS = ("without", "shuffled")
 METRICS = (
     "feature_ratio",
     "arm_spread",
@@ -59,7 +62,7 @@ METRICS = (
     "gripper_accuracy",
     *(
         f"{m}_{cf}"
-        for cf in ("without", "shuffled")
+        for cf in COUNTERFACTUALS
         for m in ("arm_change", "mse", "gripper_accuracy", "gripper_flips")
     ),
 )
@@ -88,9 +91,6 @@ def without_spatial_path(params: Mapping) -> dict:
     return out
 
 
-# The counterfactual policies: the spatial path removed (t~ = 0), and the spatial tokens of
-# another held-out frame (the ESM's inputs of the sample half the measured set away).
-COUNTERFACTUALS = ("without", "shuffled")
 # The fusions for which t~ = 0 gives exactly the action feature whatever was trained: only the
 # parameter-free add (FiLM, cross-attention and VLM tokens keep trained terms that act on zero).
 EXACT_WITHOUT = ("add",)
@@ -114,9 +114,10 @@ class UseSums:
 
     def add(self, full: Mapping, others: Mapping[str, Mapping], target, mask) -> None:
         """One batch: ``full`` and the ``others`` (a subset of :data:`COUNTERFACTUALS`, the same
-        in every batch) model outputs of the newest frame (``arm`` (N, C, 6), ``gripper`` (N, C, 1); ``full`` also ``action_feature``
-        (N, D) and optionally ``spatial_feat_adapted`` (N, D)); ``target`` (N, C, 7) normalised
-        demonstrations; ``mask`` (N, C)."""
+        in every batch) model outputs of the newest frame (``arm`` (N, C, 6), ``gripper``
+        (N, C, 1); ``full`` also ``action_feature`` (N, D) and optionally
+        ``spatial_feat_adapted`` (N, D)); ``target`` (N, C, 7) normalised demonstrations;
+        ``mask`` (N, C)."""
         mask = np.asarray(mask, bool)
         m = mask[..., None]
         target = np.asarray(target, np.float64)
@@ -285,10 +286,7 @@ def measure_stage(checkpoint: str, config: Any, stage: str, test_inputs: str) ->
     ``config.prepare`` (made when missing), read as ``stage`` read its training data, with the
     ESM inputs ``test_inputs`` names (:data:`falcon_jax.experiments.spec.TEST_INPUTS`: an input
     left out is not loaded, and the model runs without it)."""
-    from falcon_jax.experiments.esm_quality import heldout_data
     from falcon_jax.experiments.spec import TEST_INPUTS
-    from falcon_jax.recipe.configs_lib import model_config_from
-    from falcon_jax.recipe.stages import stage_data_config
     from falcon_jax.train.checkpoints import checkpoint_assets
 
     if not config.get("prepare"):
@@ -296,15 +294,13 @@ def measure_stage(checkpoint: str, config: Any, stage: str, test_inputs: str) ->
             "spatial use: the experiment's data is not simulated (no 'prepare' section), so "
             "there is no held-out collection to measure on"
         )
+    prepare, data = esm_quality.heldout_data(config, stage, SECTION)
     wanted = TEST_INPUTS[test_inputs]
-    fields = {}
     if wanted is not None:  # what the stage loads, less what the test leaves out
-        loads = stage_data_config(config, stage, model_config_from(config))
-        fields = dict(
-            load_depth=bool(loads["load_depth"]) and wanted[0],
-            load_camera=bool(loads["load_camera"]) and wanted[1],
+        data.update(
+            load_depth=bool(data["load_depth"]) and wanted[0],
+            load_camera=bool(data["load_camera"]) and wanted[1],
         )
-    prepare, data = heldout_data(config, stage, SECTION, **fields)
     _, assets = checkpoint_assets(checkpoint)
     trained_on = list(assets["statistics"])
     if len(trained_on) != 1:
