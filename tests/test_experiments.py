@@ -159,6 +159,22 @@ def test_bad_arms_fail_naming_the_file_the_arm_and_the_key(tmp_path):
         spec.load_experiment("nope", "tiny", config_dir=d)
 
 
+def test_bad_comparisons_fail_naming_the_file_and_the_pair(tmp_path):
+    arms = [dict(name="a"), dict(name="b")]
+    cases = [
+        ([["a", "c"]], "comparisons\\[0\\] names no arm 'c'; arms: \\['a', 'b'\\]"),
+        ([["a", "a"]], "comparisons\\[0\\] \\['a', 'a'\\] compares an arm with itself"),
+        ([["a", "b"], ["a", "b"]], "comparisons\\[1\\] .* or repeats a pair"),
+        ([["a"]], "comparisons\\[0\\] must be a pair \\[arm, reference\\], got \\['a'\\]"),
+    ]
+    for comparisons, message in cases:
+        d = _experiment_file(tmp_path, arms, comparisons=comparisons)
+        with pytest.raises(ConfigError, match=f"{tmp_path}/probe.py: {message}"):
+            spec.load_experiment("probe", "tiny", config_dir=d)
+    d = _experiment_file(tmp_path, arms, comparisons=[["b", "a"]])
+    assert spec.load_experiment("probe", "tiny", config_dir=d).comparisons == (("b", "a"),)
+
+
 # ----------------------------------------------------------------------------- keys and reuse
 
 
@@ -369,6 +385,56 @@ def test_intervals_on_scripted_outcomes():
     assert single == dict(mean=0.4, half_width=None, low=None, high=None, seeds=1)
 
 
+def test_paired_differences_on_scripted_outcomes():
+    # d = 0.2, 0.1, 0.5: mean 0.266667, sd 0.208167, half = 4.302653 * 0.208167 / sqrt 3
+    d = stats.paired_difference([0.5, 0.6, 0.9], [0.3, 0.5, 0.4])
+    assert d["per_seed"] == pytest.approx([0.2, 0.1, 0.5])
+    assert d["seeds"]["mean"] == pytest.approx(0.266667, abs=1e-6)
+    assert d["seeds"]["half_width"] == pytest.approx(0.517115, abs=1e-6)
+    assert d["resolved"] is False and (d["above"], d["below"]) == (3, 0)
+    # d = 0.10, 0.12, 0.14: half = 4.302653 * 0.02 / sqrt 3 = 0.049683 -> [0.0703, 0.1697]
+    d = stats.paired_difference([0.3, 0.32, 0.34], [0.2, 0.2, 0.2])
+    assert d["seeds"]["low"] == pytest.approx(0.070317, abs=1e-6) and d["resolved"] is True
+    d = stats.paired_difference([0.1, 0.1, 0.1], [0.3, 0.35, 0.4])  # all below: resolved
+    assert d["resolved"] is True and (d["above"], d["below"]) == (0, 3)
+    assert stats.paired_difference([0.5], [0.25])["resolved"] is None
+    with pytest.raises(ValueError, match="equal-length, non-empty per-seed lists, got shapes"):
+        stats.paired_difference([0.5, 0.6], [0.5])
+
+
+def test_the_report_tables_the_declared_paired_differences(tmp_path):
+    e = spec.load_experiment("main", "tiny")
+    rates = {"falcon": (0.5, 0.6, 0.9), "vla_2d": (0.3, 0.5, 0.4)}
+    per_arm = {
+        arm: {s: _result([("lift", "default", r, 10)]) for s, r in enumerate(values)}
+        for arm, values in rates.items()
+    }
+    keys = {a: {s: {} for s in range(3)} for a in per_arm}
+    doc = report.write_experiment_results(e, [0, 1, 2], per_arm, keys, str(tmp_path), seconds=1.0)
+    (row,) = doc["comparisons"]
+    assert (row["arm"], row["reference"], row["metric"]) == ("falcon", "vla_2d", "all")
+    md = (tmp_path / "main" / "results.md").read_text()
+    assert (
+        "| falcon − vla_2d | +20.0, +10.0, +50.0 | +26.7 ± 51.7 points "
+        "| no (3 of 3 seeds above 0, 0 below) |"
+    ) in md
+    # the chain experiment compares average lengths, in chain-length units
+    from falcon_jax.policy.metrics import chain_metrics
+
+    e = spec.load_experiment("long_horizon", "tiny")
+    lengths = {"falcon": ([1, 2, 2, 3], [2, 2, 3, 3]), "vla_2d": ([1, 1, 1, 1], [1, 1, 2, 2])}
+    per_arm = {
+        arm: {s: dict(chains=chain_metrics(np.array(c))) for s, c in enumerate(chains)}
+        for arm, chains in lengths.items()
+    }
+    keys = {a: {0: {}, 1: {}} for a in per_arm}
+    report.write_experiment_results(e, [0, 1], per_arm, keys, str(tmp_path), seconds=1.0)
+    md = (tmp_path / "long_horizon" / "results.md").read_text()
+    # differences 2.0 - 1.0 and 2.5 - 1.5: mean 1.0, sd 0 -> half 0, the interval [1, 1]
+    assert "| falcon − vla_2d | +1.00, +1.00 | +1.00 ± 0.00 | yes: above 0 |" in md
+    assert "Paired by seed (average chain length)" in md
+
+
 def test_chain_intervals_on_scripted_outcomes():
     from falcon_jax.policy.metrics import chain_metrics
 
@@ -422,7 +488,7 @@ def test_chain_plot_draws_pooled_rates_wilson_bars_and_the_average_length(tmp_pa
 # ----------------------------------------------------------------------------- reports
 
 
-def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_path):
+def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_path, capsys):
     e = spec.load_experiment("main", "tiny")
     runner.run_experiment(e, [0, 1], str(tmp_path), backend=ScriptedBackend())
     out = tmp_path / "main"
@@ -453,6 +519,17 @@ def test_results_files_and_docs_sections_are_rebuilt_from_stored_results(tmp_pat
     assert "![main](fig/main.png)" in section and (tmp_path / "fig" / "main.png").exists()
     fusion = text.split(report.section_markers("fusion")[0])[1]
     assert fusion.startswith("\n" + report.NOT_RUN)
+    # `report NAME`: only the named sections are rebuilt; the others keep their text
+    from falcon_jax.experiments.__main__ import main as cli
+
+    docs.write_text("\n".join(lines) + "\n")
+    assert cli(["report", "main", "--workdir", str(tmp_path), "--doc", str(docs)]) == 0
+    text = docs.read_text()
+    assert "| lift | default | 50.0 ± 0.0 % [" in text.split(begin)[1].split(end)[0]
+    assert text.split(report.section_markers("fusion")[0])[1].startswith("\nold\n")
+    assert (tmp_path / "results" / "main.png").exists()  # beside the page, not in the repo
+    assert cli(["report", "mian", "--workdir", str(tmp_path), "--doc", str(docs)]) == 1
+    assert "report: no experiment 'mian'; experiments: ['main'," in capsys.readouterr().err
     docs.write_text("# no markers\n")
     with pytest.raises(ValueError, match="no section markers for experiment 'main'"):
         report.rebuild_docs(str(tmp_path), str(docs))

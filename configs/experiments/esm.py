@@ -33,4 +33,6 @@ def get_config(size: str = "tiny") -> ConfigDict:
         dict(name=name, overrides=at("stages.esm_pretrain.steps", int(steps * factor)))
         for name, factor in LENGTHS.items()
     ]
+    # every length against none, and the longest against the base length
+    c.comparisons = [[name, "esm_none"] for name in LENGTHS] + [["esm_x4", "esm_x1"]]
     return c

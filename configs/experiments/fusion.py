@@ -19,4 +19,5 @@ def get_config() -> ConfigDict:
         variations=list(suite.SPATIAL_AXES),
     )
     c.arms = [dict(name=f, overrides=at("model.head.fusion", f)) for f in FUSIONS]
+    c.comparisons = [[f, FUSIONS[0]] for f in FUSIONS[1:]]  # each against the paper's add
     return c

@@ -21,4 +21,5 @@ def get_config() -> ConfigDict:
         dict(name="falcon", overrides={}),
         dict(name="vla_2d", overrides=at("run_stages", ("vla_2d",))),
     ]
+    c.comparisons = [["falcon", "vla_2d"]]  # the average chain length
     return c

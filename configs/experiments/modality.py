@@ -28,4 +28,14 @@ def get_config() -> ConfigDict:
         for train, tests in TESTS.items()
         for test in tests
     ]
+    # Transfer: does training with depth (and pose) cost anything when only RGB comes at test?
+    # Gain: does a model trained with more gain when it gets more at test?
+    c.comparisons = [
+        [f"train_{train}/test_rgb", "train_rgb/test_rgb"] for train in ("depth", "depth_pose")
+    ] + [
+        [f"train_{train}/test_{test}", f"train_{train}/test_rgb"]
+        for train, tests in TESTS.items()
+        for test in tests
+        if test != "rgb"
+    ]
     return c

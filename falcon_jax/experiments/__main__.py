@@ -1,7 +1,7 @@
 """``python -m falcon_jax.experiments run NAME [--seeds 0,1,2] [--size tiny|small]
 [--workdir runs/experiments]`` trains and evaluates every arm of ``configs/experiments/NAME.py``
-(resuming what an earlier run finished); ``python -m falcon_jax.experiments report [--workdir ...]``
-rebuilds the experiment sections of docs/results.md from the stored results;
+(resuming what an earlier run finished); ``python -m falcon_jax.experiments report [NAME ...] [--workdir ...]``
+rebuilds the experiment sections (all, or the named ones) of docs/results.md from the stored results;
 ``python -m falcon_jax.experiments spatial NAME [--seeds ...] [--size ...] [--workdir ...]``
 measures how much the trained FALCON arms of a finished run use their spatial path
 (:mod:`falcon_jax.experiments.spatial_use`); ``python -m falcon_jax.experiments list`` names the
@@ -48,6 +48,13 @@ def parser() -> argparse.ArgumentParser:
     spatial.add_argument("--size", choices=list(SIZES), default="tiny")
     spatial.add_argument("--workdir", default="runs/experiments")
     rep = sub.add_parser("report", help="rebuild docs/results.md from the stored results")
+    rep.add_argument(
+        "names",
+        nargs="*",
+        metavar="NAME",
+        help="the experiments whose sections to rebuild (default: all; a section whose results "
+        "the workdir lacks reads 'not run yet', so name the ones a workdir holds)",
+    )
     rep.add_argument("--workdir", default="runs/experiments")
     rep.add_argument("--doc", default=None, help="the Markdown file (default docs/results.md)")
     ls = sub.add_parser("list", help="the experiments and their arms")
@@ -92,8 +99,16 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError(str(e)) from None
             print(spatial_table(doc))
         elif args.command == "report":
-            report.rebuild_docs(args.workdir, args.doc or report.RESULTS_DOC)
-            print(f"rebuilt {args.doc or report.RESULTS_DOC} from {args.workdir}")
+            unknown = [n for n in args.names if n not in spec.EXPERIMENTS]
+            if unknown:
+                raise ConfigError(
+                    f"report: no experiment {unknown[0]!r}; experiments: {list(spec.EXPERIMENTS)}"
+                )
+            names = args.names or spec.EXPERIMENTS
+            report.rebuild_docs(args.workdir, args.doc or report.RESULTS_DOC, names=names)
+            print(
+                f"rebuilt {', '.join(names)} in {args.doc or report.RESULTS_DOC} from {args.workdir}"
+            )
         else:
             for name in spec.EXPERIMENTS:
                 e = spec.load_experiment(name, args.size)

@@ -15,11 +15,15 @@ from collections.abc import Mapping, Sequence
 
 from falcon_jax.experiments import store
 from falcon_jax.experiments.spec import EXPERIMENTS, REPO
-from falcon_jax.experiments.stats import seed_interval, summarise_chains, summarise_success
+from falcon_jax.experiments.stats import (
+    paired_difference,
+    seed_interval,
+    summarise_chains,
+    summarise_success,
+)
 from falcon_jax.policy.metrics import plot_success, policy_label, save_figure
 
 RESULTS_DOC = os.path.join(REPO, "docs", "results.md")
-FIGURE_DIR = os.path.join(REPO, "docs", "results")
 NOT_RUN = "Not run yet: no results of this experiment exist (no numbers are shown until one has)."
 
 
@@ -127,6 +131,50 @@ def esm_table(doc: Mapping) -> str:
     return "\n".join(lines)
 
 
+def comparisons(experiment, arms: Mapping[str, Mapping]) -> list[dict]:
+    """The experiment's seed-paired differences of the overall result (success over every task
+    and variation, or the average chain length: each summary's last row)."""
+    out = []
+    for arm, reference in experiment.comparisons:
+        overall, ref = arms[arm]["summary"][-1], arms[reference]["summary"][-1]
+        out.append(
+            dict(
+                arm=arm,
+                reference=reference,
+                metric=overall["task"],
+                **paired_difference(overall["per_seed"], ref["per_seed"]),
+            )
+        )
+    return out
+
+
+def comparison_table(rows: Sequence[Mapping]) -> str:
+    """Markdown: one row per (arm, reference) pair — the per-seed differences, their mean ± 95 %
+    t half-width, and whether that interval excludes 0. Rates are in points (percent)."""
+    lines = [
+        "| arm − reference | per seed | mean ± 95 % t | resolved |",
+        "|---|---|---|---|",
+    ]
+    for r in rows:
+        rate = r["metric"] == "all"
+        scale, unit, digits = (100.0, " points", 1) if rate else (1.0, "", 2)
+        per_seed = ", ".join(f"{scale * d:+.{digits}f}" for d in r["per_seed"])
+        s = r["seeds"]
+        half = "n/a" if s["half_width"] is None else f"{scale * s['half_width']:.{digits}f}"
+        n = len(r["per_seed"])
+        if r["resolved"] is None:
+            verdict = "n/a (one seed)"
+        elif r["resolved"]:
+            verdict = "yes: " + ("above" if s["low"] > 0 else "below") + " 0"
+        else:
+            verdict = f"no ({r['above']} of {n} seeds above 0, {r['below']} below)"
+        lines.append(
+            f"| {r['arm']} − {r['reference']} | {per_seed} | {scale * s['mean']:+.{digits}f} ± "
+            f"{half}{unit} | {verdict} |"
+        )
+    return "\n".join(lines)
+
+
 def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
     seeds = ", ".join(str(s) for s in doc["seeds"])
     lines = [
@@ -142,6 +190,20 @@ def experiment_markdown(doc: Mapping, *, plot: str | None) -> str:
     arms = doc["arm_order"]
     tests = [f"{a}: {doc['arms'][a]['test_inputs']}" for a in arms]
     lines += ["", "ESM inputs at test: " + ", ".join(tests) + "."]
+    if doc.get("comparisons"):
+        what = (
+            "average chain length"
+            if doc["comparisons"][0]["metric"] != "all"
+            else "overall success (every task and variation), in points"
+        )
+        lines += [
+            "",
+            f"Paired by seed ({what}): each seed's arm minus the same seed's reference — arms of "
+            "one seed share every stage they have in common and meet the same episodes; mean ± "
+            "95 % t-interval over seeds (n − 1 degrees of freedom), *resolved* when it excludes 0.",
+            "",
+            comparison_table(doc["comparisons"]),
+        ]
     if plot:
         lines += ["", f"![{doc['experiment']}]({plot})"]
     if doc.get("esm_quality"):
@@ -247,6 +309,8 @@ def write_experiment_results(
         date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         seconds=seconds,
     )
+    if experiment.comparisons:
+        doc["comparisons"] = comparisons(experiment, arms)
     measured = {a: r for a, r in (esm_results or {}).items() if r and all(s in r for s in seeds)}
     if measured:
         doc["esm_quality_settings"] = dict(experiment.esm_quality)
@@ -310,14 +374,18 @@ def rebuild_docs(
     workdir: str,
     doc_path: str = RESULTS_DOC,
     names: Sequence[str] = EXPERIMENTS,
-    figure_dir: str = FIGURE_DIR,
+    figure_dir: str | None = None,
 ) -> str:
     """Replaces every experiment section of ``doc_path`` (between its markers) with the stored
-    results; text outside the markers is kept. Returns the new text.
+    results; text outside the markers is kept; each section's plot is copied to
+    ``figure_dir`` (default: beside the page, ``docs/results.md`` → ``docs/results/``). Returns
+    the new text.
 
     Raises:
       ValueError: a section's markers are missing from ``doc_path``.
     """
+    if figure_dir is None:  # docs/results.md -> docs/results/
+        figure_dir = os.path.splitext(doc_path)[0]
     with open(doc_path) as f:
         text = f.read()
     for name in names:

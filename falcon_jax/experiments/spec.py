@@ -14,6 +14,9 @@ An experiment file's ``get_config()`` (or ``get_config(size)``, when an arm depe
 - ``esm_quality`` (optional): the ESM's own quality on held-out scenes, measured for every arm
   that pre-trains an ESM (:mod:`falcon_jax.experiments.esm_quality`: ``episodes``, ``seed``,
   ``batch_size``, ``batches``, ``inputs``);
+- ``comparisons`` (optional): ``[[arm, reference], ...]``, the seed-paired differences the
+  report tables (:func:`falcon_jax.experiments.stats.paired_difference`: the arm's overall
+  success, or average chain length, minus the reference's, per seed);
 - ``arms``: a list of ``dict(name=..., overrides=..., test_inputs=...)``, in table order. An arm's
   ``overrides`` are nested dicts (:func:`at` / :func:`merge` build them) applied strictly to the
   base: an unknown key is an error naming the arm and the key. ``test_inputs`` is what the policy
@@ -59,6 +62,7 @@ EXPERIMENT_KEYS = (
     "measure",
     "arms",
     "esm_quality",
+    "comparisons",
 )
 ARM_KEYS = ("name", "overrides", "test_inputs")
 
@@ -144,6 +148,7 @@ class Experiment:
     eval: Mapping
     arms: tuple[Arm, ...]
     esm_quality: Mapping | None = None  # esm_quality.check_section's output
+    comparisons: tuple[tuple[str, str], ...] = ()  # (arm, reference): seed-paired differences
 
     def arm(self, name: str) -> Arm:
         for a in self.arms:
@@ -275,6 +280,7 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
         raise ConfigError(str(e)) from None
     if esm_quality and all(esm_stage(a.config) is None for a in arms):
         raise ConfigError(f"{path}: esm_quality is set but no arm runs an esm_pretrain stage")
+    comparisons = _comparisons(raw.get("comparisons", []), [a.name for a in arms], path)
     experiment = Experiment(
         name=name,
         path=path,
@@ -284,10 +290,33 @@ def load_experiment(name: str, size: str = "tiny", config_dir: str | None = None
         eval=to_jsonable(arms[0].config.eval),
         arms=tuple(arms),
         esm_quality=esm_quality,
+        comparisons=comparisons,
     )
     for arm in arms:
         validate_arm(experiment, arm)
     return experiment
+
+
+def _comparisons(raw: Any, arm_names: Sequence[str], path: str) -> tuple[tuple[str, str], ...]:
+    """``[[arm, reference], ...]`` → pairs of distinct arm names, each pair once."""
+    pairs = []
+    for i, entry in enumerate(to_jsonable(raw)):
+        if not isinstance(entry, (list, tuple)) or len(entry) != 2:
+            raise ConfigError(
+                f"{path}: comparisons[{i}] must be a pair [arm, reference], got {entry!r}"
+            )
+        pair = (str(entry[0]), str(entry[1]))
+        unknown = [n for n in pair if n not in arm_names]
+        if unknown:
+            raise ConfigError(
+                f"{path}: comparisons[{i}] names no arm {unknown[0]!r}; arms: {list(arm_names)}"
+            )
+        if pair[0] == pair[1] or pair in pairs:
+            raise ConfigError(
+                f"{path}: comparisons[{i}] {list(pair)} compares an arm with itself or repeats a pair"
+            )
+        pairs.append(pair)
+    return tuple(pairs)
 
 
 def esm_stage(config: Any) -> str | None:

@@ -163,3 +163,37 @@ def summarise_chains(per_seed: Mapping[int, Mapping], chain_length: int = 5) -> 
         dict(task="avg. len", variation="chains", per_seed=lengths, seeds=seed_interval(lengths))
     )
     return rows
+
+
+def paired_difference(values: Sequence[float], reference: Sequence[float]) -> dict:
+    """Seed-paired difference of two arms' per-seed results (the overall success rate or the
+    average chain length): arms of one seed share the stages they have in common and meet the
+    same episodes, so the per-seed difference removes what the seed does to both.
+
+    Args:
+      values, reference: per-seed values of the arm and of the reference arm, in seed order.
+
+    Returns:
+      ``{"per_seed": [arm − reference ...], "seeds": seed_interval(differences), "resolved",
+      "above", "below"}``: ``resolved`` is True when the 95 % t-interval of the mean difference
+      excludes 0 (None for one seed); ``above`` / ``below`` count the seeds whose difference is
+      positive / negative.
+    """
+    a, b = np.asarray(values, np.float64), np.asarray(reference, np.float64)
+    if a.ndim != 1 or a.shape != b.shape or a.size == 0:
+        raise ValueError(
+            f"paired_difference: expected two equal-length, non-empty per-seed lists, got shapes "
+            f"{a.shape} and {b.shape}"
+        )
+    d = a - b
+    interval = seed_interval(d.tolist())
+    resolved = (
+        None if interval["low"] is None else bool(interval["low"] > 0 or interval["high"] < 0)
+    )
+    return dict(
+        per_seed=d.tolist(),
+        seeds=interval,
+        resolved=resolved,
+        above=int((d > 0).sum()),
+        below=int((d < 0).sum()),
+    )
