@@ -160,6 +160,61 @@ def test_trained_components_must_receive_a_gradient():
         build_task(cfg, "esm_pretrain")
 
 
+def test_a_vla_stage_with_condition_scheme_draws_which_samples_see_depth_and_pose(monkeypatch):
+    """p = 1 conditions every sample (the release's fraction 1.0: the same loss, bit for bit),
+    p = 0 none (the loss of the batch without its depth / pose), p = 0.5 a per-sample mix, drawn
+    anew each step; bad settings name the stage and the key."""
+    from falcon_jax.recipe import task as task_module
+
+    cfg, mc = _tiny_config(depth=True, camera=True)
+    batch = example_batch(mc, 8, window=mc.window, text_len=8, seed=3)
+    batch = {k: jnp.asarray(v) for k, v in batch.items()}
+    assert "depth_primary" in batch and "extrinsics_primary" in batch
+    rgb_only = {
+        k: v for k, v in batch.items() if not k.startswith(("depth", "extrinsics", "intrinsics"))
+    }
+    params = _random_params(build_task(cfg, "stage1").init_params)
+    stage1 = to_jsonable(cfg.stages.stage1)
+    seen = []
+    forward = task_module.falcon_forward
+
+    def recording_forward(model, params, b, **kw):
+        seen.append({k: np.asarray(b[k]) for k in ("depth_frames", "camera_frames") if k in b})
+        return forward(model, params, b, **kw)
+
+    monkeypatch.setattr(task_module, "falcon_forward", recording_forward)
+
+    def loss(stage_fields, b, seed=4):
+        cfg.stages.stage1 = ml_collections.ConfigDict(dict(stage1, **stage_fields))
+        return float(build_task(cfg, "stage1").loss_fn(params, b, jax.random.PRNGKey(seed))[0])
+
+    default, no_depth = loss({}, batch), loss({}, rgb_only)
+    assert default != no_depth and seen[0] == {}  # the release's path: no masks in the batch
+    assert loss(dict(condition_scheme="bernoulli", condition_p=1.0), batch) == default
+    assert seen[-1]["depth_frames"].all() and seen[-1]["camera_frames"].all()
+    assert loss(dict(condition_scheme="bernoulli", condition_p=0.0), batch) == no_depth
+    assert not seen[-1]["depth_frames"].any() and not seen[-1]["camera_frames"].any()
+    half = dict(condition_scheme="bernoulli", condition_p=0.5)
+    loss(half, batch, seed=4), loss(half, batch, seed=5)
+    first, second = seen[-2], seen[-1]
+    assert first["depth_frames"].shape == (8, mc.window)
+    assert 0 < first["depth_frames"].sum() < 8 and 0 < first["camera_frames"].sum() < 8
+    assert (first["depth_frames"] != first["camera_frames"]).any()  # independent draws
+    assert (first["depth_frames"] != second["depth_frames"]).any()  # anew with the step's key
+    bad = [
+        (dict(condition_p=0.5), "stages.stage1.condition_p is set but condition_scheme is not"),
+        (dict(condition_scheme="uniform"), "stages.stage1.condition_scheme must be 'official' or"),
+        (dict(condition_scheme="bernoulli", condition_p=1.5), "condition_p must be in \\[0, 1\\]"),
+    ]
+    for fields, message in bad:
+        with pytest.raises(ValueError, match=message):
+            loss(fields, batch)
+    rgb_cfg, _ = _tiny_config()
+    rgb_cfg.stages.stage1.condition_scheme = "bernoulli"
+    with pytest.raises(ValueError, match="conditions its ESM on nothing"):
+        build_task(rgb_cfg, "stage1")
+
+
 def _random_params(init_params, seed=1):
     """Random values in the tree of ``init_params`` (numpy: no init program to compile). Unlike
     the real initialisation, nothing is zero (a zero-initialised adapter output would leave the

@@ -196,12 +196,17 @@ def test_stage_keys_follow_what_each_stage_reads():
         ("stages.vla_2d.lr", 5e-4, {"vla_2d", "stage1", "stage2"}),  # downstream follows
         ("stages.stage2.steps", 7, {"stage2"}),
         ("model.esm_camera", False, {"stage1", "stage2"}),
+        ("stages.stage1.condition_scheme", "bernoulli", {"stage1", "stage2"}),  # a key not set
     ]:
         c = copy.deepcopy(base)
         spec.apply_tree(c, at(path, value), "test")
         other = {p.name: p.key for p in runner.plan_stages(c, "/w", "tok")}
         assert {k for k in keys if keys[k] != other[k]} == changed, path
     assert {p.name: p.key for p in runner.plan_stages(base, "/w", "tok2")} != keys
+    with pytest.raises(
+        ConfigError, match="unknown config key config.stages.stage1.condition_schem;"
+    ):
+        spec.apply_tree(copy.deepcopy(base), at("stages.stage1.condition_schem", "x"), "test")
 
 
 def test_init_from_sources_resolve_as_the_recipe_resolves_them():
@@ -243,17 +248,20 @@ def test_modality_arms_that_train_alike_share_every_stage_and_differ_at_test(tmp
     backend = ScriptedBackend()
     e = spec.load_experiment("modality", "tiny")
     runner.run_experiment(e, [0], str(tmp_path), backend=backend)
-    # three training conditions: one ESM, one 2D model, three stage 1 / stage 2 pairs
+    # four training conditions: one ESM, one 2D model, four stage 1 / stage 2 pairs
     assert sorted(s for s, _ in _trained_stages(backend)) == sorted(
-        ["esm_pretrain", "vla_2d"] + ["stage1"] * 3 + ["stage2"] * 3
+        ["esm_pretrain", "vla_2d"] + ["stage1"] * 4 + ["stage2"] * 4
     )
     tests = [(name, inputs) for name, _, inputs in backend.calls["evaluate"]]
-    assert ("train_depth_pose/test_rgb", "rgb") in tests and len(tests) == 6
+    assert ("train_depth_pose/test_rgb", "rgb") in tests and len(tests) == 8
+    dropout = e.arm("train_depth_dropout/test_rgb").config.stages
+    assert dropout.stage1.condition_scheme == dropout.stage2.condition_scheme == "bernoulli"
+    assert "condition_scheme" not in e.arm("train_depth/test_rgb").config.stages.stage1
 
 
 def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_path):
     """``spatial`` on a finished run: every FALCON arm and seed gets its last stage's measurement
-    with its own test inputs (modality: 6 arms, 3 policies per seed), a rerun reads the stored
+    with its own test inputs (modality: 8 arms, 4 policies per seed), a rerun reads the stored
     ones, the table has each arm's seed interval; an untrained stage is a named error."""
     from falcon_jax.experiments import spatial_use
 
@@ -269,9 +277,9 @@ def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_pat
         return {**metrics, "mse": 0.1 * (seed + 1), "feature_ratio": None}
 
     doc = spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
-    # 3 policies per seed, each with the test inputs of its arms: 6 (policy, inputs) per seed
-    assert len(calls) == 12 and len(set(calls)) == 12
-    assert len({c for c, _ in calls}) == 6
+    # 4 policies per seed, each with the test inputs of its arms: 8 (policy, inputs) per seed
+    assert len(calls) == 16 and len(set(calls)) == 16
+    assert len({c for c, _ in calls}) == 8
     assert {t for _, t in calls} == {"rgb", "depth", "depth_pose"}
     assert sorted(doc["per_seed"]) == sorted(a.name for a in e.arms)
     mse = doc["summary"]["train_depth/test_rgb"]["mse"]
@@ -282,7 +290,7 @@ def test_the_spatial_path_is_measured_once_per_trained_policy_and_tabled(tmp_pat
     table = (tmp_path / "modality" / "spatial.md").read_text()
     assert "| train_depth/test_rgb | – | 0.1500 ± 0.6353 |" in table
     spatial_use.measure_experiment(e, [0, 1], str(tmp_path), measure=measure)
-    assert len(calls) == 12  # stored measurements are reused
+    assert len(calls) == 16  # stored measurements are reused
     with pytest.raises(
         ValueError, match=r"arm 'train_rgb/test_rgb' seed 2: stage stage2 .* is not trained"
     ):

@@ -96,11 +96,22 @@ def _coerce(value: Any, like: Any) -> Any:
     return value
 
 
+def _optional_keys(prefix: str) -> tuple[str, ...]:
+    """Keys a section reads when present though the base config may leave them out: a stage's
+    (``config.stages.<name>``) are the recipe's ``STAGE_KEYS``."""
+    from falcon_jax.recipe.task import STAGE_KEYS
+
+    parts = prefix.split(".")
+    return STAGE_KEYS if len(parts) == 3 and parts[:2] == ["config", "stages"] else ()
+
+
 def apply_tree(config: Any, tree: Mapping, where: str, prefix: str = "config") -> None:
     """Sets every leaf of the nested dict ``tree`` in ``config`` (in place).
 
     A mapping value descends into the section of the same name, any other value replaces the
-    field (sections may be replaced by a whole mapping only where the field is not a section).
+    field (sections may be replaced by a whole mapping only where the field is not a section). A
+    stage may also get a key of the recipe's ``STAGE_KEYS`` that the base leaves unset (e.g.
+    ``condition_scheme``).
 
     Raises:
       ConfigError: an unknown key (naming ``where``, the full path and the section's keys) or a
@@ -109,6 +120,9 @@ def apply_tree(config: Any, tree: Mapping, where: str, prefix: str = "config") -
     for key, value in dict(tree).items():
         path = f"{prefix}.{key}"
         is_section = isinstance(config, (ml_collections.ConfigDict, dict))
+        if is_section and key not in config and key in _optional_keys(prefix):
+            config[key] = copy.deepcopy(value)  # a key the section reads but the base leaves unset
+            continue
         if not is_section or key not in config:
             keys = ", ".join(sorted(config)) if is_section else "(not a section)"
             raise ConfigError(f"{where}: unknown config key {path}; {prefix} has keys {keys}")

@@ -24,6 +24,7 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from falcon_jax.models import components as C
@@ -179,6 +180,7 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
         return _esm_task(config, stage)
     mc = model_config_from(config, two_d=(kind == "vla_2d"))
     _check_gradients_reach(stage_name, stage, mc)
+    conditioning = _vla_conditioning(stage_name, stage, mc)
     model = FALCON(mc)
     window = mc.window
     text_len = int(config.data.text_length)
@@ -192,6 +194,11 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     use_dropout = bool(loss_cfg.get("dropout", True))
 
     def loss_fn(params, batch, rng):
+        if conditioning is not None:  # which samples' ESM sees depth / pose this step
+            b, t = batch["image_primary"].shape[:2]
+            key = jax.random.fold_in(rng, _CONDITION_STREAM)
+            depth_frames, camera_frames = conditioning(key, b, t)
+            batch = dict(batch, depth_frames=depth_frames, camera_frames=camera_frames)
         out = falcon_forward(model, params, batch, dropout_rng=rng if use_dropout else None)
         mask = batch["action_mask"] & batch["frame_mask"][..., None]
         labels = batch["action"]
@@ -212,6 +219,41 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     return FalconTask(
         kind=kind, model_config=mc, init_params=_covered(init_params), loss_fn=loss_fn
     )
+
+
+# fold_in tag of the conditioning masks' key in a VLA stage (apart from the dropout stream).
+_CONDITION_STREAM = 0x434F4E44
+
+
+def _vla_conditioning(name: str, stage: Mapping[str, Any], mc: FalconConfig) -> Callable | None:
+    """A VLA stage's stochastic conditioning: with ``condition_scheme`` set, each step draws the
+    ``depth_frames`` / ``camera_frames`` masks (:func:`sample_condition_masks`, ``condition_p``)
+    instead of the release's deterministic first-frames fraction, so the head also trains on the
+    ESM tokens of samples without depth / pose (what it meets when a sensor is missing at test).
+    Returns ``(key, B, T) -> (depth_frames, camera_frames)``, each (B, T) bool, or None."""
+    from falcon_jax.models.esm import sample_condition_masks
+
+    scheme = stage.get("condition_scheme")
+    if scheme is None:
+        if "condition_p" in stage:
+            raise ValueError(
+                f"stages.{name}.condition_p is set but condition_scheme is not; set "
+                f"stages.{name}.condition_scheme ('bernoulli' or 'official') too"
+            )
+        return None
+    if mc.esm is None or not (mc.esm_depth or mc.esm_camera):
+        raise ValueError(
+            f"stages.{name}.condition_scheme={scheme!r}, but the stage's model conditions its ESM "
+            "on nothing (model.esm_depth / model.esm_camera are off, or it has no ESM)"
+        )
+    if scheme not in ("official", "bernoulli"):
+        raise ValueError(
+            f"stages.{name}.condition_scheme must be 'official' or 'bernoulli', got {scheme!r}"
+        )
+    p = float(stage.get("condition_p", 0.66))
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"stages.{name}.condition_p must be in [0, 1], got {p}")
+    return lambda key, b, t: sample_condition_masks(key, b, t, scheme=scheme, p=p)
 
 
 def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
