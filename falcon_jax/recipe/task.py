@@ -177,7 +177,7 @@ def build_task(config: Any, stage_name: str) -> FalconTask:
     loss_cfg = dict(to_jsonable(config.get("loss", {})))
     if kind == "esm_pretrain":
         _check_gradients_reach(stage_name, stage, None)
-        return _esm_task(config, stage)
+        return _esm_task(config, stage_name, stage)
     mc = model_config_from(config, two_d=(kind == "vla_2d"))
     _check_gradients_reach(stage_name, stage, mc)
     conditioning = _vla_conditioning(stage_name, stage, mc)
@@ -232,31 +232,44 @@ def _vla_conditioning(name: str, stage: Mapping[str, Any], mc: FalconConfig) -> 
     ESM tokens of samples without depth / pose (what it meets when a sensor is missing at test).
     Returns ``(key, B, T) -> (depth_frames, camera_frames)``, each (B, T) bool, or None."""
     from falcon_jax.models.esm import sample_condition_masks
+    from falcon_jax.models.esm.conditioning import SCHEMES
 
-    scheme = stage.get("condition_scheme")
-    if scheme is None:
+    if stage.get("condition_scheme") is None:
         if "condition_p" in stage:
             raise ValueError(
                 f"stages.{name}.condition_p is set but condition_scheme is not; set "
-                f"stages.{name}.condition_scheme ('bernoulli' or 'official') too"
+                f"stages.{name}.condition_scheme ({' or '.join(map(repr, SCHEMES))}) too"
             )
         return None
+    scheme, p = _condition_settings(name, stage, default_scheme=None)
     if mc.esm is None or not (mc.esm_depth or mc.esm_camera):
         raise ValueError(
             f"stages.{name}.condition_scheme={scheme!r}, but the stage's model conditions its ESM "
             "on nothing (model.esm_depth / model.esm_camera are off, or it has no ESM)"
         )
-    if scheme not in ("official", "bernoulli"):
-        raise ValueError(
-            f"stages.{name}.condition_scheme must be 'official' or 'bernoulli', got {scheme!r}"
-        )
-    p = float(stage.get("condition_p", 0.66))
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"stages.{name}.condition_p must be in [0, 1], got {p}")
     return lambda key, b, t: sample_condition_masks(key, b, t, scheme=scheme, p=p)
 
 
-def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
+def _condition_settings(
+    name: str, stage: Mapping[str, Any], *, default_scheme: str | None
+) -> tuple[str, float]:
+    """A stage's ``condition_scheme`` (``default_scheme`` when unset) and ``condition_p`` (the
+    paper's 0.66 when unset), checked, naming the stage."""
+    from falcon_jax.models.esm.conditioning import PAPER_P, SCHEMES
+
+    scheme = stage.get("condition_scheme", default_scheme)
+    if scheme not in SCHEMES:
+        raise ValueError(
+            f"stages.{name}.condition_scheme must be {' or '.join(map(repr, SCHEMES))}, "
+            f"got {scheme!r}"
+        )
+    p = float(stage.get("condition_p", PAPER_P))
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"stages.{name}.condition_p must be in [0, 1], got {p}")
+    return scheme, p
+
+
+def _esm_task(config: Any, name: str, stage: Mapping[str, Any]) -> FalconTask:
     from falcon_jax.models import esm_losses
     from falcon_jax.models.esm import EmbodiedSpatialModel, init_esm, sample_condition_masks
 
@@ -265,8 +278,7 @@ def _esm_task(config: Any, stage: Mapping[str, Any]) -> FalconTask:
         raise ValueError("esm_pretrain needs config.model.esm")
     esm_cfg = mc.esm
     model = EmbodiedSpatialModel(esm_cfg)
-    scheme = stage.get("condition_scheme", "bernoulli")
-    p = float(stage.get("condition_p", 0.66))
+    scheme, p = _condition_settings(name, stage, default_scheme="bernoulli")
     heads = ("camera", "depth") + (("point",) if esm_cfg.point_head else ())
     pixel_scale = 255.0 if mc.esm_pixel_range == "byte" else 1.0
     size = mc.image_size

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 _NONE_PROB = 0.33
+SCHEMES = ("official", "bernoulli")
+PAPER_P = 0.66  # the paper's per-frame, per-modality conditioning probability
 
 
 def _official_counts(key: jax.Array, batch_size: int, num_frames: int) -> jax.Array:
@@ -33,7 +35,7 @@ def _official_counts(key: jax.Array, batch_size: int, num_frames: int) -> jax.Ar
 
 
 def sample_condition_masks(
-    rng: jax.Array, batch_size: int, num_frames: int, scheme: str = "official", p: float = 0.66
+    rng: jax.Array, batch_size: int, num_frames: int, scheme: str = "official", p: float = PAPER_P
 ) -> tuple[jax.Array, jax.Array]:
     """Draws (depth_frames, camera_frames), two (B, S) bool masks, per sample from ``rng``.
 
@@ -43,7 +45,7 @@ def sample_condition_masks(
       scheme: "official" (release, B7) or "bernoulli" (paper, independent per frame with prob ``p``).
       p: Bernoulli probability of the "bernoulli" scheme.
     """
-    if scheme not in ("official", "bernoulli"):
+    if scheme not in SCHEMES:
         raise ValueError(
             f"sample_condition_masks: scheme must be 'official' or 'bernoulli', got {scheme!r}"
         )
