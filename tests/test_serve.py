@@ -332,6 +332,31 @@ def test_batcher_groups_isolates_failures_skips_cancelled_and_drains():
     asyncio.run(scenario())
 
 
+def test_batcher_waits_only_for_clients_that_can_still_send():
+    """The wait for company ends once every connected client has a request queued: a lone client
+    is served at once although the configured wait is a minute."""
+
+    async def scenario():
+        engine = _StubEngine()
+        connected = [1]
+        batcher = Batcher(engine, batch_wait_s=60.0, connected_clients=lambda: connected[0])
+        loop = asyncio.create_task(batcher.run())
+        alone = await asyncio.wait_for(batcher.submit(_request(1)), 10)
+        assert alone.batch_size == 1 and engine.calls == [[1]]
+        # two connected: the first request waits for the second, then both share one call
+        connected[0] = 2
+        first = batcher.submit(_request(2))
+        await asyncio.sleep(0.2)
+        assert not first.done() and engine.calls == [[1]]
+        second = batcher.submit(_request(3))
+        results = await asyncio.wait_for(asyncio.gather(first, second), 10)
+        assert [r.batch_size for r in results] == [2, 2] and engine.calls == [[1], [2, 3]]
+        batcher.shutdown()
+        await asyncio.wait_for(loop, 10)
+
+    asyncio.run(scenario())
+
+
 # ----------------------------------------------------------------------------- the server
 
 

@@ -11,7 +11,8 @@ function and split again on the way out, so a batch costs one dispatch. Batches 
 
 :class:`Batcher` is the asyncio side: requests queue up; the first one waits at most
 ``batch_wait_s`` for others with the same model-input layout (keys, shapes, dtypes), up to
-``max_batch``. Frames are resized to the model's input on arrival (as ``__call__`` does), so
+``max_batch`` — and not at all once every connected client has a request queued (a client sends
+its next observation only after its reply, so nobody else can join: a lone client pays no wait). Frames are resized to the model's input on arrival (as ``__call__`` does), so
 clients with different camera resolutions share batches. The batch runs in a worker thread while
 the event loop keeps receiving, so the next batch forms during the current one. A failing batch is
 re-run one request at a time, so one bad request fails alone.
@@ -23,7 +24,7 @@ import asyncio
 import collections
 import dataclasses
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -313,13 +314,21 @@ class Batcher:
     Args:
       engine: the policy engine.
       batch_wait_s: how long the oldest queued request waits for company.
+      connected_clients: the number of clients that can still send a request (the server's open
+        connections); the wait ends once that many are queued. None: always wait the full time.
     """
 
-    def __init__(self, engine: PolicyEngine, batch_wait_s: float = 0.002):
+    def __init__(
+        self,
+        engine: PolicyEngine,
+        batch_wait_s: float = 0.002,
+        connected_clients: Callable[[], int] | None = None,
+    ):
         if batch_wait_s < 0:
             raise ValueError(f"batch_wait_s must be >= 0, got {batch_wait_s}")
         self.engine = engine
         self.batch_wait_s = float(batch_wait_s)
+        self.connected_clients = connected_clients
         self._queue: collections.deque[Request] = collections.deque()
         self._arrived = asyncio.Event()
         self._stopping = False
@@ -345,6 +354,13 @@ class Batcher:
 
     def _same(self, signature: tuple) -> int:
         return sum(1 for r in self._queue if r.signature == signature and not r.future.done())
+
+    def _nobody_else_can_join(self) -> bool:
+        """Every connected client has a request queued (each has at most one in flight)."""
+        if self.connected_clients is None:
+            return False
+        queued = sum(1 for r in self._queue if not r.future.done())
+        return queued >= self.connected_clients()
 
     def _take(self, signature: tuple) -> list[Request]:
         batch, rest = [], collections.deque()
@@ -386,7 +402,11 @@ class Batcher:
                 continue
             first = self._queue[0]
             deadline = first.arrival + self.batch_wait_s
-            while not self._stopping and self._same(first.signature) < self.engine.max_batch:
+            while (
+                not self._stopping
+                and self._same(first.signature) < self.engine.max_batch
+                and not self._nobody_else_can_join()
+            ):
                 remaining = deadline - loop.time()
                 if remaining <= 0:
                     break

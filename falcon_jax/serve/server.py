@@ -41,7 +41,8 @@ class PolicyServer:
       policy: the policy.
       host, port: where to listen (port 0: any free port; see :attr:`port` once started).
       max_batch: the most clients served by one policy call.
-      batch_wait_ms: how long the oldest request waits for others to share its call.
+      batch_wait_ms: how long the oldest request waits for others to share its call (no longer
+        than until every connected client has a request queued).
       max_message_bytes: the largest accepted message (a 224² RGB-D + wrist frame is ~0.5 MB).
     """
 
@@ -55,12 +56,14 @@ class PolicyServer:
         batch_wait_ms: float = 2.0,
         max_message_bytes: int = 64 << 20,
     ):
+        self.sessions: dict[int, Any] = {}  # client id -> ClientState, only while connected
         self.engine = PolicyEngine(policy, max_batch)
-        self.batcher = Batcher(self.engine, batch_wait_ms / 1e3)
+        self.batcher = Batcher(
+            self.engine, batch_wait_ms / 1e3, connected_clients=lambda: len(self.sessions)
+        )
         self.host, self.port = host, int(port)
         self.max_message_bytes = int(max_message_bytes)
         self.metadata = self.engine.metadata()
-        self.sessions: dict[int, Any] = {}  # client id -> ClientState, only while connected
         self._busy = 0  # messages received and not yet answered
         self._stopping = False
         self._started = time.time()
