@@ -9,8 +9,9 @@ The server (:class:`falcon_jax.serve.server.PolicyServer`, what ``python -m falc
 runs) listens on 127.0.0.1 in a thread of this process; clients are
 :class:`falcon_jax.serve.client.PolicyClient` threads (one environment each, as a robot would
 connect), so client, server and the policy share one Python interpreter: the overhead measured is
-an upper bound of a separate-process client. Every program (the in-process call and each
-padded batch size) is compiled before timing, all at once in threads.
+an upper bound of a separate-process client. Every program is compiled before timing: the
+server's padded batch sizes as the server does before listening (``PolicyEngine.warm_up``), then
+the in-process call.
 
 ==================  ==============================================================================
 in_process          ``FalconPolicy.__call__`` on one environment's frame (the robot API, no server)
@@ -29,7 +30,6 @@ Writes JSON (``--out``).
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import os
 import sys
 import threading
@@ -100,17 +100,14 @@ def observation(policy, rng) -> dict:
 
 
 def compile_programs(policy, server: PolicyServer, obs: dict, batched: dict) -> float:
-    """Compiles the in-process program and the server's program of every padded batch size, all
-    at once in threads (XLA compiles outside the GIL, so on a many-core host the full-size
-    programs take about as long as one); returns the seconds it took."""
-    engine = server.engine
-    request = engine.parse(engine.new_client(), obs)
-    jobs = [lambda: policy(batched, [INSTRUCTION])]
-    jobs += [lambda b=b: engine.run([request] * b) for b in engine.buckets]
+    """Compiles the server's program of every padded batch size (``PolicyEngine.warm_up``, as
+    ``python -m falcon_jax.serve`` does before listening: all at once in threads, compilation
+    only) and, after it, the in-process program; returns the seconds it took. Nothing executes
+    while another program compiles or runs: XLA's CUDA-graph command buffers fail a capture that
+    overlaps another thread's cuDNN work."""
     t0 = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        for future in [pool.submit(job) for job in jobs]:
-            future.result()
+    server.engine.warm_up()
+    policy(batched, [INSTRUCTION])
     return time.perf_counter() - t0
 
 

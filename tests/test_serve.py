@@ -272,6 +272,44 @@ def test_missing_cameras_are_named_by_the_engine():
     assert client.instruction == "open the drawer" and client.state is request.state
 
 
+def test_warmup_message_is_a_valid_observation_of_every_required_key():
+    mc = micro_config(esm=True, depth=True, camera=True, wrist=True)
+    inputs = ModelInputs.for_model(mc, {"sim": STATS}, text_length=16)
+    policy = FalconPolicy(mc, None, WordTokenizer.from_instructions(INSTRUCTIONS), inputs)
+    engine = PolicyEngine(policy, max_batch=2)
+    message = engine.warmup_message()
+    assert sorted(message) == sorted(engine.required + ["instruction"])
+    request = engine.parse(engine.new_client(), message)
+    assert {k: v.shape for k, v in request.frame.items()} == {
+        "image_primary": (1, 28, 28, 3),
+        "image_wrist": (1, 28, 28, 3),
+        "depth_primary": (1, 28, 28),
+        "depth_mask_primary": (1, 28, 28),
+        "intrinsics_primary": (1, 3, 3),
+        "extrinsics_primary": (1, 3, 4),
+    }
+
+
+def test_warm_up_compiles_every_bucket_and_runs_them_unchanged(reference):
+    """After warm_up the engine answers from the AOT-compiled programs (the jit path is never
+    traced) with the actions the lazily compiled path gives."""
+    lazy, warm = PolicyEngine(reference.policy, 3), PolicyEngine(reference.policy, 3)
+    assert warm.warm_up() > 0
+    assert sorted(k[-1] for k in warm._compiled) == [1, 2, 3]
+    answers = {}
+    for name, engine in (("lazy", lazy), ("warm", warm)):
+        requests = [
+            engine.parse(
+                engine.new_client(), {"image": frames_of(seed, n=1)[0], "instruction": text}
+            )
+            for seed, text in zip((1, 2), INSTRUCTIONS)
+        ]
+        answers[name] = [actions for _, actions in engine.run(requests)]  # bucket 2
+    assert warm._step._cache_size() == 0 and lazy._step._cache_size() == 1
+    for got, want in zip(answers["warm"], answers["lazy"]):
+        np.testing.assert_array_equal(got, want)
+
+
 class _StubEngine:
     """PolicyEngine's batching interface without a model: a request's answer is its own number;
     a request numbered < 0 makes any call it is part of fail."""
@@ -361,6 +399,10 @@ def test_batcher_waits_only_for_clients_that_can_still_send():
 
 
 def test_openpi_client_gets_the_in_process_policys_actions(server, reference):
+    # every batch size was compiled before the server listened
+    log = server.log()
+    assert "falcon_jax.serve: compiled batch sizes [1, 2, 4] in" in log
+    assert log.index("compiled batch sizes") < log.index("listening on ws://")
     policy = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
     meta = policy.get_server_metadata()
     assert meta["server"] == "falcon_jax" and meta["required_keys"] == ["image"]

@@ -1,5 +1,6 @@
 """``python -m falcon_jax.serve --checkpoint DIR [--port 8000] [--max_batch 8] [--batch_wait_ms 2]``:
-serve a FALCON checkpoint over openpi's websocket protocol (docs/serving.md)."""
+serve a FALCON checkpoint over openpi's websocket protocol (docs/serving.md). Every padded batch
+size is compiled before the server listens (``--no_warmup``: on its first request instead)."""
 
 from __future__ import annotations
 
@@ -38,6 +39,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--ensemble_size", type=int, default=default.ensemble_size, help="E of the 'ensemble' mode"
     )
     p.add_argument("--max_message_mb", type=float, default=64.0, help="largest accepted message")
+    p.add_argument(
+        "--no_warmup",
+        action="store_true",
+        help="listen at once and compile each batch size on its first request (default: compile "
+        "every batch size of the required-keys layout before listening)",
+    )
     # Serving-layout switches of FalconPolicy (docs/evaluation.md, "The serving layout").
     from falcon_jax.nn.fused_dense import BLOCK_KERNELS
     from falcon_jax.nn.quantize import FORMATS
@@ -91,6 +98,12 @@ def main(argv=None) -> int:
         batch_wait_ms=args.batch_wait_ms,
         max_message_bytes=int(args.max_message_mb * (1 << 20)),
     )
+    if not args.no_warmup:
+        seconds = server.engine.warm_up()
+        print(
+            f"falcon_jax.serve: compiled batch sizes {list(server.engine.buckets)} in {seconds:.1f} s",
+            flush=True,
+        )
     run_server(server)
     return 0
 

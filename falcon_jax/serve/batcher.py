@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -140,6 +141,8 @@ class PolicyEngine:
         # states the jitted step returns: jit compiles committed and uncommitted inputs apart.
         self._fresh_state = jax.device_put(policy.init_state(1), jax.devices()[0])
         self._step = jax.jit(self._batched_step)
+        # (signature, text length, bucket) -> the AOT-compiled step of :meth:`warm_up`
+        self._compiled: dict[tuple, Any] = {}
         self._next_id = 0
 
     # ------------------------------------------------------------------ metadata
@@ -290,6 +293,50 @@ class PolicyEngine:
     def bucket(self, n: int) -> int:
         return next(b for b in self.buckets if b >= n)
 
+    def warmup_message(self) -> dict:
+        """A valid observation of the required keys at the model's input size (blank images, a
+        pinhole camera at the origin), for :meth:`warm_up`."""
+        s = int(self.policy.model_config.image_size)
+        message: dict[str, Any] = {"instruction": "warm up"}
+        for key in self.required:
+            _, shape, dtype = OBSERVATION_SPEC[key]
+            message[key] = np.zeros(tuple(s if isinstance(d, str) else d for d in shape), dtype)
+        if "depth_mask" in message:
+            message["depth_mask"][:] = True
+        if "intrinsics" in message:
+            message["intrinsics"][:] = [[s, 0, s / 2], [0, s, s / 2], [0, 0, 1]]
+        if "extrinsics" in message:
+            message["extrinsics"][:, :3] = np.eye(3)
+        return message
+
+    def _key(self, requests: Sequence[Request], bucket: int) -> tuple:
+        return (requests[0].signature, requests[0].text_ids.shape, bucket)
+
+    def _inputs(self, requests: Sequence[Request]) -> tuple:
+        """Requests → the step's arguments, padded (repeating the first) to their bucket."""
+        padded = list(requests) + [requests[0]] * (self.bucket(len(requests)) - len(requests))
+        frame = {k: np.concatenate([r.frame[k] for r in padded]) for k in padded[0].frame}
+        ids = np.concatenate([r.text_ids for r in padded])
+        mask = np.concatenate([r.text_mask for r in padded])
+        return self.policy.params, tuple(r.state for r in padded), frame, ids, mask
+
+    def warm_up(self) -> float:
+        """Compiles the step of every bucket for the required-keys layout, all at once in threads
+        (XLA compiles outside the GIL), so no client's first request waits for a compiler; returns
+        the seconds it took. Compilation only: nothing runs on the device, so no two programs
+        execute concurrently (which XLA's CUDA-graph command buffers do not survive)."""
+        request = self.parse(self.new_client(), self.warmup_message())
+
+        def compile_bucket(b: int):
+            return self._step.lower(*self._inputs([request] * b)).compile()
+
+        t0 = time.perf_counter()
+        with concurrent.futures.ThreadPoolExecutor(max_workers=len(self.buckets)) as pool:
+            compiled = list(pool.map(compile_bucket, self.buckets))
+        for b, program in zip(self.buckets, compiled):
+            self._compiled[self._key([request], b)] = program
+        return time.perf_counter() - t0
+
     def run(self, requests: Sequence[Request]) -> list[tuple[Any, np.ndarray]]:
         """Runs requests of one signature as one padded call → per request (state, actions (k, 7)).
 
@@ -297,13 +344,8 @@ class PolicyEngine:
         n = len(requests)
         if not 1 <= n <= self.max_batch:
             raise ValueError(f"a batch holds 1..{self.max_batch} requests, got {n}")
-        padded = list(requests) + [requests[0]] * (self.bucket(n) - n)
-        frame = {k: np.concatenate([r.frame[k] for r in padded]) for k in padded[0].frame}
-        ids = np.concatenate([r.text_ids for r in padded])
-        mask = np.concatenate([r.text_mask for r in padded])
-        states, actions = self._step(
-            self.policy.params, tuple(r.state for r in padded), frame, ids, mask
-        )
+        step = self._compiled.get(self._key(requests, self.bucket(n)), self._step)
+        states, actions = step(*self._inputs(requests))
         actions = np.asarray(actions)  # waits for the device
         return [(states[i], actions[i]) for i in range(n)]
 
