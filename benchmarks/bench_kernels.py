@@ -15,7 +15,8 @@ computes each with its neighbours fused:
 The sweep starts with ``Tiles.auto`` (what the fused layers use: the largest tile whose grid
 fills ≈ 128 SMs), then fixed tiles.
 
-Per GEMM and batch it times the "xla" implementation (the same math as jnp; XLA fuses what it
+Per GEMM and batch it times (one jitted call of ``--repeat`` GEMMs with their own operands, so
+the figure is per GEMM without the per-call dispatch) the "xla" implementation (the same math as jnp; XLA fuses what it
 can) and the Pallas kernel at each tile size of ``--tiles`` (on a GPU: Triton; on a CPU: the
 Pallas interpreter, correctness only), checks that every output is finite and records
 ``max |pallas − xla|`` (the GPU numerical check of the kernel), the best tile per GEMM and the
@@ -89,36 +90,40 @@ def operands(m: int, k: int, n: int, flags: dict, dtype, seed: int) -> tuple:
     return args, kw
 
 
-def run_one(m, k, n, flags, impl, tiles, dtype, iters, warmup, seed):
-    args, kw = operands(m, k, n, flags, dtype, seed)
-    arrays = {name: v for name, v in kw.items() if not isinstance(v, str)}
-    static = {name: v for name, v in kw.items() if isinstance(v, str)}
+def run_one(m, k, n, flags, impl, tiles, dtype, iters, warmup, seed, repeat=1):
+    """One jitted call computing the GEMM on ``repeat`` independent operand sets (own weights
+    each, as ``repeat`` layers of an unrolled stack: nothing stays in L2 between them) →
+    (the first output as float32, per-GEMM latency = call time / repeat, compile seconds).
+    ``repeat`` > 1 takes the per-call dispatch (≈ 0.1 ms on a GPU, far above one GEMM at
+    M ≈ 261) out of the figure."""
+    sets = [operands(m, k, n, flags, dtype, seed + i) for i in range(repeat)]
+    static = {name: v for name, v in sets[0][1].items() if isinstance(v, str)}
+    arrays = [
+        (a["x"], a["kernel"], a["bias"], {name: v for name, v in kw.items() if name not in static})
+        for a, kw in sets
+    ]
 
-    def call(x, kernel, bias, arrays):
-        return fused_dense(
-            x,
-            kernel,
-            bias,
-            compute_dtype=dtype,
-            implementation=impl,
-            tiles=tiles,
-            **arrays,
-            **static,
-        )
+    def call(arrays):
+        return [
+            fused_dense(
+                x,
+                kernel,
+                bias,
+                compute_dtype=dtype,
+                implementation=impl,
+                tiles=tiles,
+                **rest,
+                **static,
+            )
+            for x, kernel, bias, rest in arrays
+        ]
 
-    jitted = jax.jit(call)
-    compiled, compile_s = common.compile_timed(
-        jitted, args["x"], args["kernel"], args["bias"], arrays
-    )
-    out = compiled(args["x"], args["kernel"], args["bias"], arrays)
-    common.check_finite(f"{impl} output", out)
-    _, times = common.time_calls(
-        lambda o: compiled(args["x"], args["kernel"], args["bias"], arrays),
-        out,
-        iters=iters,
-        warmup=warmup,
-    )
-    return np.asarray(out.astype(jnp.float32)), common.summarize(times), compile_s
+    compiled, compile_s = common.compile_timed(jax.jit(call), arrays)
+    outs = compiled(arrays)
+    common.check_finite(f"{impl} output", outs)
+    _, times = common.time_calls(lambda o: compiled(arrays), outs, iters=iters, warmup=warmup)
+    per_gemm = [t / repeat for t in times]
+    return np.asarray(outs[0].astype(jnp.float32)), common.summarize(per_gemm), compile_s
 
 
 def main() -> int:
@@ -135,6 +140,13 @@ def main() -> int:
         help="'all' (the sweep), 'default' (Tiles.auto only), or indices into the sweep, e.g. 0,2",
     )
     p.add_argument("--dtype", default="bfloat16")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=None,
+        help="GEMMs per timed call, each with its own operands (default 32 full, 2 tiny); "
+        "latencies are per GEMM",
+    )
     args = p.parse_args()
     on_gpu = jax.default_backend() == "gpu"
     config = ESMConfig.full() if args.size == "full" else ESMConfig.tiny()
@@ -143,6 +155,9 @@ def main() -> int:
         config.num_special_tokens + (224 // config.patch_size) ** 2 if args.size == "full" else 21
     )
     iters, warmup = common.iteration_counts(args, full=(50, 5), tiny=(5, 1), quick=(2, 1))
+    repeat = args.repeat or (32 if args.size == "full" else 2)
+    if repeat < 1:
+        raise SystemExit(f"--repeat must be >= 1, got {repeat}")
     sweep = (
         TILE_SWEEP
         if args.tiles == "all"
@@ -163,12 +178,13 @@ def main() -> int:
         kernel_impl=kernel_impl,
     )
     payload["tokens_per_frame"] = tokens
+    payload["repeat"] = repeat
     payload["results"] = []
     for b in batches:
         m = b * tokens
         for name, (k, n, flags) in gemms(config).items():
             ref, ref_t, ref_c = run_one(
-                m, k, n, flags, "xla", Tiles(), dtype, iters, warmup, args.seed
+                m, k, n, flags, "xla", Tiles(), dtype, iters, warmup, args.seed, repeat
             )
             flops, weight_bytes = 2 * m * k * n, k * n * jnp.dtype(dtype).itemsize
             floor_ms = 1e3 * max(flops / common.FLOOR_FLOPS, weight_bytes / common.FLOOR_BANDWIDTH)
@@ -187,7 +203,7 @@ def main() -> int:
                 tiles = Tiles.auto(m, n) if t == "auto" else Tiles(*t)
                 t = [tiles.block_m, tiles.block_n, tiles.block_k, tiles.num_warps, tiles.num_stages]
                 out, lat, comp = run_one(
-                    m, k, n, flags, kernel_impl, tiles, dtype, iters, warmup, args.seed
+                    m, k, n, flags, kernel_impl, tiles, dtype, iters, warmup, args.seed, repeat
                 )
                 err = float(np.abs(out - ref).max())
                 row["pallas"].append(

@@ -494,12 +494,29 @@ def main() -> int:
         ),
         "runs": {},
     }
+    failed = {}
     for name in names:
         print(f"[{name}] ...", flush=True)
         t0 = time.perf_counter()
-        payload["runs"][name] = run_one(name, args, device, iters, warmup)
+        try:
+            payload["runs"][name] = run_one(name, args, device, iters, warmup)
+        except jax.errors.JaxRuntimeError as e:
+            if "RESOURCE_EXHAUSTED" not in str(e):
+                raise
+            # one run out of device memory (e.g. remat off at a batch that fits only with it)
+            # must not lose the runs that fit: record it, go on, fail at the end
+            failed[name] = f"out of device memory: {str(e).splitlines()[0]}"
+            print(f"[{name}] {failed[name]}", flush=True)
+            continue
         payload["runs"][name]["wall_s"] = time.perf_counter() - t0
-    return common.finish(args.out, payload, print_report)
+        common.write_json(args.out, payload)  # what is measured survives a later crash
+    if failed:
+        payload["failed"] = failed
+    code = common.finish(args.out, payload, print_report)
+    if failed:
+        print(f"failed runs: {sorted(failed)}", file=sys.stderr)
+        return 1
+    return code
 
 
 if __name__ == "__main__":

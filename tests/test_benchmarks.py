@@ -271,12 +271,40 @@ def test_bench_esm_tiny():
 
 
 @pytest.mark.slow
+def test_bench_train_keeps_the_runs_that_fit_when_one_runs_out_of_device_memory(
+    tmp_path, monkeypatch
+):
+    """A run that exhausts the device (remat off at a batch that fits only with it) is recorded
+    by name; the runs before it stay in the JSON and the exit status says it failed."""
+    real = bench_train.run_one
+
+    def run_one(name, *args):
+        if name.endswith("_noremat"):
+            raise jax.errors.JaxRuntimeError(
+                "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 190.13GiB\ndetails"
+            )
+        return real(name, *args)
+
+    monkeypatch.setattr(bench_train, "run_one", run_one)
+    out = tmp_path / "train.json"
+    argv = ["bench_train.py", "--size", "tiny", "--quick", "--stages", "stage1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert bench_train.main() == 1
+    data = json.loads(out.read_text())
+    assert list(data["runs"]) == ["stage1"] and data["runs"]["stage1"]["step"]["n"] == 2
+    assert data["failed"] == {
+        "stage1_noremat": "out of device memory: RESOURCE_EXHAUSTED: Out of memory while trying "
+        "to allocate 190.13GiB"
+    }
+
+
 def test_bench_kernels_tiny_quick(tmp_path):
     out = tmp_path / "kernels.json"
     proc = run_script("bench_kernels.py", "--size", "tiny", "--quick", "--out", str(out))
     assert "xla/pallas" in proc.stdout
     data = json.loads(out.read_text())
     assert data["benchmark"] == "kernels" and data["kernel_impl"] == "interpret"
+    assert data["repeat"] == 2  # two GEMMs with their own operands per timed call
     rows = {(r["gemm"], r["batch"]): r for r in data["results"]}
     # The tiny ESM: C = 64, MLP 256, 21 tokens; the four GEMMs of a block.
     assert {(g, r["m"], r["k"], r["n"]) for (g, _), r in rows.items()} == {
