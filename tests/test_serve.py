@@ -43,6 +43,8 @@ from falcon_jax.serve.client import PolicyClient, ServerError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTRUCTIONS = ["pick up the red block", "open the drawer"]
+# the duration event jax records for every XLA compilation (jax._src.dispatch)
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 MAX_BATCH = 4
 STARTUP_S = 600  # import + checkpoint load on a loaded 2-core CI box; compiles come later
 REPLY_S = 300  # one reply may include a compile of a new batch bucket
@@ -290,24 +292,35 @@ def test_warmup_message_is_a_valid_observation_of_every_required_key():
     }
 
 
-def test_warm_up_compiles_every_bucket_and_runs_them_unchanged(reference):
-    """After warm_up the engine answers from the AOT-compiled programs (the jit path is never
-    traced) with the actions the lazily compiled path gives."""
+def test_warm_up_compiles_every_bucket_so_no_request_compiles(reference):
+    """After warm_up no batch size compiles again on its first request (XLA's compile events are
+    counted), and the answers equal those of an engine that compiles lazily."""
+    compiles = []
+
+    def listener(event, seconds, **kw):
+        if event == BACKEND_COMPILE_EVENT:
+            compiles.append(seconds)
+
     lazy, warm = PolicyEngine(reference.policy, 3), PolicyEngine(reference.policy, 3)
-    assert warm.warm_up() > 0
-    assert sorted(k[-1] for k in warm._compiled) == [1, 2, 3]
-    answers = {}
-    for name, engine in (("lazy", lazy), ("warm", warm)):
-        requests = [
-            engine.parse(
-                engine.new_client(), {"image": frames_of(seed, n=1)[0], "instruction": text}
-            )
-            for seed, text in zip((1, 2), INSTRUCTIONS)
-        ]
-        answers[name] = [actions for _, actions in engine.run(requests)]  # bucket 2
-    assert warm._step._cache_size() == 0 and lazy._step._cache_size() == 1
-    for got, want in zip(answers["warm"], answers["lazy"]):
-        np.testing.assert_array_equal(got, want)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        assert warm.warm_up() > 0
+        assert len(compiles) == 3  # buckets 1, 2, 3
+        answers = {}
+        for name, engine in (("warm", warm), ("lazy", lazy)):
+            compiles.clear()
+            for n in (1, 2, 3):
+                requests = [
+                    engine.parse(engine.new_client(), {"image": f, "instruction": text})
+                    for f, text in zip(frames_of(n, n=n), INSTRUCTIONS * 2)
+                ]
+                answers[name, n] = [actions for _, actions in engine.run(requests)]
+            assert len(compiles) == (0 if name == "warm" else 3), name
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    for n in (1, 2, 3):
+        for got, want in zip(answers["warm", n], answers["lazy", n]):
+            np.testing.assert_array_equal(got, want)
 
 
 class _StubEngine:

@@ -141,8 +141,6 @@ class PolicyEngine:
         # states the jitted step returns: jit compiles committed and uncommitted inputs apart.
         self._fresh_state = jax.device_put(policy.init_state(1), jax.devices()[0])
         self._step = jax.jit(self._batched_step)
-        # (signature, text length, bucket) -> the AOT-compiled step of :meth:`warm_up`
-        self._compiled: dict[tuple, Any] = {}
         self._next_id = 0
 
     # ------------------------------------------------------------------ metadata
@@ -309,9 +307,6 @@ class PolicyEngine:
             message["extrinsics"][:, :3] = np.eye(3)
         return message
 
-    def _key(self, requests: Sequence[Request], bucket: int) -> tuple:
-        return (requests[0].signature, requests[0].text_ids.shape, bucket)
-
     def _inputs(self, requests: Sequence[Request]) -> tuple:
         """Requests → the step's arguments, padded (repeating the first) to their bucket."""
         padded = list(requests) + [requests[0]] * (self.bucket(len(requests)) - len(requests))
@@ -324,17 +319,17 @@ class PolicyEngine:
         """Compiles the step of every bucket for the required-keys layout, all at once in threads
         (XLA compiles outside the GIL), so no client's first request waits for a compiler; returns
         the seconds it took. Compilation only: nothing runs on the device, so no two programs
-        execute concurrently (which XLA's CUDA-graph command buffers do not survive)."""
+        execute concurrently (which XLA's CUDA-graph command buffers do not survive). jit keeps
+        what ``lower(...).compile()`` built for the same arguments, so :meth:`run` dispatches those
+        executables through jit's own fast path."""
         request = self.parse(self.new_client(), self.warmup_message())
 
-        def compile_bucket(b: int):
-            return self._step.lower(*self._inputs([request] * b)).compile()
+        def compile_bucket(b: int) -> None:
+            self._step.lower(*self._inputs([request] * b)).compile()
 
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(max_workers=len(self.buckets)) as pool:
-            compiled = list(pool.map(compile_bucket, self.buckets))
-        for b, program in zip(self.buckets, compiled):
-            self._compiled[self._key([request], b)] = program
+            list(pool.map(compile_bucket, self.buckets))
         return time.perf_counter() - t0
 
     def run(self, requests: Sequence[Request]) -> list[tuple[Any, np.ndarray]]:
@@ -344,8 +339,7 @@ class PolicyEngine:
         n = len(requests)
         if not 1 <= n <= self.max_batch:
             raise ValueError(f"a batch holds 1..{self.max_batch} requests, got {n}")
-        step = self._compiled.get(self._key(requests, self.bucket(n)), self._step)
-        states, actions = step(*self._inputs(requests))
+        states, actions = self._step(*self._inputs(requests))
         actions = np.asarray(actions)  # waits for the device
         return [(states[i], actions[i]) for i in range(n)]
 
