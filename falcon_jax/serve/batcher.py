@@ -12,8 +12,9 @@ function and split again on the way out, so a batch costs one dispatch. Batches 
 :class:`Batcher` is the asyncio side: requests queue up; the first one waits at most
 ``batch_wait_s`` for others with the same model-input layout (keys, shapes, dtypes), up to
 ``max_batch`` — and not at all once every connected client has a request queued (a client sends
-its next observation only after its reply, so nobody else can join: a lone client pays no wait). Frames are resized to the model's input on arrival (as ``__call__`` does), so
-clients with different camera resolutions share batches. The batch runs in a worker thread while
+its next observation only after its reply, so nobody else can join: a lone client pays no wait).
+Frames are resized to the model's input on arrival (as ``__call__`` does), so clients with
+different camera resolutions share batches. The batch runs in a worker thread while
 the event loop keeps receiving, so the next batch forms during the current one. A failing batch is
 re-run one request at a time, so one bad request fails alone.
 """
