@@ -408,6 +408,39 @@ def test_batcher_waits_only_for_clients_that_can_still_send():
     asyncio.run(scenario())
 
 
+def test_batcher_merges_clients_that_queued_during_the_previous_call():
+    """Four clients in lockstep, two of them starting half a call late: the late pair queues while
+    the first pair's call runs and waits (from the end of that call) for the pair just answered,
+    so from the second call on every call serves all four — not two alternating pairs."""
+
+    class SlowEngine(_StubEngine):
+        def run(self, requests):
+            time.sleep(0.1)
+            return super().run(requests)
+
+    async def scenario():
+        engine = SlowEngine()
+        batcher = Batcher(engine, batch_wait_s=0.04, connected_clients=lambda: 4)
+        loop = asyncio.create_task(batcher.run())
+
+        async def client(i, start):
+            await asyncio.sleep(start)
+            for _ in range(6):
+                await batcher.submit(_request(i))
+                await asyncio.sleep(0.002)  # the reply's way back, the next observation's way in
+
+        await asyncio.wait_for(
+            asyncio.gather(*(client(i, s) for i, s in enumerate((0, 0, 0.05, 0.05)))), 30
+        )
+        batcher.shutdown()
+        await asyncio.wait_for(loop, 10)
+        sizes = [len(c) for c in engine.calls]
+        assert sizes[0] == 2 and sizes.count(4) >= 4, sizes  # alternating pairs: all 2s
+        assert sum(sizes) == 24
+
+    asyncio.run(scenario())
+
+
 # ----------------------------------------------------------------------------- the server
 
 

@@ -10,9 +10,10 @@ function and split again on the way out, so a batch costs one dispatch. Batches 
 ``ceil(log2(max_batch)) + 1`` programs are compiled per model-input layout.
 
 :class:`Batcher` is the asyncio side: requests queue up; the first one waits at most
-``batch_wait_s`` for others with the same model-input layout (keys, shapes, dtypes), up to
-``max_batch`` — and not at all once every connected client has a request queued (a client sends
-its next observation only after its reply, so nobody else can join: a lone client pays no wait).
+``batch_wait_s`` (counted from its arrival or, if later, from the end of the previous call) for
+others with the same model-input layout (keys, shapes, dtypes), up to ``max_batch`` — and not at
+all once every connected client has a request queued (a client sends its next observation only
+after its reply, so nobody else can join: a lone client pays no wait).
 Frames are resized to the model's input on arrival (as ``__call__`` does), so clients with
 different camera resolutions share batches. The batch runs in a worker thread while
 the event loop keeps receiving, so the next batch forms during the current one. A failing batch is
@@ -369,6 +370,7 @@ class Batcher:
         self._queue: collections.deque[Request] = collections.deque()
         self._arrived = asyncio.Event()
         self._stopping = False
+        self._free_since = float("-inf")  # event-loop time the last batch was answered
         self.stats = collections.Counter(requests=0, batches=0, padded_slots=0, failures=0)
 
     def submit(self, request: Request) -> asyncio.Future:
@@ -438,7 +440,10 @@ class Batcher:
                 await self._arrived.wait()
                 continue
             first = self._queue[0]
-            deadline = first.arrival + self.batch_wait_s
+            # Waiting counts from when the device became free, not from arrival: requests that
+            # queued during the previous call would otherwise leave at once without the clients
+            # that call just answered, and the clients would settle into alternating part-batches.
+            deadline = max(first.arrival, self._free_since) + self.batch_wait_s
             while (
                 not self._stopping
                 and self._same(first.signature) < self.engine.max_batch
@@ -481,6 +486,7 @@ class Batcher:
                             batch_size=len(batch),
                         )
                     )
+            self._free_since = loop.time()
             if self._stopping:
                 break
         # stopping: whatever did not start gets a clear answer
