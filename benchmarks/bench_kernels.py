@@ -16,9 +16,9 @@ The sweep starts with ``Tiles.auto`` (what the fused layers use: the largest til
 fills ≈ 128 SMs), then fixed tiles.
 
 Per GEMM and batch it times (one jitted call of ``--repeat`` GEMMs with their own operands, so
-the figure is per GEMM without the per-call dispatch) the "xla" implementation (the same math as jnp; XLA fuses what it
-can) and the Pallas kernel at each tile size of ``--tiles`` (on a GPU: Triton; on a CPU: the
-Pallas interpreter, correctness only), checks that every output is finite and records
+the figure is per GEMM without the per-call dispatch) the "xla" implementation (the same math as
+jnp; XLA fuses what it can) and the Pallas kernel at each tile size of ``--tiles`` (on a GPU:
+Triton; on a CPU: the Pallas interpreter, correctness only), checks that every output is finite and records
 ``max |pallas − xla|`` (the GPU numerical check of the kernel), the best tile per GEMM and the
 analytic floor (``common.roofline``-style: FLOPs at the peak, weight bytes at the bandwidth).
 """
@@ -155,7 +155,7 @@ def main() -> int:
         config.num_special_tokens + (224 // config.patch_size) ** 2 if args.size == "full" else 21
     )
     iters, warmup = common.iteration_counts(args, full=(50, 5), tiny=(5, 1), quick=(2, 1))
-    repeat = args.repeat or (32 if args.size == "full" else 2)
+    repeat = args.repeat if args.repeat is not None else (32 if args.size == "full" else 2)
     if repeat < 1:
         raise SystemExit(f"--repeat must be >= 1, got {repeat}")
     sweep = (
