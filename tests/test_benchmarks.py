@@ -270,7 +270,6 @@ def test_bench_esm_tiny():
     assert m and float(m.group(1)) > 0, proc.stdout
 
 
-@pytest.mark.slow
 def test_bench_train_keeps_the_runs_that_fit_when_one_runs_out_of_device_memory(
     tmp_path, monkeypatch
 ):
@@ -298,6 +297,7 @@ def test_bench_train_keeps_the_runs_that_fit_when_one_runs_out_of_device_memory(
     }
 
 
+@pytest.mark.slow
 def test_bench_kernels_tiny_quick(tmp_path):
     out = tmp_path / "kernels.json"
     proc = run_script("bench_kernels.py", "--size", "tiny", "--quick", "--out", str(out))
